@@ -1,0 +1,1 @@
+"""Control: planner, PID loops, modes and the safety supervisor."""

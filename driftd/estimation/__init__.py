@@ -1,0 +1,1 @@
+"""Estimation: anchor localisation, the EKF, resilient sideslip and radius."""

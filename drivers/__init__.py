@@ -1,0 +1,1 @@
+"""Real device drivers; each imports ``hal`` only and is found through ``hal.registry``."""

@@ -1,0 +1,162 @@
+"""The one clock everything reads, real or virtual.
+
+Nothing outside this module reads ``time.monotonic()`` or ``time.time()``. Time is integer nanoseconds of the host
+monotonic clock (``t_ns``).
+
+- :class:`MonotonicClock` is the car's: ``now_ns`` is ``time.monotonic_ns()``; ``sleep_until`` sleeps with asyncio
+  until shortly before the deadline, then spins the rest, because asyncio timers on Linux wake up to ~1 ms late
+  (epoll rounds its time-out up to whole milliseconds).
+- :class:`VirtualClock` drives a :class:`VirtualEventLoop`: the loop's time *is* the clock, and whenever every task
+  waits on a timer, the loop jumps to the next timer instead of sleeping. The same daemon code then runs many times
+  faster than real time and, for a seed, deterministically. Real I/O (a Zenoh thread waking the loop) still works:
+  the loop polls file descriptors without blocking before each jump, and blocks on them only when no timer is set.
+
+Run a coroutine on either with :func:`run`.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import selectors
+import time
+from collections.abc import Coroutine
+from typing import Any, Protocol, TypeVar, runtime_checkable
+
+T = TypeVar("T")
+
+NS_PER_S = 1_000_000_000
+
+
+@runtime_checkable
+class Clock(Protocol):
+    virtual: bool
+
+    def now_ns(self) -> int:
+        """Host monotonic time, ns."""
+        ...
+
+    async def sleep_until(self, t_ns: int) -> None:
+        """Return at (not before) ``t_ns``; immediately when it has passed."""
+        ...
+
+
+class MonotonicClock:
+    """The host monotonic clock. ``spin_ns``: how long before a deadline to stop sleeping and spin."""
+
+    virtual = False
+
+    def __init__(self, spin_ns: int = 1_500_000) -> None:
+        if spin_ns < 0:
+            raise ValueError(f"spin_ns must be >= 0, got {spin_ns}")
+        self.spin_ns = spin_ns
+
+    def now_ns(self) -> int:
+        return time.monotonic_ns()
+
+    async def sleep_until(self, t_ns: int) -> None:
+        remaining = t_ns - time.monotonic_ns()
+        if remaining > self.spin_ns:
+            await asyncio.sleep((remaining - self.spin_ns) / NS_PER_S)
+        # The spin holds the loop for at most spin_ns; it is what buys sub-millisecond deadlines.
+        while time.monotonic_ns() < t_ns:
+            pass
+
+
+class VirtualClock:
+    """Virtual nanoseconds, advanced only by :class:`VirtualEventLoop` (or by hand in pure tests)."""
+
+    virtual = True
+
+    def __init__(self, start_ns: int = NS_PER_S) -> None:
+        self._now_ns = int(start_ns)
+
+    def now_ns(self) -> int:
+        return self._now_ns
+
+    def advance_to(self, t_ns: int) -> None:
+        if t_ns > self._now_ns:
+            self._now_ns = t_ns
+
+    def advance(self, dt_ns: int) -> None:
+        if dt_ns < 0:
+            raise ValueError(f"virtual time cannot go backwards (dt_ns={dt_ns})")
+        self._now_ns += dt_ns
+
+    async def sleep_until(self, t_ns: int) -> None:
+        delay_ns = t_ns - self._now_ns
+        await asyncio.sleep(max(delay_ns, 0) / NS_PER_S)
+        # Float seconds inside asyncio can leave the jump a nanosecond short; the contract is "not before".
+        self.advance_to(t_ns)
+
+
+class _VirtualSelector(selectors.BaseSelector):
+    """Wraps the real selector: polls it without blocking, and turns a wait for a timer into a jump of the clock."""
+
+    def __init__(self, real: selectors.BaseSelector, clock: VirtualClock) -> None:
+        self._real = real
+        self._clock = clock
+
+    def register(self, fileobj, events, data=None):  # type: ignore[no-untyped-def]
+        return self._real.register(fileobj, events, data)
+
+    def unregister(self, fileobj):  # type: ignore[no-untyped-def]
+        return self._real.unregister(fileobj)
+
+    def modify(self, fileobj, events, data=None):  # type: ignore[no-untyped-def]
+        return self._real.modify(fileobj, events, data)
+
+    def select(self, timeout: float | None = None):  # type: ignore[no-untyped-def]
+        ready = self._real.select(0)
+        if ready or timeout == 0:
+            return ready
+        if timeout is None:
+            # No timer at all: only real I/O (a thread, a subprocess) can wake us.
+            return self._real.select(None)
+        self._clock.advance(math.ceil(timeout * NS_PER_S))
+        return []
+
+    def close(self) -> None:
+        self._real.close()
+
+    def get_map(self):  # type: ignore[no-untyped-def]
+        return self._real.get_map()
+
+
+class VirtualEventLoop(asyncio.SelectorEventLoop):
+    """An asyncio loop whose time is a :class:`VirtualClock`."""
+
+    def __init__(self, clock: VirtualClock | None = None) -> None:
+        self.clock = clock or VirtualClock()
+        super().__init__(_VirtualSelector(selectors.DefaultSelector(), self.clock))
+        # Timers due within 1 ns count as due: with the jump rounding up, none is ever left a hair short.
+        self._clock_resolution = 1e-9
+
+    def time(self) -> float:
+        return self.clock.now_ns() / NS_PER_S
+
+
+def run(coro: Coroutine[Any, Any, T], clock: Clock) -> T:
+    """Run ``coro`` to completion on a loop that matches ``clock`` (a virtual loop for a :class:`VirtualClock`)."""
+    if isinstance(clock, VirtualClock):
+        loop: asyncio.AbstractEventLoop = VirtualEventLoop(clock)
+    else:
+        loop = asyncio.new_event_loop()
+    try:
+        asyncio.set_event_loop(loop)
+        return loop.run_until_complete(coro)
+    finally:
+        try:
+            _cancel_all(loop)
+            loop.run_until_complete(loop.shutdown_asyncgens())
+        finally:
+            asyncio.set_event_loop(None)
+            loop.close()
+
+
+def _cancel_all(loop: asyncio.AbstractEventLoop) -> None:
+    tasks = [t for t in asyncio.all_tasks(loop) if not t.done()]
+    for task in tasks:
+        task.cancel()
+    if tasks:
+        loop.run_until_complete(asyncio.gather(*tasks, return_exceptions=True))

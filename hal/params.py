@@ -1,0 +1,73 @@
+"""Declaring configurable parameters on frozen dataclasses.
+
+Each component keeps its own parameters in a frozen dataclass beside its code; a field made with :func:`param`
+carries its bounds and a one-line doc, which ``driftd.config`` uses to validate TOML (errors name the key path) and
+to document the file. Units belong in the field name (``period_s``, ``latency_ms``).
+
+    @dataclass(frozen=True, slots=True)
+    class ServoParams:
+        tau_s: float = param(0.05, gt=0.0, le=1.0, doc="first-order servo time constant")
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Iterable
+from typing import Any
+
+
+def param(
+    default: Any,
+    *,
+    ge: float | None = None,
+    gt: float | None = None,
+    le: float | None = None,
+    lt: float | None = None,
+    choices: Iterable[Any] | None = None,
+    doc: str = "",
+) -> Any:
+    """A dataclass field with bounds. Mutable defaults are not allowed: use tuples."""
+    if isinstance(default, list | dict | set):
+        raise TypeError("param defaults must be immutable (use a tuple)")
+    meta = {"ge": ge, "gt": gt, "le": le, "lt": lt, "choices": tuple(choices) if choices is not None else None, "doc": doc}
+    return dataclasses.field(default=default, metadata=meta)
+
+
+def check_value(name: str, value: Any, meta: Any) -> str | None:
+    """The problem with ``value`` against a field's bounds, or None when it is fine."""
+    if not meta:
+        return None
+    choices = meta.get("choices")
+    if choices is not None and value not in choices:
+        return f"{name}: {value!r} is not one of {', '.join(map(repr, choices))}"
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    if isinstance(value, float) and not math.isfinite(value):
+        return f"{name}: {value!r} is not a finite number"
+    bounds = (("ge", "<", lambda v, b: v >= b), ("gt", "<=", lambda v, b: v > b),
+              ("le", ">", lambda v, b: v <= b), ("lt", ">=", lambda v, b: v < b))
+    for key, word, ok in bounds:
+        bound = meta.get(key)
+        if bound is not None and not ok(value, bound):
+            return f"{name}: {value!r} is {word} {bound} (must be {_rule(key)} {bound})"
+    return None
+
+
+def _rule(key: str) -> str:
+    return {"ge": ">=", "gt": ">", "le": "<=", "lt": "<"}[key]
+
+
+def validate(obj: Any, prefix: str = "") -> list[str]:
+    """Every bound violated by a dataclass instance's fields (recursing into nested dataclasses)."""
+    problems: list[str] = []
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        name = f"{prefix}{f.name}"
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            problems.extend(validate(value, name + "."))
+            continue
+        problem = check_value(name, value, f.metadata)
+        if problem:
+            problems.append(problem)
+    return problems

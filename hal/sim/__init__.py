@@ -1,0 +1,1 @@
+"""The simulated car and world: vehicle dynamics, drift equilibrium, camera rendering."""
