@@ -1,0 +1,241 @@
+"""Single-track (bicycle) model of the drifting car: Pacejka tyres on combined slip, first-order servo and ESC.
+
+Public API in the project's frames (DESIGN.md section 1): ground X east, Y north; body X right, Y forward; heading
+``psi`` = direction of body forward, CCW from ground X; ``beta = atan2(-v_right, v_fwd)``. Inside, the derivative uses
+the usual vehicle-dynamics convention (x forward, y left: ``vx = v_fwd``, ``vy = -v_right``), because the tyre
+formulas in ``reference/vehicle-model.md`` are written that way.
+
+Model (figures and their sources: ``reference/vehicle-model.md``):
+
+- tyres on "theoretical slip" with a friction circle: ``Omega = omega * wheel_radius``,
+  ``s_x = (V_x - Omega) / |Omega|``, ``s_y = V_y / |Omega|`` in each wheel's frame (front rotated by ``delta``),
+  ``mu(s) = D sin(C atan(B s - E (B s - atan(B s))))``, ``F = -mu F_z (s_x, s_y) / s``. ``|Omega|`` is floored at
+  ``slip_floor_m_s`` so a locked or resting wheel gives bounded, non-stiff forces;
+- drive: ``"4wd"`` (both axles at the one ESC wheel speed) or ``"rwd"`` (front wheel free rolling: lateral force only);
+- longitudinal load transfer through the CG height, solved exactly (the forces are linear in the loads);
+- steering servo and ESC wheel-speed loop: first order (``tau`` 0.05 s each), commands clamped to the steering lock
+  and the wheel-speed limit. ``brake`` drives the wheel speed to 0 with ``brake_tau_s``; a released motor
+  (``wheel_cmd_rad_s=None``: ESC time-out) rolls with the ground, ``coast_slip`` slower (drivetrain drag);
+- fixed-step classical RK4 on the 8 states. The model is not stiff: 200 Hz matches 1 kHz to well under a millimetre
+  over 10 s of drift (``tests/sim/test_vehicle.py``), so :data:`DEFAULT_DT_S` is 5 ms.
+
+Scalars go through :mod:`math`: numpy on scalars is about 3x slower and this runs 800 derivative calls per
+simulated second.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from hal.params import param
+
+G_M_S2 = 9.81
+DEFAULT_DT_S = 0.005
+DRIVES = ("4wd", "rwd")
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleParams:
+    """Physical parameters; defaults are the reference ``racecar`` preset with the paper's slippery floor (D 0.20)."""
+
+    mass_kg: float = param(4.69, gt=0.0, le=100.0, doc="total mass")
+    yaw_inertia_kg_m2: float = param(0.07, gt=0.0, le=10.0, doc="yaw moment of inertia about the CG")
+    lf_m: float = param(0.19, gt=0.0, le=2.0, doc="CG to front axle")
+    lr_m: float = param(0.1275, gt=0.0, le=2.0, doc="CG to rear axle")
+    cg_height_m: float = param(0.10, ge=0.0, le=1.0, doc="CG height, for longitudinal load transfer")
+    tyre_b: float = param(0.9, gt=0.0, le=100.0, doc="Pacejka stiffness factor B")
+    tyre_c: float = param(2.13, gt=0.0, le=10.0, doc="Pacejka shape factor C")
+    tyre_e: float = param(1.0, ge=-10.0, le=1.0, doc="Pacejka curvature factor E")
+    tyre_d: float = param(0.20, gt=0.0, le=3.0, doc="Pacejka peak friction coefficient D (0.20: paper's floor)")
+    wheel_radius_m: float = param(0.0565, gt=0.0, le=1.0, doc="wheel radius")
+    steering_lock_rad: float = param(0.46, gt=0.0, le=1.2, doc="steering command limit, +/-")
+    wheel_speed_max_rad_s: float = param(350.0, gt=0.0, le=5000.0, doc="ESC wheel-speed command limit, +/-")
+    servo_tau_s: float = param(0.05, gt=0.0, le=1.0, doc="first-order steering servo time constant")
+    esc_tau_s: float = param(0.05, gt=0.0, le=1.0, doc="first-order ESC wheel-speed loop time constant")
+    brake_tau_s: float = param(0.05, gt=0.0, le=1.0, doc="time constant of the wheel speed going to 0 when braking")
+    coast_slip: float = param(0.05, ge=0.0, le=1.0,
+                              doc="released motor: wheels roll this fraction slower than the ground (drag)")
+    drive: str = param("4wd", choices=DRIVES, doc="4wd: both axles at the ESC wheel speed; rwd: rear only")
+    slip_floor_m_s: float = param(0.1, gt=0.0, le=5.0, doc="floor on |wheel surface speed| in the slip divisions")
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState:
+    """The car at one instant, project frames. Position of the CG in the ground frame; velocity in body axes.
+
+    ``steering_rad`` and ``wheel_speed_rad_s`` are the *actual* servo angle and wheel speed (after the first-order
+    lags), not the commands.
+    """
+
+    x_m: float = 0.0
+    y_m: float = 0.0
+    psi_rad: float = 0.0
+    v_right_m_s: float = 0.0
+    v_fwd_m_s: float = 0.0
+    yaw_rate_rad_s: float = 0.0
+    steering_rad: float = 0.0
+    wheel_speed_rad_s: float = 0.0
+
+
+def wrap_angle(a: float) -> float:
+    """``a`` wrapped to (-pi, pi]."""
+    w = math.fmod(a + math.pi, 2.0 * math.pi)
+    if w <= 0.0:
+        w += 2.0 * math.pi
+    return w - math.pi
+
+
+def beta_rad(state: VehicleState) -> float:
+    """Sideslip ``atan2(-v_right, v_fwd)``, rad (0 at rest)."""
+    return math.atan2(-state.v_right_m_s, state.v_fwd_m_s)
+
+
+def ground_velocity(state: VehicleState) -> tuple[float, float]:
+    """CG velocity in the ground frame (east, north), m/s."""
+    c, s = math.cos(state.psi_rad), math.sin(state.psi_rad)
+    return (state.v_fwd_m_s * c + state.v_right_m_s * s, state.v_fwd_m_s * s - state.v_right_m_s * c)
+
+
+class _Consts:
+    """Derived constants of one VehicleParams, cached so the hot loop reads locals, not dataclass fields."""
+
+    __slots__ = ("b", "c", "d", "e", "eps", "h", "iz", "lf", "lock", "lr", "m", "mg", "params", "rw", "rwd", "span",
+                 "wmax")
+
+    def __init__(self, p: VehicleParams) -> None:
+        self.params = p
+        self.m, self.iz, self.lf, self.lr, self.h = p.mass_kg, p.yaw_inertia_kg_m2, p.lf_m, p.lr_m, p.cg_height_m
+        self.b, self.c, self.d, self.e = p.tyre_b, p.tyre_c, p.tyre_d, p.tyre_e
+        self.rw, self.eps, self.lock, self.wmax = p.wheel_radius_m, p.slip_floor_m_s, p.steering_lock_rad, \
+            p.wheel_speed_max_rad_s
+        self.mg = p.mass_kg * G_M_S2
+        self.span = p.lf_m + p.lr_m
+        self.rwd = p.drive == "rwd"
+
+
+_cache: _Consts | None = None
+
+
+def _consts(p: VehicleParams) -> _Consts:
+    global _cache
+    k = _cache
+    if k is None or k.params is not p:
+        if not isinstance(p, VehicleParams):
+            raise TypeError(f"params must be a VehicleParams, got {type(p).__name__}")
+        k = _cache = _Consts(p)
+    return k
+
+
+def _accel(k: _Consts, vx: float, vy: float, r: float, delta: float, omega: float) -> tuple[float, float, float]:
+    """Body accelerations (dvx, dvy, dr) in the x-forward/y-left convention."""
+    b, c, d, e, eps = k.b, k.c, k.d, k.e, k.eps
+    cd, sd = math.cos(delta), math.sin(delta)
+    vyf = vy + k.lf * r
+    vxw = vx * cd + vyf * sd
+    vyw = vyf * cd - vx * sd
+    surf = omega * k.rw
+    # Front tyre, wheel frame, per unit load.
+    if k.rwd:
+        # Free-rolling front wheel: no longitudinal slip, lateral slip against its own rolling speed.
+        sx, sy = 0.0, vyw / max(abs(vxw), eps)
+    else:
+        den = max(abs(surf), eps)
+        sx, sy = (vxw - surf) / den, vyw / den
+    s = math.sqrt(sx * sx + sy * sy)
+    if s > 1e-12:
+        bs = b * s
+        f = -d * math.sin(c * math.atan(bs - e * (bs - math.atan(bs)))) / s
+        fxw, fyw = f * sx, f * sy
+    else:
+        fxw = fyw = 0.0
+    kfx, kfy = fxw * cd - fyw * sd, fxw * sd + fyw * cd
+    # Rear tyre, always driven.
+    den = max(abs(surf), eps)
+    sx, sy = (vx - surf) / den, (vy - k.lr * r) / den
+    s = math.sqrt(sx * sx + sy * sy)
+    if s > 1e-12:
+        bs = b * s
+        f = -d * math.sin(c * math.atan(bs - e * (bs - math.atan(bs)))) / s
+        krx, kry = f * sx, f * sy
+    else:
+        krx = kry = 0.0
+    # Load transfer: Fz_f = (mg lr - h Fx)/L, Fz_r = (mg lf + h Fx)/L with Fx = Fz_f kfx + Fz_r krx: linear in Fx.
+    span, h = k.span, k.h
+    fx_total = k.mg * (kfx * k.lr + krx * k.lf) / (span + h * (kfx - krx))
+    fzf = (k.mg * k.lr - h * fx_total) / span
+    fzr = (k.mg * k.lf + h * fx_total) / span
+    if fzf < 0.0:  # a wheelie: all load on the rear (never near the drift operating point)
+        fzf, fzr = 0.0, k.mg
+    elif fzr < 0.0:
+        fzf, fzr = k.mg, 0.0
+    fyf, fyr = fzf * kfy, fzr * kry
+    m = k.m
+    return ((fzf * kfx + fzr * krx) / m + r * vy,
+            (fyf + fyr) / m - r * vx,
+            (k.lf * fyf - k.lr * fyr) / k.iz)
+
+
+def body_accelerations(v_right_m_s: float, v_fwd_m_s: float, yaw_rate_rad_s: float, steering_rad: float,
+                       wheel_speed_rad_s: float, params: VehicleParams) -> tuple[float, float, float]:
+    """Time derivatives of (v_right, v_fwd, yaw rate) in body axes at the given actual steering and wheel speed.
+
+    Used by the equilibrium solver (a steady drift has all three at 0).
+    """
+    dvx, dvy, dr = _accel(_consts(params), v_fwd_m_s, -v_right_m_s, yaw_rate_rad_s, steering_rad, wheel_speed_rad_s)
+    return (-dvy, dvx, dr)
+
+
+def step(state: VehicleState, steering_cmd_rad: float, wheel_cmd_rad_s: float | None, dt_s: float,
+         params: VehicleParams, brake: bool = False) -> VehicleState:
+    """Advance ``state`` by ``dt_s`` seconds with one classical RK4 step, commands held over the step.
+
+    ``steering_cmd_rad`` (positive left) is clamped to the lock, ``wheel_cmd_rad_s`` to the wheel-speed limit;
+    ``None`` means the motor is released (ESC time-out): the wheels roll with the ground. ``brake`` overrides the
+    wheel command. ``dt_s`` must be in (0, 0.05]: RK4 is only accurate for steps well below the 0.05 s lags.
+    Non-finite commands raise ValueError (the caller decides what a NaN command means; the car does not).
+    """
+    if not 0.0 < dt_s <= 0.05:
+        raise ValueError(f"dt_s must be in (0, 0.05] s, got {dt_s!r}")
+    k = _consts(params)
+    if not math.isfinite(steering_cmd_rad):
+        raise ValueError(f"steering_cmd_rad is not finite: {steering_cmd_rad!r}")
+    if wheel_cmd_rad_s is not None and not math.isfinite(wheel_cmd_rad_s):
+        raise ValueError(f"wheel_cmd_rad_s is not finite: {wheel_cmd_rad_s!r}")
+    dcmd = min(max(steering_cmd_rad, -k.lock), k.lock)
+    inv_servo = 1.0 / params.servo_tau_s
+    released = False
+    if brake:
+        wcmd, inv_esc = 0.0, 1.0 / params.brake_tau_s
+    elif wheel_cmd_rad_s is None:
+        released, wcmd, inv_esc = True, 0.0, 1.0 / params.esc_tau_s
+        coast = 1.0 / (k.rw * (1.0 + params.coast_slip))
+    else:
+        wcmd, inv_esc = min(max(wheel_cmd_rad_s, -k.wmax), k.wmax), 1.0 / params.esc_tau_s
+
+    def deriv(x: float, y: float, psi: float, vx: float, vy: float, r: float, delta: float, omega: float
+              ) -> tuple[float, float, float, float, float, float, float, float]:
+        ax, ay, ar = _accel(k, vx, vy, r, delta, omega)
+        c, s = math.cos(psi), math.sin(psi)
+        target = vx * coast if released else wcmd
+        return (vx * c - vy * s, vx * s + vy * c, r, ax, ay, ar, (dcmd - delta) * inv_servo,
+                (target - omega) * inv_esc)
+
+    # Unrolled RK4 on the 8 states (x, y, psi, vx, vy, r, delta, omega): a generic loop over tuples is ~2x slower.
+    x0, y0, p0 = state.x_m, state.y_m, state.psi_rad
+    u0, v0, r0, d0, w0 = state.v_fwd_m_s, -state.v_right_m_s, state.yaw_rate_rad_s, state.steering_rad, \
+        state.wheel_speed_rad_s
+    h2 = 0.5 * dt_s
+    a1 = deriv(x0, y0, p0, u0, v0, r0, d0, w0)
+    a2 = deriv(x0 + h2 * a1[0], y0 + h2 * a1[1], p0 + h2 * a1[2], u0 + h2 * a1[3], v0 + h2 * a1[4],
+               r0 + h2 * a1[5], d0 + h2 * a1[6], w0 + h2 * a1[7])
+    a3 = deriv(x0 + h2 * a2[0], y0 + h2 * a2[1], p0 + h2 * a2[2], u0 + h2 * a2[3], v0 + h2 * a2[4],
+               r0 + h2 * a2[5], d0 + h2 * a2[6], w0 + h2 * a2[7])
+    a4 = deriv(x0 + dt_s * a3[0], y0 + dt_s * a3[1], p0 + dt_s * a3[2], u0 + dt_s * a3[3], v0 + dt_s * a3[4],
+               r0 + dt_s * a3[5], d0 + dt_s * a3[6], w0 + dt_s * a3[7])
+    h6 = dt_s / 6.0
+    x, y, psi, vx, vy, r, delta, omega = (
+        s0 + h6 * (b1 + 2.0 * (b2 + b3) + b4)
+        for s0, b1, b2, b3, b4 in zip((x0, y0, p0, u0, v0, r0, d0, w0), a1, a2, a3, a4, strict=True))
+    return VehicleState(x_m=x, y_m=y, psi_rad=wrap_angle(psi), v_right_m_s=-vy, v_fwd_m_s=vx, yaw_rate_rad_s=r,
+                        steering_rad=delta, wheel_speed_rad_s=omega)
