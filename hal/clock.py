@@ -160,3 +160,8 @@ def _cancel_all(loop: asyncio.AbstractEventLoop) -> None:
         task.cancel()
     if tasks:
         loop.run_until_complete(asyncio.gather(*tasks, return_exceptions=True))
+
+
+def perf_ns() -> int:
+    """A high-resolution wall-clock counter for *measuring compute time* only (never for scheduling)."""
+    return time.perf_counter_ns()

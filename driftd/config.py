@@ -1,0 +1,372 @@
+"""Configuration: TOML into frozen dataclasses, every problem named by file and key path.
+
+Each component owns its parameter dataclass (fields made with :func:`hal.params.param`, which carry bounds); this
+module maps the TOML tables onto them. Unknown keys, wrong types and out-of-range values are errors naming the key
+path; all problems of a file are collected before raising (``driftd check-config`` lists them all). Cross-field
+checks run after the sections are built.
+
+Layout of a file (every table optional; defaults are the simulated car's)::
+
+    [car]          id
+    [run]          auto_start, settle_s, status_interval_s
+    [loop]         period_s, spin_s, realtime_priority
+    [queue]        horizon_s, capacity, future_tolerance_s
+    [estimator]    see driftd.estimation.core.EstimatorParams
+    [detector]     see driftd.estimation.anchor.DetectorParams
+    [controller]   see driftd.control.controller.ControllerParams
+    [telemetry]    enabled, mode, listen, connect, multicast_scouting
+    [commands]     allow_unauthenticated, key_file
+    [devices.<role>]  driver = "<registry name>", plus [devices.<role>.options] for the driver's Params
+    [sim]          see hal.sim.world.WorldParams (used when any device is a mock)
+    [[faults]]     see hal.sim.faults.FaultSpec
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+import re
+import sys
+import types
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+from hal import registry
+from hal.errors import RegistryError
+from hal.params import check_value, param
+from hal.sim.faults import FaultSpec
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised on 3.10 only
+    import tomli as tomllib
+
+ROLES = ("pose", "rgbd", "imu", "actuator")
+
+
+class ConfigError(ValueError):
+    """One or more problems in a config file; ``problems`` lists them, each naming the file and key path."""
+
+    def __init__(self, problems: list[str]) -> None:
+        self.problems = problems
+        super().__init__("invalid configuration:\n  " + "\n  ".join(problems))
+
+
+@dataclass(frozen=True, slots=True)
+class CarParams:
+    id: str = param("sim", doc="car id: the <car> chunk of every Zenoh key (letters, digits, '-', '_')")
+
+
+@dataclass(frozen=True, slots=True)
+class RunParams:
+    auto_start: bool = param(True, doc="arm and start the drift as soon as the estimate is ready (simulation)")
+    settle_s: float = param(10.0, ge=0.0, le=600.0, doc="the summary counts from this long after the drift began")
+    status_interval_s: float = param(0.5, gt=0.0, le=60.0, doc="live status line / sd_notify STATUS period")
+
+
+@dataclass(frozen=True, slots=True)
+class LoopParams:
+    period_s: float = param(0.01, ge=0.001, le=0.1, doc="control period (100 Hz)")
+    spin_s: float = param(0.0015, ge=0.0, le=0.005, doc="spin this long before each deadline (asyncio wakes ~1 ms late)")
+    realtime_priority: int = param(0, ge=0, le=99, doc="SCHED_FIFO priority for the daemon; 0 = leave as is")
+
+
+@dataclass(frozen=True, slots=True)
+class TelemetryParams:
+    enabled: bool = param(True, doc="publish on Zenoh")
+    mode: str = param("peer", choices=("peer", "client"), doc="zenoh session mode")
+    listen: tuple[str, ...] = param(("tcp/127.0.0.1:7447",), doc="zenoh listen endpoints (explicit: never all interfaces)")
+    connect: tuple[str, ...] = param((), doc="zenoh endpoints to connect to (a router)")
+    multicast_scouting: bool = param(False, doc="zenoh multicast scouting (off: explicit endpoints only)")
+    queue_max: int = param(1024, ge=8, le=100_000, doc="bounded hand-off to the publisher; the oldest is dropped")
+
+
+@dataclass(frozen=True, slots=True)
+class CommandParams:
+    allow_unauthenticated: bool = param(False, doc="accept commands without HMAC (loopback simulation only)")
+    key_file: str = param("", doc="HMAC-SHA256 key file (mode 0600); required unless allow_unauthenticated")
+    max_payload_bytes: int = param(4096, ge=64, le=1_000_000, doc="larger command payloads are refused")
+
+
+@dataclass(frozen=True)
+class DeviceConfig:
+    """``params`` is an instance of the driver class's ``Params``."""
+
+    role: str
+    driver: str
+    params: Any
+
+
+# Sections whose dataclass lives with its component (imported lazily: each belongs to another module).
+COMPONENT_SECTIONS: dict[str, str] = {
+    "queue": "driftd.queue:QueueParams",
+    "estimator": "driftd.estimation.core:EstimatorParams",
+    "detector": "driftd.estimation.anchor:DetectorParams",
+    "controller": "driftd.control.controller:ControllerParams",
+    "sim": "hal.sim.world:WorldParams",
+}
+
+
+@dataclass(frozen=True)
+class DaemonConfig:
+    source: str = "<defaults>"
+    car: CarParams = field(default_factory=CarParams)
+    run: RunParams = field(default_factory=RunParams)
+    loop: LoopParams = field(default_factory=LoopParams)
+    telemetry: TelemetryParams = field(default_factory=TelemetryParams)
+    commands: CommandParams = field(default_factory=CommandParams)
+    devices: dict[str, DeviceConfig] = field(default_factory=dict)
+    components: dict[str, Any] = field(default_factory=dict)
+    faults: tuple[FaultSpec, ...] = ()
+
+    def component(self, name: str) -> Any:
+        """The parameters of a component section (defaults when the file did not set it)."""
+        return self.components[name]
+
+    @property
+    def simulated(self) -> bool:
+        return any(d.driver == "mock" for d in self.devices.values())
+
+    def replace(self, **changes: Any) -> DaemonConfig:
+        return dataclasses.replace(self, **changes)
+
+
+def _import(target: str) -> Any:
+    module, _, name = target.partition(":")
+    return getattr(importlib.import_module(module), name)
+
+
+# ---------------------------------------------------------------------------------------------------- conversion
+
+
+def _convert(value: Any, tp: Any, path: str, problems: list[str]) -> Any:
+    """``value`` from TOML as type ``tp``, or record a problem and return a sentinel."""
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [a for a in typing.get_args(tp) if a is not type(None)]
+        if len(args) == 1:
+            return _convert(value, args[0], path, problems)
+        return value
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list | tuple):
+            problems.append(f"{path}: expected an array, got {type(value).__name__}")
+            return _BAD
+        inner = args[0] if args else Any
+        out = [_convert(v, inner, f"{path}[{i}]", problems) for i, v in enumerate(value)]
+        return _BAD if any(v is _BAD for v in out) else tuple(out)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            problems.append(f"{path}: expected a table, got {type(value).__name__}")
+            return _BAD
+        return build(tp, value, path, problems)
+    if tp is Any:
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            problems.append(f"{path}: expected a number, got {value!r}")
+            return _BAD
+        return float(value)
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            problems.append(f"{path}: expected an integer, got {value!r}")
+            return _BAD
+        return value
+    if tp is bool:
+        if not isinstance(value, bool):
+            problems.append(f"{path}: expected true or false, got {value!r}")
+            return _BAD
+        return value
+    if tp is str:
+        if not isinstance(value, str):
+            problems.append(f"{path}: expected a string, got {value!r}")
+            return _BAD
+        return value
+    return value
+
+
+_BAD = object()
+
+
+def build(cls: Any, table: dict[str, Any], path: str, problems: list[str]) -> Any:
+    """An instance of dataclass ``cls`` from a TOML table; problems are appended, never raised."""
+    hints = typing.get_type_hints(cls)
+    known = {f.name: f for f in dataclasses.fields(cls) if f.init}
+    prefix = f"{path}." if path else ""
+    for key in table:
+        if key not in known:
+            problems.append(f"{prefix}{key}: unknown key (known: {', '.join(sorted(known))})")
+    kwargs: dict[str, Any] = {}
+    ok = True
+    for name, f in known.items():
+        if name not in table:
+            continue
+        value = _convert(table[name], hints.get(name, Any), f"{prefix}{name}", problems)
+        if value is _BAD:
+            ok = False
+            continue
+        problem = check_value(f"{prefix}{name}", value, f.metadata)
+        if problem:
+            problems.append(problem)
+            ok = False
+            continue
+        kwargs[name] = value
+    if not ok:
+        return _BAD
+    try:
+        return cls(**kwargs)
+    except (ValueError, TypeError) as exc:
+        problems.append(f"{path or cls.__name__}: {exc}")
+        return _BAD
+
+
+# ---------------------------------------------------------------------------------------------------- loading
+
+
+def default_config_path() -> Path:
+    """The packaged simulation config (available outside a checkout)."""
+    return Path(str(resources.files("driftd") / "config" / "sim.toml"))
+
+
+def load(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> DaemonConfig:
+    """Load and validate ``path`` (default: the packaged ``sim.toml``), merging ``overrides`` (a nested dict)."""
+    path = Path(path) if path is not None else default_config_path()
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError([f"{path}: cannot read: {exc.strerror or exc}"]) from exc
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError([f"{path}: not valid TOML: {exc}"]) from exc
+    if overrides:
+        table = _merge(table, overrides)
+    return from_table(table, str(path))
+
+
+def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def from_table(table: dict[str, Any], source: str = "<table>") -> DaemonConfig:
+    problems: list[str] = []
+    known_top = {"car", "run", "loop", "telemetry", "commands", "devices", "faults", *COMPONENT_SECTIONS}
+    for key in table:
+        if key not in known_top:
+            problems.append(f"{key}: unknown section (known: {', '.join(sorted(known_top))})")
+
+    def section(name: str, cls: Any) -> Any:
+        raw = table.get(name, {})
+        if not isinstance(raw, dict):
+            problems.append(f"{name}: expected a table, got {type(raw).__name__}")
+            return cls()
+        value = build(cls, raw, name, problems)
+        return cls() if value is _BAD else value
+
+    car = section("car", CarParams)
+    run = section("run", RunParams)
+    loop = section("loop", LoopParams)
+    telemetry = section("telemetry", TelemetryParams)
+    commands = section("commands", CommandParams)
+    components = {}
+    for name, target in COMPONENT_SECTIONS.items():
+        try:
+            cls = _import(target)
+        except (ImportError, AttributeError):
+            # A component not built yet: its section must then be absent.
+            if name in table:
+                problems.append(f"{name}: this build has no {target}")
+            components[name] = None
+            continue
+        components[name] = section(name, cls)
+
+    devices: dict[str, DeviceConfig] = {}
+    raw_devices = table.get("devices", {})
+    if not isinstance(raw_devices, dict):
+        problems.append("devices: expected a table")
+        raw_devices = {}
+    for role in raw_devices:
+        if role not in ROLES:
+            problems.append(f"devices.{role}: unknown role (roles: {', '.join(ROLES)})")
+    for role in ROLES:
+        raw = raw_devices.get(role, {"driver": "mock"})
+        devices[role] = _device(role, raw, problems)
+
+    faults: tuple[FaultSpec, ...] = ()
+    raw_faults = table.get("faults", [])
+    if raw_faults:
+        value = _convert(raw_faults, tuple[FaultSpec, ...], "faults", problems)
+        faults = () if value is _BAD else value
+
+    cfg = DaemonConfig(source=source, car=car, run=run, loop=loop, telemetry=telemetry, commands=commands,
+                       devices=devices, components=components, faults=faults)
+    problems.extend(cross_checks(cfg))
+    if problems:
+        raise ConfigError([f"{source}: {p}" for p in problems])
+    return cfg
+
+
+def _device(role: str, raw: Any, problems: list[str]) -> DeviceConfig:
+    path = f"devices.{role}"
+    if not isinstance(raw, dict):
+        problems.append(f"{path}: expected a table")
+        return DeviceConfig(role, "mock", None)
+    extra = set(raw) - {"driver", "options"}
+    for key in sorted(extra):
+        problems.append(f"{path}.{key}: unknown key (known: driver, options)")
+    driver = raw.get("driver", "mock")
+    if not isinstance(driver, str):
+        problems.append(f"{path}.driver: expected a string, got {driver!r}")
+        return DeviceConfig(role, "mock", None)
+    try:
+        cls = registry.resolve(role, driver)
+    except RegistryError as exc:
+        problems.append(f"{path}.driver: {exc}")
+        return DeviceConfig(role, driver, None)
+    params_cls = getattr(cls, "Params", None)
+    options = raw.get("options", {})
+    if params_cls is None:
+        if options:
+            problems.append(f"{path}.options: driver {driver!r} takes no options")
+        return DeviceConfig(role, driver, None)
+    if not isinstance(options, dict):
+        problems.append(f"{path}.options: expected a table")
+        return DeviceConfig(role, driver, params_cls())
+    value = build(params_cls, options, f"{path}.options", problems)
+    return DeviceConfig(role, driver, params_cls() if value is _BAD else value)
+
+
+_CAR_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+
+
+def cross_checks(cfg: DaemonConfig) -> list[str]:
+    """Checks between fields and sections."""
+    problems = []
+    if not _CAR_ID.match(cfg.car.id):
+        problems.append(f"car.id: {cfg.car.id!r} must be 1-64 letters, digits, '-' or '_' (it is a Zenoh key chunk)")
+    if cfg.loop.spin_s >= cfg.loop.period_s:
+        problems.append(f"loop.spin_s: {cfg.loop.spin_s} must be shorter than loop.period_s ({cfg.loop.period_s})")
+    queue = cfg.components.get("queue")
+    if queue is not None and queue.horizon_s < cfg.loop.period_s:
+        problems.append(f"queue.horizon_s: {queue.horizon_s} is shorter than one control period ({cfg.loop.period_s})")
+    controller = cfg.components.get("controller")
+    stale = getattr(controller, "stale_estimate_s", None) if controller is not None else None
+    if stale is not None and stale <= cfg.loop.period_s:
+        problems.append(f"controller.stale_estimate_s: {stale} must be longer than loop.period_s ({cfg.loop.period_s})")
+    if cfg.telemetry.enabled and not cfg.telemetry.listen and not cfg.telemetry.connect:
+        problems.append("telemetry: enabled but neither listen nor connect has an endpoint")
+    for key in ("listen", "connect"):
+        for i, ep in enumerate(getattr(cfg.telemetry, key)):
+            if not re.match(r"^(tcp|udp|tls|quic|unixsock-stream)/.+", ep):
+                problems.append(f"telemetry.{key}[{i}]: {ep!r} is not a zenoh endpoint like 'tcp/127.0.0.1:7447'")
+    if not cfg.commands.allow_unauthenticated and not cfg.commands.key_file:
+        problems.append("commands.key_file: required unless commands.allow_unauthenticated = true")
+    if cfg.simulated and cfg.components.get("sim") is None and "hal.sim.world" in sys.modules:
+        problems.append("sim: mock devices need the [sim] section's world")
+    return problems

@@ -1,0 +1,166 @@
+"""The run summary: fixed keys (schema 1), filled from what the run saw; null where a subsystem is absent.
+
+Keys::
+
+    schema                  1
+    sim_duration_s          simulated (or real) seconds the daemon ran
+    wall_s                  wall-clock seconds (the only key that differs between two runs of one seed)
+    seed                    the seed of every random stream
+    circles                 full turns around the desired centre inside the evaluation window
+    truth                   radius_error_median_m, radius_error_mean_m, sideslip_error_median_rad,
+                            sideslip_error_mean_rad, centre_offset_m  (truth against the reference)
+    estimate                position_error_median_m, radius_error_median_m, sideslip_error_median_rad
+                            (estimate against truth)
+    control                 rate_hz, period_error_p99_ms, deadline_misses, tick_compute_p99_ms
+    estimator               update_rate_hz, fused, rejected, late (each a map source -> count)
+    mode_final              the controller mode when the run ended
+    faults                  the failsafe reasons that fired, in order
+
+Evaluation window ("after the drift is established"): from ``settle_s`` (config ``run.settle_s``, default 10 s)
+after the controller first entered the ``drift`` mode until the end of the run. Radius error is
+|distance from the true position to the desired centre - r0|; sideslip error is |beta_true - beta_ref|;
+``centre_offset_m`` is the distance from the desired centre to the centre of a circle fitted (Kasa) to the true
+positions in the window. Estimate errors compare the controller's estimate with truth at the same tick: position
+error is the Euclidean distance, radius error |r_est - r_true| of the distances to the desired centre, sideslip
+error |beta_est - beta_true| (wrapped).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+SCHEMA = 1
+
+
+def wrap(a: float) -> float:
+    """Angle to (-pi, pi]."""
+    w = math.fmod(a + math.pi, 2.0 * math.pi)
+    if w <= 0.0:
+        w += 2.0 * math.pi
+    return w - math.pi
+
+
+@dataclass
+class _Row:
+    t_ns: int
+    true_x: float
+    true_y: float
+    true_beta: float
+    est_x: float
+    est_y: float
+    est_beta: float
+
+
+@dataclass
+class SummaryCollector:
+    """Fed once per control tick in the evaluation window; turns into the summary dict at the end."""
+
+    centre_x_m: float = 0.0
+    centre_y_m: float = 0.0
+    radius_m: float = 1.0
+    beta_ref_rad: float = -1.4
+    rows: list[_Row] = field(default_factory=list)
+
+    def add(self, t_ns: int, truth: Any, estimate: Any) -> None:
+        ex = ey = eb = math.nan
+        if estimate is not None and getattr(estimate, "valid", False):
+            ex, ey, eb = estimate.x_m, estimate.y_m, estimate.beta_rad
+        self.rows.append(_Row(t_ns, truth.x_m, truth.y_m, truth.beta_rad, ex, ey, eb))
+
+    def set_reference(self, centre_x_m: float, centre_y_m: float, radius_m: float, beta_ref_rad: float) -> None:
+        self.centre_x_m, self.centre_y_m, self.radius_m, self.beta_ref_rad = centre_x_m, centre_y_m, radius_m, beta_ref_rad
+
+    def truth_block(self) -> dict[str, float | None]:
+        if len(self.rows) < 2:
+            return dict.fromkeys(("radius_error_median_m", "radius_error_mean_m", "sideslip_error_median_rad",
+                                  "sideslip_error_mean_rad", "centre_offset_m"))
+        x = np.array([r.true_x for r in self.rows])
+        y = np.array([r.true_y for r in self.rows])
+        d = np.hypot(x - self.centre_x_m, y - self.centre_y_m)
+        rad_err = np.abs(d - self.radius_m)
+        beta_err = np.abs([wrap(r.true_beta - self.beta_ref_rad) for r in self.rows])
+        cx, cy, _ = _kasa(x, y)
+        return {
+            "radius_error_median_m": _r(np.median(rad_err)),
+            "radius_error_mean_m": _r(np.mean(rad_err)),
+            "sideslip_error_median_rad": _r(np.median(beta_err)),
+            "sideslip_error_mean_rad": _r(np.mean(beta_err)),
+            "centre_offset_m": _r(math.hypot(cx - self.centre_x_m, cy - self.centre_y_m)),
+        }
+
+    def estimate_block(self) -> dict[str, float | None]:
+        rows = [r for r in self.rows if math.isfinite(r.est_x)]
+        if not rows:
+            return dict.fromkeys(("position_error_median_m", "radius_error_median_m", "sideslip_error_median_rad"))
+        tx = np.array([r.true_x for r in rows])
+        ty = np.array([r.true_y for r in rows])
+        ex = np.array([r.est_x for r in rows])
+        ey = np.array([r.est_y for r in rows])
+        d_true = np.hypot(tx - self.centre_x_m, ty - self.centre_y_m)
+        d_est = np.hypot(ex - self.centre_x_m, ey - self.centre_y_m)
+        beta_err = np.abs([wrap(r.est_beta - r.true_beta) for r in rows])
+        return {
+            "position_error_median_m": _r(np.median(np.hypot(ex - tx, ey - ty))),
+            "radius_error_median_m": _r(np.median(np.abs(d_est - d_true))),
+            "sideslip_error_median_rad": _r(np.median(beta_err)),
+        }
+
+    def circles(self) -> float | None:
+        if len(self.rows) < 2:
+            return None
+        ang = np.unwrap([math.atan2(r.true_y - self.centre_y_m, r.true_x - self.centre_x_m) for r in self.rows])
+        return _r(abs(ang[-1] - ang[0]) / (2.0 * math.pi), 3)
+
+
+def _kasa(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
+    a = np.column_stack([2 * x, 2 * y, np.ones_like(x)])
+    sol, *_ = np.linalg.lstsq(a, x * x + y * y, rcond=None)
+    x0, y0, c = (float(v) for v in sol)
+    return x0, y0, math.sqrt(max(c + x0 * x0 + y0 * y0, 0.0))
+
+
+def _r(v: float, nd: int = 5) -> float:
+    return round(float(v), nd)
+
+
+def empty() -> dict[str, Any]:
+    """The summary with every key present and nothing measured."""
+    return {
+        "schema": SCHEMA,
+        "sim_duration_s": None,
+        "wall_s": None,
+        "seed": None,
+        "circles": None,
+        "truth": SummaryCollector().truth_block(),
+        "estimate": SummaryCollector().estimate_block(),
+        "control": {"rate_hz": None, "period_error_p99_ms": None, "deadline_misses": None, "tick_compute_p99_ms": None},
+        "estimator": {"update_rate_hz": None, "fused": {}, "rejected": {}, "late": {}},
+        "mode_final": None,
+        "faults": [],
+    }
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    """The summary as an aligned two-column table for a terminal."""
+    lines: list[str] = []
+
+    def put(key: str, value: Any) -> None:
+        if isinstance(value, dict) and value and all(isinstance(v, dict) or v is None or isinstance(v, int | float | str)
+                                                     for v in value.values()):
+            if all(not isinstance(v, dict) for v in value.values()) and key in ("fused", "rejected", "late"):
+                lines.append(f"{key:<36} {', '.join(f'{k}={v}' for k, v in sorted(value.items())) or '-'}")
+                return
+            for k, v in value.items():
+                put(f"{key}.{k}", v)
+            return
+        if isinstance(value, list):
+            value = ", ".join(map(str, value)) or "-"
+        lines.append(f"{key:<36} {'-' if value is None or value == {} else value}")
+
+    for k, v in summary.items():
+        put(k, v)
+    return "\n".join(lines)
