@@ -1,0 +1,209 @@
+"""The simulated world: one car (hal.sim.vehicle) on a flat floor with hanging anchors, integrated lazily.
+
+**Lazy physics.** There is no world task: :meth:`SimWorld.state_at` integrates fixed physics steps from the last
+committed state up to the asked time, so whichever mock asks first moves the world, and virtual time stays
+deterministic for a seed whatever the order of the asks. The committed grid is ``t0 + k * physics_dt``, restarted at
+every command (a command takes effect at exactly its time) and at the ESC time-out. A time between grid points is
+answered with one extra RK4 step from the last grid point that is *not* committed, so asking never changes the
+trajectory. Time never goes backwards: asking for a time before the last committed one returns the committed state
+(its time is in :attr:`SimWorld.time_ns`; :meth:`truth_at` stamps what it returns with the time it really is).
+
+**ESC time-out.** Like the VESC's ``timeout_msec``, the motor is released when no command arrived for
+``esc_timeout_s``: the wheels then roll with the ground (``VehicleParams.coast_slip``), the servo holds its last
+command. An "equilibrium" start counts as commanded at ``t0`` (the car is in steady drift with the feed-forward
+commands held), so the controller has ``esc_timeout_s`` to take over; a "rest" start begins released.
+
+Works with :class:`hal.clock.VirtualClock` (tests, simulation) and :class:`hal.clock.MonotonicClock` (real time):
+``t0`` is the clock's time at construction.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+
+import structlog
+
+from hal.clock import Clock, VirtualClock
+from hal.params import param, validate
+from hal.samples import TruthSample
+from hal.sim.equilibrium import Equilibrium, equilibrium_state, solve_equilibrium
+from hal.sim.vehicle import VehicleParams, VehicleState, beta_rad, ground_velocity, step
+
+log = structlog.get_logger("hal.sim.world")
+
+STARTS = ("equilibrium", "rest")
+
+
+@dataclass(frozen=True, slots=True)
+class AnchorSpec:
+    """A hanging cylinder (the paper's blue barrel), axis vertical at (x_m, y_m) in the ground frame.
+
+    It spans heights ``bottom_height_m`` to ``bottom_height_m + height_m`` above the floor (the car passes under).
+    ``color_bgr``: its colour for the renderer, BGR 0-255.
+    """
+
+    x_m: float = param(0.0, doc="axis position, ground X (east)")
+    y_m: float = param(0.0, doc="axis position, ground Y (north)")
+    bottom_height_m: float = param(0.30, ge=0.0, le=10.0, doc="height of the bottom above the floor")
+    height_m: float = param(0.40, gt=0.0, le=10.0, doc="height of the cylinder")
+    diameter_m: float = param(0.30, gt=0.0, le=10.0, doc="diameter of the cylinder")
+    color_bgr: tuple[int, int, int] = param((200, 80, 0), doc="colour, BGR 0-255 (default: blue)")
+
+
+@dataclass(frozen=True, slots=True)
+class WorldParams:
+    """The world: the car, the floor, the anchors, where the car starts, the physics step and the ESC time-out."""
+
+    vehicle: VehicleParams = dataclasses.field(default_factory=VehicleParams, metadata={"doc": "the car"})
+    floor_friction_scale: float = param(1.0, gt=0.0, le=5.0, doc="multiplies the tyres' peak friction D")
+    anchors: tuple[AnchorSpec, ...] = dataclasses.field(default_factory=lambda: (AnchorSpec(),),
+                                                        metadata={"doc": "hanging anchors (default one, at 0,0)"})
+    start: str = param("equilibrium", choices=STARTS,
+                       doc="equilibrium: in steady drift on the configured circle; rest: standing still")
+    centre_x_m: float = param(0.0, doc="drift circle centre, ground X (equilibrium start)")
+    centre_y_m: float = param(0.0, doc="drift circle centre, ground Y (equilibrium start)")
+    radius_m: float = param(1.0, gt=0.0, le=50.0, doc="drift circle radius (equilibrium start)")
+    beta_rad: float = param(-1.4, gt=-1.5707, lt=1.5707, doc="sideslip of the anticlockwise drift (equilibrium)")
+    direction: int = param(1, choices=(1, -1), doc="+1 anticlockwise, -1 clockwise (mirror)")
+    start_phase_rad: float = param(0.0, doc="angle of the start point seen from the centre, CCW from ground X")
+    start_offset_x_m: float = param(0.0, ge=-50.0, le=50.0, doc="start position offset from the circle, ground X")
+    start_offset_y_m: float = param(0.0, ge=-50.0, le=50.0, doc="start position offset from the circle, ground Y")
+    start_x_m: float = param(0.0, doc="rest start: CG position, ground X")
+    start_y_m: float = param(0.0, doc="rest start: CG position, ground Y")
+    start_psi_rad: float = param(0.0, doc="rest start: heading")
+    physics_dt_s: float = param(0.005, gt=0.0, le=0.02, doc="fixed RK4 step (200 Hz matches 1 kHz to < 0.1 mm)")
+    esc_timeout_s: float = param(1.0, gt=0.0, le=60.0, doc="motor released after this long without a command")
+
+
+class SimWorld:
+    """The car and the anchors. ``seed`` is kept for world randomness (the physics itself is deterministic)."""
+
+    def __init__(self, params: WorldParams | None = None, clock: Clock | None = None, seed: int = 0) -> None:
+        self.params = params = params or WorldParams()
+        problems = validate(params)
+        for i, a in enumerate(params.anchors):
+            if not isinstance(a, AnchorSpec):
+                problems.append(f"anchors[{i}]: expected an AnchorSpec, got {type(a).__name__}")
+            else:
+                problems.extend(validate(a, f"anchors[{i}]."))
+        if problems:
+            raise ValueError("invalid world parameters: " + "; ".join(problems))
+        self.clock: Clock = clock or VirtualClock()
+        self.seed = seed
+        self.anchors: tuple[AnchorSpec, ...] = params.anchors
+        self.vehicle_params = dataclasses.replace(
+            params.vehicle, tyre_d=params.vehicle.tyre_d * params.floor_friction_scale)
+        self.t0_ns = self.clock.now_ns()
+        self._dt_ns = max(1, round(params.physics_dt_s * 1e9))
+        self._timeout_ns = round(params.esc_timeout_s * 1e9)
+        self.equilibrium: Equilibrium | None = None
+        if params.start == "equilibrium":
+            self.equilibrium = solve_equilibrium(self.vehicle_params, params.radius_m, params.beta_rad,
+                                                 params.direction)
+            state = equilibrium_state(self.equilibrium, (params.centre_x_m, params.centre_y_m), params.radius_m,
+                                      params.start_phase_rad, (params.start_offset_x_m, params.start_offset_y_m))
+            self._steer_cmd = self.equilibrium.delta_ff_rad
+            self._wheel_cmd: float | None = self.equilibrium.omega_ff_rad_s
+            self._last_cmd_ns: int | None = self.t0_ns
+        else:
+            state = VehicleState(x_m=params.start_x_m, y_m=params.start_y_m, psi_rad=params.start_psi_rad)
+            self._steer_cmd, self._wheel_cmd, self._last_cmd_ns = 0.0, None, None
+        self._brake = False
+        self._t_ns = self.t0_ns
+        self._state = state
+        self._peek: tuple[int, VehicleState] | None = None
+        self.commands_applied = 0
+        self.timeouts = 0
+        eq = self.equilibrium
+        log.info("sim_world_created", start=params.start, t0_ns=self.t0_ns, anchors=len(self.anchors),
+                 delta_ff_rad=eq and eq.delta_ff_rad, omega_ff_rad_s=eq and eq.omega_ff_rad_s,
+                 speed_m_s=eq and eq.speed_m_s, stable=eq and eq.stable)
+
+    # -- time --------------------------------------------------------------------------------------------------
+
+    @property
+    def time_ns(self) -> int:
+        """The time of the last committed state (grid point, command or time-out)."""
+        return self._t_ns
+
+    @property
+    def motor_released(self) -> bool:
+        """True while the ESC has released the motor (time-out, or a rest start before any command)."""
+        return self._wheel_cmd is None and not self._brake
+
+    def _commit(self, t_ns: int) -> None:
+        self._state = step(self._state, self._steer_cmd, self._wheel_cmd, (t_ns - self._t_ns) / 1e9,
+                           self.vehicle_params, self._brake)
+        self._t_ns = t_ns
+        self._peek = None
+
+    def _advance(self, t_ns: int) -> None:
+        """Commit grid steps (and the ESC time-out, at its exact time) up to the last one at or before ``t_ns``."""
+        dt = self._dt_ns
+        while True:
+            nxt = self._t_ns + dt
+            if self._last_cmd_ns is not None and (self._wheel_cmd is not None or self._brake):
+                t_out = self._last_cmd_ns + self._timeout_ns
+                if t_out <= min(nxt, t_ns):
+                    if t_out > self._t_ns:
+                        self._commit(t_out)
+                    self._wheel_cmd, self._brake = None, False
+                    self.timeouts += 1
+                    log.info("esc_timeout", t_ns=t_out, since_last_command_s=self.params.esc_timeout_s)
+                    continue
+            if nxt > t_ns:
+                return
+            self._commit(nxt)
+
+    def state_at(self, t_ns: int) -> VehicleState:
+        """The car at ``t_ns`` (host ns); at the last committed time when ``t_ns`` is earlier (never backwards)."""
+        if t_ns <= self._t_ns:
+            return self._state
+        self._advance(t_ns)
+        if t_ns == self._t_ns:
+            return self._state
+        peek = self._peek
+        if peek is not None and peek[0] == t_ns:
+            return peek[1]
+        s = step(self._state, self._steer_cmd, self._wheel_cmd, (t_ns - self._t_ns) / 1e9, self.vehicle_params,
+                 self._brake)
+        self._peek = (t_ns, s)
+        return s
+
+    def now(self) -> VehicleState:
+        """The car at the clock's current time."""
+        return self.state_at(self.clock.now_ns())
+
+    # -- commands ----------------------------------------------------------------------------------------------
+
+    def apply_command(self, t_ns: int, steering_rad: float, wheel_speed_rad_s: float, brake: bool = False) -> None:
+        """The ESC/servo receive a command at ``t_ns``: advance to it, then hold the new targets from there.
+
+        Restarts the ESC time-out. Non-finite values raise ValueError (nothing is applied).
+        """
+        if not math.isfinite(steering_rad):
+            raise ValueError(f"steering_rad is not finite: {steering_rad!r}")
+        if not math.isfinite(wheel_speed_rad_s):
+            raise ValueError(f"wheel_speed_rad_s is not finite: {wheel_speed_rad_s!r}")
+        if t_ns > self._t_ns:
+            self._advance(t_ns)
+            if t_ns > self._t_ns:
+                self._commit(t_ns)
+        self._steer_cmd = float(steering_rad)
+        self._wheel_cmd = float(wheel_speed_rad_s)
+        self._brake = bool(brake)
+        self._last_cmd_ns = max(t_ns, self._t_ns)
+        self._peek = None
+        self.commands_applied += 1
+
+    # -- truth -------------------------------------------------------------------------------------------------
+
+    def truth_at(self, t_ns: int) -> TruthSample:
+        """Ground truth at ``t_ns`` (CG, ground frame), stamped with the time it is really for."""
+        s = self.state_at(t_ns)
+        vx, vy = ground_velocity(s)
+        return TruthSample(t_ns=max(t_ns, self._t_ns), x_m=s.x_m, y_m=s.y_m, psi_rad=s.psi_rad, vx_m_s=vx,
+                           vy_m_s=vy, yaw_rate_rad_s=s.yaw_rate_rad_s, beta_rad=beta_rad(s),
+                           steering_rad=s.steering_rad, wheel_speed_rad_s=s.wheel_speed_rad_s)
