@@ -77,6 +77,8 @@ class Ticker:
         self._k = 0
         self.ticks = 0
         self.missed = 0
+        self.first_woke_ns: int | None = None
+        self.last_woke_ns: int | None = None
         self.lateness = Histogram()
 
     async def next(self) -> Tick:
@@ -95,4 +97,14 @@ class Ticker:
         tick = Tick(k=self._k, deadline_ns=deadline, woke_ns=woke, missed_before=missed)
         self._k += 1
         self.ticks += 1
+        if self.first_woke_ns is None:
+            self.first_woke_ns = woke
+        self.last_woke_ns = woke
         return tick
+
+    def rate_hz(self) -> float | None:
+        """Ticks per second between the first and the last wake-up."""
+        if self.ticks < 2 or self.first_woke_ns is None or self.last_woke_ns is None:
+            return None
+        span = self.last_woke_ns - self.first_woke_ns
+        return (self.ticks - 1) / (span / 1e9) if span > 0 else None

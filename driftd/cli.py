@@ -1,0 +1,173 @@
+"""The ``driftd`` command line.
+
+Exit codes: 0 success (also after SIGTERM/SIGINT), 1 start-up failed (one line on stderr says why), 2 invalid
+configuration or usage (every problem listed), 3 the daemon stopped on an internal error (after sending neutral).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import importlib
+import json
+import signal
+import sys
+from pathlib import Path
+from typing import Any
+
+from driftd import __version__, logs
+from driftd.config import ConfigError, DaemonConfig, load
+
+# Sub-commands that live with their component, imported only when used: "name": ("module:function", help).
+TOOLS: dict[str, tuple[str, str]] = {
+    "vesc-emulator": ("drivers.vesc.emulator:main", "an emulated VESC on a pty or CAN bus (bench and tests)"),
+    "calibrate": ("driftd.estimation.calibrate:main", "fit k1', k2 and the depth correspondence from detections"),
+}
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="driftd", description="Onboard runtime of a drifting 1/10 race car.")
+    p.add_argument("--version", action="version", version=f"driftd {__version__}")
+    p.add_argument("--log-level", default="info", choices=logs.LEVELS, help="log level (default info)")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    run = sub.add_parser("run", help="run the daemon (default config: the simulated car, real time, until Ctrl-C)")
+    run.add_argument("--config", type=Path, help="TOML config file (default: the packaged sim.toml)")
+    run.add_argument("--duration", type=float, metavar="SECONDS", help="stop after this many (simulated) seconds")
+    run.add_argument("--virtual-time", action="store_true", help="simulated time: as fast as the CPU allows")
+    run.add_argument("--seed", type=int, default=0, help="seed of every random stream (default 0)")
+    run.add_argument("--summary", type=Path, metavar="FILE", help="write the run summary as JSON")
+    run.add_argument("--no-telemetry", action="store_true", help="do not open the Zenoh session")
+
+    chk = sub.add_parser("check-config", help="validate a config file: exit 0 valid, 2 invalid (all problems listed)")
+    chk.add_argument("file", type=Path)
+
+    eq = sub.add_parser("equilibrium", help="solve the steady drift of the configured vehicle model")
+    eq.add_argument("--config", type=Path)
+    eq.add_argument("--radius", type=float, metavar="M")
+    eq.add_argument("--sideslip", type=float, metavar="RAD")
+    eq.add_argument("--json", action="store_true")
+
+    for name, (_, help_text) in TOOLS.items():
+        t = sub.add_parser(name, help=help_text, add_help=False)
+        t.add_argument("args", nargs=argparse.REMAINDER)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    parser = _parser()
+    args = parser.parse_args(argv)
+    if args.command in TOOLS:
+        target, _ = TOOLS[args.command]
+        module, _, func = target.partition(":")
+        return int(getattr(importlib.import_module(module), func)(args.args) or 0)
+    try:
+        logs.configure(args.log_level)
+    except ValueError as exc:
+        print(f"driftd: {exc}", file=sys.stderr)
+        return 2
+    if args.command == "check-config":
+        return _check_config(args.file)
+    if args.command == "equilibrium":
+        return _equilibrium(args)
+    if args.command in (None, "run"):
+        if args.command is None:
+            args = parser.parse_args(["run"])
+        return _run(args)
+    parser.error(f"unknown command {args.command}")
+    return 2
+
+
+def _load(path: Path | None, overrides: dict[str, Any] | None = None) -> DaemonConfig | None:
+    try:
+        return load(path, overrides)
+    except ConfigError as exc:
+        print(f"driftd: {len(exc.problems)} problem(s) in the configuration:", file=sys.stderr)
+        for problem in exc.problems:
+            print(f"  {problem}", file=sys.stderr)
+        return None
+
+
+def _check_config(path: Path) -> int:
+    cfg = _load(path)
+    if cfg is None:
+        return 2
+    print(f"{path}: valid (car {cfg.car.id}, devices: "
+          + ", ".join(f"{r}={d.driver}" for r, d in cfg.devices.items()) + ")")
+    return 0
+
+
+def _equilibrium(args: argparse.Namespace) -> int:
+    from hal.sim.equilibrium import solve_equilibrium
+
+    cfg = _load(args.config)
+    if cfg is None:
+        return 2
+    planner = getattr(cfg.component("controller"), "planner", None)
+    radius = args.radius if args.radius is not None else getattr(planner, "radius_m", 1.0)
+    beta = args.sideslip if args.sideslip is not None else getattr(planner, "beta_ref_rad", -1.4)
+    eq = solve_equilibrium(cfg.component("sim").vehicle, radius_m=radius, beta_rad=beta)
+    out = {
+        "radius_m": radius, "beta_rad": beta, "delta_ff_rad": eq.delta_ff_rad, "omega_ff_rad_s": eq.omega_ff_rad_s,
+        "speed_m_s": eq.speed_m_s, "yaw_rate_rad_s": eq.yaw_rate_rad_s,
+        "eigenvalues": [[round(e.real, 6), round(e.imag, 6)] for e in eq.eigenvalues],
+        "stable": eq.stable, "residual": eq.residual,
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        for k, v in out.items():
+            print(f"{k:<16} {v}")
+    return 0 if eq.residual < 1e-6 else 1
+
+
+def _run(args: argparse.Namespace) -> int:
+    from driftd.runtime import Daemon, StartupError
+    from driftd.summary import format_table
+    from hal.clock import MonotonicClock, VirtualClock
+    from hal.clock import run as run_on
+
+    overrides: dict[str, Any] = {}
+    if args.no_telemetry:
+        overrides["telemetry"] = {"enabled": False}
+    cfg = _load(args.config, overrides)
+    if cfg is None:
+        return 2
+    clock = VirtualClock() if args.virtual_time else MonotonicClock(spin_ns=int(cfg.loop.spin_s * 1e9))
+    tty = sys.stderr.isatty()
+
+    def status(line: str) -> None:
+        if tty:
+            print("\r" + line, end="", file=sys.stderr, flush=True)
+
+    from driftd.sdnotify import Notifier
+
+    notifier = Notifier.from_env()
+    daemon = Daemon(cfg, clock, seed=args.seed, duration_s=args.duration, status=status, notifier=notifier)
+
+    async def main_task() -> dict[str, Any]:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, daemon.request_stop, sig.name)
+        return await daemon.run()
+
+    try:
+        summary = run_on(main_task(), clock)
+    except StartupError as exc:
+        print(f"driftd: start-up failed: {exc}", file=sys.stderr)
+        return 1
+    except Exception as exc:
+        print(f"\ndriftd: stopped on an internal error (neutral was sent): {type(exc).__name__}: {exc}",
+              file=sys.stderr)
+        raise SystemExit(3) from exc
+    if tty:
+        print(file=sys.stderr)
+    print(format_table(summary))
+    if args.summary:
+        args.summary.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n", encoding="utf-8")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
