@@ -1,0 +1,354 @@
+"""The drift controller: one pure, synchronous ``tick`` per control period (paper sec. 2.2, DESIGN.md section 5).
+
+    delta = delta_ff + PID_s(beta - beta_ref)         steering, rad (positive left)
+    omega = omega_ff + PID_c(r - r_ref)               wheel speed, rad/s; the radius gains are NEGATIVE:
+                                                      more wheel speed at a held sideslip widens the circle
+                                                      (reference/vehicle-model.md: dR/domega ~ +0.014 m per rad/s)
+
+``r`` is the estimate's fitted trajectory radius; the radius loop holds (integral frozen, omega = omega_ff + I)
+until the estimate says ``radius_ready``. ``r_ref`` and ``phi`` come from :class:`CirclePlanner`. Clockwise circles are
+mirrored: the loops work on ``sign * beta`` and the steering is multiplied by ``sign``.
+
+:meth:`DriftController.tick` takes the newest :class:`Estimate` (or None), the host time, the runtime's count of
+consecutive missed deadlines and the actuator link flag; it returns a :class:`ControlOutput` whose ``command`` is what
+goes to the actuator. Nothing reaches the actuator unless the mode drives the car (entry, drift, stopping) and the
+estimate is fresh (``Supervisor``); otherwise the command is neutral, or the brake when a latched mode says so.
+No I/O, no numpy, no clock: ``math`` on floats, tens of microseconds per tick.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, fields, replace
+from typing import Any
+
+from driftd.control.entry import EntryManeuver, EntryParams
+from driftd.control.modes import MOVING, CommandResult, Mode, ModeEvent
+from driftd.control.pid import Pid, PidParams
+from driftd.control.planner import CirclePlanner, Plan, PlannerParams, Reference, wrap_angle
+from driftd.control.supervisor import Observation, Supervisor, SupervisorParams
+from driftd.estimation.estimate import Estimate
+from hal.params import param
+from hal.samples import ActuatorCommand
+
+NS_PER_S = 1_000_000_000
+
+STEERING_DEFAULT = PidParams(kp=2.0, ki=0.5, kd=0.4, derivative_tau_s=0.03, out_min=-0.46, out_max=0.46,
+                             slew_per_s=8.0, integral_min=-0.3, integral_max=0.3)
+RADIUS_DEFAULT = PidParams(kp=-500.0, ki=-100.0, kd=0.0, derivative_tau_s=0.1, out_min=0.0, out_max=350.0,
+                           slew_per_s=2000.0, integral_min=-80.0, integral_max=80.0)
+
+_ESTIMATE_FIELDS = ("x_m", "y_m", "vx_m_s", "vy_m_s", "speed_m_s", "theta_rad", "psi_rad", "yaw_rate_rad_s",
+                    "beta_rad")
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerParams:
+    delta_ff_rad: float = param(0.0895, ge=-1.0, le=1.0, doc="feed-forward steering of the drift equilibrium "
+                                "(anticlockwise sense; hal.sim.equilibrium.solve_equilibrium)")
+    omega_ff_rad_s: float = param(178.4, ge=0.0, le=2000.0, doc="feed-forward wheel speed of the drift equilibrium")
+    nominal_period_s: float = param(0.01, gt=0.0, le=0.1, doc="control period, used for the first tick's dt")
+    planner: PlannerParams = PlannerParams()
+    steering: PidParams = STEERING_DEFAULT
+    radius: PidParams = RADIUS_DEFAULT
+    supervisor: SupervisorParams = SupervisorParams()
+    entry: EntryParams = EntryParams()
+
+
+@dataclass(frozen=True, slots=True)
+class ControlDiagnostics:
+    """Per-tick figures for telemetry. Angles in the anticlockwise frame; NaN when not computed this tick."""
+
+    e_beta_rad: float = math.nan
+    e_r_m: float = math.nan
+    r_ref_m: float = math.nan
+    phi_rad: float = math.nan
+    distance_m: float = math.nan
+    beta_ref_rad: float = math.nan
+    radius_m: float = math.nan
+    centre_x_m: float = math.nan
+    centre_y_m: float = math.nan
+    estimate_age_s: float = math.nan
+    position_age_s: float = math.nan
+    steer_p: float = math.nan
+    steer_i: float = math.nan
+    steer_d: float = math.nan
+    radius_p: float = math.nan
+    radius_i: float = math.nan
+    radius_loop_active: bool = False
+    entry_phase: str = ""
+    failsafe: str = ""
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True, slots=True)
+class ControlOutput:
+    """One tick's result: the ``command`` for the actuator, the ``mode`` after the tick, ``reason`` (why this mode /
+    this command), diagnostics and the mode events since the previous tick (commands' included)."""
+
+    t_ns: int
+    command: ActuatorCommand
+    mode: Mode
+    reason: str
+    diagnostics: ControlDiagnostics
+    events: tuple[ModeEvent, ...] = ()
+
+
+class DriftController:
+    """Planner + two PID loops + entry + supervisor. Not thread-safe: call from the control task only."""
+
+    def __init__(self, params: ControllerParams | None = None) -> None:
+        self.params = p = params or ControllerParams()
+        self.planner = CirclePlanner(p.planner)
+        self.steering = Pid(p.steering)
+        self.radius = Pid(p.radius)
+        self.supervisor = Supervisor(p.supervisor)
+        lock = min(abs(p.steering.out_min), abs(p.steering.out_max))
+        self.entry = EntryManeuver(p.entry, lock, p.steering.slew_per_s, p.radius.out_max)
+        self._last_tick_ns: int | None = None
+        self._mode_seen = self.supervisor.mode
+        self._steer_cmd = 0.0  # last commanded, actual frame
+        self._wheel_cmd = 0.0
+        self._stop_ns = 0
+
+    # -- commands -------------------------------------------------------------------------------------------------
+    @property
+    def mode(self) -> Mode:
+        return self.supervisor.mode
+
+    def arm(self, now_ns: int) -> CommandResult:
+        return self.supervisor.command("arm", now_ns)
+
+    def disarm(self, now_ns: int) -> CommandResult:
+        return self.supervisor.command("disarm", now_ns)
+
+    def start(self, now_ns: int) -> CommandResult:
+        return self.supervisor.command("start", now_ns)
+
+    def stop(self, now_ns: int) -> CommandResult:
+        return self.supervisor.command("stop", now_ns)
+
+    def estop(self, now_ns: int) -> CommandResult:
+        return self.supervisor.command("estop", now_ns)
+
+    def reset(self, now_ns: int) -> CommandResult:
+        return self.supervisor.command("reset", now_ns)
+
+    def set_reference(self, now_ns: int, ref: Reference) -> CommandResult:
+        """A new circle. While entry/drift/stopping the centre, radius and sideslip move there at the planner's
+        rates; a direction change is refused then. Otherwise it applies at once."""
+        sup = self.supervisor
+        if sup.mode in MOVING and ref.direction != self.planner.target.direction:
+            return CommandResult(False, sup.mode, "the direction can only change while the car is not moving")
+        problem = self.planner.set_reference(ref, immediate=sup.mode not in MOVING)
+        if problem:
+            return CommandResult(False, sup.mode, problem)
+        sup.note(now_ns, "set_reference", "cmd_set_reference",
+                 f"centre ({ref.centre_x_m}, {ref.centre_y_m}) m, radius {ref.radius_m} m, beta_ref "
+                 f"{ref.beta_ref_rad} rad, {ref.direction}")
+        return CommandResult(True, sup.mode)
+
+    def command(self, verb: str, now_ns: int, args: Mapping[str, Any] | None = None) -> CommandResult:
+        """Dispatch a named command (telemetry requests). Unknown verbs and bad arguments are refused."""
+        if verb == "set_reference":
+            base = self.planner.target
+            args = dict(args or {})
+            unknown = set(args) - {f.name for f in fields(Reference)}
+            if unknown:
+                return CommandResult(False, self.mode, f"unknown set_reference fields: {sorted(unknown)}")
+            try:
+                ref = replace(base, **args)
+            except (TypeError, ValueError) as exc:
+                return CommandResult(False, self.mode, f"bad set_reference arguments: {exc}")
+            return self.set_reference(now_ns, ref)
+        if args:
+            return CommandResult(False, self.mode, f"{verb} takes no arguments")
+        return self.supervisor.command(verb, now_ns)
+
+    # -- the tick -------------------------------------------------------------------------------------------------
+    def tick(self, estimate: Estimate | None, now_ns: int, *, consecutive_misses: int = 0,
+             actuator_ok: bool = True) -> ControlOutput:
+        """One control period. ``estimate``: the newest estimate (None before the first). ``now_ns``: host time of
+        this tick. ``consecutive_misses``: deadlines missed in a row just before this tick (runtime's count)."""
+        p, sup = self.params, self.supervisor
+        if self._last_tick_ns is None or now_ns <= self._last_tick_ns:
+            dt = p.nominal_period_s if self._last_tick_ns is None else 0.0
+        else:
+            dt = (now_ns - self._last_tick_ns) / NS_PER_S
+        self._last_tick_ns = max(now_ns, self._last_tick_ns or now_ns)
+
+        fresh, stale_detail, age_s = self._freshness(estimate, now_ns)
+        finite, nf_detail = self._finite(estimate)
+        usable = fresh and finite and estimate is not None
+        plan: Plan | None = None
+        e_beta = over = yaw = dist = speed = pos_age = math.nan
+        if estimate is not None:
+            pos_age = (now_ns - estimate.last_fix_ns) / NS_PER_S
+            speed = estimate.speed_m_s
+        if usable:
+            assert estimate is not None
+            if sup.mode == Mode.DRIFT:
+                self.planner.advance(dt)
+            else:
+                self.planner.snap()
+            plan = self.planner.plan(estimate.x_m, estimate.y_m, estimate.theta_rad)
+            e_beta = wrap_angle(plan.sign * estimate.beta_rad - plan.beta_ref_rad)
+            over = -e_beta
+            yaw, dist = estimate.yaw_rate_rad_s, plan.distance_m
+        obs = Observation(now_ns=now_ns, fresh=fresh, stale_detail=stale_detail, finite=finite,
+                          nonfinite_detail=nf_detail, position_age_s=pos_age, e_beta_rad=e_beta,
+                          entry_over_rotation_rad=over if sup.mode == Mode.ENTRY else math.nan,
+                          yaw_rate_rad_s=yaw, distance_m=dist, speed_m_s=speed if math.isfinite(speed) else math.nan,
+                          radius_ready=bool(usable and estimate is not None and estimate.radius_ready),
+                          consecutive_misses=int(consecutive_misses), actuator_ok=bool(actuator_ok))
+        failsafe = sup.assess(obs)
+        if self._on_mode_change(now_ns, estimate, plan, e_beta) and usable:
+            assert estimate is not None
+            plan = self.planner.plan(estimate.x_m, estimate.y_m, estimate.theta_rad)
+
+        diag: dict[str, Any] = {"estimate_age_s": age_s, "position_age_s": pos_age, "failsafe": failsafe}
+        if plan is not None:
+            diag.update(e_beta_rad=e_beta, phi_rad=plan.phi_rad, r_ref_m=plan.r_ref_m, distance_m=plan.distance_m,
+                        beta_ref_rad=plan.beta_ref_rad, centre_x_m=self.planner.active.centre_x_m,
+                        centre_y_m=self.planner.active.centre_y_m)
+        mode = sup.mode
+        steer = wheel = 0.0
+        if mode == Mode.DRIFT and usable:
+            assert estimate is not None and plan is not None
+            steer, wheel = self._drift(estimate, plan, e_beta, dt, diag)
+        elif mode == Mode.ENTRY and usable:
+            assert estimate is not None and plan is not None
+            steer, wheel = self._entry(estimate, plan, e_beta, dt, now_ns, diag)
+        elif mode == Mode.STOPPING and usable:
+            assert estimate is not None
+            steer, wheel = self._stopping(estimate, dt, now_ns)
+        # Mode may have changed inside entry/stopping; the gate below uses the final one.
+        mode = sup.mode
+        if mode in MOVING and usable:
+            if not (math.isfinite(steer) and math.isfinite(wheel)):
+                sup.trip("nonfinite_command", now_ns, f"steering {steer!r} rad, wheel speed {wheel!r} rad/s")
+                mode = sup.mode
+        if mode in MOVING and usable:
+            command = ActuatorCommand(t_ns=now_ns, steering_rad=steer, wheel_speed_rad_s=wheel)
+        elif sup.brake_now(now_ns):
+            command = ActuatorCommand.braking(now_ns)
+        else:
+            command = ActuatorCommand.neutral(now_ns)
+        self._steer_cmd, self._wheel_cmd = command.steering_rad, command.wheel_speed_rad_s
+        self._mode_seen = mode
+        return ControlOutput(t_ns=now_ns, command=command, mode=mode, reason=sup.reason,
+                             diagnostics=ControlDiagnostics(**diag), events=tuple(sup.drain_events()))
+
+    # -- per mode -------------------------------------------------------------------------------------------------
+    def _drift(self, est: Estimate, plan: Plan, e_beta: float, dt: float, diag: dict[str, Any]) -> tuple[float, float]:
+        p = self.params
+        sign = plan.sign
+        delta = self.steering.update(e_beta, dt, feedforward=p.delta_ff_rad)
+        ready = est.radius_ready and math.isfinite(est.radius_m)
+        if ready:
+            e_r = est.radius_m - plan.r_ref_m
+            omega = self.radius.update(e_r, dt, feedforward=p.omega_ff_rad_s)
+            diag.update(e_r_m=e_r, radius_m=est.radius_m, radius_p=self.radius.terms.p)
+        else:
+            # Radius loop waits: hold the integral, no proportional action on a fit that is not there yet.
+            omega = min(max(p.omega_ff_rad_s + self.radius.integral, p.radius.out_min), p.radius.out_max)
+        t = self.steering.terms
+        diag.update(steer_p=t.p, steer_i=t.i, steer_d=t.d, radius_i=self.radius.integral, radius_loop_active=ready)
+        return sign * delta, omega
+
+    def _entry(self, est: Estimate, plan: Plan, e_beta: float, dt: float, now_ns: int,
+               diag: dict[str, Any]) -> tuple[float, float]:
+        p = self.params
+        r = self.entry.step(now_ns, dt, est.speed_m_s, e_beta, p.delta_ff_rad, p.omega_ff_rad_s,
+                            est.radius_ready, est.radius_m, self.planner.active.radius_m)
+        diag["entry_phase"] = r.phase
+        steer, wheel = plan.sign * r.steering_rad, r.wheel_speed_rad_s
+        if r.status == "done":
+            self.supervisor.entry_finished(now_ns, True, r.detail)
+            self._begin_drift(est, plan, e_beta, steer, wheel)
+        elif r.status == "failed":
+            self.supervisor.entry_finished(now_ns, False, r.detail)
+            self._stop_ns = now_ns
+            return self._stopping(est, dt, now_ns)
+        return steer, wheel
+
+    def _stopping(self, est: Estimate, dt: float, now_ns: int) -> tuple[float, float]:
+        sp = self.params.supervisor
+        wheel = max(0.0, self._wheel_cmd - sp.stop_wheel_decel_rad_s2 * dt)
+        step = sp.stop_steer_rate_rad_s * dt
+        steer = 0.0 if abs(self._steer_cmd) <= step else self._steer_cmd - math.copysign(step, self._steer_cmd)
+        elapsed = (now_ns - self._stop_ns) / NS_PER_S
+        if (wheel == 0.0 and est.speed_m_s < sp.stopped_speed_m_s) or elapsed > sp.stop_timeout_s:
+            self.supervisor.stop_finished(now_ns, f"speed {est.speed_m_s:.2f} m/s after {elapsed:.2f} s")
+            return 0.0, 0.0
+        return steer, wheel
+
+    # -- transitions ----------------------------------------------------------------------------------------------
+    def _on_mode_change(self, now_ns: int, est: Estimate | None, plan: Plan | None, e_beta: float) -> bool:
+        """Set up the mode entered since the last tick; True when there was one."""
+        mode = self.supervisor.mode
+        if mode == self._mode_seen:
+            return False
+        if mode == Mode.ENTRY:
+            self.entry.start(now_ns)
+            self.steering.reset()
+            self.radius.reset()
+        elif mode == Mode.STOPPING:
+            self._stop_ns = now_ns
+        elif mode == Mode.DRIFT and est is not None and plan is not None:
+            # start on a car that already drifts: loops from the feed-forward, planner from the fitted circle.
+            self.steering.reset()
+            self.radius.reset()
+            self._start_planner_from_fit(est)
+        self._mode_seen = mode
+        return True
+
+    def _begin_drift(self, est: Estimate, plan: Plan, e_beta: float, steer: float, wheel: float) -> None:
+        """Bumpless hand-over from the entry: loops continue from the entry's last command and the planner starts
+        from the fitted circle, then moves to the operator's reference at its rates."""
+        p = self.params
+        kp_s = p.steering.kp
+        self.steering.reset(integral=plan.sign * steer - p.delta_ff_rad - kp_s * e_beta,
+                            last_output=plan.sign * steer)
+        self.radius.reset(integral=wheel - p.omega_ff_rad_s, last_output=wheel)
+        self._start_planner_from_fit(est)
+        self._mode_seen = Mode.DRIFT
+
+    def _start_planner_from_fit(self, est: Estimate) -> None:
+        if not (est.radius_ready and math.isfinite(est.radius_m)):
+            return
+        target = self.planner.target
+        pp = self.planner.params
+        fitted = replace(target, radius_m=min(max(est.radius_m, pp.radius_min_m), pp.radius_max_m))
+        if math.isfinite(est.circle_x0_m) and math.isfinite(est.circle_y0_m):
+            fitted = replace(fitted, centre_x_m=est.circle_x0_m, centre_y_m=est.circle_y0_m)
+        self.planner.set_reference(fitted, immediate=True)
+        self.planner.set_reference(target)
+
+    # -- checks ---------------------------------------------------------------------------------------------------
+    def _freshness(self, est: Estimate | None, now_ns: int) -> tuple[bool, str, float]:
+        sp = self.params.supervisor
+        if est is None:
+            return False, "no estimate yet", math.nan
+        age = (now_ns - est.t_ns) / NS_PER_S
+        if not est.valid:
+            return False, "estimate not valid (filter not initialised or diverged)", age
+        if age > sp.stale_estimate_s:
+            return False, f"estimate {age * 1e3:.1f} ms old > {sp.stale_estimate_s * 1e3:.1f} ms", age
+        if age < -sp.future_tolerance_s:
+            return False, f"estimate dated {-age * 1e3:.1f} ms in the future", age
+        return True, "", age
+
+    @staticmethod
+    def _finite(est: Estimate | None) -> tuple[bool, str]:
+        if est is None or not est.valid:
+            return True, ""  # nothing to read: freshness reports it
+        bad = [n for n in _ESTIMATE_FIELDS if not math.isfinite(getattr(est, n))]
+        if est.radius_ready and not math.isfinite(est.radius_m):
+            bad.append("radius_m")
+        if bad:
+            return False, "non-finite estimate fields: " + ", ".join(bad)
+        return True, ""
