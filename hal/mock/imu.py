@@ -1,0 +1,133 @@
+"""Mock IMU: gyro yaw rate (200 Hz) and AHRS heading (100 Hz) of the simulated car, one stream in time order.
+
+Gyro: true yaw rate + bias + white noise; the bias is ``gyro_bias_rad_s`` plus an optional random walk
+(``gyro_bias_walk_rad_s_per_min``: RMS change after one minute). Heading: true psi + ``heading_offset_rad`` (the
+AHRS's own zero, e.g. magnetic north or where a game rotation vector started) + optional random-walk drift + white
+noise, wrapped. Both carry ``t_ns`` = true time and arrive ``latency_ms`` later. Fault sources ``gyro`` and
+``heading`` (each its own): the scheduler's delivery faults (``hal.mock.pose.SampleScheduler``) and ``outliers``
+(with probability ``magnitude``: gyro a uniform value in +/-``gyro_outlier_rad_s``, heading a uniform angle).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+
+from hal.context import DriverContext
+from hal.errors import DeviceLostError, DeviceOpenError
+from hal.mock.pose import NS_PER_S, Channel, SampleScheduler
+from hal.params import param
+from hal.roles import Health, HealthState
+from hal.samples import GyroSample, HeadingSample, ImuSample
+from hal.sim.vehicle import wrap_angle
+
+
+@dataclass(frozen=True, slots=True)
+class MockImuParams:
+    gyro_rate_hz: float = param(200.0, gt=0.0, le=2000.0, doc="gyro sample rate")
+    heading_rate_hz: float = param(100.0, gt=0.0, le=2000.0, doc="heading sample rate")
+    latency_ms: float = param(5.0, ge=0.0, le=1000.0, doc="delivery delay after the time a sample is true")
+    gyro_bias_rad_s: float = param(0.005, ge=-1.0, le=1.0, doc="constant gyro bias")
+    gyro_bias_walk_rad_s_per_min: float = param(0.0, ge=0.0, le=1.0, doc="gyro bias random walk, RMS after 1 min")
+    gyro_noise_rad_s: float = param(0.01, ge=0.0, le=1.0, doc="white gyro noise, sigma")
+    heading_noise_rad: float = param(0.005, ge=0.0, le=1.0, doc="white heading noise, sigma")
+    heading_offset_rad: float = param(0.0, ge=-math.pi, le=math.pi, doc="AHRS zero relative to ground X")
+    heading_drift_rad_per_min: float = param(0.0, ge=0.0, le=1.0, doc="heading random-walk drift, RMS after 1 min")
+    gyro_outlier_rad_s: float = param(10.0, ge=0.0, le=100.0, doc="range of a gyro outlier (fault 'outliers')")
+
+
+class MockImuSource:
+    """The IMU role (:class:`hal.roles.ImuSource`) on the simulated world."""
+
+    Params = MockImuParams
+    name = "mock_imu"
+
+    def __init__(self, params: MockImuParams, ctx: DriverContext) -> None:
+        self.params, self.ctx = params, ctx
+        self._gyro_rng = ctx.rng("gyro")
+        self._heading_rng = ctx.rng("heading")
+        self._outlier_rng = ctx.rng("imu.outliers")
+        self.counters: dict[str, int] = {"outliers": 0}
+        latency_ns = round(params.latency_ms * 1e6)
+        self._channels = [
+            Channel("gyro", max(1, round(NS_PER_S / params.gyro_rate_hz)), latency_ns, self._gyro, _nan_gyro),
+            Channel("heading", max(1, round(NS_PER_S / params.heading_rate_hz)), latency_ns, self._heading,
+                    _nan_heading),
+        ]
+        self._sched = SampleScheduler(ctx.clock, ctx.faults, self._channels, self.counters)
+        self._state = HealthState.CLOSED
+        self._bias = params.gyro_bias_rad_s
+        self._heading_drift = 0.0
+        self._bias_t_ns = self._drift_t_ns = 0
+
+    async def open(self) -> None:
+        if self._state is not HealthState.CLOSED:
+            return
+        if self.ctx.world is None:
+            raise DeviceOpenError(f"{self.name}: a mock needs the simulated world (DriverContext.world is None)")
+        t0 = self.ctx.clock.now_ns()
+        self._bias, self._heading_drift = self.params.gyro_bias_rad_s, 0.0
+        self._bias_t_ns = self._drift_t_ns = t0
+        self._sched.closed = False
+        self._sched.start(t0)
+        self._state = HealthState.OK
+
+    async def close(self) -> None:
+        self._sched.closed = True
+        self._state = HealthState.CLOSED
+
+    def health(self) -> Health:
+        state = self._state
+        faults = self.ctx.faults
+        if state is HealthState.OK and faults is not None:
+            now = self.ctx.clock.now_ns()
+            if any(faults.active(src, "dropout", now) for src in ("gyro", "heading")):
+                state = HealthState.DEGRADED
+        return Health(state=state, counters=dict(self.counters))
+
+    def samples(self) -> AsyncIterator[ImuSample]:
+        if self._state is HealthState.CLOSED:
+            raise DeviceLostError(f"{self.name}: not open (call open() first)")
+        return self._sched.stream()
+
+    def _outlier(self, source: str, t_ns: int) -> bool:
+        faults = self.ctx.faults
+        f = None if faults is None else faults.active(source, "outliers", t_ns)
+        if f is not None and self._outlier_rng.random() < f.magnitude:
+            self.counters["outliers"] += 1
+            return True
+        return False
+
+    def _gyro(self, t_ns: int, t_recv_ns: int) -> GyroSample:
+        p = self.params
+        dt_s = (t_ns - self._bias_t_ns) / NS_PER_S
+        self._bias_t_ns = t_ns
+        if dt_s > 0.0 and p.gyro_bias_walk_rad_s_per_min > 0.0:
+            self._bias += p.gyro_bias_walk_rad_s_per_min * math.sqrt(dt_s / 60.0) * self._gyro_rng.normal()
+        rate = self.ctx.world.state_at(t_ns).yaw_rate_rad_s + self._bias + p.gyro_noise_rad_s * self._gyro_rng.normal()
+        if self._outlier("gyro", t_ns):
+            rate = self._outlier_rng.uniform(-p.gyro_outlier_rad_s, p.gyro_outlier_rad_s)
+        return GyroSample(t_ns=t_ns, t_recv_ns=t_recv_ns, yaw_rate_rad_s=rate)
+
+    def _heading(self, t_ns: int, t_recv_ns: int) -> HeadingSample:
+        p = self.params
+        dt_s = (t_ns - self._drift_t_ns) / NS_PER_S
+        self._drift_t_ns = t_ns
+        if dt_s > 0.0 and p.heading_drift_rad_per_min > 0.0:
+            self._heading_drift += p.heading_drift_rad_per_min * math.sqrt(dt_s / 60.0) * self._heading_rng.normal()
+        psi = self.ctx.world.state_at(t_ns).psi_rad
+        heading = wrap_angle(psi + p.heading_offset_rad + self._heading_drift
+                             + p.heading_noise_rad * self._heading_rng.normal())
+        if self._outlier("heading", t_ns):
+            heading = wrap_angle(self._outlier_rng.uniform(-math.pi, math.pi))
+        return HeadingSample(t_ns=t_ns, t_recv_ns=t_recv_ns, heading_rad=heading)
+
+
+def _nan_gyro(s: GyroSample) -> GyroSample:
+    return dataclasses.replace(s, yaw_rate_rad_s=math.nan)
+
+
+def _nan_heading(s: HeadingSample) -> HeadingSample:
+    return dataclasses.replace(s, heading_rad=math.nan)
