@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import os
 import socket
 import uuid
@@ -155,10 +156,11 @@ def test_gate_pings_at_interval_while_healthy():
 def test_gate_stops_while_missing_deadlines_and_resumes():
     gate = WatchdogGate(INTERVAL, max_stall_ns=50 * MS)
     bad = range(600 * MS, 1_800 * MS)  # 1.2 s of consecutive misses: longer than WatchdogSec=1s
-    pings, _ = _run(gate, 0, 3_000 * MS, misses=lambda t: (t - 590 * MS) // PERIOD if t in bad else 0,
-                    good=lambda t: t not in bad)
+    pings, _ = _run(
+        gate, 0, 3_000 * MS, misses=lambda t: (t - 590 * MS) // PERIOD if t in bad else 0, good=lambda t: t not in bad
+    )
     assert pings == [0, 500 * MS, 1_800 * MS, 2_300 * MS, 2_800 * MS]
-    assert max(b - a for a, b in zip(pings, pings[1:])) > 2 * INTERVAL  # systemd would have restarted us
+    assert max(b - a for a, b in itertools.pairwise(pings)) > 2 * INTERVAL  # systemd would have restarted us
     assert gate.withheld > 0
 
 

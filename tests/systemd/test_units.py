@@ -3,6 +3,7 @@ daemon depends on (notify, watchdog, devices, real time) are present and not "ha
 
 from __future__ import annotations
 
+import os
 import re
 import shutil
 import subprocess
@@ -65,6 +66,35 @@ def test_verify_is_clean(staged_units: Path, unit: str):
     assert result.returncode == 0, result.stderr
     assert result.stderr.strip() == "", result.stderr
     assert result.stdout.strip() == "", result.stdout
+
+
+@needs_analyze
+def test_verify_with_the_jetson_drop_in(staged_units: Path):
+    drop_dir = staged_units / "driftd.service.d"
+    drop_dir.mkdir()
+    (drop_dir / "jetson-gpu.conf").write_text((SYSTEMD_DIR / "jetson-gpu.conf").read_text())
+    # SYSTEMD_UNIT_PATH makes verify load drop-ins from beside the unit (the trailing ':' keeps the default path).
+    env = {**os.environ, "SYSTEMD_UNIT_PATH": f"{staged_units}:"}
+    result = subprocess.run(
+        [ANALYZE, "verify", str(staged_units / "driftd.service")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+        env=env,
+    )
+    assert result.returncode == 0 and result.stderr.strip() == "", result.stderr
+    # the drop-in only adds device groups: the exposure stays where it was
+    sec = subprocess.run(
+        [ANALYZE, "security", "--offline=yes", "--no-pager", str(staged_units / "driftd.service")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+        env=env,
+    )
+    match = re.search(r"Overall exposure level for \S+: (\d+\.\d+)", sec.stdout)
+    assert match and float(match.group(1)) <= EXPOSURE_MAX["driftd.service"], sec.stdout[-300:]
 
 
 @needs_analyze
