@@ -1,0 +1,113 @@
+"""Telemetry on Zenoh: msgpack maps on ``driftd/<car>/<topic>``, never blocking the control path.
+
+The control task hands messages to :meth:`TelemetryBus.tap` (a bounded deque: when the publisher falls behind the
+oldest message is dropped and counted); the publisher task encodes and puts them, with DROP congestion control so
+a slow subscriber never blocks the daemon. Every message carries ``schema`` (the telemetry schema version) and
+``t_ns``. Topics and fields: docs/telemetry.md.
+
+Sessions are opened from :class:`driftd.config.TelemetryParams`: explicit listen/connect endpoints, multicast
+scouting off unless the config turns it on.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+from collections import deque
+from typing import Any
+
+import msgpack
+
+from driftd import logs
+from driftd.config import TelemetryParams
+
+SCHEMA = 1
+TOPICS = ("state", "diag", "event", "anchor")
+
+
+def zenoh_config(params: TelemetryParams, mode: str | None = None, listen: tuple[str, ...] | None = None,
+                 connect: tuple[str, ...] | None = None) -> Any:
+    """A ``zenoh.Config`` with every network choice explicit (no default 'all interfaces' listener)."""
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode or params.mode))
+    conf.insert_json5("listen/endpoints", json.dumps(list(params.listen if listen is None else listen)))
+    conf.insert_json5("connect/endpoints", json.dumps(list(params.connect if connect is None else connect)))
+    conf.insert_json5("scouting/multicast/enabled", json.dumps(params.multicast_scouting))
+    return conf
+
+
+def encode(topic: str, t_ns: int, body: dict[str, Any]) -> bytes:
+    return msgpack.packb({"schema": SCHEMA, "topic": topic, "t_ns": t_ns, **body}, use_bin_type=True)
+
+
+class TelemetryBus:
+    """``open()`` declares one publisher per topic; ``tap()`` is what the 100 Hz path calls (O(1), no I/O)."""
+
+    def __init__(self, params: TelemetryParams, car_id: str) -> None:
+        self.params = params
+        self.car_id = car_id
+        self.prefix = f"driftd/{car_id}"
+        self.session: Any = None
+        self._pubs: dict[str, Any] = {}
+        self._out: deque[tuple[str, int, dict[str, Any]]] = deque(maxlen=params.queue_max)
+        self._wake = asyncio.Event()
+        self.published = 0
+        self.dropped = 0
+        self.errors = 0
+        self.log = logs.get("telemetry")
+
+    def open(self) -> None:
+        """Synchronous on purpose: it runs before any task, so virtual time cannot run ahead while it waits."""
+        import zenoh
+
+        try:
+            self.session = zenoh.open(zenoh_config(self.params))
+        except Exception as exc:  # zenoh raises its own ZError
+            raise OSError(f"zenoh session did not open (listen {list(self.params.listen)}, "
+                          f"connect {list(self.params.connect)}): {exc}") from exc
+        for topic in TOPICS:
+            self._pubs[topic] = self.session.declare_publisher(
+                f"{self.prefix}/{topic}", congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.REAL_TIME if topic == "state" else zenoh.Priority.DATA, express=True)
+        self.log.info("telemetry_open", prefix=self.prefix, listen=list(self.params.listen),
+                      connect=list(self.params.connect))
+
+    def close(self) -> None:
+        self.flush()
+        for pub in self._pubs.values():
+            try:
+                pub.undeclare()
+            except Exception as exc:  # noqa: BLE001 - closing must not raise
+                self.log.warning("telemetry_undeclare_failed", error=str(exc))
+        self._pubs.clear()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def tap(self, topic: str, t_ns: int, body: dict[str, Any]) -> None:
+        if len(self._out) == self._out.maxlen:
+            self.dropped += 1
+        self._out.append((topic, t_ns, body))
+        self._wake.set()
+
+    def flush(self) -> None:
+        while self._out:
+            topic, t_ns, body = self._out.popleft()
+            pub = self._pubs.get(topic)
+            if pub is None:
+                continue
+            try:
+                pub.put(encode(topic, t_ns, body))
+                self.published += 1
+            except Exception as exc:  # noqa: BLE001 - a failing put must not take the daemon down
+                self.errors += 1
+                if self.errors == 1 or self.errors % 1000 == 0:
+                    self.log.warning("telemetry_put_failed", error=str(exc), errors=self.errors)
+
+    async def run(self) -> None:
+        while True:
+            await self._wake.wait()
+            self._wake.clear()
+            self.flush()
