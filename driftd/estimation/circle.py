@@ -1,0 +1,205 @@
+"""Circle fitting for the radius loop: Kasa's least squares and the paper's resilient (Huber) variant.
+
+The paper's resilient fit (sec. 3.4 (2))::
+
+    minimise  sum_t (r_t^2 - r^2)^2 + lam sum_t |a_t|   s.t. (x_t - x0)^2 + (y_t - y0)^2 + a_t = r_t^2
+
+eliminates r_t and a_t to Kasa's linear least squares with a Huber loss of threshold ``lam / 2`` on the residual
+``e_t = b_t - A_t p``, ``b_t = x_t^2 + y_t^2``, ``A_t = (2 x_t, 2 y_t, 1)``, ``p = (x0, y0, c)``,
+``c = r^2 - x0^2 - y0^2`` (derivation in docs/estimation.md). It is convex; we solve it by iteratively reweighted
+least squares (IRLS) on 3x3 normal equations, warm-started from the previous fit.
+
+Units: points in metres, so residuals (and ``lam``) are in m^2. A radial error ``dr`` at radius ``r`` gives a
+residual of about ``2 r dr``: the default ``lam = 0.1 m^2`` (threshold 0.05 m^2) treats points more than ~2.5 cm
+off a 1 m circle as outliers (l1 influence) and the rest as Gaussian (l2).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+DEFAULT_LAM_M2 = 0.1
+"""Default l1 weight lam of the resilient fit, m^2 (Huber threshold lam/2 = 0.05 m^2 = 2.5 cm at r = 1 m)."""
+
+
+@dataclass(frozen=True, slots=True)
+class CircleFit:
+    """A fitted circle: centre (x0_m, y0_m), radius r_m. ``iterations``: IRLS iterations (0 for Kasa);
+    ``inliers``: points whose residual is within the Huber threshold (all points for Kasa); ``ok`` is False when
+    the points do not determine a circle (fewer than 3, collinear, non-finite), then the numbers are NaN."""
+
+    x0_m: float
+    y0_m: float
+    r_m: float
+    iterations: int = 0
+    inliers: int = 0
+    ok: bool = True
+
+    @property
+    def params(self) -> tuple[float, float, float]:
+        """The linear parameters (x0, y0, c), c = r^2 - x0^2 - y0^2: what a warm start needs."""
+        return self.x0_m, self.y0_m, self.r_m**2 - self.x0_m**2 - self.y0_m**2
+
+
+_FAILED = CircleFit(math.nan, math.nan, math.nan, 0, 0, False)
+
+
+def _design(points: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    pts = np.asarray(points, dtype=float)
+    if pts.ndim != 2 or pts.shape[1] != 2:
+        raise ValueError(f"points must be an (N, 2) array in metres, got shape {pts.shape}")
+    a = np.empty((pts.shape[0], 3))
+    a[:, 0:2] = 2.0 * pts
+    a[:, 2] = 1.0
+    b = np.einsum("ij,ij->i", pts, pts)
+    return a, b
+
+
+def _circle(p: np.ndarray, iterations: int, inliers: int) -> CircleFit:
+    x0, y0, c = float(p[0]), float(p[1]), float(p[2])
+    r2 = c + x0 * x0 + y0 * y0
+    if not (math.isfinite(r2) and r2 > 0.0):
+        return _FAILED
+    return CircleFit(x0, y0, math.sqrt(r2), iterations, inliers, True)
+
+
+def _solve(ata: np.ndarray, atb: np.ndarray) -> np.ndarray | None:
+    # Collinear points make A^T A singular; a relative determinant test catches that before solve() does.
+    det = np.linalg.det(ata)
+    if not math.isfinite(det) or abs(det) <= 1e-12 * max(1.0, float(np.abs(ata).max())) ** 3:
+        return None
+    return np.linalg.solve(ata, atb)
+
+
+def kasa_fit(points: np.ndarray) -> CircleFit:
+    """Kasa's algebraic circle fit: ordinary least squares on b_t = A_t (x0, y0, c)."""
+    a, b = _design(points)
+    if a.shape[0] < 3 or not np.isfinite(b).all():
+        return _FAILED
+    p = _solve(a.T @ a, a.T @ b)
+    return _FAILED if p is None else _circle(p, 0, a.shape[0])
+
+
+def irls(a: np.ndarray, b: np.ndarray, lam: float, warm: np.ndarray | None,
+         max_iter: int = 30, tol: float = 1e-9) -> tuple[np.ndarray | None, int, int]:
+    """Huber-IRLS on the linear model ``b ~ a p``: returns (p, iterations, inliers); p None when singular.
+
+    Weights w_t = 1 inside the threshold delta = lam/2, delta / |e_t| outside: the stationarity condition of the
+    Huber loss. Stops when p moves less than ``tol`` (relative) or after ``max_iter``. Shared by
+    :func:`resilient_fit` and :class:`RadiusEstimator` (which keeps ``a`` and ``b`` in a ring buffer).
+    """
+    delta = 0.5 * lam
+    if warm is None:
+        p = _solve(a.T @ a, a.T @ b)
+        if p is None:
+            return None, 0, 0
+    else:
+        p = np.asarray(warm, dtype=float)
+    inliers = 0
+    for it in range(1, max_iter + 1):
+        e = np.abs(b - a @ p)
+        w = np.minimum(1.0, delta / np.maximum(e, 1e-300))
+        aw = a * w[:, None]
+        p_new = _solve(aw.T @ a, aw.T @ b)
+        if p_new is None:
+            return None, it, 0
+        step = float(np.abs(p_new - p).max())
+        p = p_new
+        if step <= tol * (1.0 + float(np.abs(p).max())):
+            inliers = int(np.count_nonzero(e <= delta))
+            return p, it, inliers
+    inliers = int(np.count_nonzero(np.abs(b - a @ p) <= delta))
+    return p, max_iter, inliers
+
+
+def resilient_fit(points: np.ndarray, lam: float | None = None,
+                  warm: CircleFit | tuple[float, float, float] | None = None) -> CircleFit:
+    """The paper's resilient circle fit (Huber threshold ``lam/2``, ``lam`` in m^2; default
+    :data:`DEFAULT_LAM_M2`). ``warm``: a previous :class:`CircleFit` or (x0, y0, c) to start IRLS from
+    (Kasa's solution otherwise)."""
+    lam = DEFAULT_LAM_M2 if lam is None else float(lam)
+    if not (math.isfinite(lam) and lam > 0.0):
+        raise ValueError(f"lam must be a positive number of m^2, got {lam!r}")
+    a, b = _design(points)
+    if a.shape[0] < 3 or not np.isfinite(b).all():
+        return _FAILED
+    start = None
+    if isinstance(warm, CircleFit):
+        start = np.array(warm.params) if warm.ok else None
+    elif warm is not None:
+        start = np.asarray(warm, dtype=float)
+        if start.shape != (3,) or not np.isfinite(start).all():
+            raise ValueError(f"warm must be a CircleFit or (x0, y0, c), got {warm!r}")
+    p, it, inl = irls(a, b, lam, start)
+    return _FAILED if p is None else _circle(p, it, inl)
+
+
+class RadiusEstimator:
+    """Resilient radius over a trajectory memory of ``window`` points (ring buffer, e.g. 150 = 1.5 s at 100 Hz).
+
+    ``push(x_m, y_m)`` adds a point (the caller feeds it at a fixed rate from the fused positions); ``fit()``
+    refits when new points came in, warm-started from the last fit. ``ready`` only once the memory is full: Kasa
+    and its Huber variant are biased low on short noisy arcs, so the radius loop must not act before.
+    """
+
+    def __init__(self, window: int = 150, lam: float = DEFAULT_LAM_M2) -> None:
+        if window < 3:
+            raise ValueError(f"radius window must hold at least 3 points, got {window}")
+        if not (math.isfinite(lam) and lam > 0.0):
+            raise ValueError(f"lam must be a positive number of m^2, got {lam!r}")
+        self.window = int(window)
+        self.lam = float(lam)
+        self._a = np.zeros((self.window, 3))
+        self._a[:, 2] = 1.0
+        self._b = np.zeros(self.window)
+        self._count = 0
+        self._head = 0
+        self._dirty = False
+        self._p: np.ndarray | None = None
+        self.last = _FAILED
+
+    @property
+    def ready(self) -> bool:
+        return self._count >= self.window
+
+    def reset(self) -> None:
+        self._count = 0
+        self._head = 0
+        self._dirty = False
+        self._p = None
+        self.last = _FAILED
+
+    def push(self, x_m: float, y_m: float) -> None:
+        """Add a point (metres, ground frame); non-finite points are dropped (the caller counts them)."""
+        if not (math.isfinite(x_m) and math.isfinite(y_m)):
+            return
+        i = self._head
+        self._a[i, 0] = 2.0 * x_m
+        self._a[i, 1] = 2.0 * y_m
+        self._b[i] = x_m * x_m + y_m * y_m
+        self._head = (i + 1) % self.window
+        self._count = min(self._count + 1, self.window)
+        self._dirty = True
+
+    def fit(self) -> CircleFit:
+        """The fit over the current memory (cached until the next push); ``ok`` False while fewer than 3 points."""
+        if not self._dirty:
+            return self.last
+        self._dirty = False
+        n = self._count
+        if n < 3:
+            return self.last
+        a = self._a if n == self.window else self._a[:n]
+        b = self._b if n == self.window else self._b[:n]
+        p, it, inl = irls(a, b, self.lam, self._p)
+        if p is None:
+            self._p = None
+            self.last = _FAILED
+            return self.last
+        fit = _circle(p, it, inl)
+        self._p = p if fit.ok else None
+        self.last = fit
+        return fit

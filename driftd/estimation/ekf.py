@@ -1,0 +1,151 @@
+"""A lean asynchronous extended Kalman filter engine: one measurement per update, at its own time.
+
+The model (``driftd.estimation.models``) owns the physics: it fills the transition Jacobian ``F`` and the process
+noise ``Q`` for a step ``dt`` and returns the predicted state; for each measurement it returns the innovation
+``y = z - h(x)`` (angles already wrapped), the Jacobian ``H`` and the noise ``R``. This engine owns the algebra:
+
+- prediction ``P = F P F^T + Q``;
+- innovation covariance ``S = H P H^T + R``, normalised innovation squared ``NIS = y^T S^-1 y``, gated against
+  the chi-square quantile of the measurement's dimension (:func:`chi2_quantile`);
+- the update in Joseph form ``P = (I - K H) P (I - K H)^T + K R K^T``, then symmetrised, so P stays symmetric
+  positive semi-definite under rounding and under the sub-optimal gains that gating and floors produce.
+
+Matrices are small (n <= 10, m <= 3): the costs are numpy call overheads, so S is inverted in closed form and the
+fixed-size work arrays are allocated once.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+def _lower_gamma_regularised(k: float, x: float) -> float:
+    """P(k, x) by its power series (fine for the small k and x of gating quantiles)."""
+    if x <= 0.0:
+        return 0.0
+    term = 1.0 / k
+    total = term
+    n = 1
+    while n < 500:
+        term *= x / (k + n)
+        total += term
+        if term < total * 1e-15:
+            break
+        n += 1
+    return math.exp(-x + k * math.log(x) - math.lgamma(k)) * total
+
+
+def chi2_cdf(x: float, dof: int) -> float:
+    """The chi-square CDF with ``dof`` degrees of freedom."""
+    return _lower_gamma_regularised(0.5 * dof, 0.5 * x)
+
+
+def chi2_quantile(prob: float, dof: int) -> float:
+    """The chi-square quantile: the NIS gate for a ``dof``-dimensional measurement at acceptance ``prob``."""
+    if not 0.0 < prob < 1.0:
+        raise ValueError(f"gate probability must be in (0, 1), got {prob!r}")
+    if dof < 1:
+        raise ValueError(f"degrees of freedom must be >= 1, got {dof}")
+    if dof == 2:
+        return -2.0 * math.log1p(-prob)
+    lo, hi = 0.0, 10.0 * dof + 100.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        if chi2_cdf(mid, dof) < prob:
+            lo = mid
+        else:
+            hi = mid
+        if hi - lo < 1e-10:
+            break
+    return 0.5 * (lo + hi)
+
+
+def _inv_small(s: np.ndarray) -> np.ndarray | None:
+    """Inverse of a 1x1, 2x2 or 3x3 SPD matrix in closed form (None when singular or not finite)."""
+    m = s.shape[0]
+    if m == 1:
+        d = s[0, 0]
+        return None if not (d > 0.0 and math.isfinite(d)) else np.array([[1.0 / d]])
+    if m == 2:
+        a, b, c, d = s[0, 0], s[0, 1], s[1, 0], s[1, 1]
+        det = a * d - b * c
+        if not (det > 0.0 and math.isfinite(det)):
+            return None
+        return np.array([[d, -b], [-c, a]]) / det
+    if m == 3:
+        (a, b, c), (d, e, f), (g, h, i) = s.tolist()
+        A, B, C = e * i - f * h, -(d * i - f * g), d * h - e * g
+        det = a * A + b * B + c * C
+        if not (det > 0.0 and math.isfinite(det)):
+            return None
+        return np.array([[A, -(b * i - c * h), b * f - c * e],
+                         [B, a * i - c * g, -(a * f - c * d)],
+                         [C, -(a * h - b * g), a * e - b * d]]) / det
+    try:
+        return np.linalg.inv(s)
+    except np.linalg.LinAlgError:
+        return None
+
+
+class Ekf:
+    """State ``x`` (n,), covariance ``P`` (n, n) and the work arrays ``F``, ``Q`` the model fills.
+
+    ``F`` starts as the identity and the model overwrites only its state-dependent entries, so it must write every
+    entry it ever changes on every call. Not thread-safe; one instance per filter.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.x = np.zeros(n)
+        self.P = np.eye(n)
+        self.F = np.eye(n)
+        self.Q = np.zeros((n, n))
+        self._eye = np.eye(n)
+        self.last_nis = math.nan
+
+    def reset(self, x: np.ndarray, P: np.ndarray) -> None:
+        if x.shape != (self.n,) or P.shape != (self.n, self.n):
+            raise ValueError(f"state must be ({self.n},) and covariance ({self.n}, {self.n})")
+        self.x = np.array(x, dtype=float)
+        self.P = 0.5 * (P + P.T)
+
+    def predict(self, x_pred: np.ndarray) -> None:
+        """Accept the model's predicted state; propagate P with the F and Q the model just filled."""
+        self.x = x_pred
+        P = self.F @ self.P @ self.F.T
+        P += self.Q
+        self.P = P
+
+    def nis(self, y: np.ndarray, H: np.ndarray, R: np.ndarray) -> float:
+        """Normalised innovation squared of a candidate measurement (inf when S is singular)."""
+        S = H @ self.P @ H.T + R
+        Si = _inv_small(S)
+        return math.inf if Si is None else float(y @ Si @ y)
+
+    def update(self, y: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float) -> tuple[bool, float]:
+        """Fuse one measurement with innovation ``y`` (m,), Jacobian ``H`` (m, n), noise ``R`` (m, m).
+
+        Returns (accepted, nis). NIS above ``gate`` (or a singular S) leaves the state untouched.
+        """
+        P = self.P
+        PHt = P @ H.T
+        S = H @ PHt
+        S += R
+        Si = _inv_small(S)
+        if Si is None:
+            self.last_nis = math.inf
+            return False, math.inf
+        nis = float(y @ Si @ y)
+        self.last_nis = nis
+        if not nis <= gate:
+            return False, nis
+        K = PHt @ Si
+        self.x = self.x + K @ y
+        IKH = self._eye - K @ H
+        P = IKH @ P @ IKH.T
+        P += K @ R @ K.T
+        # Symmetrise: rounding in the triple product leaves P asymmetric at the 1e-17 level, which compounds.
+        self.P = 0.5 * (P + P.T)
+        return True, nis

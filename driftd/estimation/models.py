@@ -1,0 +1,281 @@
+"""The default EKF model for drifting: position, ground velocity, heading, yaw rate, gyro bias, ZED frame drift.
+
+State (10): ``x, y`` (m, ground, car centre), ``vx, vy`` (m/s, ground), ``psi`` (rad, heading), ``w`` (rad/s, yaw
+rate), ``bg`` (rad/s, gyro bias), ``dx, dy, dyaw`` (m, m, rad: the ZED frame's drift against its nominal
+:class:`~driftd.estimation.zed_frame.ZedFrame`).
+
+Dynamics (coordinated turn, the steady-drift assumption theta' = psi' = w, i.e. beta' = 0 plus noise)::
+
+    v+ = R(w dt) v,  p+ = p + v dt + 1/2 dt^2 (-w vy, w vx),  psi+ = psi + w dt,  w, bg, d: random walks
+
+Cartesian velocity keeps the model linear in v, so the filter can start at v = 0 with a large covariance, and
+beta = wrap(atan2(vy, vx) - psi) gets its variance from the Jacobian (-vy/v^2, vx/v^2, -1). Acceleration noise is
+split along and across the velocity: the cross-track part is what lets beta move.
+
+Measurements (each with its own time stamp): gyro ``w + bg``; AHRS heading ``psi``; ZED pose (x, y[, yaw]) in
+the ZED frame through the lever arm and the drifting frame; anchor fix (range, bearing positive right) from the
+D435i at its lever arm to a known anchor, fused directly (no conversion to a position, so the heading's
+uncertainty enters through H, correlated as it really is).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from hal.samples import AnchorFix, PoseSample
+
+from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi, wrap
+from driftd.estimation.params import EstimatorParams
+from driftd.estimation.zed_frame import ZedFrame
+
+X, Y, VX, VY, PSI, W, BG, DX, DY, DA = range(10)
+
+
+@dataclass(slots=True)
+class SensorMemory:
+    """What the core remembers between measurements, shared with the model (mutable, owned by the core)."""
+
+    heading_rad: float = math.nan
+    heading_t_ns: int = 0
+    gyro_rad_s: float = math.nan
+    gyro_t_ns: int = 0
+    zed_frame: ZedFrame | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class InitFix:
+    """What the initialiser found: car position (and covariance), heading, yaw rate and a velocity guess."""
+
+    t_ns: int
+    x_m: float
+    y_m: float
+    pos_cov_m2: tuple[float, float, float]  # (xx, xy, yy)
+    psi_rad: float
+    yaw_rate_rad_s: float
+    vx_m_s: float
+    vy_m_s: float
+    vel_var_m2_s2: float
+
+
+@dataclass(frozen=True, slots=True)
+class Outputs:
+    """The model's state in the controller's terms (ground frame, car centre)."""
+
+    x_m: float
+    y_m: float
+    vx_m_s: float
+    vy_m_s: float
+    speed_m_s: float
+    theta_rad: float
+    psi_rad: float
+    yaw_rate_rad_s: float
+    beta_rad: float
+    beta_var_rad2: float
+    pos_var_m2: float
+
+
+def anchor_range_bearing(x: float, y: float, psi: float, lever: tuple[float, float],
+                         ax: float, ay: float) -> tuple[float, float, float, float, float, float]:
+    """Predicted (range, bearing) from the camera at body ``lever`` to anchor (ax, ay), bearing positive right.
+
+    Returns (range, bearing, dx, dy, sx, sy): (dx, dy) the ground vector camera -> anchor and (sx, sy) the
+    derivative of the camera position with respect to psi, from which :meth:`DriftModel.anchor` builds H.
+    """
+    lx, ly = body_to_ground(lever[0], lever[1], psi)
+    sx, sy = body_to_ground_dpsi(lever[0], lever[1], psi)
+    dx, dy = ax - x - lx, ay - y - ly
+    c, s = math.cos(psi), math.sin(psi)
+    d_r = dx * s - dy * c  # anchor to the right of the camera
+    d_f = dx * c + dy * s  # anchor ahead
+    rho2 = d_r * d_r + d_f * d_f
+    rng = math.sqrt(rho2)
+    brg = math.atan2(d_r, d_f)
+    return rng, brg, dx, dy, sx, sy
+
+
+class DriftModel:
+    """The default model. ``transition``/``noise`` fill the EKF's F and Q; the measurement methods return
+    (y, H, R) with y the wrapped innovation, or None when the measurement cannot be formed."""
+
+    name = "drift"
+    n = 10
+    fuses_imu = True  # gyro and heading are EKF measurements
+
+    def __init__(self, p: EstimatorParams) -> None:
+        self.p = p
+        self.zed_lever = (float(p.zed_lever_m[0]), float(p.zed_lever_m[1]))
+        self.cam_lever = (float(p.d435_lever_m[0]), float(p.d435_lever_m[1]))
+        self._H_gyro = np.zeros((1, self.n))
+        self._H_gyro[0, W] = 1.0
+        self._H_gyro[0, BG] = 1.0
+        self._R_gyro = np.array([[p.gyro_std_rad_s**2]])
+        self._H_heading = np.zeros((1, self.n))
+        self._H_heading[0, PSI] = 1.0
+        self._R_heading = np.array([[p.heading_std_rad**2]])
+        m = 3 if p.zed_fuse_yaw else 2
+        self._H_zed = np.zeros((m, self.n))
+        self._R_zed = np.zeros((m, m))
+        self._H_anchor = np.zeros((2, self.n))
+        self._R_anchor = np.zeros((2, 2))
+
+    # -- process ---------------------------------------------------------------------------------------------
+    def transition(self, x: np.ndarray, dt: float, F: np.ndarray) -> np.ndarray:
+        vx, vy, w = x[VX], x[VY], x[W]
+        wdt = w * dt
+        c, s = math.cos(wdt), math.sin(wdt)
+        h = 0.5 * dt * dt
+        out = x.copy()
+        out[X] = x[X] + vx * dt - h * w * vy
+        out[Y] = x[Y] + vy * dt + h * w * vx
+        out[VX] = c * vx - s * vy
+        out[VY] = s * vx + c * vy
+        out[PSI] = wrap(x[PSI] + wdt)
+        F[X, VX] = dt
+        F[X, VY] = -h * w
+        F[X, W] = -h * vy
+        F[Y, VX] = h * w
+        F[Y, VY] = dt
+        F[Y, W] = h * vx
+        F[VX, VX] = c
+        F[VX, VY] = -s
+        F[VX, W] = dt * (-s * vx - c * vy)
+        F[VY, VX] = s
+        F[VY, VY] = c
+        F[VY, W] = dt * (c * vx - s * vy)
+        F[PSI, W] = dt
+        return out
+
+    def noise(self, x: np.ndarray, dt: float, Q: np.ndarray) -> None:
+        p = self.p
+        vx, vy = x[VX], x[VY]
+        v = math.hypot(vx, vy)
+        if v > 0.2:
+            ux, uy = vx / v, vy / v
+        else:  # no meaningful direction: isotropic at the larger density
+            ux, uy = 1.0, 0.0
+        qa, qc = p.q_accel_along_m2_s3, p.q_accel_cross_m2_s3
+        if v <= 0.2:
+            qa = qc = max(qa, qc)
+        # white acceleration a = qa-part along u + qc-part along n = (-uy, ux)
+        qxx = qa * ux * ux + qc * uy * uy
+        qyy = qa * uy * uy + qc * ux * ux
+        qxy = (qa - qc) * ux * uy
+        d1, d2, d3 = dt, 0.5 * dt * dt, dt * dt * dt / 3.0
+        Q[X, X], Q[X, Y], Q[Y, X], Q[Y, Y] = qxx * d3, qxy * d3, qxy * d3, qyy * d3
+        Q[X, VX], Q[X, VY], Q[Y, VX], Q[Y, VY] = qxx * d2, qxy * d2, qxy * d2, qyy * d2
+        Q[VX, X], Q[VY, X], Q[VX, Y], Q[VY, Y] = qxx * d2, qxy * d2, qxy * d2, qyy * d2
+        Q[VX, VX], Q[VX, VY], Q[VY, VX], Q[VY, VY] = qxx * d1, qxy * d1, qxy * d1, qyy * d1
+        qw = p.q_yaw_accel_rad2_s3
+        Q[PSI, PSI], Q[PSI, W], Q[W, PSI], Q[W, W] = qw * d3, qw * d2, qw * d2, qw * d1
+        Q[BG, BG] = p.q_gyro_bias_rad2_s * dt
+        Q[DX, DX] = Q[DY, DY] = p.q_zed_xy_m2_s * dt
+        Q[DA, DA] = p.q_zed_yaw_rad2_s * dt
+
+    # -- initialisation --------------------------------------------------------------------------------------
+    def initial(self, f: InitFix) -> tuple[np.ndarray, np.ndarray]:
+        x = np.zeros(self.n)
+        x[X], x[Y], x[VX], x[VY], x[PSI], x[W] = f.x_m, f.y_m, f.vx_m_s, f.vy_m_s, f.psi_rad, f.yaw_rate_rad_s
+        P = np.zeros((self.n, self.n))
+        P[X, X], P[X, Y], P[Y, X], P[Y, Y] = f.pos_cov_m2[0], f.pos_cov_m2[1], f.pos_cov_m2[1], f.pos_cov_m2[2]
+        P[VX, VX] = P[VY, VY] = f.vel_var_m2_s2
+        P[PSI, PSI] = self.p.heading_std_rad**2
+        P[W, W] = 0.3**2
+        P[BG, BG] = 0.02**2
+        P[DX, DX] = P[DY, DY] = 1.0  # unobserved until the ZED frame is set (on_zed_frame)
+        P[DA, DA] = 0.1
+        return x, P
+
+    def on_zed_frame(self, x: np.ndarray, P: np.ndarray) -> None:
+        """The nominal frame was just fixed from the current estimate: the offsets are 0 and their errors are the
+        position and heading errors of that estimate (hence fully correlated with them)."""
+        x[DX] = x[DY] = x[DA] = 0.0
+        P[DX:DA + 1, :] = 0.0
+        P[:, DX:DA + 1] = 0.0
+        P[DX:DY + 1, :] = P[X:Y + 1, :]
+        P[:, DX:DY + 1] = P[:, X:Y + 1]
+        P[DA, :] = P[PSI, :]
+        P[:, DA] = P[:, PSI]
+        # a little independent slack so the block stays positive definite
+        P[DX, DX] += 1e-6
+        P[DY, DY] += 1e-6
+        P[DA, DA] += 1e-6
+
+    # -- measurements ----------------------------------------------------------------------------------------
+    def gyro(self, x: np.ndarray, rate_rad_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return np.array([rate_rad_s - x[W] - x[BG]]), self._H_gyro, self._R_gyro
+
+    def heading(self, x: np.ndarray, heading_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return np.array([wrap(heading_rad - x[PSI])]), self._H_heading, self._R_heading
+
+    def zed(self, x: np.ndarray, pose: PoseSample, mem: SensorMemory):
+        frame = mem.zed_frame
+        if frame is None:
+            return None
+        psi = x[PSI]
+        lr, lf = self.zed_lever
+        lx, ly = body_to_ground(lr, lf, psi)
+        sx, sy = body_to_ground_dpsi(lr, lf, psi)
+        qx = x[X] + lx - frame.ox_m - x[DX]
+        qy = x[Y] + ly - frame.oy_m - x[DY]
+        a = frame.a_rad + x[DA]
+        c, s = math.cos(a), math.sin(a)
+        zx = c * qx + s * qy
+        zy = -s * qx + c * qy
+        H = self._H_zed
+        H[0, X], H[0, Y], H[1, X], H[1, Y] = c, s, -s, c
+        H[0, DX], H[0, DY], H[1, DX], H[1, DY] = -c, -s, s, -c
+        H[0, PSI] = c * sx + s * sy
+        H[1, PSI] = -s * sx + c * sy
+        H[0, DA] = -s * qx + c * qy
+        H[1, DA] = -c * qx - s * qy
+        var = max(self.p.zed_pos_std_m**2, pose.var_xy_m2 if math.isfinite(pose.var_xy_m2) else 0.0)
+        R = self._R_zed
+        R[0, 0] = R[1, 1] = var
+        if H.shape[0] == 3:
+            H[2, PSI] = 1.0
+            H[2, DA] = -1.0
+            R[2, 2] = self.p.zed_yaw_std_rad**2
+            y = np.array([pose.x_m - zx, pose.y_m - zy, wrap(pose.yaw_rad - (psi - frame.psi0_rad - x[DA]))])
+        else:
+            y = np.array([pose.x_m - zx, pose.y_m - zy])
+        return y, H, R
+
+    def anchor(self, x: np.ndarray, fix: AnchorFix, anchor_xy: tuple[float, float], mem: SensorMemory):
+        psi = x[PSI]
+        rng, brg, dx, dy, sx, sy = anchor_range_bearing(x[X], x[Y], psi, self.cam_lever, anchor_xy[0], anchor_xy[1])
+        if rng < 1e-3:
+            return None
+        c, s = math.cos(psi), math.sin(psi)
+        rho2 = rng * rng
+        d_r = dx * s - dy * c
+        d_f = dx * c + dy * s
+        # d(range)/d(d) = d/|d|; d(bearing)/d(d) = (d_f (s, -c) - d_r (c, s)) / rho^2; d(d)/d(p) = -I, d/dpsi = -(sx, sy)
+        gr_x, gr_y = dx / rng, dy / rng
+        gb_x = (d_f * s - d_r * c) / rho2
+        gb_y = (-d_f * c - d_r * s) / rho2
+        H = self._H_anchor
+        H[0, X], H[0, Y] = -gr_x, -gr_y
+        H[0, PSI] = -(gr_x * sx + gr_y * sy)
+        H[1, X], H[1, Y] = -gb_x, -gb_y
+        H[1, PSI] = 1.0 - (gb_x * sx + gb_y * sy)
+        R = self._R_anchor
+        R[0, 0] = max(fix.range_var_m2, self.p.anchor_range_std_min_m**2)
+        R[1, 1] = max(fix.bearing_var_rad2, self.p.anchor_bearing_std_min_rad**2)
+        return np.array([fix.range_m - rng, wrap(fix.bearing_rad - brg)]), H, R
+
+    # -- outputs ---------------------------------------------------------------------------------------------
+    def outputs(self, x: np.ndarray, P: np.ndarray, mem: SensorMemory, t_ns: int) -> Outputs:
+        vx, vy, psi = x[VX], x[VY], x[PSI]
+        v2 = vx * vx + vy * vy
+        theta = math.atan2(vy, vx)
+        if v2 > 1e-6:
+            jx, jy = -vy / v2, vx / v2
+            # J = (jx, jy, -1) on (vx, vy, psi)
+            beta_var = (jx * jx * P[VX, VX] + 2 * jx * jy * P[VX, VY] + jy * jy * P[VY, VY]
+                        - 2 * (jx * P[VX, PSI] + jy * P[VY, PSI]) + P[PSI, PSI])
+        else:
+            beta_var = math.pi**2
+        return Outputs(float(x[X]), float(x[Y]), float(vx), float(vy), math.sqrt(v2), theta, float(psi), float(x[W]),
+                       wrap(theta - psi), float(beta_var), 0.5 * float(P[X, X] + P[Y, Y]))

@@ -1,0 +1,132 @@
+"""The paper's 4-state model (sec. 2.3), kept as ``model = "paper"`` for comparison.
+
+State: ``x, y`` (m), ``theta`` (rad, velocity direction), ``v`` (m/s). Dynamics: x+ = x + v cos(theta) dt,
+y+ = y + v sin(theta) dt, theta+ = theta + (v / r) dt with r the *desired* radius (negative rate when clockwise),
+v+ = v; random-walk process noise. The paper's measurements are car positions: from the D435i (anchor fix
+converted with the heading) and from the ZED (pose through T0 and T). The heading itself is not a state: the last
+AHRS heading is held (and carried forward with the last gyro rate) for the conversions and for beta = theta - psi,
+whose variance is then P_theta + var(heading). The paper's third measurement, theta_IMU = atan(ydot/xdot) + psi,
+is built from the filter's own velocity; fusing it would count the same information twice, so it is left out.
+Gyro and heading samples are therefore held, not fused.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from hal.samples import AnchorFix, PoseSample
+
+from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi, wrap
+from driftd.estimation.models import InitFix, Outputs, SensorMemory
+from driftd.estimation.params import EstimatorParams
+
+X, Y, TH, V = range(4)
+
+
+def held_heading(mem: SensorMemory, t_ns: int) -> float:
+    """The last AHRS heading carried to ``t_ns`` with the last gyro rate (the paper's psi_IMU)."""
+    if not math.isfinite(mem.heading_rad):
+        return math.nan
+    rate = mem.gyro_rad_s if math.isfinite(mem.gyro_rad_s) else 0.0
+    return wrap(mem.heading_rad + rate * (t_ns - mem.heading_t_ns) * 1e-9)
+
+
+class PaperModel:
+    name = "paper"
+    n = 4
+    fuses_imu = False  # gyro and heading are EKF measurements
+
+    def __init__(self, p: EstimatorParams) -> None:
+        self.p = p
+        self.zed_lever = (float(p.zed_lever_m[0]), float(p.zed_lever_m[1]))
+        self.cam_lever = (float(p.d435_lever_m[0]), float(p.d435_lever_m[1]))
+        self.inv_r = (-1.0 if p.paper_clockwise else 1.0) / p.paper_radius_m
+        self._H_pos = np.zeros((2, self.n))
+        self._H_pos[0, X] = 1.0
+        self._H_pos[1, Y] = 1.0
+
+    def transition(self, x: np.ndarray, dt: float, F: np.ndarray) -> np.ndarray:
+        th, v = x[TH], x[V]
+        c, s = math.cos(th), math.sin(th)
+        out = x.copy()
+        out[X] = x[X] + v * c * dt
+        out[Y] = x[Y] + v * s * dt
+        out[TH] = wrap(th + v * self.inv_r * dt)
+        F[X, TH] = -v * s * dt
+        F[X, V] = c * dt
+        F[Y, TH] = v * c * dt
+        F[Y, V] = s * dt
+        F[TH, V] = self.inv_r * dt
+        return out
+
+    def noise(self, x: np.ndarray, dt: float, Q: np.ndarray) -> None:
+        p = self.p
+        Q[X, X] = Q[Y, Y] = p.q_paper_pos_m2_s * dt
+        Q[TH, TH] = p.q_paper_theta_rad2_s * dt
+        Q[V, V] = p.q_paper_speed_m2_s3 * dt
+
+    def initial(self, f: InitFix) -> tuple[np.ndarray, np.ndarray]:
+        v = math.hypot(f.vx_m_s, f.vy_m_s)
+        x = np.array([f.x_m, f.y_m, math.atan2(f.vy_m_s, f.vx_m_s), v])
+        P = np.zeros((4, 4))
+        P[X, X], P[X, Y], P[Y, X], P[Y, Y] = f.pos_cov_m2[0], f.pos_cov_m2[1], f.pos_cov_m2[1], f.pos_cov_m2[2]
+        P[TH, TH] = min(math.pi**2, f.vel_var_m2_s2 / max(v * v, 1e-6))
+        P[V, V] = f.vel_var_m2_s2
+        return x, P
+
+    def on_zed_frame(self, x: np.ndarray, P: np.ndarray) -> None:
+        """The paper fixes T0 once; there is no drift state to initialise."""
+
+    def gyro(self, x: np.ndarray, rate_rad_s: float):
+        return None
+
+    def heading(self, x: np.ndarray, heading_rad: float):
+        return None
+
+    def _lever_cov(self, lever: tuple[float, float], psi: float) -> np.ndarray:
+        sx, sy = body_to_ground_dpsi(lever[0], lever[1], psi)
+        var = self.p.heading_std_rad**2
+        return var * np.array([[sx * sx, sx * sy], [sx * sy, sy * sy]])
+
+    def zed(self, x: np.ndarray, pose: PoseSample, mem: SensorMemory):
+        frame = mem.zed_frame
+        psi = held_heading(mem, pose.t_ns)
+        if frame is None or not math.isfinite(psi):
+            return None
+        cx, cy = frame.car_position(pose, psi, self.zed_lever)
+        var = max(self.p.zed_pos_std_m**2, pose.var_xy_m2 if math.isfinite(pose.var_xy_m2) else 0.0)
+        R = self._lever_cov(self.zed_lever, psi)
+        R[0, 0] += var
+        R[1, 1] += var
+        return np.array([cx - x[X], cy - x[Y]]), self._H_pos, R
+
+    def anchor(self, x: np.ndarray, fix: AnchorFix, anchor_xy: tuple[float, float], mem: SensorMemory):
+        psi = held_heading(mem, fix.t_ns)
+        if not math.isfinite(psi):
+            return None
+        (cx, cy), J = anchor_to_car(fix.range_m, fix.bearing_rad, psi, self.cam_lever, anchor_xy)
+        var = np.diag([max(fix.range_var_m2, self.p.anchor_range_std_min_m**2),
+                       max(fix.bearing_var_rad2, self.p.anchor_bearing_std_min_rad**2), self.p.heading_std_rad**2])
+        return np.array([cx - x[X], cy - x[Y]]), self._H_pos, J @ var @ J.T
+
+    def outputs(self, x: np.ndarray, P: np.ndarray, mem: SensorMemory, t_ns: int) -> Outputs:
+        th, v = float(x[TH]), float(x[V])
+        psi = held_heading(mem, t_ns)
+        return Outputs(float(x[X]), float(x[Y]), v * math.cos(th), v * math.sin(th), abs(v), th, psi,
+                       v * self.inv_r, wrap(th - psi), float(P[TH, TH]) + self.p.heading_std_rad**2,
+                       0.5 * float(P[X, X] + P[Y, Y]))
+
+
+def anchor_to_car(range_m: float, bearing_rad: float, psi_rad: float, lever: tuple[float, float],
+                  anchor_xy: tuple[float, float]) -> tuple[tuple[float, float], np.ndarray]:
+    """The car centre from an anchor fix (paper eqs. relative coordinate / global car coordinate) and the 2x3
+    Jacobian of it with respect to (range, bearing, psi). Used for the paper model and for initialisation."""
+    sa, ca = math.sin(bearing_rad), math.cos(bearing_rad)
+    br, bf = lever[0] + range_m * sa, lever[1] + range_m * ca  # anchor relative to the car centre, body axes
+    gx, gy = body_to_ground(br, bf, psi_rad)
+    j_d = body_to_ground(sa, ca, psi_rad)
+    j_a = body_to_ground(range_m * ca, -range_m * sa, psi_rad)
+    j_p = body_to_ground_dpsi(br, bf, psi_rad)
+    J = -np.array([[j_d[0], j_a[0], j_p[0]], [j_d[1], j_a[1], j_p[1]]])
+    return (anchor_xy[0] - gx, anchor_xy[1] - gy), J

@@ -1,0 +1,76 @@
+"""The estimator's configurable parameters (one frozen dataclass, ``[estimator]`` in the config).
+
+Noise figures are standard deviations (``*_std_*``) or continuous-time spectral densities (``q_*``, per second);
+levers are body (right, forward) metres from the car centre; anchors are ground (east, north) metres.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from hal.params import param
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorParams:
+    model: str = param("drift", choices=("drift", "paper"),
+                       doc="'drift': x, y, vx, vy, psi, yaw rate, gyro bias, ZED frame offsets; 'paper': x, y, theta, v")
+    use_zed: bool = param(True, doc="fuse ZED poses (False: anchor-only, for comparisons)")
+    use_anchor: bool = param(True, doc="fuse anchor fixes after initialisation (False: ZED-only after the first fix)")
+    use_heading: bool = param(True, doc="fuse the AHRS heading")
+    use_gyro: bool = param(True, doc="fuse the gyro yaw rate")
+    anchors_xy_m: tuple[tuple[float, float], ...] = param(((0.0, 0.0),), doc="known anchor positions, ground (east, north) m")
+    zed_lever_m: tuple[float, float] = param((0.0, -0.10), doc="ZED camera on the car, body (right, forward) m")
+    d435_lever_m: tuple[float, float] = param((0.0, 0.15), doc="D435i colour camera on the car, body (right, forward) m")
+    zed_pos_std_m: float = param(0.01, gt=0.0, le=1.0, doc="ZED position noise per axis (floor over its reported variance)")
+    zed_yaw_std_rad: float = param(0.01, gt=0.0, le=1.0, doc="ZED yaw noise")
+    zed_fuse_yaw: bool = param(True, doc="fuse the ZED yaw too (observes the ZED frame yaw offset against the AHRS)")
+    gyro_std_rad_s: float = param(0.01, gt=0.0, le=1.0, doc="gyro yaw-rate noise")
+    heading_std_rad: float = param(0.005, gt=0.0, le=1.0, doc="AHRS heading noise")
+    anchor_range_std_min_m: float = param(0.005, gt=0.0, le=1.0, doc="floor on the detector's range std")
+    anchor_bearing_std_min_rad: float = param(0.002, gt=0.0, le=1.0, doc="floor on the detector's bearing std")
+    q_accel_along_m2_s3: float = param(0.5, gt=0.0, doc="drift model: acceleration noise along the velocity")
+    q_accel_cross_m2_s3: float = param(0.005, gt=0.0, doc="drift model: acceleration noise across the velocity (beta rate)")
+    q_yaw_accel_rad2_s3: float = param(1.0, gt=0.0, doc="drift model: yaw acceleration noise")
+    q_gyro_bias_rad2_s: float = param(1e-6, gt=0.0, doc="drift model: gyro bias random walk")
+    q_zed_xy_m2_s: float = param(2e-5, ge=0.0, doc="drift model: ZED frame translation random walk")
+    q_zed_yaw_rad2_s: float = param(2e-6, ge=0.0, doc="drift model: ZED frame rotation random walk")
+    gate_prob_zed: float = param(0.9999, gt=0.5, lt=1.0, doc="NIS gate acceptance probability, ZED")
+    gate_prob_anchor: float = param(0.9999, gt=0.5, lt=1.0, doc="NIS gate acceptance probability, anchor fixes")
+    gate_prob_heading: float = param(0.9999, gt=0.5, lt=1.0, doc="NIS gate acceptance probability, AHRS heading")
+    gate_prob_gyro: float = param(0.9999, gt=0.5, lt=1.0, doc="NIS gate acceptance probability, gyro")
+    init_heading_max_age_s: float = param(0.1, gt=0.0, le=1.0, doc="a heading this old or newer may initialise")
+    init_baseline_s: float = param(0.1, gt=0.0, le=1.0, doc="time between the two anchor fixes that initialise")
+    init_max_gap_s: float = param(0.5, gt=0.0, le=5.0, doc="two initialising fixes further apart start over")
+    max_predict_step_s: float = param(0.02, gt=0.0, le=0.5, doc="longer predictions are split into steps")
+    zed_reframe_after_rejections: int = param(50, ge=1, doc="consecutive ZED rejections that re-anchor its frame")
+    reinit_after_anchor_rejections: int = param(120, ge=1, doc="consecutive anchor rejections that restart the filter")
+    radius_window_s: float = param(1.5, gt=0.0, le=10.0, doc="trajectory memory of the radius estimator")
+    radius_rate_hz: float = param(100.0, gt=0.0, le=1000.0, doc="rate at which fused positions feed it")
+    radius_lam_m2: float = param(0.1, gt=0.0, doc="l1 weight lambda of the resilient circle fit (Huber threshold lam/2)")
+    sideslip_h_rad_s: float = param(5.0, gt=0.0, doc="resilient sideslip: velocity-angle change-rate threshold h")
+    beta_source: str = param("resilient", choices=("resilient", "ekf"), doc="what Estimate.beta_rad reports")
+    paper_radius_m: float = param(1.0, gt=0.0, doc="paper model: desired radius r in theta' = v / r")
+    paper_clockwise: bool = param(False, doc="paper model: the circle is driven clockwise (theta' = -v / r)")
+    q_paper_pos_m2_s: float = param(1e-3, gt=0.0, doc="paper model: position random walk")
+    q_paper_theta_rad2_s: float = param(0.05, gt=0.0, doc="paper model: velocity-angle random walk")
+    q_paper_speed_m2_s3: float = param(0.5, gt=0.0, doc="paper model: speed random walk")
+
+    def problems(self) -> list[str]:
+        """Cross-field and tuple checks ``hal.params.validate`` cannot express."""
+        out: list[str] = []
+        for name in ("zed_lever_m", "d435_lever_m"):
+            v = getattr(self, name)
+            if len(v) != 2 or not all(isinstance(c, int | float) and math.isfinite(c) for c in v):
+                out.append(f"{name}: {v!r} must be two finite numbers (right, forward) in metres")
+        for i, a in enumerate(self.anchors_xy_m):
+            if len(a) != 2 or not all(isinstance(c, int | float) and math.isfinite(c) for c in a):
+                out.append(f"anchors_xy_m[{i}]: {a!r} must be two finite numbers (east, north) in metres")
+        if not self.anchors_xy_m:
+            out.append("anchors_xy_m: at least one anchor is needed (the filter initialises from an anchor fix)")
+        if self.init_max_gap_s <= self.init_baseline_s:
+            out.append(f"init_max_gap_s: {self.init_max_gap_s} must exceed init_baseline_s {self.init_baseline_s}")
+        if round(self.radius_window_s * self.radius_rate_hz) < 3:
+            out.append("radius_window_s * radius_rate_hz must give at least 3 points")
+        return out
