@@ -31,7 +31,7 @@ from hal.params import param
 
 @dataclass(frozen=True, slots=True)
 class EntryParams:
-    roll_speed_m_s: float = param(0.1, ge=0.0, le=5.0, doc="speed reached on the tangent before the kick")
+    roll_speed_m_s: float = param(0.0, ge=0.0, le=5.0, doc="speed reached on the tangent before the kick")
     roll_wheel_rad_s: float = param(20.0, ge=0.0, le=1000.0, doc="wheel-speed command while rolling")
     roll_timeout_s: float = param(2.0, gt=0.0, le=30.0, doc="kick anyway after rolling this long")
     kick_wheel_rad_s: float = param(178.4, gt=0.0, le=1000.0, doc="wheel-speed command of the kick")
@@ -43,7 +43,7 @@ class EntryParams:
     timeout_s: float = param(12.0, gt=0.0, le=120.0, doc="no hand-over by then: the entry failed")
     steer_kp: float = param(2.0, doc="entry sideslip loop: proportional gain, rad/rad")
     steer_ki: float = param(0.5, doc="entry sideslip loop: integral gain, rad/(rad s)")
-    steer_kd: float = param(1.0, doc="entry sideslip loop: derivative gain, rad/(rad/s) (damps over-rotation)")
+    steer_kd: float = param(0.6, doc="entry sideslip loop: derivative gain, rad/(rad/s) (damps over-rotation)")
     steer_tau_s: float = param(0.03, ge=0.0, le=1.0, doc="entry sideslip loop: derivative filter")
 
 

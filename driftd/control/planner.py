@@ -63,7 +63,7 @@ class PlannerParams:
     r_ref_min_m: float = param(0.3, gt=0.0, le=10.0, doc="r_ref never goes below this")
     radius_min_m: float = param(0.5, gt=0.0, le=20.0, doc="smallest radius set_reference accepts")
     radius_max_m: float = param(3.0, gt=0.0, le=20.0, doc="largest radius set_reference accepts")
-    centre_rate_m_s: float = param(0.05, gt=0.0, le=10.0, doc="how fast the active centre moves to a new one")
+    centre_rate_m_s: float = param(0.03, gt=0.0, le=10.0, doc="how fast the active centre moves to a new one")
     radius_rate_m_s: float = param(0.05, gt=0.0, le=10.0, doc="how fast the active radius moves to a new one")
     beta_rate_rad_s: float = param(0.05, gt=0.0, le=10.0, doc="how fast the active beta_ref moves to a new one")
 

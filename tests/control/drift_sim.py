@@ -1,0 +1,168 @@
+"""Closed-loop harness for the control tests: the vehicle model (hal.sim.vehicle) as truth, an Estimate built from
+it (radius from a local Kasa fit over a sliding window), the DriftController in the loop.
+
+Kept here (not in hal/sim) because it bypasses the estimator on purpose: it tests the controller on truth.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from dataclasses import dataclass, field
+
+from driftd.control.controller import ControllerParams, ControlOutput, DriftController
+from driftd.estimation.estimate import Estimate
+from hal.sim.vehicle import VehicleParams, VehicleState, beta_rad, ground_velocity, step
+
+NS_PER_S = 1_000_000_000
+
+
+class SlidingKasa:
+    """Kasa circle fit over the last ``n`` positions, with running sums (O(1) per sample).
+
+    Minimises sum (x^2 + y^2 - 2 a x - 2 b y - c)^2; radius^2 = c + a^2 + b^2. Coordinates are taken relative to a
+    fixed origin near the data so the sums stay well conditioned. ``fit`` returns None when the window is not full
+    or the points are (nearly) on a line."""
+
+    def __init__(self, n: int, origin: tuple[float, float] = (0.0, 0.0)) -> None:
+        self.n = n
+        self.ox, self.oy = origin
+        self.buf: deque[tuple[float, float]] = deque()
+        self.s = [0.0] * 9  # x, y, xx, yy, xy, xz, yz, z, count
+
+    def _acc(self, x: float, y: float, sign: float) -> None:
+        z = x * x + y * y
+        s = self.s
+        for i, v in enumerate((x, y, x * x, y * y, x * y, x * z, y * z, z, 1.0)):
+            s[i] += sign * v
+
+    def add(self, x: float, y: float) -> None:
+        x, y = x - self.ox, y - self.oy
+        self.buf.append((x, y))
+        self._acc(x, y, 1.0)
+        if len(self.buf) > self.n:
+            self._acc(*self.buf.popleft(), -1.0)
+
+    def fit(self) -> tuple[float, float, float] | None:
+        if len(self.buf) < self.n:
+            return None
+        sx, sy, sxx, syy, sxy, sxz, syz, sz, n = self.s
+        # Normal equations for (A, B, C) = (2a, 2b, c):  M (A, B, C) = rhs.
+        m = ((sxx, sxy, sx), (sxy, syy, sy), (sx, sy, n))
+        rhs = (sxz, syz, sz)
+        det = _det3(m)
+        scale = (sxx + syy) ** 2 * n + 1e-300
+        if abs(det) < 1e-9 * scale:
+            return None
+        sol = []
+        for j in range(3):
+            mj = [list(r) for r in m]
+            for i in range(3):
+                mj[i][j] = rhs[i]
+            sol.append(_det3(mj) / det)
+        a, b, c = sol[0] / 2.0, sol[1] / 2.0, sol[2]
+        r2 = c + a * a + b * b
+        if not r2 > 0.0:
+            return None
+        return a + self.ox, b + self.oy, math.sqrt(r2)
+
+
+def _det3(m) -> float:
+    return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
+
+
+def truth_estimate(state: VehicleState, t_ns: int, kasa: SlidingKasa) -> Estimate:
+    vx, vy = ground_velocity(state)
+    speed = math.hypot(vx, vy)
+    fit = kasa.fit()
+    return Estimate(
+        t_ns=t_ns, x_m=state.x_m, y_m=state.y_m, vx_m_s=vx, vy_m_s=vy, speed_m_s=speed,
+        theta_rad=math.atan2(vy, vx), psi_rad=state.psi_rad, yaw_rate_rad_s=state.yaw_rate_rad_s,
+        beta_rad=beta_rad(state), beta_var_rad2=0.0, pos_var_m2=0.0,
+        radius_m=fit[2] if fit else math.nan, circle_x0_m=fit[0] if fit else math.nan,
+        circle_y0_m=fit[1] if fit else math.nan, radius_ready=fit is not None, last_fix_ns=t_ns, valid=True)
+
+
+@dataclass
+class Trace:
+    t_s: list[float] = field(default_factory=list)
+    x_m: list[float] = field(default_factory=list)
+    y_m: list[float] = field(default_factory=list)
+    beta_rad: list[float] = field(default_factory=list)
+    outputs: list[ControlOutput] = field(default_factory=list)
+
+
+class ClosedLoop:
+    """Physics at ``physics_hz`` (RK4), controller at ``control_hz``, commands held between ticks."""
+
+    def __init__(self, state: VehicleState, params: ControllerParams | None = None,
+                 vehicle: VehicleParams | None = None, control_hz: int = 100, physics_hz: int = 200,
+                 window_s: float = 1.5, t0_ns: int = NS_PER_S) -> None:
+        self.state = state
+        self.vehicle = vehicle or VehicleParams()
+        self.ctl = DriftController(params)
+        self.control_hz, self.substeps = control_hz, physics_hz // control_hz
+        self.dt_s = 1.0 / physics_hz
+        self.kasa = SlidingKasa(int(round(window_s * control_hz)), origin=(state.x_m, state.y_m))
+        self.now_ns = t0_ns
+        self.t0_ns = t0_ns
+        self.command = None
+        self.trace = Trace()
+
+    def estimate(self) -> Estimate:
+        return truth_estimate(self.state, self.now_ns, self.kasa)
+
+    def run(self, duration_s: float, on_tick=None, keep_outputs: bool = False) -> Trace:
+        period_ns = NS_PER_S // self.control_hz
+        for _ in range(int(round(duration_s * self.control_hz))):
+            s = self.state
+            self.kasa.add(s.x_m, s.y_m)
+            est = self.estimate()
+            if on_tick is not None:
+                on_tick(self, est)
+            out = self.ctl.tick(est, self.now_ns)
+            self.command = out.command
+            tr = self.trace
+            tr.t_s.append((self.now_ns - self.t0_ns) / NS_PER_S)
+            tr.x_m.append(s.x_m)
+            tr.y_m.append(s.y_m)
+            tr.beta_rad.append(est.beta_rad)
+            if keep_outputs:
+                tr.outputs.append(out)
+            c = out.command
+            for _ in range(self.substeps):
+                self.state = step(self.state, c.steering_rad, c.wheel_speed_rad_s, self.dt_s, self.vehicle,
+                                  brake=c.brake)
+            self.now_ns += period_ns
+        return self.trace
+
+
+def prefill_circle(loop: ClosedLoop, centre_xy: tuple[float, float], radius_m: float, speed_m_s: float) -> None:
+    """Fill the radius fit's window with the last window of positions of a car that has been drifting
+    anticlockwise on this circle and is now where ``loop.state`` is (the run starts at the equilibrium)."""
+    cx, cy = centre_xy
+    phase0 = math.atan2(loop.state.y_m - cy, loop.state.x_m - cx)
+    w = speed_m_s / radius_m
+    for k in range(loop.kasa.n, 0, -1):
+        ph = phase0 - w * k / loop.control_hz
+        loop.kasa.add(cx + radius_m * math.cos(ph), cy + radius_m * math.sin(ph))
+
+
+def engage(loop: ClosedLoop) -> None:
+    """One tick at rest-of-the-world, then arm and start: on a drifting car, start goes straight to drift."""
+    ctl = loop.ctl
+    ctl.tick(loop.estimate(), loop.now_ns)
+    for verb in ("arm", "start"):
+        res = ctl.command(verb, loop.now_ns)
+        assert res.ok, (verb, res)
+
+
+def laps(x: list[float], y: list[float], centre_xy: tuple[float, float] = (0.0, 0.0)) -> float:
+    """Signed number of turns about ``centre_xy`` (anticlockwise positive)."""
+    cx, cy = centre_xy
+    ang = [math.atan2(b - cy, a - cx) for a, b in zip(x, y)]
+    total = 0.0
+    for a0, a1 in zip(ang, ang[1:]):
+        total += (a1 - a0 + math.pi) % (2.0 * math.pi) - math.pi
+    return total / (2.0 * math.pi)
