@@ -1,0 +1,434 @@
+"""Cheap rendering of the D435i's colour and z16 depth images of hanging barrels (vertical cylinders).
+
+Contract: :meth:`BarrelRenderer.render` returns a fresh ``(color_bgr, depth_z16)`` pair, 640x480 by default: colour
+H x W x 3 uint8 BGR from the colour camera, depth H' x W' uint16 from the depth camera (``depth_scale_m`` 0.001:
+millimetres **along the depth camera's optical axis**, 0 = no data), both from one camera pose in the ground frame.
+With every noise option off the geometry is exact: the colour silhouette is the projection of a 64-sided prism
+(within 0.1 px of the cylinder at 1 m) and every depth pixel is the ray-cast distance to the cylinder (side or cap).
+
+Why it is cheap (~0.3 ms a pair, ``bench/bench_vision.py``):
+
+- the background (floor below the horizon, a plain room above) and its depth depend only on the camera's height and
+  pitch, not on its position or yaw: they are computed once and copied per frame;
+- a barrel's colour is drawn as its front-facing prism faces with ``cv2.fillConvexPoly`` (faces of a convex body
+  seen from outside do not overlap, so no z-buffer is needed), shaded per face;
+- its depth is ray-cast only inside its bounding box, from per-pixel ray directions precomputed for the pitch;
+- noise comes from precomputed pools read at a random offset (drawing 900 k normals per frame would cost 10 ms).
+
+Distractors are image-space blobs (:class:`ImageBlob`): blue things that are not the anchor, with a depth.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from hal.camera import CameraMount, D435iRig, color_to_depth_affine, ground_to_heading, heading_to_camera
+from hal.params import param
+
+_SIDES = 64
+_BANDS = (0.55, 0.85)  # shading bands: where the side faces the camera by more than these cosines
+_SHIFT = 4  # fillConvexPoly sub-pixel bits: vertices to 1/16 px
+_NEAR_M = 0.05
+_IR_BASELINE_M = 0.050  # D435i left-right imager baseline: sets the stereo depth noise
+_K = np.arange(_SIDES)
+# Edges of the prism (bottom ring vertices 0..N-1, top ring N..2N-1): bottom ring, top ring, verticals.
+_EDGE_A = np.concatenate([_K, _K + _SIDES, _K])
+_EDGE_B = np.concatenate([(_K + 1) % _SIDES, (_K + 1) % _SIDES + _SIDES, _K + _SIDES])
+
+
+@dataclass(frozen=True, slots=True)
+class Cylinder:
+    """A vertical cylinder in the ground frame (the shape of hal.sim.world's AnchorSpec, which works as well)."""
+
+    x_m: float
+    y_m: float
+    bottom_height_m: float = 0.30
+    height_m: float = 0.40
+    diameter_m: float = 0.30
+    color_bgr: tuple[int, int, int] = (200, 80, 0)
+
+
+@dataclass(frozen=True, slots=True)
+class ImageBlob:
+    """A distractor drawn straight into the colour image (centre, full size in colour pixels) at ``depth_m``."""
+
+    u_px: float
+    v_px: float
+    w_px: float
+    h_px: float
+    color_bgr: tuple[int, int, int] = (200, 40, 0)
+    depth_m: float = 2.0
+    ellipse: bool = True
+
+
+@dataclass(frozen=True, slots=True)
+class RenderParams:
+    image_noise_sigma: float = param(0.0, ge=0.0, le=50.0, doc="colour noise, standard deviation in 8-bit levels")
+    depth_subpixel_px: float = param(0.0, ge=0.0, le=2.0,
+                                     doc="stereo disparity noise (D435i ~0.08): depth sigma = z^2 s / (fx B)")
+    depth_hole_prob: float = param(0.0, ge=0.0, le=1.0, doc="probability that a barrel depth pixel has no data")
+    depth_min_m: float = param(0.28, ge=0.0, le=5.0, doc="nearer than this: no depth (the D435i's min-Z at 640x480)")
+    depth_max_m: float = param(6.0, gt=0.0, le=65.0, doc="farther than this: no depth (unmodelled room beyond)")
+
+
+class BarrelRenderer:
+    """Renders from one fixed camera height and pitch (``mount``); position and yaw change per call.
+
+    ``rng`` seeds the noise (a seeded ``np.random.Generator``; only used when a noise option is on).
+    """
+
+    def __init__(self, mount: CameraMount | None = None, rig: D435iRig | None = None,
+                 params: RenderParams | None = None, rng: np.random.Generator | None = None) -> None:
+        self.mount = mount or CameraMount()
+        self.rig = rig or D435iRig()
+        self.params = params or RenderParams()
+        self.rng = rng if rng is not None else np.random.default_rng(0)
+        pitch = self.mount.pitch_rad
+        self._cos_p, self._sin_p = math.cos(pitch), math.sin(pitch)
+        c, d = self.rig.color, self.rig.depth
+        # Depth camera origin in the colour camera's heading frame (R, F, U).
+        ox, oy, oz = self.rig.depth_offset_x_m, self.rig.depth_offset_y_m, self.rig.depth_offset_z_m
+        self._depth_off = (ox, oy * self._sin_p + oz * self._cos_p, -oy * self._cos_p + oz * self._sin_p)
+        self._affine = color_to_depth_affine(self.rig)
+        # Per-pixel depth rays in the heading frame: d = (x, y sin + cos, -y cos + sin) for (x, y, 1).
+        xs, ys = d.pixel_grid()
+        self._ray_r = np.ascontiguousarray(xs, dtype=np.float32)
+        self._ray_f = (ys * self._sin_p + self._cos_p).astype(np.float32)
+        self._ray_u = (-ys * self._cos_p + self._sin_p).astype(np.float32)
+        self._ray_a = self._ray_r ** 2 + self._ray_f ** 2
+        self._ray_inv_a = (1.0 / self._ray_a).astype(np.float32)
+        with np.errstate(divide="ignore"):
+            self._ray_inv_u = (1.0 / self._ray_u).astype(np.float32)  # inf on the horizon row: no cap hit there
+        self._bg_color = self._background_color()
+        self._bg_depth = self._background_depth()
+        ang = 2.0 * np.pi * (np.arange(_SIDES) + 0.5) / _SIDES
+        # Vertices at the radius that makes the prism's mean width equal to the cylinder's.
+        self._ring_scale = 2.0 / (1.0 + math.cos(math.pi / _SIDES))
+        self._ring_cos, self._ring_sin = np.cos(ang), np.sin(ang)
+        mid = 2.0 * np.pi * (np.arange(_SIDES) + 1.0) / _SIDES
+        self._face_cos, self._face_sin = np.cos(mid), np.sin(mid)
+        self._pools_ready = False
+        self._h, self._w = c.height_px, c.width_px
+
+    # ------------------------------------------------------------------------------------------ precomputation
+
+    def _background_color(self) -> np.ndarray:
+        """A grey floor below the horizon (darker far away), a plain light room above."""
+        c = self.rig.color
+        xs, ys = c.pixel_grid()
+        up = -ys * self._cos_p + self._sin_p
+        horiz = np.hypot(xs, ys * self._sin_p + self._cos_p)
+        elev = np.arctan2(up, horiz)
+        img = np.empty((c.height_px, c.width_px, 3), np.float32)
+        floor = up < 0
+        dist = np.where(floor, self.mount.height_m / np.maximum(-up, 1e-6) * horiz, 0.0)
+        floor_level = 60.0 + 50.0 * np.exp(-dist / 2.0)
+        room_level = 150.0 + 60.0 * np.clip(elev / (np.pi / 2), 0, 1)
+        level = np.where(floor, floor_level, room_level)
+        for ch, tint in enumerate((0.92, 1.0, 1.05)):  # warm grey, not blue
+            img[..., ch] = level * tint
+        return np.clip(img, 0, 255).astype(np.uint8)
+
+    def _background_depth(self) -> np.ndarray:
+        """Depth of the floor where the depth camera sees it, 0 elsewhere (nothing within range)."""
+        h = self.mount.height_m + self._depth_off[2]
+        with np.errstate(divide="ignore"):
+            t = np.where(self._ray_u < 0, h / np.maximum(-self._ray_u, 1e-9), 0.0)
+        return self._to_z16(t)
+
+    def _to_z16(self, t: np.ndarray) -> np.ndarray:
+        p = self.params
+        ok = (t >= p.depth_min_m) & (t <= p.depth_max_m)
+        return np.where(ok, np.rint(t * 1000.0), 0).astype(np.uint16)
+
+    def _make_pools(self) -> None:
+        p, rng = self.params, self.rng
+        n = self._h * self._w * 3
+        if p.image_noise_sigma > 0:
+            noise = rng.normal(0.0, p.image_noise_sigma, n + 65536)
+            self._pool_pos = np.clip(noise, 0, 255).astype(np.uint8)
+            self._pool_neg = np.clip(-noise, 0, 255).astype(np.uint8)
+        self._pool_gauss = rng.standard_normal(self._h * self._w + 65536).astype(np.float32)
+        self._pool_unif = rng.random(self._h * self._w + 65536).astype(np.float32)
+        # A few noisy versions of the floor's depth: the detector never looks at it, so variety is enough.
+        self._bg_depth_variants = [self._bg_depth]
+        if p.depth_subpixel_px > 0 or p.depth_hole_prob > 0:
+            t = self._bg_depth.astype(np.float32) * 0.001
+            self._bg_depth_variants = [
+                self._noisy_depth(t, self._bg_depth > 0) for _ in range(4)]
+        self._pools_ready = True
+
+    def _pool_slice(self, pool: np.ndarray, size: int) -> np.ndarray:
+        off = int(self.rng.integers(0, pool.size - size))
+        return pool[off:off + size]
+
+    def _noisy_depth(self, t: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """``t`` (m, float32) with stereo noise and holes where ``valid``, as z16."""
+        p = self.params
+        if p.depth_subpixel_px > 0:
+            k = p.depth_subpixel_px / (self.rig.depth.fx_px * _IR_BASELINE_M)
+            t = t + (t * t) * (k * self._pool_slice(self._pool_gauss, t.size).reshape(t.shape))
+        z = np.where(valid, self._to_z16(t), 0).astype(np.uint16)
+        if p.depth_hole_prob > 0:
+            z[self._pool_slice(self._pool_unif, t.size).reshape(t.shape) < p.depth_hole_prob] = 0
+        return z
+
+    # ---------------------------------------------------------------------------------------------- rendering
+
+    def render_car(self, x_m: float, y_m: float, psi_rad: float, anchors: Iterable[Any],
+                   blobs: Sequence[ImageBlob] = ()) -> tuple[np.ndarray, np.ndarray]:
+        """Render from the camera on a car at ground pose (x, y, psi)."""
+        cx, cy, heading = self.mount.camera_xy_heading(x_m, y_m, psi_rad)
+        return self.render(cx, cy, heading, anchors, blobs)
+
+    def render(self, cam_x_m: float, cam_y_m: float, heading_rad: float, anchors: Iterable[Any],
+               blobs: Sequence[ImageBlob] = ()) -> tuple[np.ndarray, np.ndarray]:
+        """Render from a colour camera centre at ground (x, y) and the mount's height, looking along ``heading``."""
+        p = self.params
+        noisy = p.image_noise_sigma > 0 or p.depth_subpixel_px > 0 or p.depth_hole_prob > 0
+        if noisy and not self._pools_ready:
+            self._make_pools()
+        color = self._bg_color.copy()
+        if noisy:
+            variants = self._bg_depth_variants
+            depth = variants[int(self.rng.integers(len(variants)))].copy()
+        else:
+            depth = self._bg_depth.copy()
+        items = []
+        for a in anchors:
+            r, f = ground_to_heading(a.x_m - cam_x_m, a.y_m - cam_y_m, heading_rad)
+            items.append((math.hypot(r, f), r, f, a))
+        for i, (_, r, f, a) in enumerate(sorted(items, key=lambda it: -it[0])):  # far first: painter's order
+            z0 = a.bottom_height_m - self.mount.height_m
+            self._draw_cylinder(color, r, f, z0, z0 + a.height_m, 0.5 * a.diameter_m, a.color_bgr)
+            self._cast_cylinder(depth, r, f, z0, z0 + a.height_m, 0.5 * a.diameter_m, noisy, zbuffer=i > 0)
+        for b in blobs:
+            self._draw_blob(color, depth, b)
+        if p.image_noise_sigma > 0:
+            n = color.size
+            cv2.add(color, self._pool_slice(self._pool_pos, n).reshape(color.shape), dst=color)
+            cv2.subtract(color, self._pool_slice(self._pool_neg, n).reshape(color.shape), dst=color)
+        return color, depth
+
+    def _draw_cylinder(self, img: np.ndarray, r: float, f: float, z0: float, z1: float, radius: float,
+                       color_bgr: Sequence[int]) -> None:
+        rv = radius * self._ring_scale
+        ring_r = r + rv * self._ring_cos
+        ring_f = f + rv * self._ring_sin
+        verts = np.empty((2, _SIDES, 3))  # [bottom/top, k, (x, y, z) in the camera frame]
+        for i, up in enumerate((z0, z1)):
+            x, y, z = heading_to_camera(ring_r, ring_f, up, self.mount.pitch_rad)
+            verts[i, :, 0], verts[i, :, 1], verts[i, :, 2] = x, y, z
+        if verts[..., 2].max() < _NEAR_M:
+            return
+        clip = bool(verts[..., 2].min() < _NEAR_M)
+        base = np.asarray(color_bgr, np.float64)
+        # Side face k spans vertices k and k+1; it faces the camera when its outward normal points at the camera.
+        face_r = r + radius * self._face_cos
+        face_f = f + radius * self._face_sin
+        facing = self._face_cos * face_r + self._face_sin * face_f
+        front = facing < 0
+        cosang = np.clip(-facing / np.maximum(np.hypot(face_r, face_f), 1e-9), 0.0, 1.0)
+        if clip:
+            # Rare (the car under the barrel): each front face clipped at the near plane, filled on its own.
+            for k in np.nonzero(front)[0]:
+                k1 = (k + 1) % _SIDES
+                color = tuple(float(ch) for ch in base * (0.45 + 0.55 * cosang[k]))
+                self._fill_clipped(img, verts[[0, 0, 1, 1], [k, k1, k1, k]], color)
+        elif front.any():
+            uv = self._project(verts.reshape(-1, 3))
+            # The silhouette in the edge shade, then nested brighter bands where the side faces the camera more
+            # (head-light Lambert shading in three fills instead of one per face).
+            hull = cv2.convexHull(uv.astype(np.float32))[:, 0, :].astype(np.float64)
+            cv2.fillConvexPoly(img, _fixed(hull), tuple(float(ch) for ch in base * 0.5), cv2.LINE_8, _SHIFT)
+            uv = uv.reshape(2, _SIDES, 2)
+            for level in _BANDS:
+                run = cosang > level
+                if not run.any() or run.all():
+                    continue
+                k0 = int(np.nonzero(run & ~np.roll(run, 1))[0][0])
+                ks = (k0 + np.arange(int(run.sum()) + 1)) % _SIDES  # vertices bounding faces k0..k0+n-1
+                pts = np.concatenate([uv[0, ks], uv[1, ks[::-1]]])
+                cv2.fillPoly(img, [_fixed(pts)], tuple(float(ch) for ch in base * (0.45 + 0.55 * level + 0.1)),
+                             cv2.LINE_8, _SHIFT)
+        cap = 0 if z0 > 0 else (1 if z1 < 0 else None)  # the bottom cap shows from below, the top from above
+        if cap is not None:
+            color = tuple(float(ch) for ch in base * (0.4 if cap == 0 else 0.8))
+            if clip:
+                self._fill_clipped(img, verts[cap], color)
+            else:
+                cv2.fillConvexPoly(img, _fixed(self._project(verts[cap])), color, cv2.LINE_8, _SHIFT)
+
+    def _project(self, pts: np.ndarray) -> np.ndarray:
+        """Colour-camera pixel coordinates (float) of camera-frame points (z > 0)."""
+        c = self.rig.color
+        out = np.empty((len(pts), 2))
+        out[:, 0] = c.cx_px + c.fx_px * pts[:, 0] / pts[:, 2]
+        out[:, 1] = c.cy_px + c.fy_px * pts[:, 1] / pts[:, 2]
+        return out
+
+    def _fill_clipped(self, img: np.ndarray, poly: np.ndarray, color: tuple[float, ...]) -> None:
+        poly = _clip_near(poly)
+        if len(poly) >= 3:
+            cv2.fillPoly(img, [_fixed(self._project(poly))], color, cv2.LINE_8, _SHIFT)
+
+    def _depth_bbox(self, r: float, f: float, z0: float, z1: float, radius: float) -> tuple[int, int, int, int] | None:
+        """Columns/rows [u0, u1) x [v0, v1) of the depth image that can see the cylinder (None: none)."""
+        d = self.rig.depth
+        rr = np.concatenate([r + radius * self._ring_cos] * 2)
+        ff = np.concatenate([f + radius * self._ring_sin] * 2)
+        uu = np.repeat([z0, z1], _SIDES)
+        x, y, z = heading_to_camera(rr, ff, uu, self.mount.pitch_rad)
+        pts = np.stack([x, y, z], axis=1)
+        if z.max() < _NEAR_M:
+            return None
+        if z.min() < _NEAR_M:
+            # The hull's vertices in front plus where its edges cross the near plane bound what can be seen.
+            za, zb = z[_EDGE_A] - _NEAR_M, z[_EDGE_B] - _NEAR_M
+            cross = za * zb < 0
+            s = (za[cross] / (za[cross] - zb[cross]))[:, None]
+            extra = pts[_EDGE_A[cross]] + s * (pts[_EDGE_B[cross]] - pts[_EDGE_A[cross]])
+            pts = np.concatenate([pts[z >= _NEAR_M], extra])
+        u = d.cx_px + d.fx_px * pts[:, 0] / pts[:, 2]
+        v = d.cy_px + d.fy_px * pts[:, 1] / pts[:, 2]
+        u0 = max(int(math.floor(u.min())) - 1, 0)
+        u1 = min(int(math.ceil(u.max())) + 2, d.width_px)
+        v0 = max(int(math.floor(v.min())) - 1, 0)
+        v1 = min(int(math.ceil(v.max())) + 2, d.height_px)
+        if u0 >= u1 or v0 >= v1:
+            return None
+        return u0, u1, v0, v1
+
+    def _cast_cylinder(self, depth: np.ndarray, r: float, f: float, z0: float, z1: float, radius: float,
+                       noisy: bool, zbuffer: bool) -> None:
+        """Ray-cast one closed cylinder into ``depth`` (z16), inside its bounding box only."""
+        # Everything relative to the depth camera's origin.
+        r -= self._depth_off[0]
+        f -= self._depth_off[1]
+        z0 -= self._depth_off[2]
+        z1 -= self._depth_off[2]
+        box = self._depth_bbox(r, f, z0, z1, radius)
+        if box is None:
+            return
+        u0, u1, v0, v1 = box
+        win = (slice(v0, v1), slice(u0, u1))
+        dr, df, du = self._ray_r[win], self._ray_f[win], self._ray_u[win]
+        b = dr * np.float32(r)
+        b += df * np.float32(f)
+        cc = r * r + f * f - radius * radius
+        disc = b * b
+        disc -= self._ray_a[win] * np.float32(cc)
+        side = disc >= 0
+        np.maximum(disc, 0.0, out=disc)
+        np.sqrt(disc, out=disc)
+        # Outside the footprint the near root is the side seen; inside it (under the barrel) only the far wall.
+        if cc < 0:
+            b += disc
+        else:
+            b -= disc
+        t = b
+        t *= self._ray_inv_a[win]
+        zh = t * du
+        side &= t > 0
+        side &= zh >= z0
+        side &= zh <= z1
+        np.copyto(t, np.float32(np.inf), where=~side)
+        # A closed cylinder seen from below shows its bottom cap (from above its top), in front of any wall behind.
+        zc = z0 if z0 > 0 else (z1 if z1 < 0 else None)
+        if zc is not None:
+            tc = self._ray_inv_u[win] * np.float32(zc)
+            hr = tc * dr
+            hr -= np.float32(r)
+            hf = tc * df
+            hf -= np.float32(f)
+            hr *= hr
+            hf *= hf
+            hr += hf
+            cap = hr <= np.float32(radius * radius)
+            cap &= tc > 0
+            cap &= tc < t
+            np.copyto(t, tc, where=cap)
+        hit = t < np.inf
+        th = t[hit]  # metres along the depth camera's axis, hit pixels only
+        if th.size == 0:
+            return
+        if noisy and self.params.depth_subpixel_px > 0:
+            k = self.params.depth_subpixel_px / (self.rig.depth.fx_px * _IR_BASELINE_M)
+            th += th * th * (k * self._pool_slice(self._pool_gauss, th.size))
+        z16 = self._to_z16(th)
+        if noisy and self.params.depth_hole_prob > 0:
+            z16[self._pool_slice(self._pool_unif, th.size) < self.params.depth_hole_prob] = 0
+        roi = depth[win]
+        if zbuffer:
+            # Against another anchor already drawn (0 = nothing there); the barrel is always in front of the floor.
+            old = roi[hit]
+            nearer = (old == 0) | (th * 1000.0 < old)
+            old[nearer] = z16[nearer]
+            z16 = old
+        roi[hit] = z16
+
+    def _draw_blob(self, color: np.ndarray, depth: np.ndarray, b: ImageBlob) -> None:
+        col = tuple(float(ch) for ch in b.color_bgr)
+        center = (int(round(b.u_px)), int(round(b.v_px)))
+        axes = (max(int(round(b.w_px / 2)), 1), max(int(round(b.h_px / 2)), 1))
+        if b.ellipse:
+            cv2.ellipse(color, center, axes, 0.0, 0.0, 360.0, col, -1)
+        else:
+            cv2.rectangle(color, (center[0] - axes[0], center[1] - axes[1]),
+                          (center[0] + axes[0], center[1] + axes[1]), col, -1)
+        a_u, b_u, a_v, b_v = color_to_depth_affine(self.rig, b.depth_m)
+        d = self.rig.depth
+        ud0 = int(max(a_u * (b.u_px - b.w_px / 2) + b_u, 0))
+        ud1 = int(min(a_u * (b.u_px + b.w_px / 2) + b_u + 1, d.width_px))
+        vd0 = int(max(a_v * (b.v_px - b.h_px / 2) + b_v, 0))
+        vd1 = int(min(a_v * (b.v_px + b.h_px / 2) + b_v + 1, d.height_px))
+        if ud0 < ud1 and vd0 < vd1:
+            roi = depth[vd0:vd1, ud0:ud1]
+            mm = int(round(b.depth_m * 1000))
+            roi[(roi == 0) | (roi > mm)] = mm
+
+
+def _clip_near(poly: np.ndarray) -> np.ndarray:
+    """Sutherland-Hodgman clip of a convex camera-frame polygon (N x 3) to z >= the near plane."""
+    out = []
+    n = len(poly)
+    for i in range(n):
+        a, b = poly[i], poly[(i + 1) % n]
+        a_in, b_in = a[2] >= _NEAR_M, b[2] >= _NEAR_M
+        if a_in:
+            out.append(a)
+        if a_in != b_in:
+            s = (_NEAR_M - a[2]) / (b[2] - a[2])
+            out.append(a + s * (b - a))
+    return np.asarray(out).reshape(-1, 3)
+
+
+def _fixed(uv: np.ndarray) -> np.ndarray:
+    """A float pixel polygon as OpenCV fixed-point vertices, inset so that the fill covers exactly the pixels whose
+    centres are inside it (a camera pixel more than half covered).
+
+    OpenCV's fill covers every pixel within half a pixel of the polygon (column ``round(x)`` for an edge at ``x``):
+    drawn as is, a barrel would come out a pixel too wide. Each vertex moves inward by the half-pixel square's
+    support along its normal, ``0.5 (|n_x| + |n_y|)``, divided by the cosine of half the corner's turn.
+    """
+    if len(uv) >= 3:
+        nxt, prv = np.roll(uv, -1, axis=0), np.roll(uv, 1, axis=0)
+        area2 = float(np.sum(uv[:, 0] * nxt[:, 1] - nxt[:, 0] * uv[:, 1]))
+        sign = 1.0 if area2 > 0 else -1.0
+
+        def inward(d: np.ndarray) -> np.ndarray:
+            n = sign * np.stack([-d[:, 1], d[:, 0]], axis=1)
+            return n / np.maximum(np.hypot(n[:, 0], n[:, 1]), 1e-12)[:, None]
+
+        n_prev, n_next = inward(uv - prv), inward(nxt - uv)
+        nv = n_prev + n_next
+        nv /= np.maximum(np.hypot(nv[:, 0], nv[:, 1]), 1e-12)[:, None]
+        cos_half = np.maximum(np.sum(nv * n_next, axis=1), 0.5)
+        uv = uv + nv * (0.5 * (np.abs(nv[:, 0]) + np.abs(nv[:, 1])) / cos_half)[:, None]
+    return np.clip(np.rint(uv * (1 << _SHIFT)), -2**28, 2**28).astype(np.int32)
