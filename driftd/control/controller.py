@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from driftd.control.entry import EntryManeuver, EntryParams
@@ -49,11 +49,11 @@ class ControllerParams:
                                 "(anticlockwise sense; hal.sim.equilibrium.solve_equilibrium)")
     omega_ff_rad_s: float = param(178.4, ge=0.0, le=2000.0, doc="feed-forward wheel speed of the drift equilibrium")
     nominal_period_s: float = param(0.01, gt=0.0, le=0.1, doc="control period, used for the first tick's dt")
-    planner: PlannerParams = PlannerParams()
+    planner: PlannerParams = field(default_factory=PlannerParams)
     steering: PidParams = STEERING_DEFAULT
     radius: PidParams = RADIUS_DEFAULT
-    supervisor: SupervisorParams = SupervisorParams()
-    entry: EntryParams = EntryParams()
+    supervisor: SupervisorParams = field(default_factory=SupervisorParams)
+    entry: EntryParams = field(default_factory=EntryParams)
 
 
 @dataclass(frozen=True, slots=True)
@@ -227,10 +227,9 @@ class DriftController:
             steer, wheel = self._stopping(estimate, dt, now_ns)
         # Mode may have changed inside entry/stopping; the gate below uses the final one.
         mode = sup.mode
-        if mode in MOVING and usable:
-            if not (math.isfinite(steer) and math.isfinite(wheel)):
-                sup.trip("nonfinite_command", now_ns, f"steering {steer!r} rad, wheel speed {wheel!r} rad/s")
-                mode = sup.mode
+        if mode in MOVING and usable and not (math.isfinite(steer) and math.isfinite(wheel)):
+            sup.trip("nonfinite_command", now_ns, f"steering {steer!r} rad, wheel speed {wheel!r} rad/s")
+            mode = sup.mode
         if mode in MOVING and usable:
             command = ActuatorCommand(t_ns=now_ns, steering_rad=steer, wheel_speed_rad_s=wheel)
         elif sup.brake_now(now_ns):

@@ -12,8 +12,9 @@ Modes (DESIGN.md section 5):
 - ``estop``: latched until ``reset``; brake out.
 
 A trigger is a command (``arm``, ``disarm``, ``start``, ``stop``, ``estop``, ``reset``) or an internal event
-(``start_drifting``: a start while the car already drifts, ``entry_done``, ``entry_failed``, ``stopped``, ``failsafe_stop``, ``failsafe_fault``). :data:`TRANSITIONS` maps
-``(mode, trigger)`` to the next mode; a pair missing from it is refused with :data:`REFUSALS` (or a generic reason).
+(``start_drifting``: a start while the car already drifts; ``entry_done``, ``entry_failed``, ``stopped``,
+``failsafe_stop``, ``failsafe_fault``). :data:`TRANSITIONS` maps ``(mode, trigger)`` to the next mode; a pair
+missing from it is refused with :data:`REFUSALS` (or a generic reason).
 Every change of mode makes one :class:`ModeEvent` for telemetry.
 """
 

@@ -67,7 +67,7 @@ class PidTerms:
 class Pid:
     """One PID loop. ``update`` is pure arithmetic on floats (no numpy): a few microseconds."""
 
-    __slots__ = ("_d", "_e_prev", "_i", "_u", "_terms", "params")
+    __slots__ = ("_d", "_e_prev", "_i", "_terms", "_u", "params")
 
     def __init__(self, params: PidParams) -> None:
         problems = params.problems()
@@ -114,11 +114,12 @@ class Pid:
         restart = self._e_prev is None or dt_s > p.max_dt_s
         dt = min(dt_s, p.max_dt_s)
         # Derivative: filtered, restarted after a long gap or at the first update.
-        if restart or dt == 0.0:
+        e_prev = self._e_prev
+        if restart or dt == 0.0 or e_prev is None:
             self._d = 0.0
         else:
             tau = p.derivative_tau_s
-            self._d = (tau * self._d + p.kd * (error - self._e_prev)) / (tau + dt)
+            self._d = (tau * self._d + p.kd * (error - e_prev)) / (tau + dt)
         self._e_prev = error
         prop = p.kp * error
         i_new = self._i + p.ki * error * dt

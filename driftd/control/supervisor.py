@@ -20,7 +20,6 @@ people around the car (peers.md, pain point 8). The entry's own time-out is not 
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 from driftd.control.modes import LATCHED, MOVING, CommandResult, Mode, ModeEvent, next_mode, refusal
@@ -180,7 +179,7 @@ class Supervisor:
                 return "actuator link down"
             if o.consecutive_misses >= p.max_consecutive_misses:
                 return f"control loop missing deadlines ({o.consecutive_misses} in a row)"
-        if verb == "start":
+        if verb == "start" and o is not None:
             if o.speed_m_s > p.rest_speed_m_s and not (abs(o.e_beta_rad) < p.engage_beta_error_rad
                                                        and o.radius_ready):
                 return (f"car moving ({o.speed_m_s:.2f} m/s > {p.rest_speed_m_s} m/s) but not drifting near the "

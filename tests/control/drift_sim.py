@@ -6,6 +6,7 @@ Kept here (not in hal/sim) because it bypasses the estimator on purpose: it test
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections import deque
 from dataclasses import dataclass, field
@@ -104,7 +105,7 @@ class ClosedLoop:
         self.ctl = DriftController(params)
         self.control_hz, self.substeps = control_hz, physics_hz // control_hz
         self.dt_s = 1.0 / physics_hz
-        self.kasa = SlidingKasa(int(round(window_s * control_hz)), origin=(state.x_m, state.y_m))
+        self.kasa = SlidingKasa(round(window_s * control_hz), origin=(state.x_m, state.y_m))
         self.now_ns = t0_ns
         self.t0_ns = t0_ns
         self.command = None
@@ -115,7 +116,7 @@ class ClosedLoop:
 
     def run(self, duration_s: float, on_tick=None, keep_outputs: bool = False) -> Trace:
         period_ns = NS_PER_S // self.control_hz
-        for _ in range(int(round(duration_s * self.control_hz))):
+        for _ in range(round(duration_s * self.control_hz)):
             s = self.state
             self.kasa.add(s.x_m, s.y_m)
             est = self.estimate()
@@ -138,12 +139,14 @@ class ClosedLoop:
         return self.trace
 
 
-def prefill_circle(loop: ClosedLoop, centre_xy: tuple[float, float], radius_m: float, speed_m_s: float) -> None:
-    """Fill the radius fit's window with the last window of positions of a car that has been drifting
-    anticlockwise on this circle and is now where ``loop.state`` is (the run starts at the equilibrium)."""
+def prefill_circle(loop: ClosedLoop, centre_xy: tuple[float, float], radius_m: float, speed_m_s: float,
+                   direction: int = 1) -> None:
+    """Fill the radius fit's window with the last window of positions of a car that has been drifting on this
+    circle (``direction`` +1 anticlockwise) and is now where ``loop.state`` is (runs that start at the
+    equilibrium)."""
     cx, cy = centre_xy
     phase0 = math.atan2(loop.state.y_m - cy, loop.state.x_m - cx)
-    w = speed_m_s / radius_m
+    w = direction * speed_m_s / radius_m
     for k in range(loop.kasa.n, 0, -1):
         ph = phase0 - w * k / loop.control_hz
         loop.kasa.add(cx + radius_m * math.cos(ph), cy + radius_m * math.sin(ph))
@@ -161,8 +164,8 @@ def engage(loop: ClosedLoop) -> None:
 def laps(x: list[float], y: list[float], centre_xy: tuple[float, float] = (0.0, 0.0)) -> float:
     """Signed number of turns about ``centre_xy`` (anticlockwise positive)."""
     cx, cy = centre_xy
-    ang = [math.atan2(b - cy, a - cx) for a, b in zip(x, y)]
+    ang = [math.atan2(b - cy, a - cx) for a, b in zip(x, y, strict=True)]
     total = 0.0
-    for a0, a1 in zip(ang, ang[1:]):
+    for a0, a1 in itertools.pairwise(ang):
         total += (a1 - a0 + math.pi) % (2.0 * math.pi) - math.pi
     return total / (2.0 * math.pi)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import replace
 
@@ -64,7 +65,7 @@ def test_position_lost_starts_a_controlled_stop_within_0_3_s() -> None:
     assert outs[i].reason == "position_lost"
     # The stop: wheel speed ramps down (never up), steering moves towards centre, then neutral and fault.
     wheels = [o.command.wheel_speed_rad_s for o in outs[i:]]
-    assert all(w1 <= w0 for w0, w1 in zip(wheels, wheels[1:]))
+    assert all(w1 <= w0 for w0, w1 in itertools.pairwise(wheels))
     assert wheels[0] > 0.0
     rest = [b.tick(at_rest(b.now_ns + PERIOD_NS, last_fix_ns=last_fix)) for _ in range(150)]
     assert rest[-1].mode == Mode.FAULT and rest[-1].command.is_safe
