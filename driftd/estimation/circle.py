@@ -115,11 +115,44 @@ def irls(a: np.ndarray, b: np.ndarray, lam: float, warm: np.ndarray | None,
     return p, max_iter, inliers
 
 
+def polish(a: np.ndarray, b: np.ndarray, cut: float, p: np.ndarray, max_iter: int = 10,
+           tol: float = 1e-9) -> tuple[np.ndarray, int, int]:
+    """Tukey-biweight IRLS from the Huber solution ``p``: weights (1 - (e/cut)^2)^2 inside ``cut``, 0 outside.
+
+    Beyond the paper. The Huber loss bounds an outlier's influence but does not remove it, and on a 2 rad arc the
+    (x0, y0, r) fit is ill-conditioned along the arc's bisector, so 10 % one-sided outliers still bias r by
+    5-10 cm. A redescending loss removes gross outliers entirely; it is not convex, which is why it only starts
+    from the convex Huber optimum. Returns (p, iterations, inliers); falls back to ``p`` when too few remain.
+    """
+    inliers = a.shape[0]
+    for it in range(1, max_iter + 1):
+        u = (b - a @ p) / cut
+        w = np.clip(1.0 - u * u, 0.0, None) ** 2
+        inliers = int(np.count_nonzero(w))
+        if inliers < max(3, a.shape[0] // 4):
+            return p, it, inliers
+        aw = a * w[:, None]
+        p_new = _solve(aw.T @ a, aw.T @ b)
+        if p_new is None:
+            return p, it, inliers
+        step = float(np.abs(p_new - p).max())
+        p = p_new
+        if step <= tol * (1.0 + float(np.abs(p).max())):
+            return p, it, inliers
+    return p, max_iter, inliers
+
+
+DEFAULT_CUT_FACTOR = 4.0
+"""Tukey cut-off of :func:`polish` in units of the Huber threshold lam/2 (0.2 m^2 = ~10 cm at r = 1 m)."""
+
+
 def resilient_fit(points: np.ndarray, lam: float | None = None,
-                  warm: CircleFit | tuple[float, float, float] | None = None) -> CircleFit:
+                  warm: CircleFit | tuple[float, float, float] | None = None,
+                  cut_factor: float | None = DEFAULT_CUT_FACTOR) -> CircleFit:
     """The paper's resilient circle fit (Huber threshold ``lam/2``, ``lam`` in m^2; default
     :data:`DEFAULT_LAM_M2`). ``warm``: a previous :class:`CircleFit` or (x0, y0, c) to start IRLS from
-    (Kasa's solution otherwise)."""
+    (Kasa's solution otherwise). ``cut_factor``: then :func:`polish` with a Tukey cut-off of
+    ``cut_factor * lam / 2``; None gives the paper's convex estimate alone. ``iterations`` counts both stages."""
     lam = DEFAULT_LAM_M2 if lam is None else float(lam)
     if not (math.isfinite(lam) and lam > 0.0):
         raise ValueError(f"lam must be a positive number of m^2, got {lam!r}")
@@ -134,24 +167,32 @@ def resilient_fit(points: np.ndarray, lam: float | None = None,
         if start.shape != (3,) or not np.isfinite(start).all():
             raise ValueError(f"warm must be a CircleFit or (x0, y0, c), got {warm!r}")
     p, it, inl = irls(a, b, lam, start)
-    return _FAILED if p is None else _circle(p, it, inl)
+    if p is None:
+        return _FAILED
+    if cut_factor is not None:
+        p, it2, inl = polish(a, b, cut_factor * 0.5 * lam, p)
+        it += it2
+    return _circle(p, it, inl)
 
 
 class RadiusEstimator:
     """Resilient radius over a trajectory memory of ``window`` points (ring buffer, e.g. 150 = 1.5 s at 100 Hz).
 
+    ``cut_factor``: the Tukey polish after the Huber stage (see :func:`polish`; None or 0 disables it).
     ``push(x_m, y_m)`` adds a point (the caller feeds it at a fixed rate from the fused positions); ``fit()``
     refits when new points came in, warm-started from the last fit. ``ready`` only once the memory is full: Kasa
     and its Huber variant are biased low on short noisy arcs, so the radius loop must not act before.
     """
 
-    def __init__(self, window: int = 150, lam: float = DEFAULT_LAM_M2) -> None:
+    def __init__(self, window: int = 150, lam: float = DEFAULT_LAM_M2,
+                 cut_factor: float | None = DEFAULT_CUT_FACTOR) -> None:
         if window < 3:
             raise ValueError(f"radius window must hold at least 3 points, got {window}")
         if not (math.isfinite(lam) and lam > 0.0):
             raise ValueError(f"lam must be a positive number of m^2, got {lam!r}")
         self.window = int(window)
         self.lam = float(lam)
+        self.cut_factor = cut_factor if cut_factor else None
         self._a = np.zeros((self.window, 3))
         self._a[:, 2] = 1.0
         self._b = np.zeros(self.window)
@@ -199,7 +240,13 @@ class RadiusEstimator:
             self._p = None
             self.last = _FAILED
             return self.last
+        # warm-start the next tick from the convex (Huber) optimum, never from the polished one
+        self._p = p
+        if self.cut_factor is not None:
+            p, it2, inl = polish(a, b, self.cut_factor * 0.5 * self.lam, p)
+            it += it2
         fit = _circle(p, it, inl)
-        self._p = p if fit.ok else None
+        if not fit.ok:
+            self._p = None
         self.last = fit
         return fit

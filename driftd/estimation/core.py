@@ -71,7 +71,8 @@ class EstimatorCore:
         }
         self._step_ns = int(p.max_predict_step_s * 1e9)
         self._tick_ns = int(round(1e9 / p.radius_rate_hz))
-        self.radius = RadiusEstimator(max(3, round(p.radius_window_s * p.radius_rate_hz)), p.radius_lam_m2)
+        self.radius = RadiusEstimator(max(3, round(p.radius_window_s * p.radius_rate_hz)), p.radius_lam_m2,
+                                      p.radius_tukey_cut or None)
         self.sideslip = ResilientSideslip(p.sideslip_h_rad_s)
         self._F = np.eye(self.model.n)  # output predictor's own work arrays: estimate() never touches the filter
         self._Q = np.zeros((self.model.n, self.model.n))

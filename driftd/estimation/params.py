@@ -49,6 +49,8 @@ class EstimatorParams:
     radius_window_s: float = param(1.5, gt=0.0, le=10.0, doc="trajectory memory of the radius estimator")
     radius_rate_hz: float = param(100.0, gt=0.0, le=1000.0, doc="rate at which fused positions feed it")
     radius_lam_m2: float = param(0.1, gt=0.0, doc="l1 weight lambda of the resilient circle fit (Huber threshold lam/2)")
+    radius_tukey_cut: float = param(4.0, ge=0.0, le=100.0,
+                                    doc="Tukey polish cut-off after the Huber fit, in units of lam/2 (0: paper's Huber only)")
     sideslip_h_rad_s: float = param(5.0, gt=0.0, doc="resilient sideslip: velocity-angle change-rate threshold h")
     beta_source: str = param("resilient", choices=("resilient", "ekf"), doc="what Estimate.beta_rad reports")
     paper_radius_m: float = param(1.0, gt=0.0, doc="paper model: desired radius r in theta' = v / r")
