@@ -16,6 +16,7 @@ python-can's slcan sleeps ``sleep_after_open`` seconds in its constructor.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -190,10 +191,8 @@ class VescCanActuator(VescLink):
             self._loop.remove_reader(self._fd)
         self._fd = -1
         if self._bus is not None:
-            try:
+            with contextlib.suppress(Exception):  # a bus that is already gone cannot be shut down cleanly
                 self._bus.shutdown()
-            except Exception:  # a bus that is already gone cannot be shut down cleanly
-                pass
             self._bus = None
         for fut in (self._pong, self._fw):
             if fut is not None and not fut.done():

@@ -12,6 +12,7 @@ Both buses offer ``send(msg)``, ``recv(timeout)`` and ``shutdown()`` (python-can
 
 from __future__ import annotations
 
+import contextlib
 import os
 import select
 import signal
@@ -214,10 +215,8 @@ class SlcanAdapter:
 
     def shutdown(self) -> None:
         for fd in (self._master, self._slave):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
         if self.link_path and os.path.islink(self.link_path):
             os.unlink(self.link_path)
 

@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import collections
+import contextlib
 import errno
 import math
 import os
@@ -67,7 +68,8 @@ class VescModel:
         self.timeouts = 0
         self.tachometer = 0.0
         self.counts: collections.Counter[str] = collections.Counter()
-        self._stamps: dict[str, collections.deque[int]] = collections.defaultdict(lambda: collections.deque(maxlen=4096))
+        self._stamps: dict[str, collections.deque[int]] = collections.defaultdict(
+            lambda: collections.deque(maxlen=4096))
         self._t_ns = t0_ns
         self._last_reset_ns = t0_ns
 
@@ -205,10 +207,8 @@ class PtyVescEmulator:
         if self._loop is not None:
             self._loop.remove_reader(self._master)
         for fd in (self._master, self._slave):
-            try:
+            with contextlib.suppress(OSError):
                 os.close(fd)
-            except OSError:
-                pass
         self._master = self._slave = -1
         if self.link_path and os.path.islink(self.link_path):
             os.unlink(self.link_path)

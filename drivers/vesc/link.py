@@ -41,7 +41,8 @@ FEEDBACK_QUEUE = 64
 class LinkParams:
     """Parameters both VESC drivers have."""
 
-    units: VescUnits = param(VescUnits(), doc="wheel speed <-> ERPM and steering <-> servo conversions")
+    # A frozen (immutable, hashable) default, so sharing one instance is safe.
+    units: VescUnits = param(VescUnits(), doc="wheel speed <-> ERPM and steering <-> servo conversions")  # noqa: RUF009
     brake_current_a: float = param(20.0, ge=0.0, le=200.0, doc="braking current when a command asks to brake")
     close_command: str = param("neutral", choices=("neutral", "brake"), doc="what close() sends last")
     poll_rate_hz: float = param(50.0, ge=20.0, le=1000.0, doc="GET_VALUES (serial) or PING (CAN) rate")

@@ -286,7 +286,7 @@ def decode_values(payload: bytes) -> VescValues:
     if len(payload) < 1 + _VALUES.size:
         raise ValueError(f"GET_VALUES reply too short: {len(payload)} bytes, need {1 + _VALUES.size}")
     raw = _VALUES.unpack_from(payload, 1)
-    v = [r / s if s != 1 else r for r, s in zip(raw, _VALUES_SCALE)]
+    v = [r / s if s != 1 else r for r, s in zip(raw, _VALUES_SCALE, strict=True)]
     return VescValues(
         temp_fet_c=v[0], temp_motor_c=v[1], avg_motor_current_a=v[2], avg_input_current_a=v[3], avg_id_a=v[4],
         avg_iq_a=v[5], duty=v[6], erpm=float(v[7]), v_in_v=v[8], amp_hours=v[9], amp_hours_charged=v[10],
@@ -303,7 +303,8 @@ def encode_values(values: VescValues) -> bytes:
               values.amp_hours_charged, values.watt_hours, values.watt_hours_charged, values.tachometer,
               values.tachometer_abs, values.fault_code, values.pid_pos_deg, values.controller_id,
               *values.temp_mos_c, values.avg_vd_v, values.avg_vq_v, values.status)
-    return bytes((CommPacketId.GET_VALUES,)) + _VALUES.pack(*(round(f * s) for f, s in zip(fields, _VALUES_SCALE)))
+    scaled = (round(f * s) for f, s in zip(fields, _VALUES_SCALE, strict=True))
+    return bytes((CommPacketId.GET_VALUES,)) + _VALUES.pack(*scaled)
 
 
 @dataclass(frozen=True, slots=True)

@@ -12,6 +12,7 @@ event loop never blocks. A hang-up (read returns nothing or EIO, as on a USB unp
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import errno
 import os
 import select
@@ -70,10 +71,8 @@ class VescSerialActuator(VescLink):
             raise DeviceOpenError(f"{self.where}: cannot open: {exc}") from exc
         except AttributeError as exc:
             raise DeviceOpenError(f"{self.where}: this port has no file descriptor to watch") from exc
-        try:
+        with contextlib.suppress(pyserial.SerialException, OSError):
             ser.reset_input_buffer()  # stale replies from before a reconnect
-        except (pyserial.SerialException, OSError):
-            pass
         os.set_blocking(fd, False)
         assert self._loop is not None
         self._ser, self._fd = ser, fd
@@ -111,10 +110,8 @@ class VescSerialActuator(VescLink):
             self._loop.remove_reader(self._fd)
             self._loop.remove_writer(self._fd)
         if self._ser is not None:
-            try:
+            with contextlib.suppress(pyserial.SerialException, OSError):
                 self._ser.close()
-            except (pyserial.SerialException, OSError):
-                pass
         self._ser, self._fd = None, -1
         self._out.clear()
         if self._fw_future is not None and not self._fw_future.done():
