@@ -137,9 +137,12 @@ class SampleScheduler:
                 await clock.sleep_until(deliver)
                 if self.closed:
                     break
-                now = clock.now_ns()
-                if now != sample.t_recv_ns:
-                    sample = dataclasses.replace(sample, t_recv_ns=now)
+                # Stamp the arrival: the scheduled time in virtual time (the loop's jumps can overshoot a deadline
+                # by a nanosecond of rounding), the real time otherwise. Held (burst, reorder) samples differ from
+                # the time stamped when they were made.
+                recv = deliver if clock.virtual else clock.now_ns()
+                if recv != sample.t_recv_ns:
+                    sample = dataclasses.replace(sample, t_recv_ns=recv)
                 self.counters["samples"] += 1
                 yield sample
                 continue
@@ -152,7 +155,9 @@ class SampleScheduler:
                 self.counters["missed"] += skipped
                 t_ns += skipped * ch.period_ns
             ch.next_ns = t_ns + ch.period_ns
-            self._sample(ch, t_ns)
+            # Real time: sample the world at the time it really is (other tasks may already have moved it past the
+            # deadline, and it never goes backwards); virtual time: exactly at the deadline.
+            self._sample(ch, t_ns if clock.virtual else max(t_ns, clock.now_ns()))
         raise DeviceLostError("mock device closed")
 
 

@@ -56,7 +56,7 @@ class TruthRecorder:
                 k += late // period
                 t = t0 + k * period
             k += 1
-            sample = world.truth_at(t)
+            sample = world.truth_at(t if clock.virtual else max(t, clock.now_ns()))
             self.samples.append(sample)
             if len(self.samples) > limit:
                 cut = max(1, limit // 10)  # amortised: drop a tenth at a time

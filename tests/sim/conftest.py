@@ -79,8 +79,14 @@ def simulate(duration_s: float = 3.0, world: WorldParams | None = None, seed: in
                 except DeviceLostError:
                     r.send_errors += 1
 
-        await asyncio.gather(consume(r.pose.poses(), r.poses), consume(r.imu.samples(), r.imu_samples),
-                             consume(r.actuator.feedback(), r.feedback), r.truth.run(end), commander())
+        consumers = [asyncio.ensure_future(consume(r.pose.poses(), r.poses)),
+                     asyncio.ensure_future(consume(r.imu.samples(), r.imu_samples)),
+                     asyncio.ensure_future(consume(r.actuator.feedback(), r.feedback))]
+        await asyncio.gather(r.truth.run(end), commander())
+        await clock.sleep_until(end + 1)  # a stream that stays silent (a fault for good) must not hang the run
+        for task in consumers:
+            task.cancel()
+        await asyncio.gather(*consumers, return_exceptions=True)
         return r
 
     return run(main(), clock)
