@@ -135,7 +135,7 @@ class VescLink:
         self._write_command(kind, value, self.servo_pos)
         self.counters["commands"] += 1
 
-    async def feedback(self) -> AsyncIterator[ActuatorFeedback]:  # type: ignore[override]
+    async def feedback(self) -> AsyncIterator[ActuatorFeedback]:
         if self._feedback is None:
             raise DeviceLostError(f"{self.where}: feedback() before open()")
         queue = self._feedback
