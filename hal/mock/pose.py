@@ -71,6 +71,9 @@ class SampleScheduler:
         self._heap: list[tuple[int, int, Any]] = []
         self._seq = 0
         self.closed = False
+        # Sources with any fault scheduled: the others skip the per-sample look-ups.
+        specs = () if faults is None else getattr(faults, "faults", ())
+        self._fault_sources = {ch.source for ch in channels if any(f.source in (ch.source, "*") for f in specs)}
 
     def start(self, t0_ns: int) -> None:
         """First sample of every channel one period after ``t0_ns``."""
@@ -84,7 +87,9 @@ class SampleScheduler:
         heapq.heappush(self._heap, (deliver_ns, self._seq, sample))
 
     def _active(self, source: str, kind: str, t_ns: int) -> Any:
-        return None if self.faults is None else self.faults.active(source, kind, t_ns)
+        if source not in self._fault_sources:
+            return None
+        return self.faults.active(source, kind, t_ns)
 
     def _sample(self, ch: Channel, t_ns: int) -> None:
         src = ch.source
@@ -134,7 +139,8 @@ class SampleScheduler:
             t_ns = ch.next_ns
             if self._heap and self._heap[0][0] <= t_ns:
                 deliver, _, sample = heapq.heappop(self._heap)
-                await clock.sleep_until(deliver)
+                if deliver > clock.now_ns():  # not awaiting a past deadline saves a loop turn per sample
+                    await clock.sleep_until(deliver)
                 if self.closed:
                     break
                 # Stamp the arrival: the scheduled time in virtual time (the loop's jumps can overshoot a deadline
@@ -146,7 +152,8 @@ class SampleScheduler:
                 self.counters["samples"] += 1
                 yield sample
                 continue
-            await clock.sleep_until(t_ns)
+            if t_ns > clock.now_ns():
+                await clock.sleep_until(t_ns)
             if self.closed:
                 break
             late = clock.now_ns() - t_ns

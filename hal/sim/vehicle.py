@@ -234,8 +234,13 @@ def step(state: VehicleState, steering_cmd_rad: float, wheel_cmd_rad_s: float | 
     a4 = deriv(x0 + dt_s * a3[0], y0 + dt_s * a3[1], p0 + dt_s * a3[2], u0 + dt_s * a3[3], v0 + dt_s * a3[4],
                r0 + dt_s * a3[5], d0 + dt_s * a3[6], w0 + dt_s * a3[7])
     h6 = dt_s / 6.0
-    x, y, psi, vx, vy, r, delta, omega = (
-        s0 + h6 * (b1 + 2.0 * (b2 + b3) + b4)
-        for s0, b1, b2, b3, b4 in zip((x0, y0, p0, u0, v0, r0, d0, w0), a1, a2, a3, a4, strict=True))
-    return VehicleState(x_m=x, y_m=y, psi_rad=wrap_angle(psi), v_right_m_s=-vy, v_fwd_m_s=vx, yaw_rate_rad_s=r,
-                        steering_rad=delta, wheel_speed_rad_s=omega)
+    return VehicleState(
+        x_m=x0 + h6 * (a1[0] + 2.0 * (a2[0] + a3[0]) + a4[0]),
+        y_m=y0 + h6 * (a1[1] + 2.0 * (a2[1] + a3[1]) + a4[1]),
+        psi_rad=wrap_angle(p0 + h6 * (a1[2] + 2.0 * (a2[2] + a3[2]) + a4[2])),
+        v_right_m_s=-(v0 + h6 * (a1[4] + 2.0 * (a2[4] + a3[4]) + a4[4])),
+        v_fwd_m_s=u0 + h6 * (a1[3] + 2.0 * (a2[3] + a3[3]) + a4[3]),
+        yaw_rate_rad_s=r0 + h6 * (a1[5] + 2.0 * (a2[5] + a3[5]) + a4[5]),
+        steering_rad=d0 + h6 * (a1[6] + 2.0 * (a2[6] + a3[6]) + a4[6]),
+        wheel_speed_rad_s=w0 + h6 * (a1[7] + 2.0 * (a2[7] + a3[7]) + a4[7]),
+    )

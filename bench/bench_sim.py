@@ -1,0 +1,102 @@
+"""Benchmark: 50 simulated seconds of physics + ZED, IMU, actuator feedback and truth mocks in virtual time.
+
+Prints wall seconds for (a) the physics alone (the world asked at 100 Hz) and (b) the whole non-camera simulation:
+world + MockPoseSource (100 Hz) + MockImuSource (200 + 100 Hz) + MockActuator (commands at 100 Hz, feedback 50 Hz)
++ TruthRecorder (120 Hz), consumed by trivial tasks. Rendering (hal.sim.render, hal.mock.rgbd) is not included.
+Target for the whole simulation including rendering: <= 3 s (this part should leave most of that budget).
+
+    /work/venv/bin/python bench/bench_sim.py [--seconds 50] [--repeat 3] [--dt 0.005]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import time
+
+import structlog
+
+from hal.clock import VirtualClock, run
+from hal.context import DriverContext
+from hal.mock.actuator import MockActuator
+from hal.mock.imu import MockImuSource
+from hal.mock.pose import MockPoseSource
+from hal.mock.truth import TruthRecorder
+from hal.samples import ActuatorCommand
+from hal.sim.faults import FaultSchedule
+from hal.sim.world import SimWorld, WorldParams
+
+NS = 1_000_000_000
+
+
+def physics_only(seconds: float, dt_s: float) -> float:
+    w = SimWorld(WorldParams(physics_dt_s=dt_s), VirtualClock())
+    eq = w.equilibrium
+    t0 = time.perf_counter()
+    for k in range(1, round(seconds * 100) + 1):
+        t = w.t0_ns + k * 10_000_000
+        w.apply_command(t, eq.delta_ff_rad, eq.omega_ff_rad_s)
+    return time.perf_counter() - t0
+
+
+def full(seconds: float, dt_s: float) -> tuple[float, dict[str, int]]:
+    clock = VirtualClock()
+    counts: dict[str, int] = {}
+
+    async def main() -> None:
+        world = SimWorld(WorldParams(physics_dt_s=dt_s), clock)
+        ctx = DriverContext(clock=clock, world=world, seed=1, faults=FaultSchedule((), world.t0_ns))
+        pose = MockPoseSource(MockPoseSource.Params(), ctx)
+        imu = MockImuSource(MockImuSource.Params(), ctx)
+        act = MockActuator(MockActuator.Params(), ctx)
+        truth = TruthRecorder(TruthRecorder.Params(), ctx)
+        for dev in (pose, imu, act):
+            await dev.open()
+        end = world.t0_ns + round(seconds * NS)
+
+        async def consume(name: str, stream) -> None:  # type: ignore[no-untyped-def]
+            n = 0
+            async for s in stream:
+                if s.t_recv_ns > end:
+                    break
+                n += 1
+            counts[name] = n
+
+        async def control() -> None:
+            eq = world.equilibrium
+            t = world.t0_ns
+            while t < end:
+                t += 10_000_000
+                await clock.sleep_until(t)
+                await act.send(ActuatorCommand(t, eq.delta_ff_rad, eq.omega_ff_rad_s))
+
+        await asyncio.gather(consume("zed", pose.poses()), consume("imu", imu.samples()),
+                             consume("feedback", act.feedback()), truth.run(end), control())
+        counts["truth"] = len(truth.samples)
+        counts["physics_steps_committed"] = round(seconds / dt_s)
+
+    t0 = time.perf_counter()
+    run(main(), clock)
+    return time.perf_counter() - t0, counts
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=50.0)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--dt", type=float, default=0.005, help="physics step, s")
+    args = ap.parse_args()
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+    phys = min(physics_only(args.seconds, args.dt) for _ in range(args.repeat))
+    runs = [full(args.seconds, args.dt) for _ in range(args.repeat)]
+    wall = min(r[0] for r in runs)
+    print(f"simulated seconds:            {args.seconds:.0f} (physics step {args.dt * 1e3:.1f} ms)")
+    print(f"physics alone:                {phys:.3f} s wall ({phys / args.seconds * 1e3:.2f} ms per simulated s)")
+    print(f"physics + ZED/IMU/act/truth:  {wall:.3f} s wall (best of {args.repeat}; "
+          f"{args.seconds / wall:.0f}x real time)")
+    print(f"samples delivered:            {runs[0][1]}")
+
+
+if __name__ == "__main__":
+    main()
