@@ -180,10 +180,12 @@ class Supervisor:
             if o.consecutive_misses >= p.max_consecutive_misses:
                 return f"control loop missing deadlines ({o.consecutive_misses} in a row)"
         if verb == "start" and o is not None:
-            if o.speed_m_s > p.rest_speed_m_s and not (abs(o.e_beta_rad) < p.engage_beta_error_rad
-                                                       and o.radius_ready):
+            # A car already drifting near the reference is taken over at once (the paper's hand-over): the
+            # radius loop itself waits for a full trajectory memory, so the fit need not be ready yet — and
+            # waiting for it would let the ESC's own command time-out release the motor mid-drift.
+            if o.speed_m_s > p.rest_speed_m_s and not abs(o.e_beta_rad) < p.engage_beta_error_rad:
                 return (f"car moving ({o.speed_m_s:.2f} m/s > {p.rest_speed_m_s} m/s) but not drifting near the "
-                        f"reference (|beta error| {abs(o.e_beta_rad):.2f} rad, radius ready {o.radius_ready})")
+                        f"reference (|beta error| {abs(o.e_beta_rad):.2f} rad)")
             if o.position_age_s > p.position_lost_s:
                 return f"no position fix for {o.position_age_s:.2f} s"
             if not o.distance_m <= p.geofence_m:

@@ -1,0 +1,131 @@
+"""The synchronous heart of the daemon: frames -> anchor fixes, measurements -> EKF, estimate -> command.
+
+Pure of I/O and of asyncio: the runtime's tasks only move data into and out of it, so replay and tests drive it
+with data alone. One instance per run.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from driftd import logs
+from driftd.config import DaemonConfig
+from driftd.control.controller import ControlOutput, DriftController
+from driftd.control.modes import CommandResult, Mode
+from driftd.estimation.anchor import AnchorDetector, to_anchor_fix
+from driftd.estimation.core import EstimatorCore
+from driftd.estimation.estimate import Estimate
+from driftd.queue import MeasurementQueue
+from hal.samples import AnchorFix, RgbdFrame
+
+# The estimator calls the D435i's fixes "anchor", the queue "d435i" (the device): the summary speaks of devices.
+_EST_TO_SOURCE = {"anchor": "d435i"}
+
+
+@dataclass(frozen=True, slots=True)
+class ControlStep:
+    """What one control tick produced (the runtime sends ``command`` and taps the rest to telemetry)."""
+
+    t_ns: int
+    command: Any
+    mode: str
+    reason: str
+    estimate: Estimate | None
+    output: ControlOutput
+
+
+class Pipeline:
+    def __init__(self, cfg: DaemonConfig, t0_ns: int) -> None:
+        self.cfg = cfg
+        self.t0_ns = t0_ns
+        self.log = logs.get("pipeline")
+        self.detector = AnchorDetector(cfg.component("detector"))
+        self.estimator = EstimatorCore(cfg.component("estimator"), logs.get("estimator"))
+        self.controller = DriftController(cfg.component("controller"))
+        self.auto_start = cfg.run.auto_start
+        self._auto_stage = "arm" if self.auto_start else ""
+        self.last_estimate: Estimate | None = None
+        self.last_output: ControlOutput | None = None
+        self.frames = 0
+        self.detections = 0
+        self._faults: list[str] = []
+        self.events: list[Any] = []
+
+    # -------------------------------------------------------------------------------------------- estimation
+
+    def detect_fixes(self, frame: RgbdFrame) -> list[AnchorFix]:
+        """Every plausible anchor in the frame as an unassociated fix (the estimator associates and gates)."""
+        self.frames += 1
+        fixes = [to_anchor_fix(d, frame) for d in self.detector.detect(frame)]
+        self.detections += len(fixes)
+        return fixes
+
+    def fuse(self, m: Any) -> None:
+        self.estimator.fuse(m)
+
+    # -------------------------------------------------------------------------------------------- control
+
+    def control(self, now_ns: int, *, missed: int, link_ok: bool) -> ControlStep:
+        est = self.estimator.estimate(now_ns)
+        self.last_estimate = est
+        out = self.controller.tick(est, now_ns, consecutive_misses=missed, actuator_ok=link_ok)
+        self.last_output = out
+        for ev in out.events:
+            self.events.append(ev)
+            self.log.info("mode_change", **ev.to_dict())
+            if out.mode in (Mode.FAULT, Mode.ESTOP) and ev.reason and ev.reason not in self._faults[-1:]:
+                self._faults.append(ev.reason)
+        if self._auto_stage:
+            self._auto(now_ns, est)
+        return ControlStep(now_ns, out.command, str(out.mode), out.reason, est, out)
+
+    def _auto(self, now_ns: int, est: Estimate) -> None:
+        """Simulation convenience: arm, then start, as soon as the supervisor accepts each (refusals retried)."""
+        if not est.valid:
+            return
+        result = self.controller.command(self._auto_stage, now_ns)
+        if result.ok:
+            self.log.info("auto_command", verb=self._auto_stage, mode=str(result.mode))
+            self._auto_stage = "start" if self._auto_stage == "arm" else ""
+
+    def command(self, verb: str, now_ns: int, args: dict[str, Any] | None = None) -> CommandResult:
+        self._auto_stage = ""  # an operator took over
+        return self.controller.command(verb, now_ns, args)
+
+    # -------------------------------------------------------------------------------------------- reports
+
+    def mode(self) -> str:
+        return str(self.controller.mode)
+
+    def faults(self) -> list[str]:
+        return list(self._faults)
+
+    def wants_brake(self) -> bool:
+        return self.controller.mode in (Mode.ESTOP,) or self.controller.supervisor.brake_now(self.t0_ns)
+
+    def reference(self) -> tuple[float, float, float, float]:
+        ref = self.controller.planner.target
+        beta = ref.beta_ref_rad * ref.sign
+        return ref.centre_x_m, ref.centre_y_m, ref.radius_m, beta
+
+    def estimator_block(self, elapsed_ns: int, queue: MeasurementQueue) -> dict[str, Any]:
+        counters = self.estimator.counters
+        fused: dict[str, int] = {}
+        rejected: dict[str, int] = {}
+        for src, c in counters.items():
+            name = _EST_TO_SOURCE.get(src, src)
+            if c.get("fused"):
+                fused[name] = int(c["fused"])
+            bad = int(c.get("rejected", 0)) + int(c.get("ignored", 0))
+            if bad:
+                rejected[name] = bad
+        q = queue.counters()
+        for kind in ("duplicate", "backwards", "nonfinite", "future", "overflow"):
+            for src, n in q[kind].items():
+                rejected[src] = rejected.get(src, 0) + n
+        total = sum(fused.values())
+        rate = total / (elapsed_ns / 1e9) if elapsed_ns > 0 else math.nan
+        return {"update_rate_hz": round(rate, 2) if math.isfinite(rate) else None, "fused": fused,
+                "rejected": rejected, "late": dict(q["late"])}

@@ -1,0 +1,308 @@
+"""The supervisor: opens the devices, runs every task in one TaskGroup, and always ends with the car safe.
+
+Shape::
+
+    devices (AsyncExitStack, opened in order pose, rgbd, imu, actuator; closed in reverse)
+    TaskGroup:
+      ingest_pose / ingest_rgbd (frames -> anchor fixes) / ingest_imu / ingest_feedback  -> MeasurementQueue
+      estimator   (drains the queue at the fusion horizon into the EKF core)
+      control     (100 Hz absolute deadlines: estimate -> supervisor/controller -> actuator)
+      truth       (simulation only: truth at 120 Hz for the summary and the recorder)
+      status      (periodic status line / log summary / sd_notify)
+      stopper     (duration limit)
+
+Every end goes through the same path: the stop event is set (SIGTERM/SIGINT, ``--duration``, a fatal task error),
+all tasks are cancelled, the actuator is sent neutral (brake when the controller had latched a fault), then the
+devices close in reverse order. A task that raises takes the others down with it, and the exit path still sends
+neutral; the error is then re-raised for a non-zero exit.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import sys
+from collections.abc import AsyncIterator, Callable
+from typing import Any
+
+from driftd import logs
+from driftd.config import DaemonConfig
+from driftd.pipeline import Pipeline
+from driftd.queue import MeasurementQueue
+from driftd.summary import SummaryCollector, empty
+from driftd.telemetry import TelemetryBus
+from driftd.timing import Histogram, Ticker
+from hal import registry
+from hal.clock import Clock, perf_ns
+from hal.context import DriverContext
+from hal.errors import DeviceLostError, DeviceOpenError, HalError
+from hal.samples import ActuatorCommand
+from hal.sim.faults import FaultSchedule
+
+if sys.version_info >= (3, 11):
+    from asyncio import TaskGroup
+else:  # pragma: no cover
+    from taskgroup import TaskGroup
+
+NS = 1_000_000_000
+
+
+class StartupError(RuntimeError):
+    """The daemon could not start: the message is one line naming what failed."""
+
+
+class Daemon:
+    """One run of driftd. ``run()`` returns the summary dict; ``request_stop(reason)`` ends it safely."""
+
+    def __init__(self, cfg: DaemonConfig, clock: Clock, *, seed: int = 0, duration_s: float | None = None,
+                 status: Callable[[str], None] | None = None, notifier: Any = None) -> None:
+        self.cfg = cfg
+        self.clock = clock
+        self.seed = seed
+        self.duration_s = duration_s
+        self.log = logs.get("runtime")
+        self.status_sink = status
+        self.notifier = notifier
+        self.stop_event = asyncio.Event()
+        self.stop_reason = ""
+        self.queue = MeasurementQueue(cfg.component("queue"))
+        self._pushed = asyncio.Event()
+        self.devices: dict[str, Any] = {}
+        self.world: Any = None
+        self.pipeline: Pipeline | None = None
+        self.collector = SummaryCollector()
+        self.tick_compute = Histogram()
+        self.ticker: Ticker | None = None
+        self.last_command: ActuatorCommand | None = None
+        self.commands_sent = 0
+        self.link_ok = True
+        self.t_start_ns = 0
+        self.drift_since_ns: int | None = None
+        self.hooks: list[Callable[[Any], None]] = []  # called with each ControlStep (telemetry, recorder)
+        self.telemetry: TelemetryBus | None = None
+
+    # ------------------------------------------------------------------------------------------------ lifecycle
+
+    def request_stop(self, reason: str) -> None:
+        if not self.stop_event.is_set():
+            self.stop_reason = reason
+            self.log.info("stop_requested", reason=reason)
+            self.stop_event.set()
+
+    async def run(self) -> dict[str, Any]:
+        wall0 = perf_ns()
+        self.t_start_ns = self.clock.now_ns()
+        async with contextlib.AsyncExitStack() as stack:
+            self.pipeline = Pipeline(self.cfg, self.t_start_ns)
+            if self.cfg.telemetry.enabled:
+                self.telemetry = TelemetryBus(self.cfg.telemetry, self.cfg.car.id)
+                try:
+                    self.telemetry.open()
+                except OSError as exc:
+                    raise StartupError(str(exc)) from exc
+                stack.callback(self.telemetry.close)
+            await self._open_devices(stack)
+            if self.notifier is not None:
+                self.notifier.ready()
+            self.log.info("started", car=self.cfg.car.id, simulated=self.cfg.simulated, seed=self.seed,
+                          virtual_time=self.clock.virtual)
+            tasks: list[asyncio.Task[Any]] = []
+            try:
+                async with TaskGroup() as tg:
+                    spawn = tasks.append
+                    spawn(tg.create_task(self._ingest("zed", self.devices["pose"].poses()), name="ingest_pose"))
+                    spawn(tg.create_task(self._ingest_rgbd(), name="ingest_rgbd"))
+                    spawn(tg.create_task(self._ingest("imu", self.devices["imu"].samples()), name="ingest_imu"))
+                    spawn(tg.create_task(self._ingest("wheel", self.devices["actuator"].feedback()),
+                                         name="ingest_feedback"))
+                    spawn(tg.create_task(self._estimator(), name="estimator"))
+                    spawn(tg.create_task(self._control(), name="control"))
+                    spawn(tg.create_task(self._status(), name="status"))
+                    if self.telemetry is not None:
+                        spawn(tg.create_task(self.telemetry.run(), name="telemetry"))
+                    if self.duration_s is not None:
+                        spawn(tg.create_task(self._stopper(self.duration_s), name="stopper"))
+                    await self.stop_event.wait()
+                    for t in tasks:
+                        t.cancel()
+            finally:
+                if self.notifier is not None:
+                    self.notifier.stopping()
+                await self._final_command()
+        summary = self.summary()
+        summary["wall_s"] = round((perf_ns() - wall0) / 1e9, 3)
+        self.log.info("stopped", reason=self.stop_reason, mode=summary["mode_final"],
+                      commands_sent=self.commands_sent)
+        return summary
+
+    async def _open_devices(self, stack: contextlib.AsyncExitStack) -> None:
+        faults = FaultSchedule(self.cfg.faults, t0_ns=self.t_start_ns)
+        if self.cfg.simulated:
+            from hal.sim.world import SimWorld
+
+            self.world = SimWorld(self.cfg.component("sim"), self.clock, self.seed)
+        ctx = DriverContext(clock=self.clock, world=self.world, seed=self.seed, faults=faults)
+        for role in ("pose", "rgbd", "imu", "actuator"):
+            dc = self.cfg.devices[role]
+            cls = registry.resolve(role, dc.driver)
+            device = cls(dc.params, ctx) if dc.params is not None else cls(ctx)
+            try:
+                await device.open()
+            except (HalError, OSError) as exc:
+                raise StartupError(f"{role} device {dc.driver!r} did not open: {exc}") from exc
+            stack.push_async_callback(self._close_device, role, device)
+            self.devices[role] = device
+
+    async def _close_device(self, role: str, device: Any) -> None:
+        try:
+            await device.close()
+        except Exception as exc:  # closing must never hide the original error or skip the next device
+            self.log.warning("device_close_failed", role=role, error=str(exc))
+
+    async def _final_command(self) -> None:
+        """Neutral (or brake after a latched fault) to the actuator: the last thing every run sends."""
+        actuator = self.devices.get("actuator")
+        if actuator is None:
+            return
+        now = self.clock.now_ns()
+        brake = self.pipeline is not None and self.pipeline.wants_brake()
+        cmd = ActuatorCommand.braking(now) if brake else ActuatorCommand.neutral(now)
+        try:
+            await actuator.send(cmd)
+            self.last_command = cmd
+            self.log.info("final_command", steering_rad=cmd.steering_rad, wheel_speed_rad_s=cmd.wheel_speed_rad_s,
+                          brake=cmd.brake)
+        except (HalError, OSError) as exc:
+            self.log.error("final_command_failed", error=str(exc), note="the ESC's own time-out releases the motor")
+
+    # ------------------------------------------------------------------------------------------------ tasks
+
+    async def _stopper(self, duration_s: float) -> None:
+        await self.clock.sleep_until(self.t_start_ns + int(duration_s * NS))
+        self.request_stop("duration")
+
+    def _push(self, sample: Any) -> None:
+        self.queue.push(sample, self.clock.now_ns())
+        self._pushed.set()
+
+    async def _ingest(self, source: str, stream: AsyncIterator[Any]) -> None:
+        try:
+            async for sample in stream:
+                self._push(sample)
+        except DeviceLostError as exc:
+            self.log.error("source_lost", source=source, error=str(exc))
+            # The estimator's position-lost failsafe and the stale-estimate check take it from here.
+
+    async def _ingest_rgbd(self) -> None:
+        assert self.pipeline is not None
+        detect = self.pipeline.detect_fixes
+        try:
+            async for frame in self.devices["rgbd"].frames():
+                if self.clock.virtual:
+                    fixes = detect(frame)
+                else:  # keep the 100 Hz loop free while OpenCV works (it releases the GIL)
+                    fixes = await asyncio.to_thread(detect, frame)
+                for fix in fixes:
+                    self._push(fix)
+        except DeviceLostError as exc:
+            self.log.error("source_lost", source="d435i", error=str(exc))
+
+    async def _estimator(self) -> None:
+        assert self.pipeline is not None
+        fuse = self.pipeline.fuse
+        while True:
+            now = self.clock.now_ns()
+            for m in self.queue.pop_due(now):
+                fuse(m)
+            self._pushed.clear()
+            due = self.queue.next_due_ns()
+            if due is None:
+                await self._pushed.wait()
+            else:
+                with contextlib.suppress(asyncio.TimeoutError):
+                    await asyncio.wait_for(self._pushed.wait(), timeout=max(due - now, 0) / NS)
+
+    async def _control(self) -> None:
+        assert self.pipeline is not None
+        period_ns = int(self.cfg.loop.period_s * NS)
+        self.ticker = ticker = Ticker(self.clock, period_ns)
+        actuator = self.devices["actuator"]
+        settle_ns = int(self.cfg.run.settle_s * NS)
+        while True:
+            tick = await ticker.next()
+            c0 = perf_ns()
+            step = self.pipeline.control(tick.woke_ns, missed=tick.missed_before, link_ok=self.link_ok)
+            self.tick_compute.add(perf_ns() - c0)
+            try:
+                await actuator.send(step.command)
+                self.commands_sent += 1
+                self.last_command = step.command
+                if not self.link_ok:
+                    self.log.info("actuator_link_restored")
+                self.link_ok = True
+            except DeviceLostError as exc:
+                if self.link_ok:
+                    self.log.error("actuator_link_lost", error=str(exc))
+                self.link_ok = False
+            if self.world is not None:
+                if step.mode == "drift" and self.drift_since_ns is None:
+                    self.drift_since_ns = tick.woke_ns
+                if self.drift_since_ns is not None and tick.woke_ns >= self.drift_since_ns + settle_ns:
+                    self.collector.add(tick.woke_ns, self.world.truth_at(tick.woke_ns), step.estimate)
+            for hook in self.hooks:
+                hook(step)
+
+    async def _status(self) -> None:
+        interval_ns = int(self.cfg.run.status_interval_s * NS)
+        k = 1
+        while True:
+            await self.clock.sleep_until(self.t_start_ns + k * interval_ns)
+            k += 1
+            line = self.status_line()
+            if self.status_sink is not None:
+                self.status_sink(line)
+            if self.notifier is not None:
+                self.notifier.status(line)
+
+    # ------------------------------------------------------------------------------------------------ reports
+
+    def status_line(self) -> str:
+        assert self.pipeline is not None
+        p = self.pipeline
+        t = (self.clock.now_ns() - self.t_start_ns) / NS
+        est = p.last_estimate
+        beta = f"{est.beta_rad:+.3f}" if est is not None and est.valid else "  -   "
+        r = f"{est.radius_m:.3f}" if est is not None and math.isfinite(est.radius_m) else "  -  "
+        faults = ",".join(p.faults()) or "-"
+        return (f"t={t:7.1f}s mode={p.mode():<9} circles={self.collector.circles() or 0:5.1f} beta={beta} "
+                f"r={r} misses={self.ticker.missed if self.ticker else 0} faults={faults}")
+
+    def summary(self) -> dict[str, Any]:
+        s = empty()
+        now = self.clock.now_ns()
+        s["sim_duration_s"] = round((now - self.t_start_ns) / NS, 3)
+        s["seed"] = self.seed
+        p = self.pipeline
+        if p is not None:
+            ref = p.reference()
+            self.collector.set_reference(*ref)
+            s["mode_final"] = p.mode()
+            s["faults"] = p.faults()
+            s["estimator"] = p.estimator_block(now - self.t_start_ns, self.queue)
+        if self.world is not None:
+            s["circles"] = self.collector.circles()
+            s["truth"] = self.collector.truth_block()
+            s["estimate"] = self.collector.estimate_block()
+        if self.ticker is not None and self.ticker.ticks:
+            rate = self.ticker.rate_hz()
+            s["control"] = {
+                "rate_hz": None if rate is None else round(rate, 3),
+                "period_error_p99_ms": self.ticker.lateness.summary_ms()["p99_ms"],
+                "deadline_misses": self.ticker.missed,
+                "tick_compute_p99_ms": self.tick_compute.summary_ms()["p99_ms"],
+            }
+        return s
+
+
+__all__ = ["Daemon", "DeviceOpenError", "StartupError"]
