@@ -130,7 +130,8 @@ class SimWorld:
 
     @property
     def motor_released(self) -> bool:
-        """True while the ESC has released the motor (time-out, or a rest start before any command)."""
+        """True while nothing drives the wheels: ESC time-out, a neutral (zero wheel speed) command, or a rest start
+        before any command. The wheels then roll with the ground."""
         return self._wheel_cmd is None and not self._brake
 
     def _commit(self, t_ns: int) -> None:
@@ -181,7 +182,9 @@ class SimWorld:
     def apply_command(self, t_ns: int, steering_rad: float, wheel_speed_rad_s: float, brake: bool = False) -> None:
         """The ESC/servo receive a command at ``t_ns``: advance to it, then hold the new targets from there.
 
-        Restarts the ESC time-out. Non-finite values raise ValueError (nothing is applied).
+        Restarts the ESC time-out. ``wheel_speed_rad_s == 0`` without ``brake`` releases the motor (coast), as the
+        real drivers do for a neutral command; ``brake`` stops the wheels. Non-finite values raise ValueError
+        (nothing is applied).
         """
         if not math.isfinite(steering_rad):
             raise ValueError(f"steering_rad is not finite: {steering_rad!r}")
@@ -192,7 +195,9 @@ class SimWorld:
             if t_ns > self._t_ns:
                 self._commit(t_ns)
         self._steer_cmd = float(steering_rad)
-        self._wheel_cmd = float(wheel_speed_rad_s)
+        # Wheel speed 0 without brake is "not driven" (ActuatorCommand.neutral): the VESC drivers send SET_CURRENT 0,
+        # so the motor coasts rather than holding 0 rad/s (which would brake a 4WD car hard).
+        self._wheel_cmd = None if wheel_speed_rad_s == 0.0 and not brake else float(wheel_speed_rad_s)
         self._brake = bool(brake)
         self._last_cmd_ns = max(t_ns, self._t_ns)
         self._peek = None

@@ -82,6 +82,18 @@ def test_equilibrium_start_times_out_without_any_command() -> None:
     assert w.motor_released
 
 
+def test_neutral_command_coasts_instead_of_holding_zero_wheel_speed() -> None:
+    w = SimWorld(WorldParams(start="rest"))
+    w.apply_command(w.t0_ns, 0.0, 40.0)
+    w.apply_command(w.t0_ns + 2000 * MS, 0.0, 0.0)  # ActuatorCommand.neutral
+    assert w.motor_released
+    before = w.state_at(w.t0_ns + 2000 * MS)
+    s = w.state_at(w.t0_ns + 2500 * MS)
+    # Coasting: the wheels follow the ground (not 0 rad/s) and the car keeps most of its speed.
+    assert s.wheel_speed_rad_s == pytest.approx(s.v_fwd_m_s / w.vehicle_params.wheel_radius_m / 1.05, rel=0.02)
+    assert 0.8 * before.v_fwd_m_s < s.v_fwd_m_s < before.v_fwd_m_s
+
+
 def test_rest_start_stays_put_and_brake_is_not_released() -> None:
     w = SimWorld(WorldParams(start="rest", start_x_m=2.0, start_y_m=-1.0, start_psi_rad=0.5))
     s = w.state_at(w.t0_ns + 2000 * MS)
