@@ -67,11 +67,19 @@ def _circle(p: np.ndarray, iterations: int, inliers: int) -> CircleFit:
 
 
 def _solve(ata: np.ndarray, atb: np.ndarray) -> np.ndarray | None:
-    # Collinear points make A^T A singular; a relative determinant test catches that before solve() does.
-    det = np.linalg.det(ata)
-    if not math.isfinite(det) or abs(det) <= 1e-12 * max(1.0, float(np.abs(ata).max())) ** 3:
+    """The 3x3 normal equations by Cramer's rule on Python floats (numpy's solve costs more in call overhead than
+    the arithmetic). Collinear points make A^T A singular: a relative determinant test returns None then."""
+    (a, b, c), (d, e, f), (g, h, i) = ata.tolist()
+    u, v, w = atb.tolist()
+    c0, c1, c2 = e * i - f * h, f * g - d * i, d * h - e * g
+    det = a * c0 + b * c1 + c * c2
+    scale = max(1.0, abs(a), abs(e), abs(i))
+    if not math.isfinite(det) or abs(det) <= 1e-12 * scale**3:
         return None
-    return np.linalg.solve(ata, atb)
+    x0 = (u * c0 + v * (c * h - b * i) + w * (b * f - c * e)) / det
+    y0 = (u * c1 + v * (a * i - c * g) + w * (c * d - a * f)) / det
+    z0 = (u * c2 + v * (b * g - a * h) + w * (a * e - b * d)) / det
+    return np.array([x0, y0, z0])
 
 
 def kasa_fit(points: np.ndarray) -> CircleFit:
@@ -84,7 +92,7 @@ def kasa_fit(points: np.ndarray) -> CircleFit:
 
 
 def irls(a: np.ndarray, b: np.ndarray, lam: float, warm: np.ndarray | None,
-         max_iter: int = 30, tol: float = 1e-9) -> tuple[np.ndarray | None, int, int]:
+         max_iter: int = 30, tol: float = 1e-7) -> tuple[np.ndarray | None, int, int]:
     """Huber-IRLS on the linear model ``b ~ a p``: returns (p, iterations, inliers); p None when singular.
 
     Weights w_t = 1 inside the threshold delta = lam/2, delta / |e_t| outside: the stationarity condition of the
@@ -99,11 +107,12 @@ def irls(a: np.ndarray, b: np.ndarray, lam: float, warm: np.ndarray | None,
     else:
         p = np.asarray(warm, dtype=float)
     inliers = 0
+    ab = np.column_stack((a, b))  # one weighted Gram product gives A^T W A and A^T W b together
     for it in range(1, max_iter + 1):
         e = np.abs(b - a @ p)
         w = np.minimum(1.0, delta / np.maximum(e, 1e-300))
-        aw = a * w[:, None]
-        p_new = _solve(aw.T @ a, aw.T @ b)
+        G = (ab.T * w) @ ab
+        p_new = _solve(G[:3, :3], G[:3, 3])
         if p_new is None:
             return None, it, 0
         step = float(np.abs(p_new - p).max())
@@ -116,7 +125,7 @@ def irls(a: np.ndarray, b: np.ndarray, lam: float, warm: np.ndarray | None,
 
 
 def polish(a: np.ndarray, b: np.ndarray, cut: float, p: np.ndarray, max_iter: int = 10,
-           tol: float = 1e-9) -> tuple[np.ndarray, int, int]:
+           tol: float = 1e-7) -> tuple[np.ndarray, int, int]:
     """Tukey-biweight IRLS from the Huber solution ``p``: weights (1 - (e/cut)^2)^2 inside ``cut``, 0 outside.
 
     Beyond the paper. The Huber loss bounds an outlier's influence but does not remove it, and on a 2 rad arc the
@@ -125,14 +134,15 @@ def polish(a: np.ndarray, b: np.ndarray, cut: float, p: np.ndarray, max_iter: in
     from the convex Huber optimum. Returns (p, iterations, inliers); falls back to ``p`` when too few remain.
     """
     inliers = a.shape[0]
+    ab = np.column_stack((a, b))
     for it in range(1, max_iter + 1):
         u = (b - a @ p) / cut
         w = np.clip(1.0 - u * u, 0.0, None) ** 2
         inliers = int(np.count_nonzero(w))
         if inliers < max(3, a.shape[0] // 4):
             return p, it, inliers
-        aw = a * w[:, None]
-        p_new = _solve(aw.T @ a, aw.T @ b)
+        G = (ab.T * w) @ ab
+        p_new = _solve(G[:3, :3], G[:3, 3])
         if p_new is None:
             return p, it, inliers
         step = float(np.abs(p_new - p).max())

@@ -8,7 +8,8 @@ noise ``Q`` for a step ``dt`` and returns the predicted state; for each measurem
 - innovation covariance ``S = H P H^T + R``, normalised innovation squared ``NIS = y^T S^-1 y``, gated against
   the chi-square quantile of the measurement's dimension (:func:`chi2_quantile`);
 - the update in Joseph form ``P = (I - K H) P (I - K H)^T + K R K^T``, then symmetrised, so P stays symmetric
-  positive semi-definite under rounding and under the sub-optimal gains that gating and floors produce.
+  positive semi-definite under rounding and under the sub-optimal gains that gating and floors produce. It is
+  evaluated in an expanded but algebraically identical form that needs only n x m products (see ``update``).
 
 Matrices are small (n <= 10, m <= 3): the costs are numpy call overheads, so S is inverted in closed form and the
 fixed-size work arrays are allocated once.
@@ -137,15 +138,20 @@ class Ekf:
         if Si is None:
             self.last_nis = math.inf
             return False, math.inf
-        nis = float(y @ Si @ y)
+        Siy = Si @ y
+        nis = float(y @ Siy)
         self.last_nis = nis
         if not nis <= gate:
             return False, nis
         K = PHt @ Si
-        self.x = self.x + K @ y
-        IKH = self._eye - K @ H
-        P = IKH @ P @ IKH.T
-        P += K @ R @ K.T
-        # Symmetrise: rounding in the triple product leaves P asymmetric at the 1e-17 level, which compounds.
-        self.P = 0.5 * (P + P.T)
+        self.x = self.x + PHt @ Siy
+        # Joseph form (I - KH) P (I - KH)^T + K R K^T, expanded so that only n x m products appear:
+        # with A = P - K H P and A H^T = P H^T - K (S - R) it equals A + (K R - A H^T) K^T exactly, for any K.
+        A = P - K @ PHt.T
+        AHt = PHt - K @ (S - R)
+        A += (K @ R - AHt) @ K.T
+        # Symmetrise: rounding leaves P asymmetric at the 1e-17 level, which compounds over thousands of updates.
+        A += A.T
+        A *= 0.5
+        self.P = A
         return True, nis
