@@ -18,7 +18,7 @@ estimator uses instead of a full (costly) alignment.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -98,8 +98,8 @@ class D435iRig:
     is taken as identity here.
     """
 
-    color: PinholeIntrinsics = param(D435I_COLOR, doc="colour camera intrinsics")
-    depth: PinholeIntrinsics = param(D435I_DEPTH, doc="depth camera intrinsics")
+    color: PinholeIntrinsics = field(default_factory=lambda: D435I_COLOR, metadata={"doc": "colour camera intrinsics"})
+    depth: PinholeIntrinsics = field(default_factory=lambda: D435I_DEPTH, metadata={"doc": "depth camera intrinsics"})
     depth_offset_x_m: float = param(0.015, ge=-0.2, le=0.2, doc="depth origin in the colour frame, x (right)")
     depth_offset_y_m: float = param(0.0, ge=-0.2, le=0.2, doc="depth origin in the colour frame, y (down)")
     depth_offset_z_m: float = param(0.0, ge=-0.2, le=0.2, doc="depth origin in the colour frame, z (optical axis)")

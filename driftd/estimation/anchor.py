@@ -25,12 +25,12 @@ Cost: ~0.5 ms per 640x480 frame on one x86 core (``bench/bench_vision.py``).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
-from hal.camera import CameraMount, D435iRig, camera_to_heading, color_to_depth_affine, heading_to_camera
+from hal.camera import CameraMount, D435iRig, camera_to_heading, color_to_depth_affine
 from hal.params import param
 from hal.samples import AnchorFix, RgbdFrame
 
@@ -42,8 +42,9 @@ _KERNEL = np.ones((3, 3), np.uint8)
 class DetectorParams:
     """The ``[detector]`` config section. Geometry defaults are the simulated car's and barrel's."""
 
-    rig: D435iRig = param(D435iRig(), doc="colour and depth intrinsics, depth origin")
-    mount: CameraMount = param(CameraMount(), doc="colour camera pose on the car (must match the car)")
+    rig: D435iRig = field(default_factory=D435iRig, metadata={"doc": "colour and depth intrinsics, depth origin"})
+    mount: CameraMount = field(default_factory=CameraMount,
+                                metadata={"doc": "colour camera pose on the car (must match the car)"})
     anchor_diameter_m: float = param(0.30, gt=0.0, le=5.0, doc="barrel diameter")
     anchor_bottom_height_m: float = param(0.30, ge=0.0, le=5.0, doc="barrel bottom above the floor")
     anchor_height_m: float = param(0.40, gt=0.0, le=5.0, doc="barrel height")
@@ -273,10 +274,10 @@ class AnchorDetector:
         # The middle of the box: centre 40 % of the width, 20-60 % of the height (side wall, not the bottom cap).
         u0c, u1c = bx + 0.3 * bw, bx + 0.7 * bw
         v0c, v1c = by + 0.2 * bh, by + 0.6 * bh
-        u0 = max(int(round(p.depth_au * u0c + p.depth_bu_px)), 0)
-        u1 = min(int(round(p.depth_au * u1c + p.depth_bu_px)) + 1, d.width_px)
-        v0 = max(int(round(p.depth_av * v0c + p.depth_bv_px)), 0)
-        v1 = min(int(round(p.depth_av * v1c + p.depth_bv_px)) + 1, d.height_px)
+        u0 = max(round(p.depth_au * u0c + p.depth_bu_px), 0)
+        u1 = min(round(p.depth_au * u1c + p.depth_bu_px) + 1, d.width_px)
+        v0 = max(round(p.depth_av * v0c + p.depth_bv_px), 0)
+        v1 = min(round(p.depth_av * v1c + p.depth_bv_px) + 1, d.height_px)
         if u0 >= u1 or v0 >= v1:
             return math.nan, math.inf
         win = depth[v0:v1, u0:u1]

@@ -18,10 +18,8 @@ consistency check is what catches those).
 from __future__ import annotations
 
 from collections.abc import AsyncIterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
-
-import numpy as np
 
 from hal.camera import CameraMount, D435iRig
 from hal.context import DriverContext
@@ -40,8 +38,9 @@ class MockRgbdParams:
     rate_hz: float = param(60.0, gt=0.0, le=300.0, doc="frame rate")
     latency_ms: float = param(40.0, ge=0.0, le=1000.0, doc="delivery delay after capture (D435i processing)")
     drop_prob: float = param(0.0, ge=0.0, le=1.0, doc="probability that a frame never arrives")
-    mount: CameraMount = param(CameraMount(), doc="colour camera pose on the car (the detector's must match)")
-    rig: D435iRig = param(D435iRig(), doc="colour and depth intrinsics, depth origin")
+    mount: CameraMount = field(default_factory=CameraMount,
+                                metadata={"doc": "colour camera pose on the car (the detector's must match)"})
+    rig: D435iRig = field(default_factory=D435iRig, metadata={"doc": "colour and depth intrinsics, depth origin"})
     image_noise_sigma: float = param(3.0, ge=0.0, le=50.0, doc="colour noise, 8-bit levels")
     depth_subpixel_px: float = param(0.08, ge=0.0, le=2.0, doc="stereo disparity noise (sets depth noise ~ z^2)")
     depth_hole_prob: float = param(0.01, ge=0.0, le=1.0, doc="probability of a missing depth pixel on a barrel")
@@ -110,20 +109,20 @@ class MockRgbdSource:
 
     async def _frames(self) -> AsyncIterator[RgbdFrame]:
         async for frame in self._sched.stream():
-            if frame is None:  # dropped at random at capture: the scheduler counted it as delivered
+            if isinstance(frame, _Dropped):  # dropped at random at capture: the scheduler counted it as delivered
                 self.counters["samples"] -= 1
                 continue
             yield frame
 
     # ------------------------------------------------------------------------------------------------ capture
 
-    def _produce(self, t_ns: int, t_recv_ns: int) -> RgbdFrame | None:
+    def _produce(self, t_ns: int, t_recv_ns: int) -> RgbdFrame | _Dropped:
         p = self.params
         self._frame_number += 1
         if p.drop_prob > 0 and self._rng.random() < p.drop_prob:
             self.counters["random_drops"] += 1
             self.counters["dropped"] += 1
-            return None
+            return _Dropped(t_ns, t_recv_ns)
         world = self.ctx.world
         s = world.state_at(t_ns)
         blobs: tuple[ImageBlob, ...] = ()
@@ -162,6 +161,14 @@ class MockRgbdSource:
         u = float(g.uniform(w / 2 + 4, c.width_px - w / 2 - 4))
         v = float(g.uniform(h / 2 + 4, c.height_px - h / 2 - 4)) if h < c.height_px - 10 else c.height_px / 2
         return ImageBlob(u, v, w, h, color, depth, ellipse)
+
+
+@dataclass(frozen=True, slots=True)
+class _Dropped:
+    """Stands in the scheduler for a frame dropped at capture (the scheduler expects a sample), never yielded."""
+
+    t_ns: int
+    t_recv_ns: int
 
 
 def _same(frame: Any) -> Any:

@@ -297,10 +297,10 @@ class BarrelRenderer:
             pts = np.concatenate([pts[z >= _NEAR_M], extra])
         u = d.cx_px + d.fx_px * pts[:, 0] / pts[:, 2]
         v = d.cy_px + d.fy_px * pts[:, 1] / pts[:, 2]
-        u0 = max(int(math.floor(u.min())) - 1, 0)
-        u1 = min(int(math.ceil(u.max())) + 2, d.width_px)
-        v0 = max(int(math.floor(v.min())) - 1, 0)
-        v1 = min(int(math.ceil(v.max())) + 2, d.height_px)
+        u0 = max(math.floor(u.min()) - 1, 0)
+        u1 = min(math.ceil(u.max()) + 2, d.width_px)
+        v0 = max(math.floor(v.min()) - 1, 0)
+        v1 = min(math.ceil(v.max()) + 2, d.height_px)
         if u0 >= u1 or v0 >= v1:
             return None
         return u0, u1, v0, v1
@@ -375,8 +375,8 @@ class BarrelRenderer:
 
     def _draw_blob(self, color: np.ndarray, depth: np.ndarray, b: ImageBlob) -> None:
         col = tuple(float(ch) for ch in b.color_bgr)
-        center = (int(round(b.u_px)), int(round(b.v_px)))
-        axes = (max(int(round(b.w_px / 2)), 1), max(int(round(b.h_px / 2)), 1))
+        center = (round(b.u_px), round(b.v_px))
+        axes = (max(round(b.w_px / 2), 1), max(round(b.h_px / 2), 1))
         if b.ellipse:
             cv2.ellipse(color, center, axes, 0.0, 0.0, 360.0, col, -1)
         else:
@@ -390,7 +390,7 @@ class BarrelRenderer:
         vd1 = int(min(a_v * (b.v_px + b.h_px / 2) + b_v + 1, d.height_px))
         if ud0 < ud1 and vd0 < vd1:
             roi = depth[vd0:vd1, ud0:ud1]
-            mm = int(round(b.depth_m * 1000))
+            mm = round(b.depth_m * 1000)
             roi[(roi == 0) | (roi > mm)] = mm
 
 
