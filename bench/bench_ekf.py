@@ -20,11 +20,11 @@ import numpy as np
 import structlog
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parents[1] / "tests" / "estimation"))
-from estim_synth import SynthConfig, generate  # noqa: E402
-from hal.samples import AnchorFix, GyroSample, HeadingSample, PoseSample  # noqa: E402
+from estim_synth import SynthConfig, generate
 
-from driftd.estimation.circle import RadiusEstimator, kasa_fit, resilient_fit  # noqa: E402
-from driftd.estimation.core import EstimatorCore  # noqa: E402
+from driftd.estimation.circle import RadiusEstimator, kasa_fit, resilient_fit
+from driftd.estimation.core import EstimatorCore
+from hal.samples import AnchorFix, GyroSample, HeadingSample, PoseSample
 
 structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
 
@@ -77,8 +77,8 @@ def run_filterpy(core, seq, t0, x0, P0):
         f.predict()
         y, H, R = measurement(model, f.x, m, mem, core.anchors)
         cache["H"], cache["y"] = H, y
-        z = y  # h(x) := z - y, so filterpy's residual z - h(x) is exactly the model's wrapped innovation
-        f.update(z, lambda _x: cache["H"], lambda _x: z - cache["y"], R=R)
+        # z := y and h(x) := z - y = 0, so filterpy's residual z - h(x) is exactly the model's wrapped innovation
+        f.update(y, lambda _x: cache["H"], lambda _x: np.zeros_like(cache["y"]), R=R)
     return time.perf_counter() - start, f.x.copy()
 
 
@@ -103,7 +103,9 @@ def main() -> None:
     print(f"measurements: {n} (predict + update each), model 'drift' n=10")
     print(f"driftd Ekf      : {best_ours / n * 1e6:6.1f} us per measurement")
     print(f"filterpy EKF    : {best_fp / n * 1e6:6.1f} us per measurement")
-    print(f"ratio filterpy/driftd: {best_fp / best_ours:.2f}x; final state max |diff| {np.abs(x_ours - x_fp).max():.2e}")
+    print(
+        f"ratio filterpy/driftd: {best_fp / best_ours:.2f}x; final state max |diff| {np.abs(x_ours - x_fp).max():.2e}"
+    )
 
     # model cost alone (shared by both), to show what the engines spend on algebra
     xs = x0.copy()
@@ -124,8 +126,10 @@ def main() -> None:
         for m in meas:
             c.fuse(m)
         best = min(best, time.perf_counter() - start)
-    print(f"EstimatorCore.fuse (all bookkeeping, gates, 100 Hz radius + sideslip): {best / len(meas) * 1e6:.1f} us "
-          f"per measurement, {len(meas) / best:.0f} measurements/s")
+    print(
+        f"EstimatorCore.fuse (all bookkeeping, gates, 100 Hz radius + sideslip): {best / len(meas) * 1e6:.1f} us "
+        f"per measurement, {len(meas) / best:.0f} measurements/s"
+    )
     start = time.perf_counter()
     for _ in range(1000):
         c.estimate(c.t_ns + 75_000_000)
@@ -135,9 +139,11 @@ def main() -> None:
     phi = np.linspace(0, 2.07, 150)
     pts = np.c_[np.cos(phi), np.sin(phi)] + rng.normal(0, 0.02, (150, 2))
     pts[rng.choice(150, 15, replace=False)] += 0.6
-    for label, fn in (("kasa_fit", lambda: kasa_fit(pts)),
-                      ("resilient_fit cold, Huber only", lambda: resilient_fit(pts, cut_factor=None)),
-                      ("resilient_fit cold, Huber + Tukey", lambda: resilient_fit(pts))):
+    for label, fn in (
+        ("kasa_fit", lambda: kasa_fit(pts)),
+        ("resilient_fit cold, Huber only", lambda: resilient_fit(pts, cut_factor=None)),
+        ("resilient_fit cold, Huber + Tukey", lambda: resilient_fit(pts)),
+    ):
         start = time.perf_counter()
         for _ in range(2000):
             fit = fn()
@@ -146,8 +152,10 @@ def main() -> None:
     start = time.perf_counter()
     for _ in range(2000):
         fit = resilient_fit(pts, warm=warm)
-    print(f"{'resilient_fit warm, Huber + Tukey':36s} N=150: {(time.perf_counter() - start) / 2000 * 1e6:6.1f} us "
-          f"({fit.iterations} it)")
+    print(
+        f"{'resilient_fit warm, Huber + Tukey':36s} N=150: {(time.perf_counter() - start) / 2000 * 1e6:6.1f} us "
+        f"({fit.iterations} it)"
+    )
     est = RadiusEstimator(150)
     phi = np.arange(3000) * 0.01382
     track = np.c_[np.cos(phi), np.sin(phi)] + rng.normal(0, 0.01, (3000, 2))

@@ -91,8 +91,9 @@ def kasa_fit(points: np.ndarray) -> CircleFit:
     return _FAILED if p is None else _circle(p, 0, a.shape[0])
 
 
-def irls(a: np.ndarray, b: np.ndarray, lam: float, warm: np.ndarray | None,
-         max_iter: int = 30, tol: float = 1e-7) -> tuple[np.ndarray | None, int, int]:
+def irls(
+    a: np.ndarray, b: np.ndarray, lam: float, warm: np.ndarray | None, max_iter: int = 30, tol: float = 1e-7
+) -> tuple[np.ndarray | None, int, int]:
     """Huber-IRLS on the linear model ``b ~ a p``: returns (p, iterations, inliers); p None when singular.
 
     Weights w_t = 1 inside the threshold delta = lam/2, delta / |e_t| outside: the stationarity condition of the
@@ -124,8 +125,9 @@ def irls(a: np.ndarray, b: np.ndarray, lam: float, warm: np.ndarray | None,
     return p, max_iter, inliers
 
 
-def polish(a: np.ndarray, b: np.ndarray, cut: float, p: np.ndarray, max_iter: int = 10,
-           tol: float = 1e-7) -> tuple[np.ndarray, int, int]:
+def polish(
+    a: np.ndarray, b: np.ndarray, cut: float, p: np.ndarray, max_iter: int = 10, tol: float = 1e-7
+) -> tuple[np.ndarray, int, int]:
     """Tukey-biweight IRLS from the Huber solution ``p``: weights (1 - (e/cut)^2)^2 inside ``cut``, 0 outside.
 
     Beyond the paper. The Huber loss bounds an outlier's influence but does not remove it, and on a 2 rad arc the
@@ -156,9 +158,12 @@ DEFAULT_CUT_FACTOR = 4.0
 """Tukey cut-off of :func:`polish` in units of the Huber threshold lam/2 (0.2 m^2 = ~10 cm at r = 1 m)."""
 
 
-def resilient_fit(points: np.ndarray, lam: float | None = None,
-                  warm: CircleFit | tuple[float, float, float] | None = None,
-                  cut_factor: float | None = DEFAULT_CUT_FACTOR) -> CircleFit:
+def resilient_fit(
+    points: np.ndarray,
+    lam: float | None = None,
+    warm: CircleFit | tuple[float, float, float] | None = None,
+    cut_factor: float | None = DEFAULT_CUT_FACTOR,
+) -> CircleFit:
     """The paper's resilient circle fit (Huber threshold ``lam/2``, ``lam`` in m^2; default
     :data:`DEFAULT_LAM_M2`). ``warm``: a previous :class:`CircleFit` or (x0, y0, c) to start IRLS from
     (Kasa's solution otherwise). ``cut_factor``: then :func:`polish` with a Tukey cut-off of
@@ -194,8 +199,9 @@ class RadiusEstimator:
     and its Huber variant are biased low on short noisy arcs, so the radius loop must not act before.
     """
 
-    def __init__(self, window: int = 150, lam: float = DEFAULT_LAM_M2,
-                 cut_factor: float | None = DEFAULT_CUT_FACTOR) -> None:
+    def __init__(
+        self, window: int = 150, lam: float = DEFAULT_LAM_M2, cut_factor: float | None = DEFAULT_CUT_FACTOR
+    ) -> None:
         if window < 3:
             raise ValueError(f"radius window must hold at least 3 points, got {window}")
         if not (math.isfinite(lam) and lam > 0.0):

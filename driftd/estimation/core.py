@@ -22,7 +22,6 @@ from typing import Any
 
 import numpy as np
 import structlog
-from hal.samples import ActuatorFeedback, AnchorFix, GyroSample, HeadingSample, PoseSample
 
 from driftd.estimation.circle import RadiusEstimator
 from driftd.estimation.ekf import Ekf, chi2_quantile
@@ -32,6 +31,7 @@ from driftd.estimation.paper_model import PaperModel, anchor_to_car
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.sideslip import ResilientSideslip
 from driftd.estimation.zed_frame import ZedFrame
+from hal.samples import ActuatorFeedback, AnchorFix, GyroSample, HeadingSample, PoseSample
 
 __all__ = ["EstimatorCore", "EstimatorParams"]
 
@@ -65,14 +65,18 @@ class EstimatorCore:
         self.resets = 0
         self.zed_reframes = 0
         self._gate = {
-            ("zed", 2): chi2_quantile(p.gate_prob_zed, 2), ("zed", 3): chi2_quantile(p.gate_prob_zed, 3),
-            ("anchor", 2): chi2_quantile(p.gate_prob_anchor, 2), ("anchor_pos", 2): chi2_quantile(p.gate_prob_anchor, 2),
-            ("heading", 1): chi2_quantile(p.gate_prob_heading, 1), ("gyro", 1): chi2_quantile(p.gate_prob_gyro, 1),
+            ("zed", 2): chi2_quantile(p.gate_prob_zed, 2),
+            ("zed", 3): chi2_quantile(p.gate_prob_zed, 3),
+            ("anchor", 2): chi2_quantile(p.gate_prob_anchor, 2),
+            ("anchor_pos", 2): chi2_quantile(p.gate_prob_anchor, 2),
+            ("heading", 1): chi2_quantile(p.gate_prob_heading, 1),
+            ("gyro", 1): chi2_quantile(p.gate_prob_gyro, 1),
         }
         self._step_ns = int(p.max_predict_step_s * 1e9)
-        self._tick_ns = int(round(1e9 / p.radius_rate_hz))
-        self.radius = RadiusEstimator(max(3, round(p.radius_window_s * p.radius_rate_hz)), p.radius_lam_m2,
-                                      p.radius_tukey_cut or None)
+        self._tick_ns = round(1e9 / p.radius_rate_hz)
+        self.radius = RadiusEstimator(
+            max(3, round(p.radius_window_s * p.radius_rate_hz)), p.radius_lam_m2, p.radius_tukey_cut or None
+        )
         self.sideslip = ResilientSideslip(p.sideslip_h_rad_s)
         self._F = np.eye(self.model.n)  # output predictor's own work arrays: estimate() never touches the filter
         self._Q = np.zeros((self.model.n, self.model.n))
@@ -243,15 +247,20 @@ class EstimatorCore:
         o = self.model.outputs(x, self.ekf.P, self.mem, m.t_ns)
         if isinstance(self.model, DriftModel):
             # fold the estimated drift into the new nominal frame; the offsets restart at zero
-            from driftd.estimation.models import DX, DY, DA
+            from driftd.estimation.models import DA, DX, DY
+
             x[DX] = x[DY] = x[DA] = 0.0
         self.mem.zed_frame = ZedFrame.from_pose(m, o.x_m, o.y_m, o.psi_rad, self.model.zed_lever)
         self.model.on_zed_frame(self.ekf.x, self.ekf.P)
         self._zed_reject_run = 0
 
     def _fuse_anchor(self, m: AnchorFix) -> str:
-        if not _finite(m.range_m, m.bearing_rad, m.range_var_m2, m.bearing_var_rad2) or m.range_m <= 0.0 \
-                or m.range_var_m2 < 0.0 or m.bearing_var_rad2 < 0.0:
+        if (
+            not _finite(m.range_m, m.bearing_rad, m.range_var_m2, m.bearing_var_rad2)
+            or m.range_m <= 0.0
+            or m.range_var_m2 < 0.0
+            or m.bearing_var_rad2 < 0.0
+        ):
             return self._ignore("anchor", "non_finite")
         if m.anchor_id >= len(self.anchors) or m.anchor_id < -1:
             return self._ignore("anchor", "unknown_anchor")
@@ -298,7 +307,9 @@ class EstimatorCore:
 
     def _try_initialise(self, m: AnchorFix) -> str:
         mem = self.mem
-        if not (math.isfinite(mem.heading_rad) and 0 <= m.t_ns - mem.heading_t_ns <= self.p.init_heading_max_age_s * 1e9):
+        if not (
+            math.isfinite(mem.heading_rad) and 0 <= m.t_ns - mem.heading_t_ns <= self.p.init_heading_max_age_s * 1e9
+        ):
             return self._ignore("anchor", "no_heading_for_init")
         if m.anchor_id == -1 and len(self.anchors) > 1:
             return self._ignore("anchor", "ambiguous_before_init")
@@ -313,8 +324,13 @@ class EstimatorCore:
         dt = (m.t_ns - t0) * 1e-9
         if dt < self.p.init_baseline_s:
             return self._ignore("anchor", "initialising")
-        var = np.diag([max(m.range_var_m2, self.p.anchor_range_std_min_m**2),
-                       max(m.bearing_var_rad2, self.p.anchor_bearing_std_min_rad**2), self.p.heading_std_rad**2])
+        var = np.diag(
+            [
+                max(m.range_var_m2, self.p.anchor_range_std_min_m**2),
+                max(m.bearing_var_rad2, self.p.anchor_bearing_std_min_rad**2),
+                self.p.heading_std_rad**2,
+            ]
+        )
         C = J @ var @ J.T
         # the chord's direction is the velocity's half-way through the baseline: rotate it on by rate * dt / 2
         vx, vy = (cx - x0) / dt, (cy - y0) / dt
@@ -330,8 +346,14 @@ class EstimatorCore:
         self._next_tick_ns = m.t_ns
         self._first_fix = None
         self.anchor_fused_by_id[aid] += 1
-        self.log.info("estimator_initialised", model=self.model.name, x_m=round(cx, 3), y_m=round(cy, 3),
-                      psi_rad=round(psi, 3), speed_m_s=round(math.hypot(vx, vy), 3))
+        self.log.info(
+            "estimator_initialised",
+            model=self.model.name,
+            x_m=round(cx, 3),
+            y_m=round(cy, 3),
+            psi_rad=round(psi, 3),
+            speed_m_s=round(math.hypot(vx, vy), 3),
+        )
         return self._count("anchor", True)
 
     # -- output ----------------------------------------------------------------------------------------------
@@ -356,15 +378,33 @@ class EstimatorCore:
         fit = self.radius.last
         values = (o.x_m, o.y_m, o.vx_m_s, o.vy_m_s, o.psi_rad, beta, o.beta_var_rad2, o.pos_var_m2)
         return Estimate(
-            t_ns=t, x_m=o.x_m, y_m=o.y_m, vx_m_s=o.vx_m_s, vy_m_s=o.vy_m_s, speed_m_s=o.speed_m_s,
-            theta_rad=o.theta_rad, psi_rad=o.psi_rad, yaw_rate_rad_s=o.yaw_rate_rad_s, beta_rad=beta,
-            beta_var_rad2=o.beta_var_rad2, pos_var_m2=o.pos_var_m2, radius_m=fit.r_m, circle_x0_m=fit.x0_m,
-            circle_y0_m=fit.y0_m, radius_ready=self.radius.ready and fit.ok, last_fix_ns=self.last_fix_ns,
+            t_ns=t,
+            x_m=o.x_m,
+            y_m=o.y_m,
+            vx_m_s=o.vx_m_s,
+            vy_m_s=o.vy_m_s,
+            speed_m_s=o.speed_m_s,
+            theta_rad=o.theta_rad,
+            psi_rad=o.psi_rad,
+            yaw_rate_rad_s=o.yaw_rate_rad_s,
+            beta_rad=beta,
+            beta_var_rad2=o.beta_var_rad2,
+            pos_var_m2=o.pos_var_m2,
+            radius_m=fit.r_m,
+            circle_x0_m=fit.x0_m,
+            circle_y0_m=fit.y0_m,
+            radius_ready=self.radius.ready and fit.ok,
+            last_fix_ns=self.last_fix_ns,
             valid=_finite(*values),
         )
 
     def summary(self) -> dict[str, Any]:
         """Counters for the 1 Hz diagnostics: per source fused/rejected/ignored, ignore reasons, resets."""
-        return {"sources": {k: dict(v) for k, v in self.counters.items()}, "ignored_by_reason": dict(self.ignore_reasons),
-                "anchor_fused_by_id": list(self.anchor_fused_by_id), "resets": self.resets,
-                "zed_reframes": self.zed_reframes, "initialised": self.initialised}
+        return {
+            "sources": {k: dict(v) for k, v in self.counters.items()},
+            "ignored_by_reason": dict(self.ignore_reasons),
+            "anchor_fused_by_id": list(self.anchor_fused_by_id),
+            "resets": self.resets,
+            "zed_reframes": self.zed_reframes,
+            "initialised": self.initialised,
+        }

@@ -81,9 +81,16 @@ def _inv_small(s: np.ndarray) -> np.ndarray | None:
         det = a * A + b * B + c * C
         if not (det > 0.0 and math.isfinite(det)):
             return None
-        return np.array([[A, -(b * i - c * h), b * f - c * e],
-                         [B, a * i - c * g, -(a * f - c * d)],
-                         [C, -(a * h - b * g), a * e - b * d]]) / det
+        return (
+            np.array(
+                [
+                    [A, -(b * i - c * h), b * f - c * e],
+                    [B, a * i - c * g, -(a * f - c * d)],
+                    [C, -(a * h - b * g), a * e - b * d],
+                ]
+            )
+            / det
+        )
     try:
         return np.linalg.inv(s)
     except np.linalg.LinAlgError:

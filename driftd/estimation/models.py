@@ -24,11 +24,11 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from hal.samples import AnchorFix, PoseSample
 
 from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi, wrap
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.zed_frame import ZedFrame
+from hal.samples import AnchorFix, PoseSample
 
 X, Y, VX, VY, PSI, W, BG, DX, DY, DA = range(10)
 
@@ -76,8 +76,9 @@ class Outputs:
     pos_var_m2: float
 
 
-def anchor_range_bearing(x: float, y: float, psi: float, lever: tuple[float, float],
-                         ax: float, ay: float) -> tuple[float, float, float, float, float, float]:
+def anchor_range_bearing(
+    x: float, y: float, psi: float, lever: tuple[float, float], ax: float, ay: float
+) -> tuple[float, float, float, float, float, float]:
     """Predicted (range, bearing) from the camera at body ``lever`` to anchor (ax, ay), bearing positive right.
 
     Returns (range, bearing, dx, dy, sx, sy): (dx, dy) the ground vector camera -> anchor and (sx, sy) the
@@ -191,10 +192,10 @@ class DriftModel:
         """The nominal frame was just fixed from the current estimate: the offsets are 0 and their errors are the
         position and heading errors of that estimate (hence fully correlated with them)."""
         x[DX] = x[DY] = x[DA] = 0.0
-        P[DX:DA + 1, :] = 0.0
-        P[:, DX:DA + 1] = 0.0
-        P[DX:DY + 1, :] = P[X:Y + 1, :]
-        P[:, DX:DY + 1] = P[:, X:Y + 1]
+        P[DX : DA + 1, :] = 0.0
+        P[:, DX : DA + 1] = 0.0
+        P[DX : DY + 1, :] = P[X : Y + 1, :]
+        P[:, DX : DY + 1] = P[:, X : Y + 1]
         P[DA, :] = P[PSI, :]
         P[:, DA] = P[:, PSI]
         # a little independent slack so the block stays positive definite
@@ -251,7 +252,8 @@ class DriftModel:
         rho2 = rng * rng
         d_r = dx * s - dy * c
         d_f = dx * c + dy * s
-        # d(range)/d(d) = d/|d|; d(bearing)/d(d) = (d_f (s, -c) - d_r (c, s)) / rho^2; d(d)/d(p) = -I, d/dpsi = -(sx, sy)
+        # d(range)/d(d) = d/|d|; d(bearing)/d(d) = (d_f (s, -c) - d_r (c, s)) / rho^2;
+        # d(d)/d(p) = -I, d(d)/d(psi) = -(sx, sy)
         gr_x, gr_y = dx / rng, dy / rng
         gb_x = (d_f * s - d_r * c) / rho2
         gb_y = (-d_f * c - d_r * s) / rho2
@@ -273,9 +275,25 @@ class DriftModel:
         if v2 > 1e-6:
             jx, jy = -vy / v2, vx / v2
             # J = (jx, jy, -1) on (vx, vy, psi)
-            beta_var = (jx * jx * P[VX, VX] + 2 * jx * jy * P[VX, VY] + jy * jy * P[VY, VY]
-                        - 2 * (jx * P[VX, PSI] + jy * P[VY, PSI]) + P[PSI, PSI])
+            beta_var = (
+                jx * jx * P[VX, VX]
+                + 2 * jx * jy * P[VX, VY]
+                + jy * jy * P[VY, VY]
+                - 2 * (jx * P[VX, PSI] + jy * P[VY, PSI])
+                + P[PSI, PSI]
+            )
         else:
             beta_var = math.pi**2
-        return Outputs(float(x[X]), float(x[Y]), float(vx), float(vy), math.sqrt(v2), theta, float(psi), float(x[W]),
-                       wrap(theta - psi), float(beta_var), 0.5 * float(P[X, X] + P[Y, Y]))
+        return Outputs(
+            float(x[X]),
+            float(x[Y]),
+            float(vx),
+            float(vy),
+            math.sqrt(v2),
+            theta,
+            float(psi),
+            float(x[W]),
+            wrap(theta - psi),
+            float(beta_var),
+            0.5 * float(P[X, X] + P[Y, Y]),
+        )

@@ -15,11 +15,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from hal.samples import AnchorFix, PoseSample
 
 from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi, wrap
 from driftd.estimation.models import InitFix, Outputs, SensorMemory
 from driftd.estimation.params import EstimatorParams
+from hal.samples import AnchorFix, PoseSample
 
 X, Y, TH, V = range(4)
 
@@ -106,20 +106,36 @@ class PaperModel:
         if not math.isfinite(psi):
             return None
         (cx, cy), J = anchor_to_car(fix.range_m, fix.bearing_rad, psi, self.cam_lever, anchor_xy)
-        var = np.diag([max(fix.range_var_m2, self.p.anchor_range_std_min_m**2),
-                       max(fix.bearing_var_rad2, self.p.anchor_bearing_std_min_rad**2), self.p.heading_std_rad**2])
+        var = np.diag(
+            [
+                max(fix.range_var_m2, self.p.anchor_range_std_min_m**2),
+                max(fix.bearing_var_rad2, self.p.anchor_bearing_std_min_rad**2),
+                self.p.heading_std_rad**2,
+            ]
+        )
         return np.array([cx - x[X], cy - x[Y]]), self._H_pos, J @ var @ J.T
 
     def outputs(self, x: np.ndarray, P: np.ndarray, mem: SensorMemory, t_ns: int) -> Outputs:
         th, v = float(x[TH]), float(x[V])
         psi = held_heading(mem, t_ns)
-        return Outputs(float(x[X]), float(x[Y]), v * math.cos(th), v * math.sin(th), abs(v), th, psi,
-                       v * self.inv_r, wrap(th - psi), float(P[TH, TH]) + self.p.heading_std_rad**2,
-                       0.5 * float(P[X, X] + P[Y, Y]))
+        return Outputs(
+            float(x[X]),
+            float(x[Y]),
+            v * math.cos(th),
+            v * math.sin(th),
+            abs(v),
+            th,
+            psi,
+            v * self.inv_r,
+            wrap(th - psi),
+            float(P[TH, TH]) + self.p.heading_std_rad**2,
+            0.5 * float(P[X, X] + P[Y, Y]),
+        )
 
 
-def anchor_to_car(range_m: float, bearing_rad: float, psi_rad: float, lever: tuple[float, float],
-                  anchor_xy: tuple[float, float]) -> tuple[tuple[float, float], np.ndarray]:
+def anchor_to_car(
+    range_m: float, bearing_rad: float, psi_rad: float, lever: tuple[float, float], anchor_xy: tuple[float, float]
+) -> tuple[tuple[float, float], np.ndarray]:
     """The car centre from an anchor fix (paper eqs. relative coordinate / global car coordinate) and the 2x3
     Jacobian of it with respect to (range, bearing, psi). Used for the paper model and for initialisation."""
     sa, ca = math.sin(bearing_rad), math.cos(bearing_rad)

@@ -14,16 +14,25 @@ from hal.params import param
 
 @dataclass(frozen=True, slots=True)
 class EstimatorParams:
-    model: str = param("drift", choices=("drift", "paper"),
-                       doc="'drift': x, y, vx, vy, psi, yaw rate, gyro bias, ZED frame offsets; 'paper': x, y, theta, v")
+    model: str = param(
+        "drift",
+        choices=("drift", "paper"),
+        doc="'drift': x, y, vx, vy, psi, yaw rate, gyro bias, ZED frame offsets; 'paper': x, y, theta, v",
+    )
     use_zed: bool = param(True, doc="fuse ZED poses (False: anchor-only, for comparisons)")
     use_anchor: bool = param(True, doc="fuse anchor fixes after initialisation (False: ZED-only after the first fix)")
     use_heading: bool = param(True, doc="fuse the AHRS heading")
     use_gyro: bool = param(True, doc="fuse the gyro yaw rate")
-    anchors_xy_m: tuple[tuple[float, float], ...] = param(((0.0, 0.0),), doc="known anchor positions, ground (east, north) m")
+    anchors_xy_m: tuple[tuple[float, float], ...] = param(
+        ((0.0, 0.0),), doc="known anchor positions, ground (east, north) m"
+    )
     zed_lever_m: tuple[float, float] = param((0.0, -0.10), doc="ZED camera on the car, body (right, forward) m")
-    d435_lever_m: tuple[float, float] = param((0.0, 0.15), doc="D435i colour camera on the car, body (right, forward) m")
-    zed_pos_std_m: float = param(0.01, gt=0.0, le=1.0, doc="ZED position noise per axis (floor over its reported variance)")
+    d435_lever_m: tuple[float, float] = param(
+        (0.0, 0.15), doc="D435i colour camera on the car, body (right, forward) m"
+    )
+    zed_pos_std_m: float = param(
+        0.01, gt=0.0, le=1.0, doc="ZED position noise per axis (floor over its reported variance)"
+    )
     zed_yaw_std_rad: float = param(0.01, gt=0.0, le=1.0, doc="ZED yaw noise")
     zed_fuse_yaw: bool = param(True, doc="fuse the ZED yaw too (observes the ZED frame yaw offset against the AHRS)")
     gyro_std_rad_s: float = param(0.01, gt=0.0, le=1.0, doc="gyro yaw-rate noise")
@@ -31,7 +40,9 @@ class EstimatorParams:
     anchor_range_std_min_m: float = param(0.005, gt=0.0, le=1.0, doc="floor on the detector's range std")
     anchor_bearing_std_min_rad: float = param(0.002, gt=0.0, le=1.0, doc="floor on the detector's bearing std")
     q_accel_along_m2_s3: float = param(0.5, gt=0.0, doc="drift model: acceleration noise along the velocity")
-    q_accel_cross_m2_s3: float = param(0.005, gt=0.0, doc="drift model: acceleration noise across the velocity (beta rate)")
+    q_accel_cross_m2_s3: float = param(
+        0.005, gt=0.0, doc="drift model: acceleration noise across the velocity (beta rate)"
+    )
     q_yaw_accel_rad2_s3: float = param(1.0, gt=0.0, doc="drift model: yaw acceleration noise")
     q_gyro_bias_rad2_s: float = param(1e-6, gt=0.0, doc="drift model: gyro bias random walk")
     q_zed_xy_m2_s: float = param(2e-5, ge=0.0, doc="drift model: ZED frame translation random walk")
@@ -48,9 +59,12 @@ class EstimatorParams:
     reinit_after_anchor_rejections: int = param(120, ge=1, doc="consecutive anchor rejections that restart the filter")
     radius_window_s: float = param(1.5, gt=0.0, le=10.0, doc="trajectory memory of the radius estimator")
     radius_rate_hz: float = param(100.0, gt=0.0, le=1000.0, doc="rate at which fused positions feed it")
-    radius_lam_m2: float = param(0.1, gt=0.0, doc="l1 weight lambda of the resilient circle fit (Huber threshold lam/2)")
-    radius_tukey_cut: float = param(4.0, ge=0.0, le=100.0,
-                                    doc="Tukey polish cut-off after the Huber fit, in units of lam/2 (0: paper's Huber only)")
+    radius_lam_m2: float = param(
+        0.1, gt=0.0, doc="l1 weight lambda of the resilient circle fit (Huber threshold lam/2)"
+    )
+    radius_tukey_cut: float = param(
+        4.0, ge=0.0, le=100.0, doc="Tukey polish cut-off after the Huber fit, in units of lam/2 (0: paper's Huber only)"
+    )
     sideslip_h_rad_s: float = param(5.0, gt=0.0, doc="resilient sideslip: velocity-angle change-rate threshold h")
     beta_source: str = param("resilient", choices=("resilient", "ekf"), doc="what Estimate.beta_rad reports")
     paper_radius_m: float = param(1.0, gt=0.0, doc="paper model: desired radius r in theta' = v / r")

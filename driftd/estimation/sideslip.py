@@ -3,7 +3,8 @@
 Given the filter's velocity (vx, vy) and heading psi at t_k, the raw velocity angle theta_k = atan2(vy, vx) is
 accepted when it moved by less than ``h * dt`` from the previous *raw* angle (the paper's inequality compares the two
 raw estimates, so an isolated outlier costs two predicted steps and the estimator recovers by itself); otherwise the
-angle is predicted with the circular drift dynamic theta_k = theta_{k-1} + (v / r) dt from the last output. beta = wrap(theta - psi). Every angle difference is
+angle is predicted with the circular drift dynamic theta_k = theta_{k-1} + (v / r) dt from the last output.
+beta = wrap(theta - psi). Every angle difference is
 wrapped, so the +-pi seam of atan2 never looks like a jump.
 
 ``h`` (rad/s) must exceed the steady velocity-direction rate v/r (1.38 rad/s at the paper's operating point):

@@ -20,9 +20,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from hal.samples import PoseSample
-
 from driftd.estimation.frames import body_to_ground, wrap
+from hal.samples import PoseSample
 
 
 @dataclass(frozen=True, slots=True)
@@ -39,8 +38,9 @@ class ZedFrame:
         return wrap(self.a_rad + 0.5 * math.pi)
 
     @staticmethod
-    def from_pose(pose: PoseSample, car_x_m: float, car_y_m: float, psi_rad: float,
-                  lever_m: tuple[float, float]) -> ZedFrame:
+    def from_pose(
+        pose: PoseSample, car_x_m: float, car_y_m: float, psi_rad: float, lever_m: tuple[float, float]
+    ) -> ZedFrame:
         """The frame that puts ``pose`` exactly at the car's known position and heading at ``pose.t_ns``."""
         psi0 = wrap(psi_rad - pose.yaw_rad)
         a = psi0 - 0.5 * math.pi
@@ -49,22 +49,38 @@ class ZedFrame:
         c, s = math.cos(a), math.sin(a)
         return ZedFrame(cam_x - (c * pose.x_m - s * pose.y_m), cam_y - (s * pose.x_m + c * pose.y_m), wrap(a))
 
-    def camera_ground(self, x_zed_m: float, y_zed_m: float, dx_m: float = 0.0, dy_m: float = 0.0,
-                      dyaw_rad: float = 0.0) -> tuple[float, float]:
+    def camera_ground(
+        self, x_zed_m: float, y_zed_m: float, dx_m: float = 0.0, dy_m: float = 0.0, dyaw_rad: float = 0.0
+    ) -> tuple[float, float]:
         """A ZED-frame camera position in ground axes, with the drift offsets added to the frame."""
         a = self.a_rad + dyaw_rad
         c, s = math.cos(a), math.sin(a)
         return self.ox_m + dx_m + c * x_zed_m - s * y_zed_m, self.oy_m + dy_m + s * x_zed_m + c * y_zed_m
 
-    def car_position(self, pose: PoseSample, psi_rad: float, lever_m: tuple[float, float],
-                     dx_m: float = 0.0, dy_m: float = 0.0, dyaw_rad: float = 0.0) -> tuple[float, float]:
+    def car_position(
+        self,
+        pose: PoseSample,
+        psi_rad: float,
+        lever_m: tuple[float, float],
+        dx_m: float = 0.0,
+        dy_m: float = 0.0,
+        dyaw_rad: float = 0.0,
+    ) -> tuple[float, float]:
         """The car centre in ground from a ZED pose and the car heading ``psi_rad`` (the paper's T0/T equation)."""
         cx, cy = self.camera_ground(pose.x_m, pose.y_m, dx_m, dy_m, dyaw_rad)
         lx, ly = body_to_ground(lever_m[0], lever_m[1], psi_rad)
         return cx - lx, cy - ly
 
-    def predict_pose(self, car_x_m: float, car_y_m: float, psi_rad: float, lever_m: tuple[float, float],
-                     dx_m: float = 0.0, dy_m: float = 0.0, dyaw_rad: float = 0.0) -> tuple[float, float, float]:
+    def predict_pose(
+        self,
+        car_x_m: float,
+        car_y_m: float,
+        psi_rad: float,
+        lever_m: tuple[float, float],
+        dx_m: float = 0.0,
+        dy_m: float = 0.0,
+        dyaw_rad: float = 0.0,
+    ) -> tuple[float, float, float]:
         """What the ZED should report (x, y, yaw in its own frame) for a car state: the EKF's measurement function."""
         lx, ly = body_to_ground(lever_m[0], lever_m[1], psi_rad)
         qx = car_x_m + lx - self.ox_m - dx_m

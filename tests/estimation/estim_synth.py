@@ -13,6 +13,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+
 from hal.samples import AnchorFix, GyroSample, HeadingSample, PoseSample
 
 NS = 1_000_000_000
@@ -86,21 +87,32 @@ class SynthRun:
         w = c.speed_m_s / c.radius_m
         phi = c.phi0_rad + w * t
         theta = phi + 0.5 * math.pi
-        return Truth(t_ns, c.centre[0] + c.radius_m * math.cos(phi), c.centre[1] + c.radius_m * math.sin(phi),
-                     c.speed_m_s * math.cos(theta), c.speed_m_s * math.sin(theta), _wrap(theta - c.beta_rad), w,
-                     c.beta_rad)
+        return Truth(
+            t_ns,
+            c.centre[0] + c.radius_m * math.cos(phi),
+            c.centre[1] + c.radius_m * math.sin(phi),
+            c.speed_m_s * math.cos(theta),
+            c.speed_m_s * math.sin(theta),
+            _wrap(theta - c.beta_rad),
+            w,
+            c.beta_rad,
+        )
 
 
 def generate(cfg: SynthConfig) -> SynthRun:
     rng = np.random.default_rng(cfg.seed)
     run = SynthRun(cfg)
-    inj = {"zed_outliers": 0, "anchor_outliers": 0, "nonfinite": {"zed": 0, "anchor": 0, "gyro": 0, "heading": 0},
-           "tracking_lost": 0}
+    inj = {
+        "zed_outliers": 0,
+        "anchor_outliers": 0,
+        "nonfinite": {"zed": 0, "anchor": 0, "gyro": 0, "heading": 0},
+        "tracking_lost": 0,
+    }
     out: list = []
     end_ns = T0_NS + int(cfg.duration_s * NS)
 
     def times(rate_hz: float, phase_ns: int):
-        period = int(round(NS / rate_hz))
+        period = round(NS / rate_hz)
         t = T0_NS + phase_ns
         while t < end_ns:
             yield t
@@ -173,8 +185,11 @@ def generate(cfg: SynthConfig) -> SynthRun:
                 inj["anchor_outliers"] += 1
             elif nonfinite("anchor"):
                 zr = math.nan
-            out.append(AnchorFix(t, t + 45_000_000, aid if cfg.report_anchor_id else -1, zr, zb, sd_r**2,
-                                 cfg.bearing_noise_rad**2))
+            out.append(
+                AnchorFix(
+                    t, t + 45_000_000, aid if cfg.report_anchor_id else -1, zr, zb, sd_r**2, cfg.bearing_noise_rad**2
+                )
+            )
     out.sort(key=lambda m: m.t_ns)
     run.measurements = out
     run.injected = inj
@@ -200,10 +215,20 @@ def run_core(run: SynthRun, core, eval_period_ns: int = 10_000_000, skip_s: floa
             if est.valid:
                 tr = run.truth(next_eval)
                 r_err = abs(est.radius_m - run.cfg.radius_m) if est.radius_ready else math.nan
-                c_err = (math.hypot(est.circle_x0_m - run.cfg.centre[0], est.circle_y0_m - run.cfg.centre[1])
-                         if est.radius_ready else math.nan)
-                rows.append(((next_eval - T0_NS) / NS, math.hypot(est.x_m - tr.x, est.y_m - tr.y),
-                             abs(_wrap(est.beta_rad - tr.beta)), r_err, c_err))
+                c_err = (
+                    math.hypot(est.circle_x0_m - run.cfg.centre[0], est.circle_y0_m - run.cfg.centre[1])
+                    if est.radius_ready
+                    else math.nan
+                )
+                rows.append(
+                    (
+                        (next_eval - T0_NS) / NS,
+                        math.hypot(est.x_m - tr.x, est.y_m - tr.y),
+                        abs(_wrap(est.beta_rad - tr.beta)),
+                        r_err,
+                        c_err,
+                    )
+                )
             next_eval += eval_period_ns
         core.fuse(m)
     a = np.array(rows) if rows else np.zeros((0, 5))

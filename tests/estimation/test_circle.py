@@ -15,7 +15,7 @@ def arc(n=150, r=1.0, centre=(0.3, -0.2), span=2.07, noise=0.02, outlier_frac=0.
     rng = np.random.default_rng(seed)
     phi = np.linspace(0.0, span, n)
     pts = np.c_[centre[0] + r * np.cos(phi), centre[1] + r * np.sin(phi)] + rng.normal(0, noise, (n, 2))
-    k = rng.choice(n, int(round(outlier_frac * n)), replace=False)
+    k = rng.choice(n, round(outlier_frac * n), replace=False)
     radial = np.c_[np.cos(phi[k]), np.sin(phi[k])]
     pts[k] += radial * rng.uniform(0.4, 1.2, (k.size, 1)) + rng.normal(0, 0.1, (k.size, 2))
     return pts
@@ -47,8 +47,17 @@ def test_resilient_fit_holds_the_radius_where_kasa_breaks(seed):
 def test_outliers_cost_the_polished_fit_nothing_and_the_paper_fit_little():
     err = {}
     for key, frac, cut in (("clean", 0.0, 4.0), ("polished", 0.1, 4.0), ("huber", 0.1, None), ("kasa", 0.1, -1)):
-        e = [abs((kasa_fit(arc(seed=s, outlier_frac=frac)) if cut == -1 else
-                  resilient_fit(arc(seed=s, outlier_frac=frac), cut_factor=cut)).r_m - 1.0) for s in range(20)]
+        e = [
+            abs(
+                (
+                    kasa_fit(arc(seed=s, outlier_frac=frac))
+                    if cut == -1
+                    else resilient_fit(arc(seed=s, outlier_frac=frac), cut_factor=cut)
+                ).r_m
+                - 1.0
+            )
+            for s in range(20)
+        ]
         err[key] = float(np.median(e))
     assert err["polished"] <= 1.2 * err["clean"] + 0.002
     assert err["polished"] < err["huber"] < err["kasa"] / 2

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 from estim_synth import NS, T0_NS, SynthConfig, generate, run_core
-from hal.samples import ActuatorFeedback, AnchorFix, GyroSample, HeadingSample, PoseSample
 
 from driftd.estimation.core import EstimatorCore, EstimatorParams
+from hal.samples import ActuatorFeedback, AnchorFix, GyroSample, PoseSample
 
 
 @pytest.fixture(scope="module")
@@ -23,8 +23,12 @@ def scaled_run():
 @pytest.fixture(scope="module")
 def errors(scaled_run):
     out = {}
-    for name, p in (("fused", EstimatorParams()), ("zed", EstimatorParams(use_anchor=False)),
-                    ("anchor", EstimatorParams(use_zed=False)), ("paper", EstimatorParams(model="paper"))):
+    for name, p in (
+        ("fused", EstimatorParams()),
+        ("zed", EstimatorParams(use_anchor=False)),
+        ("anchor", EstimatorParams(use_zed=False)),
+        ("paper", EstimatorParams(model="paper")),
+    ):
         core = EstimatorCore(p)
         out[name] = (run_core(scaled_run, core), core)
     return out
@@ -106,8 +110,7 @@ def test_estimate_before_initialisation_is_invalid():
 
 def test_unlabelled_fixes_are_associated_to_the_right_anchor():
     anchors = ((0.0, 0.0), (2.5, 0.4))
-    run = generate(SynthConfig(duration_s=12.0, seed=5, anchors=anchors, report_anchor_id=False,
-                               fov_half_rad=0.8))
+    run = generate(SynthConfig(duration_s=12.0, seed=5, anchors=anchors, report_anchor_id=False, fov_half_rad=0.8))
     truth_ids = generate(SynthConfig(duration_s=12.0, seed=5, anchors=anchors, fov_half_rad=0.8))
     assert all(m.anchor_id == -1 for m in run.measurements if isinstance(m, AnchorFix))
     expected = np.bincount([m.anchor_id for m in truth_ids.measurements if isinstance(m, AnchorFix)], minlength=2)

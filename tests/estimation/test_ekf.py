@@ -8,10 +8,17 @@ import pytest
 from driftd.estimation.ekf import Ekf, chi2_quantile
 
 
-@pytest.mark.parametrize(("prob", "dof", "expected"), [
-    (0.99, 1, 6.6349), (0.99, 2, 9.2103), (0.99, 3, 11.3449), (0.9999, 1, 15.1367), (0.9999, 3, 21.1075),
-    (0.95, 4, 9.4877),
-])
+@pytest.mark.parametrize(
+    ("prob", "dof", "expected"),
+    [
+        (0.99, 1, 6.6349),
+        (0.99, 2, 9.2103),
+        (0.99, 3, 11.3449),
+        (0.9999, 1, 15.1367),
+        (0.9999, 3, 21.1075),
+        (0.95, 4, 9.4877),
+    ],
+)
 def test_chi2_quantiles_match_tables(prob, dof, expected):
     assert chi2_quantile(prob, dof) == pytest.approx(expected, abs=2e-3)
 

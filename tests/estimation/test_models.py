@@ -6,13 +6,13 @@ import math
 
 import numpy as np
 import pytest
-from hal.samples import AnchorFix, PoseSample
 
 from driftd.estimation.frames import wrap
 from driftd.estimation.models import DriftModel, SensorMemory
 from driftd.estimation.paper_model import PaperModel, anchor_to_car
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.zed_frame import ZedFrame
+from hal.samples import AnchorFix, PoseSample
 
 X0 = np.array([0.8, 0.4, -0.3, 1.3, 2.9, 1.38, 0.004, 0.02, -0.03, 0.01])
 POSE = PoseSample(0, 0, 0.3, -0.2, 0.0, 0.7, True)
@@ -41,14 +41,14 @@ def test_drift_model_transition_jacobian():
 def test_zed_measurement_jacobian(fuse_yaw):
     m = DriftModel(EstimatorParams(zed_fuse_yaw=fuse_yaw))
     mem = SensorMemory(zed_frame=ZedFrame(0.2, -0.1, 0.4))
-    y, H, _ = m.zed(X0, POSE, mem)
+    _, H, _ = m.zed(X0, POSE, mem)
     J = numeric_jacobian(lambda x: -m.zed(x, POSE, mem)[0], X0)  # y = z - h(x): dy/dx = -H
     np.testing.assert_allclose(H, J, atol=1e-6)
 
 
 def test_anchor_measurement_jacobian():
     m = DriftModel(EstimatorParams())
-    y, H, _ = m.anchor(X0, FIX, (0.0, 0.0), SensorMemory())
+    _, H, _ = m.anchor(X0, FIX, (0.0, 0.0), SensorMemory())
     J = numeric_jacobian(lambda x: -m.anchor(x, FIX, (0.0, 0.0), SensorMemory())[0], X0)
     np.testing.assert_allclose(H, J, atol=1e-6)
 
@@ -60,8 +60,10 @@ def test_anchor_fix_converts_back_to_the_predicted_range_and_bearing():
     x[0], x[1] = cx, cy
     y, _, _ = m.anchor(x, FIX, (0.5, 0.2), SensorMemory())
     np.testing.assert_allclose(y, 0.0, atol=1e-12)
-    Jn = numeric_jacobian(lambda v: anchor_to_car(v[0], v[1], v[2], m.cam_lever, (0.5, 0.2))[0],
-                          np.array([FIX.range_m, FIX.bearing_rad, X0[4]]))
+    Jn = numeric_jacobian(
+        lambda v: anchor_to_car(v[0], v[1], v[2], m.cam_lever, (0.5, 0.2))[0],
+        np.array([FIX.range_m, FIX.bearing_rad, X0[4]]),
+    )
     np.testing.assert_allclose(J, Jn, atol=1e-6)
 
 
