@@ -39,10 +39,27 @@ def configure(level: str = "info", stream: TextIO | None = None, json: bool | No
             renderer,
         ],
         wrapper_class=structlog.make_filtering_bound_logger(getattr(logging, level.upper())),
-        logger_factory=structlog.PrintLoggerFactory(file=stream),
+        logger_factory=_factory(stream),
         cache_logger_on_first_use=False,
     )
     logging.basicConfig(level=getattr(logging, level.upper()), stream=stream, format="%(levelname)s %(name)s %(message)s")
+
+
+class _StreamLogger:
+    """Writes each line to the stream, resolved at call time when it is stderr (tests swap sys.stderr)."""
+
+    def __init__(self, stream: TextIO | None) -> None:
+        self._stream = stream
+
+    def msg(self, message: str) -> None:
+        print(message, file=self._stream or sys.stderr, flush=True)
+
+    log = debug = info = warning = warn = error = critical = exception = fatal = msg
+
+
+def _factory(stream: TextIO | None) -> Any:
+    target = None if stream is sys.stderr else stream
+    return lambda *args: _StreamLogger(target)
 
 
 def get(component: str) -> Any:

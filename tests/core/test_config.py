@@ -1,0 +1,71 @@
+"""Config loading: every problem named by key path and file, all of them at once; the CLI's exit codes."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from driftd.cli import main
+from driftd.config import ConfigError, default_config_path, load
+
+
+def write(tmp_path: Path, text: str) -> Path:
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    return p
+
+
+def test_the_packaged_default_loads_and_is_the_simulated_car():
+    cfg = load()
+    assert cfg.simulated
+    assert cfg.telemetry.listen == ("tcp/127.0.0.1:7447",)
+    assert cfg.telemetry.multicast_scouting is False
+    assert default_config_path().is_file()
+
+
+def test_unknown_key_and_negative_period_are_both_named(tmp_path, capsys):
+    p = write(tmp_path, "[loop]\nperiod_s = -0.01\n[queue]\nhorizn_s = 0.1\n")
+    assert main(["check-config", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert "loop.period_s" in err and "-0.01" in err
+    assert "queue.horizn_s: unknown key" in err
+    assert str(p) in err
+
+
+def test_wrong_types_unknown_sections_and_drivers(tmp_path):
+    p = write(tmp_path, '[run]\nsettle_s = "ten"\n[bogus]\nx = 1\n[devices.actuator]\ndriver = "warp-drive"\n'
+                        '[telemetry]\nlisten = ["127.0.0.1:7447"]\n')
+    with pytest.raises(ConfigError) as exc:
+        load(p)
+    text = "\n".join(exc.value.problems)
+    assert "run.settle_s: expected a number" in text
+    assert "bogus: unknown section" in text
+    assert "devices.actuator.driver" in text and "warp-drive" in text
+    assert "telemetry.listen[0]" in text
+
+
+def test_cross_field_checks(tmp_path):
+    p = write(tmp_path, "[loop]\nperiod_s = 0.01\nspin_s = 0.004\n[queue]\nhorizon_s = 0.005\n"
+                        "[commands]\nallow_unauthenticated = false\n")
+    with pytest.raises(ConfigError) as exc:
+        load(p)
+    text = "\n".join(exc.value.problems)
+    assert "queue.horizon_s" in text
+    assert "commands.key_file: required" in text
+
+
+def test_not_toml_and_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load(write(tmp_path, "[loop\n"))
+    with pytest.raises(ConfigError, match="cannot read"):
+        load(tmp_path / "nope.toml")
+
+
+def test_check_config_valid_file_exits_0():
+    r = subprocess.run([sys.executable, "-m", "driftd.cli", "check-config", str(default_config_path())],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "valid" in r.stdout
