@@ -75,6 +75,9 @@ class WorldParams:
     start_psi_rad: float = param(0.0, doc="rest start: heading")
     physics_dt_s: float = param(0.005, gt=0.0, le=0.02, doc="fixed RK4 step (200 Hz matches 1 kHz to < 0.1 mm)")
     esc_timeout_s: float = param(1.0, gt=0.0, le=60.0, doc="motor released after this long without a command")
+    handover_max_s: float = param(2.0, ge=0.0, le=60.0,
+                                  doc="equilibrium start: the drift is held until the first driving command, at most "
+                                      "this long (the paper's motion-capture entry); 0 = no hand-over")
 
 
 class SimWorld:
@@ -111,6 +114,7 @@ class SimWorld:
             state = VehicleState(x_m=params.start_x_m, y_m=params.start_y_m, psi_rad=params.start_psi_rad)
             self._steer_cmd, self._wheel_cmd, self._last_cmd_ns = 0.0, None, None
         self._brake = False
+        self._holding = params.start == "equilibrium" and params.handover_max_s > 0.0
         self._t_ns = self.t0_ns
         self._state = state
         self._peek: tuple[int, VehicleState] | None = None
@@ -190,6 +194,16 @@ class SimWorld:
             raise ValueError(f"steering_rad is not finite: {steering_rad!r}")
         if not math.isfinite(wheel_speed_rad_s):
             raise ValueError(f"wheel_speed_rad_s is not finite: {wheel_speed_rad_s!r}")
+        if self._holding:
+            # The paper entered the drift under motion capture and handed over once the onboard estimate ran:
+            # until the daemon first drives (or handover_max_s passes), its neutral commands do not reach the car.
+            drives = wheel_speed_rad_s != 0.0 and not brake
+            if not drives and t_ns < self.t0_ns + int(self.params.handover_max_s * 1e9):
+                self._advance(t_ns)
+                self._last_cmd_ns = max(t_ns, self._t_ns)
+                return
+            self._holding = False
+            log.info("sim_handover", t_ns=t_ns, driving=drives)
         if t_ns > self._t_ns:
             self._advance(t_ns)
             if t_ns > self._t_ns:
