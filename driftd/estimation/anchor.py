@@ -59,6 +59,7 @@ class DetectorParams:
     border_px: int = param(1, ge=0, le=50, doc="a box this close to an image edge is cut by it")
     keep_truncated: bool = param(False, doc="also return boxes cut by the left/right/bottom edge (flagged)")
     max_candidates: int = param(4, ge=1, le=50, doc="candidates refined at full resolution per frame")
+    search_downsample: int = param(2, choices=(1, 2), doc="search at 1/2 resolution (1: full frame, the baseline)")
     range_model: str = param("geometric", choices=("geometric", "paper"), doc="how the box gives range and bearing")
     k1_prime_m_px: float = param(0.0, ge=0.0, le=1e5, doc="paper model d1 = k1'/w + k1_offset (0: from intrinsics)")
     k1_offset_m: float = param(0.0, ge=-10.0, le=10.0, doc="paper model range offset (used when k1' > 0)")
@@ -140,15 +141,21 @@ class AnchorDetector:
                                                                                                d.width_px)):
             raise ValueError(f"detector: depth_z16 must be a {d.height_px}x{d.width_px} uint16 array, got "
                              f"{getattr(depth, 'shape', None)} {getattr(depth, 'dtype', type(depth).__name__)}")
-        small = cv2.resize(color, (c.width_px // 2, c.height_px // 2), interpolation=cv2.INTER_NEAREST)
+        ds = self.params.search_downsample
+        full = None
+        if ds == 2:
+            small = cv2.resize(color, (c.width_px // 2, c.height_px // 2), interpolation=cv2.INTER_NEAREST)
+            search = self._mask(small)
+        else:
+            search = full = self._mask(color)
         # Contours, not connected components: on a sparse mask findContours is ~20x faster.
-        contours, _ = cv2.findContours(self._mask(small), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        contours, _ = cv2.findContours(search, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         coarse = [cv2.boundingRect(cnt) for cnt in contours]
-        coarse = [b for b in coarse if b[2] * 2 >= self.params.min_width_px - 2]
+        coarse = [b for b in coarse if b[2] * ds >= self.params.min_width_px - 2]
         coarse.sort(key=lambda b: -b[2] * b[3])
         out = []
         for x, y, w, h in coarse[: self.params.max_candidates]:
-            det = self._refine(color, depth, frame.depth_scale_m, x, y, w, h)
+            det = self._refine(color, full, depth, frame.depth_scale_m, ds * x, ds * y, ds * w, ds * h)
             if det is not None:
                 out.append(det)
         out.sort(key=lambda det: -det.score)
@@ -158,13 +165,14 @@ class AnchorDetector:
         mask = cv2.inRange(cv2.cvtColor(bgr, cv2.COLOR_BGR2HSV), self._lo, self._hi)
         return cv2.morphologyEx(mask, cv2.MORPH_OPEN, _KERNEL)
 
-    def _refine(self, color: np.ndarray, depth: np.ndarray, scale_m: float, x: int, y: int, w: int,
-                h: int) -> Detection | None:
+    def _refine(self, color: np.ndarray, full_mask: np.ndarray | None, depth: np.ndarray, scale_m: float, x: int,
+                y: int, w: int, h: int) -> Detection | None:
+        """Measure the candidate found at (x, y, w, h) (full-resolution pixels) in its ROI at full resolution."""
         p = self.params
         c = p.rig.color
-        x0, y0 = max(2 * x - 3, 0), max(2 * y - 3, 0)
-        x1, y1 = min(2 * (x + w) + 3, c.width_px), min(2 * (y + h) + 3, c.height_px)
-        mask = self._mask(color[y0:y1, x0:x1])
+        x0, y0 = max(x - 3, 0), max(y - 3, 0)
+        x1, y1 = min(x + w + 3, c.width_px), min(y + h + 3, c.height_px)
+        mask = self._mask(color[y0:y1, x0:x1]) if full_mask is None else full_mask[y0:y1, x0:x1]
         contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
         if not contours:
             return None

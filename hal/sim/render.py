@@ -252,7 +252,7 @@ class BarrelRenderer:
                 run = cosang > level
                 if not run.any() or run.all():
                     continue
-                k0 = int(np.nonzero(run & ~np.roll(run, 1))[0][0])
+                k0 = int(np.argmax(run & ~np.concatenate((run[-1:], run[:-1]))))  # first face of the run
                 ks = (k0 + np.arange(int(run.sum()) + 1)) % _SIDES  # vertices bounding faces k0..k0+n-1
                 pts = np.concatenate([uv[0, ks], uv[1, ks[::-1]]])
                 cv2.fillPoly(img, [_fixed(pts)], tuple(float(ch) for ch in base * (0.45 + 0.55 * level + 0.1)),
@@ -418,7 +418,7 @@ def _fixed(uv: np.ndarray) -> np.ndarray:
     support along its normal, ``0.5 (|n_x| + |n_y|)``, divided by the cosine of half the corner's turn.
     """
     if len(uv) >= 3:
-        nxt, prv = np.roll(uv, -1, axis=0), np.roll(uv, 1, axis=0)
+        nxt, prv = np.concatenate((uv[1:], uv[:1])), np.concatenate((uv[-1:], uv[:-1]))  # np.roll is 5x slower
         area2 = float(np.sum(uv[:, 0] * nxt[:, 1] - nxt[:, 0] * uv[:, 1]))
         sign = 1.0 if area2 > 0 else -1.0
 
