@@ -22,6 +22,9 @@ from hal.samples import AnchorFix, RgbdFrame
 
 # The estimator calls the D435i's fixes "anchor", the queue "d435i" (the device): the summary speaks of devices.
 _EST_TO_SOURCE = {"anchor": "d435i"}
+# Estimator ignore reasons that mean "this sample was bad" (counted as rejected in the summary); the others
+# (not initialised yet, not modelled, disabled) say nothing about the sample.
+_BAD_DATA = frozenset({"non_finite", "tracking_lost", "bad_time", "out_of_order", "unknown_anchor"})
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,9 +121,13 @@ class Pipeline:
             name = _EST_TO_SOURCE.get(src, src)
             if c.get("fused"):
                 fused[name] = int(c["fused"])
-            bad = int(c.get("rejected", 0)) + int(c.get("ignored", 0))
-            if bad:
-                rejected[name] = bad
+            if c.get("rejected"):  # failed the NIS gate
+                rejected[name] = int(c["rejected"])
+        for key, n in self.estimator.ignore_reasons.items():
+            src, _, reason = key.partition(".")
+            if reason in _BAD_DATA:  # ignored because the sample was bad, not because of the filter's state
+                name = _EST_TO_SOURCE.get(src, src)
+                rejected[name] = rejected.get(name, 0) + int(n)
         q = queue.counters()
         for kind in ("duplicate", "backwards", "nonfinite", "future", "overflow"):
             for src, n in q[kind].items():

@@ -31,7 +31,8 @@ from driftd.config import DaemonConfig
 from driftd.pipeline import Pipeline
 from driftd.queue import MeasurementQueue
 from driftd.summary import SummaryCollector, empty
-from driftd.telemetry import TelemetryBus
+from driftd.sdnotify import WatchdogGate
+from driftd.telemetry import TelemetryBus, event_message, state_message
 from driftd.timing import Histogram, Ticker
 from hal import registry
 from hal.clock import Clock, perf_ns
@@ -81,6 +82,11 @@ class Daemon:
         self.drift_since_ns: int | None = None
         self.hooks: list[Callable[[Any], None]] = []  # called with each ControlStep (telemetry, recorder)
         self.telemetry: TelemetryBus | None = None
+        self._last_good_tick_ns: int | None = None
+        self._ready = False
+        self._watchdog: WatchdogGate | None = None
+        if notifier is not None and notifier.watchdog_interval_ns:
+            self._watchdog = WatchdogGate(notifier.watchdog_interval_ns, max_stall_ns=int(5 * cfg.loop.period_s * NS))
 
     # ------------------------------------------------------------------------------------------------ lifecycle
 
@@ -103,8 +109,6 @@ class Daemon:
                     raise StartupError(str(exc)) from exc
                 stack.callback(self.telemetry.close)
             await self._open_devices(stack)
-            if self.notifier is not None:
-                self.notifier.ready()
             self.log.info("started", car=self.cfg.car.id, simulated=self.cfg.simulated, seed=self.seed,
                           virtual_time=self.clock.virtual)
             tasks: list[asyncio.Task[Any]] = []
@@ -250,6 +254,21 @@ class Daemon:
                     self.drift_since_ns = tick.woke_ns
                 if self.drift_since_ns is not None and tick.woke_ns >= self.drift_since_ns + settle_ns:
                     self.collector.add(tick.woke_ns, self.world.truth_at(tick.woke_ns), step.estimate)
+            if not self._ready and step.estimate is not None and step.estimate.valid:
+                # systemd's READY: devices open and the first estimate exists (the car can be driven from here).
+                self._ready = True
+                self.log.info("ready", t_s=round((tick.woke_ns - self.t_start_ns) / NS, 3))
+                if self.notifier is not None:
+                    self.notifier.ready()
+            if tick.missed_before == 0:
+                self._last_good_tick_ns = tick.woke_ns
+            if self._ready and self._watchdog is not None and self._watchdog.update(tick.woke_ns, self._last_good_tick_ns,
+                                                                    tick.missed_before):
+                self.notifier.watchdog()
+            if self.telemetry is not None:
+                self.telemetry.tap("state", tick.woke_ns, state_message(step))
+                for ev in step.output.events:
+                    self.telemetry.tap("event", ev.t_ns, event_message(ev))
             for hook in self.hooks:
                 hook(step)
 
@@ -260,6 +279,8 @@ class Daemon:
             await self.clock.sleep_until(self.t_start_ns + k * interval_ns)
             k += 1
             line = self.status_line()
+            if self.telemetry is not None and (k - 1) * interval_ns % NS < interval_ns:
+                self.telemetry.tap("diag", self.clock.now_ns(), self.diag())
             if self.status_sink is not None:
                 self.status_sink(line)
             if self.notifier is not None:
@@ -277,6 +298,24 @@ class Daemon:
         faults = ",".join(p.faults()) or "-"
         return (f"t={t:7.1f}s mode={p.mode():<9} circles={self.collector.circles() or 0:5.1f} beta={beta} "
                 f"r={r} misses={self.ticker.missed if self.ticker else 0} faults={faults}")
+
+    def diag(self) -> dict[str, Any]:
+        """``driftd/<car>/diag`` (1 Hz): per-source counters, loop timing, queue depth, CPU seconds."""
+        import os
+
+        assert self.pipeline is not None
+        t = os.times()
+        lat = self.ticker.lateness.summary_ms() if self.ticker else {}
+        return {
+            "queue": self.queue.counters(), "queue_depth": len(self.queue), "queue_max_depth": self.queue.max_depth,
+            "estimator": self.pipeline.estimator.summary(), "mode": self.pipeline.mode(),
+            "loop_period_error_p99_ms": lat.get("p99_ms"), "loop_period_error_max_ms": lat.get("max_ms"),
+            "deadline_misses": self.ticker.missed if self.ticker else 0,
+            "tick_compute_p99_ms": self.tick_compute.summary_ms()["p99_ms"],
+            "cpu_user_s": t.user, "cpu_system_s": t.system, "actuator_link_ok": self.link_ok,
+            "devices": {role: dev.health().state.value for role, dev in self.devices.items()},
+            "telemetry_dropped": self.telemetry.dropped if self.telemetry else 0,
+        }
 
     def summary(self) -> dict[str, Any]:
         s = empty()

@@ -150,7 +150,15 @@ class Notifier:
                 # Non-blocking: a full socket buffer costs one notification, never a control deadline.
                 sock.setblocking(False)
                 self._sock = sock
-            self._sock.sendto(payload, self.address)
+            if lines[0] in ("READY=1", "STOPPING=1"):
+                # Sent once each, outside the control tick: worth waiting a little for a busy receiver's queue.
+                self._sock.settimeout(2.0)
+                try:
+                    self._sock.sendto(payload, self.address)
+                finally:
+                    self._sock.setblocking(False)
+            else:
+                self._sock.sendto(payload, self.address)
         except OSError as exc:
             self.send_failures += 1
             if not self._failing:

@@ -111,3 +111,30 @@ class TelemetryBus:
             await self._wake.wait()
             self._wake.clear()
             self.flush()
+
+
+def state_message(step: Any) -> dict[str, Any]:
+    """``driftd/<car>/state``, every control tick. Units in the names; NaN where not computed this tick."""
+    est, cmd, diag = step.estimate, step.command, step.output.diagnostics
+    valid = est is not None and est.valid
+    nan = float("nan")
+    return {
+        "mode": step.mode, "reason": step.reason, "estimate_valid": bool(valid),
+        "x_m": est.x_m if valid else nan, "y_m": est.y_m if valid else nan,
+        "vx_m_s": est.vx_m_s if valid else nan, "vy_m_s": est.vy_m_s if valid else nan,
+        "speed_m_s": est.speed_m_s if valid else nan, "psi_rad": est.psi_rad if valid else nan,
+        "yaw_rate_rad_s": est.yaw_rate_rad_s if valid else nan,
+        "beta_rad": est.beta_rad if valid else nan, "beta_ref_rad": diag.beta_ref_rad, "e_beta_rad": diag.e_beta_rad,
+        "radius_m": est.radius_m if valid else nan, "radius_ready": bool(valid and est.radius_ready),
+        "r_ref_m": diag.r_ref_m, "distance_m": diag.distance_m,
+        "centre_x_m": diag.centre_x_m, "centre_y_m": diag.centre_y_m,
+        "steering_rad": cmd.steering_rad, "wheel_speed_rad_s": cmd.wheel_speed_rad_s, "brake": bool(cmd.brake),
+        "estimate_age_s": diag.estimate_age_s, "position_age_s": diag.position_age_s,
+    }
+
+
+def event_message(ev: Any) -> dict[str, Any]:
+    """``driftd/<car>/event``: a mode change or a failsafe, with its reason."""
+    d = dict(ev.to_dict())
+    d["kind"] = "mode_change"
+    return d
