@@ -26,6 +26,7 @@ import structlog
 from driftd.estimation.circle import RadiusEstimator
 from driftd.estimation.ekf import Ekf, chi2_quantile
 from driftd.estimation.estimate import Estimate
+from driftd.estimation.frames import wrap
 from driftd.estimation.models import DriftModel, InitFix, SensorMemory
 from driftd.estimation.paper_model import PaperModel, anchor_to_car
 from driftd.estimation.params import EstimatorParams
@@ -363,6 +364,7 @@ class EstimatorCore:
         if not self.initialised or self.t_ns is None:
             return Estimate(now_ns, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, valid=False)
         x, P, t = self.ekf.x, self.ekf.P, self.t_ns
+        beta_fused = self.model.outputs(x, P, self.mem, t).beta_rad
         while t < now_ns:
             step = min(self._step_ns, now_ns - t)
             dt = step * 1e-9
@@ -374,7 +376,9 @@ class EstimatorCore:
         o = self.model.outputs(x, P, self.mem, t)
         beta = o.beta_rad
         if self.p.beta_source == "resilient" and math.isfinite(self.sideslip.beta_rad):
-            beta = self.sideslip.beta_rad  # steady drift: beta is constant over the prediction
+            # the resilient value is at the fused time: carry it across the horizon by the model's predicted change
+            # (the sideslip-rate state), not as a constant - holding it adds the whole horizon to beta's lag.
+            beta = wrap(self.sideslip.beta_rad + wrap(o.beta_rad - beta_fused))
         fit = self.radius.last
         values = (o.x_m, o.y_m, o.vx_m_s, o.vy_m_s, o.psi_rad, beta, o.beta_var_rad2, o.pos_var_m2)
         return Estimate(

@@ -1,12 +1,19 @@
 """The default EKF model for drifting: position, ground velocity, heading, yaw rate, gyro bias, ZED frame drift.
 
-State (10): ``x, y`` (m, ground, car centre), ``vx, vy`` (m/s, ground), ``psi`` (rad, heading), ``w`` (rad/s, yaw
+State (11): ``x, y`` (m, ground, car centre), ``vx, vy`` (m/s, ground), ``psi`` (rad, heading), ``w`` (rad/s, yaw
 rate), ``bg`` (rad/s, gyro bias), ``dx, dy, dyaw`` (m, m, rad: the ZED frame's drift against its nominal
-:class:`~driftd.estimation.zed_frame.ZedFrame`).
+:class:`~driftd.estimation.zed_frame.ZedFrame`), ``br`` (rad/s, sideslip rate beta').
 
-Dynamics (coordinated turn, the steady-drift assumption theta' = psi' = w, i.e. beta' = 0 plus noise)::
+Dynamics (a turn whose velocity rotates at theta' = w + br: the steady drift is br = 0)::
 
-    v+ = R(w dt) v,  p+ = p + v dt + 1/2 dt^2 (-w vy, w vx),  psi+ = psi + w dt,  w, bg, d: random walks
+    v+ = R((w + br) dt) v,  p+ = p + v dt + 1/2 dt^2 (w + br) (-vy, vx),  psi+ = psi + w dt,
+    w, bg, d, br: random walks
+
+Why the sideslip-rate state: with br fixed at 0 (the coordinated turn) every change of beta must come through the
+cross-track acceleration noise, so the velocity direction - and beta - lags a transient by ~100 ms at the noise that
+keeps beta quiet in steady drift; added to the 80 ms fusion horizon (held constant by the output predictor) that is
+~190 ms, which the steering loop cannot stand (it tolerates ~50-100 ms). br lets the filter track a ramp of beta
+without lag and lets the output predictor carry beta across the horizon.
 
 Cartesian velocity keeps the model linear in v, so the filter can start at v = 0 with a large covariance, and
 beta = wrap(atan2(vy, vx) - psi) gets its variance from the Jacobian (-vy/v^2, vx/v^2, -1). Acceleration noise is
@@ -30,7 +37,7 @@ from driftd.estimation.params import EstimatorParams
 from driftd.estimation.zed_frame import ZedFrame
 from hal.samples import AnchorFix, PoseSample
 
-X, Y, VX, VY, PSI, W, BG, DX, DY, DA = range(10)
+X, Y, VX, VY, PSI, W, BG, DX, DY, DA, BR = range(11)
 
 
 @dataclass(slots=True)
@@ -101,7 +108,7 @@ class DriftModel:
     (y, H, R) with y the wrapped innovation, or None when the measurement cannot be formed."""
 
     name = "drift"
-    n = 10
+    n = 11
     fuses_imu = True  # gyro and heading are EKF measurements
 
     def __init__(self, p: EstimatorParams) -> None:
@@ -123,7 +130,7 @@ class DriftModel:
 
     # -- process ---------------------------------------------------------------------------------------------
     def transition(self, x: np.ndarray, dt: float, F: np.ndarray) -> np.ndarray:
-        vx, vy, w = x[VX], x[VY], x[W]
+        vx, vy, w = x[VX], x[VY], x[W] + x[BR]  # w here: the velocity's turn rate theta'
         wdt = w * dt
         c, s = math.cos(wdt), math.sin(wdt)
         h = 0.5 * dt * dt
@@ -132,7 +139,6 @@ class DriftModel:
         out[Y] = x[Y] + vy * dt + h * w * vx
         out[VX] = c * vx - s * vy
         out[VY] = s * vx + c * vy
-        out[PSI] = wrap(x[PSI] + wdt)
         F[X, VX] = dt
         F[X, VY] = -h * w
         F[X, W] = -h * vy
@@ -145,6 +151,8 @@ class DriftModel:
         F[VY, VX] = s
         F[VY, VY] = c
         F[VY, W] = dt * (c * vx - s * vy)
+        F[X, BR], F[Y, BR], F[VX, BR], F[VY, BR] = F[X, W], F[Y, W], F[VX, W], F[VY, W]
+        out[PSI] = wrap(x[PSI] + x[W] * dt)
         F[PSI, W] = dt
         return out
 
@@ -173,6 +181,7 @@ class DriftModel:
         Q[BG, BG] = p.q_gyro_bias_rad2_s * dt
         Q[DX, DX] = Q[DY, DY] = p.q_zed_xy_m2_s * dt
         Q[DA, DA] = p.q_zed_yaw_rad2_s * dt
+        Q[BR, BR] = p.q_beta_rate_rad2_s3 * dt
 
     # -- initialisation --------------------------------------------------------------------------------------
     def initial(self, f: InitFix) -> tuple[np.ndarray, np.ndarray]:
@@ -186,6 +195,7 @@ class DriftModel:
         P[BG, BG] = 0.02**2
         P[DX, DX] = P[DY, DY] = 1.0  # unobserved until the ZED frame is set (on_zed_frame)
         P[DA, DA] = 0.1
+        P[BR, BR] = 0.3**2
         return x, P
 
     def on_zed_frame(self, x: np.ndarray, P: np.ndarray) -> None:

@@ -43,6 +43,12 @@ class EstimatorParams:
     q_accel_cross_m2_s3: float = param(
         0.005, gt=0.0, doc="drift model: acceleration noise across the velocity (beta rate)"
     )
+    q_beta_rate_rad2_s3: float = param(
+        0.001,
+        ge=0.0,
+        doc="drift model: sideslip-rate random walk (how fast beta' may change in a transient). Trade-off: 0.001 "
+        "keeps steady-drift beta within 0.008 rad; closed-loop drift control needs ~1.0 (beta lag 190 -> 60 ms)",
+    )
     q_yaw_accel_rad2_s3: float = param(1.0, gt=0.0, doc="drift model: yaw acceleration noise")
     q_gyro_bias_rad2_s: float = param(1e-6, gt=0.0, doc="drift model: gyro bias random walk")
     q_zed_xy_m2_s: float = param(2e-5, ge=0.0, doc="drift model: ZED frame translation random walk")

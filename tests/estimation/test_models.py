@@ -14,7 +14,7 @@ from driftd.estimation.params import EstimatorParams
 from driftd.estimation.zed_frame import ZedFrame
 from hal.samples import AnchorFix, PoseSample
 
-X0 = np.array([0.8, 0.4, -0.3, 1.3, 2.9, 1.38, 0.004, 0.02, -0.03, 0.01])
+X0 = np.array([0.8, 0.4, -0.3, 1.3, 2.9, 1.38, 0.004, 0.02, -0.03, 0.01, 0.05])  # last: sideslip rate
 POSE = PoseSample(0, 0, 0.3, -0.2, 0.0, 0.7, True)
 FIX = AnchorFix(0, 0, 0, 0.9, -0.1, 1e-4, 1e-5)
 
@@ -31,9 +31,9 @@ def numeric_jacobian(f, x, eps=1e-7):
 
 def test_drift_model_transition_jacobian():
     m = DriftModel(EstimatorParams())
-    F = np.eye(10)
+    F = np.eye(m.n)
     m.transition(X0, 0.01, F)
-    J = numeric_jacobian(lambda x: m.transition(x, 0.01, np.eye(10)), X0)
+    J = numeric_jacobian(lambda x: m.transition(x, 0.01, np.eye(m.n)), X0)
     np.testing.assert_allclose(F, J, atol=1e-6)
 
 
