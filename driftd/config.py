@@ -191,8 +191,16 @@ def _convert(value: Any, tp: Any, path: str, problems: list[str]) -> Any:
 _BAD = object()
 
 
-def build(cls: Any, table: dict[str, Any], path: str, problems: list[str]) -> Any:
-    """An instance of dataclass ``cls`` from a TOML table; problems are appended, never raised."""
+def _field_default(f: Any) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def build(cls: Any, table: dict[str, Any], path: str, problems: list[str], base: Any = None) -> Any:
+    """An instance of dataclass ``cls`` from a TOML table (over ``base`` when given); problems are appended."""
     hints = typing.get_type_hints(cls)
     known = {f.name: f for f in dataclasses.fields(cls) if f.init}
     prefix = f"{path}." if path else ""
@@ -204,7 +212,13 @@ def build(cls: Any, table: dict[str, Any], path: str, problems: list[str]) -> An
     for name, f in known.items():
         if name not in table:
             continue
-        value = _convert(table[name], hints.get(name, Any), f"{prefix}{name}", problems)
+        tp = hints.get(name, Any)
+        if dataclasses.is_dataclass(tp) and isinstance(table[name], dict):
+            # A nested table overrides the fields of the field's own default (e.g. the tuned steering gains),
+            # not of its class's bare defaults.
+            value = build(tp, table[name], f"{prefix}{name}", problems, base=_field_default(f))
+        else:
+            value = _convert(table[name], tp, f"{prefix}{name}", problems)
         if value is _BAD:
             ok = False
             continue
@@ -217,7 +231,7 @@ def build(cls: Any, table: dict[str, Any], path: str, problems: list[str]) -> An
     if not ok:
         return _BAD
     try:
-        return cls(**kwargs)
+        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
     except (ValueError, TypeError) as exc:
         problems.append(f"{path or cls.__name__}: {exc}")
         return _BAD
