@@ -215,17 +215,22 @@ class Daemon:
     async def _estimator(self) -> None:
         assert self.pipeline is not None
         fuse = self.pipeline.fuse
+        loop = asyncio.get_running_loop()
         while True:
             now = self.clock.now_ns()
             for m in self.queue.pop_due(now):
                 fuse(m)
             self._pushed.clear()
             due = self.queue.next_due_ns()
-            if due is None:
+            # Wake on a new sample or when the oldest one comes due. A timer that sets the event, not
+            # asyncio.wait_for: on 3.11 wait_for can swallow a cancellation that races its time-out, which left
+            # this task waiting forever at shutdown (and the daemon hung after SIGTERM).
+            timer = None if due is None else loop.call_at(due / NS, self._pushed.set)
+            try:
                 await self._pushed.wait()
-            else:
-                with contextlib.suppress(asyncio.TimeoutError):
-                    await asyncio.wait_for(self._pushed.wait(), timeout=max(due - now, 0) / NS)
+            finally:
+                if timer is not None:
+                    timer.cancel()
 
     async def _control(self) -> None:
         assert self.pipeline is not None
