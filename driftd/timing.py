@@ -83,7 +83,7 @@ class Ticker:
 
     async def next(self) -> Tick:
         deadline = self.t0_ns + self._k * self.period_ns
-        await self.clock.sleep_until(deadline)
+        await self.clock.sleep_until(deadline, precise=True)
         woke = self.clock.now_ns()
         # A wake-up later than a whole period past its deadline means ticks were lost: skip them, count them.
         behind = (woke - deadline) // self.period_ns

@@ -36,8 +36,9 @@ class Clock(Protocol):
         """Host monotonic time, ns."""
         ...
 
-    async def sleep_until(self, t_ns: int) -> None:
-        """Return at (not before) ``t_ns``; immediately when it has passed."""
+    async def sleep_until(self, t_ns: int, precise: bool = False) -> None:
+        """Return at (not before) ``t_ns``; immediately when it has passed. ``precise``: also not much after
+        (the control ticker only: a real clock spins the last stretch, holding the event loop meanwhile)."""
         ...
 
 
@@ -54,12 +55,16 @@ class MonotonicClock:
     def now_ns(self) -> int:
         return time.monotonic_ns()
 
-    async def sleep_until(self, t_ns: int) -> None:
+    async def sleep_until(self, t_ns: int, precise: bool = False) -> None:
         remaining = t_ns - time.monotonic_ns()
-        if remaining > self.spin_ns:
-            await asyncio.sleep((remaining - self.spin_ns) / NS_PER_S)
-        # The spin holds the loop for at most spin_ns; it is what buys sub-millisecond deadlines.
+        spin = self.spin_ns if precise else 0
+        if remaining > spin:
+            await asyncio.sleep((remaining - spin) / NS_PER_S)
+        # The spin holds the loop for at most spin_ns; it is what buys sub-millisecond deadlines. Only the control
+        # ticker asks for it: every sensor task spinning too would hold the loop most of the time.
         while time.monotonic_ns() < t_ns:
+            if not precise:
+                await asyncio.sleep(0)  # asyncio woke a hair early: yield, do not spin
             pass
 
 
@@ -83,7 +88,7 @@ class VirtualClock:
             raise ValueError(f"virtual time cannot go backwards (dt_ns={dt_ns})")
         self._now_ns += dt_ns
 
-    async def sleep_until(self, t_ns: int) -> None:
+    async def sleep_until(self, t_ns: int, precise: bool = False) -> None:
         delay_ns = t_ns - self._now_ns
         await asyncio.sleep(max(delay_ns, 0) / NS_PER_S)
         # Float seconds inside asyncio can leave the jump a nanosecond short; the contract is "not before".
