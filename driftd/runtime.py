@@ -101,6 +101,7 @@ class Daemon:
         self.t_start_ns = self.clock.now_ns()
         async with contextlib.AsyncExitStack() as stack:
             self.pipeline = Pipeline(self.cfg, self.t_start_ns)
+            self.collector.set_reference(*self.pipeline.reference())
             if self.cfg.telemetry.enabled:
                 self.telemetry = TelemetryBus(self.cfg.telemetry, self.cfg.car.id)
                 try:

@@ -64,14 +64,21 @@ class SummaryCollector:
     radius_m: float = 1.0
     beta_ref_rad: float = -1.4
     rows: list[_Row] = field(default_factory=list)
+    _turned_rad: float = 0.0  # signed angle swept around the centre, accumulated per row (O(1) for the status line)
+    _last_angle: float | None = None
 
     def add(self, t_ns: int, truth: Any, estimate: Any) -> None:
         ex = ey = eb = math.nan
         if estimate is not None and getattr(estimate, "valid", False):
             ex, ey, eb = estimate.x_m, estimate.y_m, estimate.beta_rad
         self.rows.append(_Row(t_ns, truth.x_m, truth.y_m, truth.beta_rad, ex, ey, eb))
+        angle = math.atan2(truth.y_m - self.centre_y_m, truth.x_m - self.centre_x_m)
+        if self._last_angle is not None:
+            self._turned_rad += wrap(angle - self._last_angle)
+        self._last_angle = angle
 
     def set_reference(self, centre_x_m: float, centre_y_m: float, radius_m: float, beta_ref_rad: float) -> None:
+        """The reference the errors are measured against (the controller's target at the end of the run)."""
         self.centre_x_m, self.centre_y_m, self.radius_m, self.beta_ref_rad = centre_x_m, centre_y_m, radius_m, beta_ref_rad
 
     def truth_block(self) -> dict[str, float | None]:
@@ -110,10 +117,10 @@ class SummaryCollector:
         }
 
     def circles(self) -> float | None:
+        """Full turns around the desired centre so far (the sweep is accumulated as rows arrive)."""
         if len(self.rows) < 2:
             return None
-        ang = np.unwrap([math.atan2(r.true_y - self.centre_y_m, r.true_x - self.centre_x_m) for r in self.rows])
-        return _r(abs(ang[-1] - ang[0]) / (2.0 * math.pi), 3)
+        return _r(abs(self._turned_rad) / (2.0 * math.pi), 3)
 
 
 def _kasa(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:

@@ -1,0 +1,45 @@
+"""The run summary's figures on data with known answers."""
+
+from __future__ import annotations
+
+import math
+from types import SimpleNamespace
+
+import pytest
+
+from driftd.summary import SummaryCollector, empty, format_table
+
+
+def truth(x: float, y: float, beta: float) -> SimpleNamespace:
+    return SimpleNamespace(x_m=x, y_m=y, beta_rad=beta)
+
+
+def est(x: float, y: float, beta: float) -> SimpleNamespace:
+    return SimpleNamespace(x_m=x, y_m=y, beta_rad=beta, valid=True)
+
+
+def test_circles_and_errors_on_a_known_trajectory():
+    c = SummaryCollector(centre_x_m=1.0, centre_y_m=-2.0, radius_m=1.0, beta_ref_rad=-1.4)
+    n = 1000
+    for k in range(n + 1):  # 2.5 turns at radius 1.1, beta 0.01 off, estimate 2 cm off radially
+        a = 2.5 * 2 * math.pi * k / n
+        c.add(k, truth(1.0 + 1.1 * math.cos(a), -2.0 + 1.1 * math.sin(a), -1.39),
+              est(1.0 + 1.12 * math.cos(a), -2.0 + 1.12 * math.sin(a), -1.395))
+    assert c.circles() == pytest.approx(2.5, abs=1e-3)
+    t = c.truth_block()
+    assert t["radius_error_median_m"] == pytest.approx(0.1, abs=1e-6)
+    assert t["sideslip_error_median_rad"] == pytest.approx(0.01, abs=1e-6)
+    assert t["centre_offset_m"] == pytest.approx(0.0, abs=1e-6)
+    e = c.estimate_block()
+    assert e["position_error_median_m"] == pytest.approx(0.02, abs=1e-6)
+    assert e["radius_error_median_m"] == pytest.approx(0.02, abs=1e-6)
+    assert e["sideslip_error_median_rad"] == pytest.approx(0.005, abs=1e-6)
+
+
+def test_empty_summary_has_every_key_null():
+    s = empty()
+    assert s["schema"] == 1
+    assert set(s) == {"schema", "sim_duration_s", "wall_s", "seed", "circles", "truth", "estimate", "control",
+                      "estimator", "mode_final", "faults"}
+    assert all(v is None for v in s["truth"].values())
+    assert "truth.radius_error_median_m" in format_table(s)
