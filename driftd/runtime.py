@@ -27,6 +27,7 @@ from collections.abc import AsyncIterator, Callable
 from typing import Any
 
 from driftd import logs
+from driftd.commands import CommandServer
 from driftd.config import DaemonConfig
 from driftd.pipeline import Pipeline
 from driftd.queue import MeasurementQueue
@@ -82,6 +83,7 @@ class Daemon:
         self.drift_since_ns: int | None = None
         self.hooks: list[Callable[[Any], None]] = []  # called with each ControlStep (telemetry, recorder)
         self.telemetry: TelemetryBus | None = None
+        self.commands: CommandServer | None = None  # the cmd queryable, on the telemetry session
         self._last_good_tick_ns: int | None = None
         self._ready = False
         self._watchdog: WatchdogGate | None = None
@@ -109,6 +111,11 @@ class Daemon:
                 except OSError as exc:
                     raise StartupError(str(exc)) from exc
                 stack.callback(self.telemetry.close)
+                try:
+                    self.commands = CommandServer.for_daemon(self)
+                except OSError as exc:  # KeyFileError: missing or too open key file
+                    raise StartupError(str(exc)) from exc
+                stack.callback(self.commands.close)
             await self._open_devices(stack)
             self.log.info("started", car=self.cfg.car.id, simulated=self.cfg.simulated, seed=self.seed,
                           virtual_time=self.clock.virtual)
@@ -321,6 +328,7 @@ class Daemon:
             "cpu_user_s": t.user, "cpu_system_s": t.system, "actuator_link_ok": self.link_ok,
             "devices": {role: dev.health().state.value for role, dev in self.devices.items()},
             "telemetry_dropped": self.telemetry.dropped if self.telemetry else 0,
+            "commands": self.commands.counters() if self.commands else None,
         }
 
     def summary(self) -> dict[str, Any]:

@@ -1,0 +1,445 @@
+"""Commands over Zenoh: the request codec with its HMAC, the pure gate, and the queryable that feeds the pipeline.
+
+Protocol (docs/telemetry.md, "Commands"): a query on ``driftd/<car>/cmd/<verb>`` whose payload is a msgpack map
+``{verb, args, nonce, t_ns?, mac}``; ``mac`` is HMAC-SHA256 (hex) of :func:`canonical` under the key file's bytes.
+The reply is a msgpack map ``{schema, car, verb, ok, mode, reason, t_ns}``.
+
+Rules, in the order the gate applies them:
+
+1. a payload longer than ``commands.max_payload_bytes`` is refused (``oversized``) before it is decoded;
+2. ``estop`` is accepted whenever its payload is empty or a map whose ``verb`` (if any) is ``estop`` and whose
+   ``args`` (if any) are empty: no MAC, no nonce needed (a stop is always safe to obey);
+3. anything else must be a well-formed map (``malformed``) for a known verb (``unknown_verb``);
+4. unless ``commands.allow_unauthenticated``, the MAC must verify (``unauthenticated``) and the nonce must be greater
+   than the last accepted one (``replayed``): a verified nonce is consumed even when the controller then refuses
+   the command.
+
+Threads: zenoh calls :meth:`CommandServer._on_query` on one of its own threads. The gate runs there (under a lock:
+it is cheap, and a flood of refusals then never reaches the event loop); an accepted command is handed to the asyncio
+loop with ``call_soon_threadsafe`` where ``Pipeline.command`` runs between two control ticks (so the next tick sees
+the new mode); the zenoh thread waits for the result on a ``concurrent.futures.Future`` (``reply_timeout_s``) and
+sends the reply itself, so no network call ever runs on the control loop.
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import hashlib
+import hmac
+import math
+import os
+import stat
+import threading
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+from driftd import logs
+from driftd.config import CommandParams
+from driftd.telemetry import SCHEMA
+
+VERBS = ("arm", "disarm", "start", "stop", "estop", "reset", "set_reference")
+REFERENCE_ARGS: dict[str, type] = {"centre_x_m": float, "centre_y_m": float, "radius_m": float,
+                                   "beta_ref_rad": float, "direction": str}
+FIELDS = frozenset({"verb", "args", "nonce", "t_ns", "mac"})
+DOMAIN = "driftd-cmd-v1"  # first element of the canonical form: a MAC for anything else never verifies here
+NONCE_MAX = 2**64 - 1
+KEY_MIN_BYTES = 16
+REFUSALS = ("oversized", "malformed", "unknown_verb", "unauthenticated", "replayed", "no_answer", "internal")
+
+
+class KeyFileError(OSError):
+    """The HMAC key file is missing, unreadable, too open (group/other bits) or too short."""
+
+
+def load_key(path: str | os.PathLike[str]) -> bytes:
+    """The key: the file's bytes without surrounding whitespace (e.g. 64 hex characters from ``openssl rand -hex
+    32``). Refused when the file is missing, not a regular file, readable or writable by group/others, or shorter
+    than 16 bytes: every error names the file (and its mode)."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise KeyFileError(f"commands.key_file {p}: missing (authenticated commands need it; create it with "
+                           f"'openssl rand -hex 32 > {p} && chmod 600 {p}')") from None
+    except OSError as exc:
+        raise KeyFileError(f"commands.key_file {p}: cannot stat: {exc.strerror or exc}") from exc
+    mode = stat.S_IMODE(st.st_mode)
+    if not stat.S_ISREG(st.st_mode):
+        raise KeyFileError(f"commands.key_file {p}: not a regular file")
+    if mode & 0o077:
+        raise KeyFileError(f"commands.key_file {p}: mode {mode:04o} lets group/others access the key; "
+                           f"run 'chmod 600 {p}'")
+    try:
+        key = p.read_bytes().strip()
+    except OSError as exc:
+        raise KeyFileError(f"commands.key_file {p}: cannot read: {exc.strerror or exc}") from exc
+    if len(key) < KEY_MIN_BYTES:
+        raise KeyFileError(f"commands.key_file {p}: key is {len(key)} bytes, at least {KEY_MIN_BYTES} needed")
+    return key
+
+
+def canonical(car: str, verb: str, args: Mapping[str, Any], nonce: int, t_ns: int | None) -> bytes:
+    """What the MAC covers: msgpack of ``[DOMAIN, car, verb, nonce, t_ns or nil, [[key, value]... sorted by key]]``
+    (ints in their shortest form, floats as float64, strings as str). The car id is in it, so a command signed for
+    one car is refused by another sharing the key."""
+    pairs = [[k, args[k]] for k in sorted(args)]
+    return msgpack.packb([DOMAIN, car, verb, nonce, t_ns, pairs], use_bin_type=True)
+
+
+def sign(key: bytes, car: str, verb: str, args: Mapping[str, Any], nonce: int, t_ns: int | None) -> str:
+    return hmac.new(key, canonical(car, verb, args, nonce, t_ns), hashlib.sha256).hexdigest()
+
+
+def encode_request(car: str, verb: str, args: Mapping[str, Any] | None = None, *, nonce: int,
+                   key: bytes | None = None, t_ns: int | None = None) -> bytes:
+    """A request payload (the client side); unsigned when ``key`` is None."""
+    args = dict(args or {})
+    msg: dict[str, Any] = {"verb": verb, "args": args, "nonce": nonce}
+    if t_ns is not None:
+        msg["t_ns"] = t_ns
+    if key is not None:
+        msg["mac"] = sign(key, car, verb, args, nonce, t_ns)
+    return msgpack.packb(msg, use_bin_type=True)
+
+
+@dataclass(frozen=True, slots=True)
+class Decision:
+    """The gate's verdict. ``refusal`` is the counter name (one of :data:`REFUSALS`) when not accepted."""
+
+    accepted: bool
+    verb: str
+    args: dict[str, Any] = field(default_factory=dict)
+    reason: str = ""
+    refusal: str = ""
+    authenticated: bool = False
+
+
+def _refuse(verb: str, refusal: str, reason: str) -> Decision:
+    return Decision(False, verb, {}, reason, refusal)
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _is_mac(v: Any) -> bool:
+    return isinstance(v, str) and len(v) == 64 and all(c in "0123456789abcdefABCDEF" for c in v)
+
+
+class CommandGate:
+    """Pure and synchronous: ``check(verb, payload)`` -> :class:`Decision`. Keeps the last accepted nonce and the
+    counters; one lock makes it safe to call from several zenoh threads."""
+
+    def __init__(self, params: CommandParams, car_id: str, key: bytes | None) -> None:
+        if key is None and not params.allow_unauthenticated:
+            raise ValueError("commands: a key is required unless commands.allow_unauthenticated")
+        self.params = params
+        self.car_id = car_id
+        self.key = key
+        self.last_nonce = 0
+        self.received = 0
+        self.accepted: dict[str, int] = {}
+        self.refused: dict[str, int] = {r: 0 for r in REFUSALS}
+        self._lock = threading.Lock()
+
+    def check(self, verb: str, payload: bytes) -> Decision:
+        with self._lock:
+            self.received += 1
+            d = self._check(verb, payload)
+            if d.accepted:
+                self.accepted[d.verb] = self.accepted.get(d.verb, 0) + 1
+            else:
+                self.refused[d.refusal] = self.refused.get(d.refusal, 0) + 1
+            return d
+
+    def count(self, refusal: str) -> None:
+        with self._lock:
+            self.refused[refusal] = self.refused.get(refusal, 0) + 1
+
+    def counters(self) -> dict[str, Any]:
+        with self._lock:
+            return {"received": self.received, "accepted": dict(self.accepted), "refused": dict(self.refused),
+                    "last_nonce": self.last_nonce}
+
+    def _check(self, verb: str, payload: bytes) -> Decision:
+        limit = self.params.max_payload_bytes
+        if len(payload) > limit:
+            return _refuse(verb, "oversized", f"payload of {len(payload)} bytes exceeds {limit}")
+        msg: Any = {}
+        if payload:
+            try:
+                msg = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
+            except Exception as exc:  # noqa: BLE001 - msgpack raises several types on garbage
+                return _refuse(verb, "malformed", f"not msgpack: {type(exc).__name__}")
+        if not isinstance(msg, dict):
+            return _refuse(verb, "malformed", f"payload is a {type(msg).__name__}, not a map")
+        if verb == "estop":
+            return self._estop(msg)
+        if verb not in VERBS:
+            return _refuse(verb, "unknown_verb", f"unknown verb {verb!r} (verbs: {', '.join(VERBS)})")
+        problem = self._shape(verb, msg)
+        if problem:
+            return _refuse(verb, "malformed", problem)
+        args = dict(msg.get("args") or {})
+        nonce, t_ns, mac = msg.get("nonce"), msg.get("t_ns"), msg.get("mac")
+        authenticated = False
+        if self.key is not None and mac is not None and nonce is not None:
+            want = sign(self.key, self.car_id, verb, args, nonce, t_ns)
+            authenticated = hmac.compare_digest(want, mac.lower())
+        if not self.params.allow_unauthenticated:
+            if mac is None or nonce is None:
+                return _refuse(verb, "unauthenticated", "mac and nonce required")
+            if not authenticated:
+                return _refuse(verb, "unauthenticated", "mac does not verify")
+        if authenticated:
+            if nonce <= self.last_nonce:
+                return _refuse(verb, "replayed", f"nonce {nonce} is not greater than the last accepted")
+            self.last_nonce = nonce
+        return Decision(True, verb, _typed(args), "", "", authenticated)
+
+    def _estop(self, msg: dict[str, Any]) -> Decision:
+        if msg.get("verb", "estop") != "estop":
+            return _refuse("estop", "malformed", f"verb {msg.get('verb')!r} sent to the estop key")
+        if msg.get("args"):
+            return _refuse("estop", "malformed", "estop takes no arguments")
+        # A valid signature still consumes its nonce (so it cannot be replayed as proof of anything later).
+        nonce, mac = msg.get("nonce"), msg.get("mac")
+        authenticated = False
+        if self.key is not None and _is_int(nonce) and _is_mac(mac):
+            t_ns = msg.get("t_ns") if _is_int(msg.get("t_ns")) else None
+            authenticated = hmac.compare_digest(sign(self.key, self.car_id, "estop", {}, nonce, t_ns), mac.lower())
+            if authenticated and nonce > self.last_nonce:
+                self.last_nonce = nonce
+        return Decision(True, "estop", {}, "", "", authenticated)
+
+    def _shape(self, verb: str, msg: dict[str, Any]) -> str:
+        unknown = set(msg) - FIELDS
+        if unknown:
+            return f"unknown fields {sorted(map(str, unknown))}"
+        if msg.get("verb") != verb:
+            return f"verb field {msg.get('verb')!r} does not match the key's verb {verb!r}"
+        nonce = msg.get("nonce")
+        if nonce is not None and not (_is_int(nonce) and 0 < nonce <= NONCE_MAX):
+            return f"nonce must be an integer in 1..2^64-1, got {nonce!r}"
+        t_ns = msg.get("t_ns")
+        if t_ns is not None and not _is_int(t_ns):
+            return f"t_ns must be an integer, got {t_ns!r}"
+        mac = msg.get("mac")
+        if mac is not None and not _is_mac(mac):
+            return "mac must be 64 hex characters"
+        args = msg.get("args")
+        if args is None:
+            return ""
+        if not isinstance(args, dict):
+            return f"args must be a map, got {type(args).__name__}"
+        if verb != "set_reference":
+            return f"{verb} takes no arguments" if args else ""
+        for k, v in args.items():
+            want = REFERENCE_ARGS.get(k)
+            if want is None:
+                return f"unknown set_reference argument {k!r} (known: {', '.join(REFERENCE_ARGS)})"
+            if want is float and not ((_is_int(v) or isinstance(v, float)) and math.isfinite(v)):
+                return f"set_reference {k} must be a finite number, got {v!r}"
+            if want is str and not isinstance(v, str):
+                return f"set_reference {k} must be a string, got {v!r}"
+        return ""
+
+
+def _typed(args: dict[str, Any]) -> dict[str, Any]:
+    return {k: float(v) if REFERENCE_ARGS.get(k) is float else v for k, v in args.items()}
+
+
+class _RateLimitedLog:
+    """At most one warning per refusal kind per ``interval_ns`` of the injected clock; the rest are counted and
+    reported with the next one (``suppressed``)."""
+
+    def __init__(self, log: Any, now_ns: Callable[[], int], interval_ns: int = 1_000_000_000) -> None:
+        self.log, self.now_ns, self.interval_ns = log, now_ns, interval_ns
+        self._last: dict[str, int] = {}
+        self._suppressed: dict[str, int] = {}
+        self._lock = threading.Lock()
+
+    def refused(self, d: Decision) -> None:
+        now = self.now_ns()
+        with self._lock:
+            last = self._last.get(d.refusal)
+            if last is not None and now - last < self.interval_ns:
+                self._suppressed[d.refusal] = self._suppressed.get(d.refusal, 0) + 1
+                return
+            self._last[d.refusal] = now
+            suppressed = self._suppressed.pop(d.refusal, 0)
+        self.log.warning("command_refused", verb=d.verb[:40], refusal=d.refusal, reason=d.reason[:200],
+                         suppressed=suppressed)
+
+
+class CommandServer:
+    """The queryable ``driftd/<car>/cmd/*`` on an open zenoh session.
+
+    ``apply(verb, now_ns, args) -> CommandResult`` is ``Pipeline.command``: it is only ever called on the asyncio
+    loop passed to :meth:`open`. ``mode()`` is read from the zenoh thread for refusal replies (a snapshot).
+    ``reply_timeout_s``: how long a zenoh thread waits for the loop before replying ``no_answer``.
+    """
+
+    def __init__(self, params: CommandParams, car_id: str, now_ns: Callable[[], int],
+                 apply: Callable[[str, int, dict[str, Any]], Any], mode: Callable[[], str], *,
+                 key: bytes | None = None, reply_timeout_s: float = 1.0) -> None:
+        self.gate = CommandGate(params, car_id, key)
+        self.car_id = car_id
+        self.key_expr = f"driftd/{car_id}/cmd/*"
+        self._now_ns = now_ns
+        self._apply = apply
+        self._mode = mode
+        self.reply_timeout_s = reply_timeout_s
+        self.log = logs.get("commands")
+        self._refusal_log = _RateLimitedLog(self.log, now_ns)
+        self._loop: Any = None
+        self._queryable: Any = None
+        self._pending: set[concurrent.futures.Future[dict[str, Any]]] = set()
+        self._lock = threading.Lock()
+        self._closing = False
+        self.executed_ok = 0
+        self.executed_refused = 0
+
+    @classmethod
+    def from_config(cls, params: CommandParams, car_id: str, now_ns: Callable[[], int],
+                    apply: Callable[[str, int, dict[str, Any]], Any], mode: Callable[[], str]) -> CommandServer:
+        """Loads the key file when one is configured (and always when authentication is required): raises
+        :class:`KeyFileError` naming the file and its mode."""
+        key = None
+        if params.key_file or not params.allow_unauthenticated:
+            if not params.key_file:
+                raise KeyFileError("commands.key_file: not set, and commands.allow_unauthenticated is false")
+            key = load_key(params.key_file)
+        return cls(params, car_id, now_ns, apply, mode, key=key)
+
+    @classmethod
+    def for_daemon(cls, daemon: Any) -> CommandServer:
+        """Opened on the daemon's telemetry session and running loop (call inside ``Daemon.run``)."""
+        import asyncio
+
+        pipeline = daemon.pipeline
+        server = cls.from_config(daemon.cfg.commands, daemon.cfg.car.id, daemon.clock.now_ns, pipeline.command,
+                                 pipeline.mode)
+        server.open(daemon.telemetry.session, asyncio.get_running_loop())
+        return server
+
+    def open(self, session: Any, loop: Any) -> None:
+        self._loop = loop
+        try:
+            self._queryable = session.declare_queryable(self.key_expr, self._on_query)
+        except Exception as exc:  # zenoh's ZError
+            raise OSError(f"zenoh queryable {self.key_expr} not declared: {exc}") from exc
+        self.log.info("commands_open", key_expr=self.key_expr, authenticated=self.gate.key is not None,
+                      allow_unauthenticated=self.gate.params.allow_unauthenticated)
+
+    def close(self) -> None:
+        """Answers every command still waiting for the loop, then undeclares the queryable."""
+        with self._lock:
+            self._closing = True
+            pending, self._pending = self._pending, set()
+        for fut in pending:
+            if not fut.done():
+                fut.set_result({"ok": False, "mode": self._safe_mode(), "reason": "daemon stopping", "t_ns": None})
+        if self._queryable is not None:
+            try:
+                self._queryable.undeclare()
+            except Exception as exc:  # noqa: BLE001 - closing must not raise
+                self.log.warning("commands_undeclare_failed", error=str(exc))
+            self._queryable = None
+
+    def counters(self) -> dict[str, Any]:
+        """For ``diag``: received, accepted by verb, refused by kind, executed ok/refused, the last nonce."""
+        c = self.gate.counters()
+        c["executed_ok"], c["executed_refused"] = self.executed_ok, self.executed_refused
+        return c
+
+    # ------------------------------------------------------------------------------------------------ threads
+
+    def handle(self, verb: str, payload: bytes) -> dict[str, Any]:
+        """One request to its reply map (any thread but the loop's: it may wait ``reply_timeout_s`` for it)."""
+        d = self.gate.check(verb, payload)
+        if not d.accepted:
+            self._refusal_log.refused(d)
+            return self._reply(d.verb, {"ok": False, "mode": self._safe_mode(), "reason": f"{d.refusal}: {d.reason}",
+                                        "t_ns": None})
+        fut: concurrent.futures.Future[dict[str, Any]] = concurrent.futures.Future()
+        with self._lock:
+            closing = self._closing
+            if not closing:
+                self._pending.add(fut)
+        try:
+            if closing:
+                raise RuntimeError("closing")
+            self._loop.call_soon_threadsafe(self._run_on_loop, fut, d)
+            result = fut.result(timeout=self.reply_timeout_s)
+        except (RuntimeError, concurrent.futures.TimeoutError) as exc:
+            self.gate.count("no_answer")
+            self.log.warning("command_no_answer", verb=d.verb, error=type(exc).__name__)
+            result = {"ok": False, "mode": self._safe_mode(), "t_ns": None,
+                      "reason": f"no_answer: the control loop did not answer within {self.reply_timeout_s} s"}
+        finally:
+            with self._lock:
+                self._pending.discard(fut)
+        return self._reply(d.verb, result)
+
+    def _run_on_loop(self, fut: concurrent.futures.Future[dict[str, Any]], d: Decision) -> None:
+        if fut.done():  # timed out or closing: too late to act (the reply already said so)
+            return
+        now = self._now_ns()
+        try:
+            res = self._apply(d.verb, now, d.args)
+            out = {"ok": bool(res.ok), "mode": str(res.mode), "reason": res.reason, "t_ns": now}
+        except Exception as exc:  # noqa: BLE001 - a command must never take the loop down
+            self.gate.count("internal")
+            self.log.error("command_failed", verb=d.verb, error=f"{type(exc).__name__}: {exc}")
+            out = {"ok": False, "mode": self._safe_mode(), "reason": f"internal: {type(exc).__name__}", "t_ns": now}
+        if out["ok"]:
+            self.executed_ok += 1
+        else:
+            self.executed_refused += 1
+        self.log.info("command", verb=d.verb, ok=out["ok"], mode=out["mode"], reason=out["reason"],
+                      authenticated=d.authenticated)
+        if not fut.done():
+            fut.set_result(out)
+
+    def _on_query(self, query: Any) -> None:
+        """Zenoh thread. Never raises: a failure is counted and logged."""
+        try:
+            key = str(query.key_expr)
+            verb = key.rsplit("/", 1)[-1]
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            reply = self.handle(verb, payload)
+            reply_key = key if "*" not in key and "$" not in key else f"driftd/{self.car_id}/cmd/unknown"
+            query.reply(reply_key, msgpack.packb(reply, use_bin_type=True))
+        except Exception as exc:  # noqa: BLE001
+            self.gate.count("internal")
+            self.log.error("command_reply_failed", error=f"{type(exc).__name__}: {exc}")
+        finally:
+            try:
+                query.drop()
+            except Exception:  # noqa: BLE001 - already finalised
+                pass
+
+    def _reply(self, verb: str, body: dict[str, Any]) -> dict[str, Any]:
+        return {"schema": SCHEMA, "car": self.car_id, "verb": verb[:64], **body}
+
+    def _safe_mode(self) -> str:
+        try:
+            return str(self._mode())
+        except Exception:  # noqa: BLE001
+            return "unknown"
+
+
+def decode_reply(payload: bytes) -> dict[str, Any]:
+    """A reply map, or ValueError naming what was wrong."""
+    try:
+        msg = msgpack.unpackb(payload, raw=False)
+    except Exception as exc:  # noqa: BLE001
+        raise ValueError(f"reply is not msgpack: {type(exc).__name__}") from exc
+    if not isinstance(msg, dict) or "ok" not in msg:
+        raise ValueError(f"reply is not a reply map: {msg!r:.80}")
+    return msg
