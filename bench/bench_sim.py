@@ -1,9 +1,9 @@
-"""Benchmark: 50 simulated seconds of physics + ZED, IMU, actuator feedback and truth mocks in virtual time.
+"""Benchmark: 50 simulated seconds of physics + every sensor mock in virtual time.
 
-Prints wall seconds for (a) the physics alone (the world asked at 100 Hz) and (b) the whole non-camera simulation:
+Prints wall seconds for (a) the physics alone (the world asked at 100 Hz), (b) the non-camera simulation:
 world + MockPoseSource (100 Hz) + MockImuSource (200 + 100 Hz) + MockActuator (commands at 100 Hz, feedback 50 Hz)
-+ TruthRecorder (120 Hz), consumed by trivial tasks. Rendering (hal.sim.render, hal.mock.rgbd) is not included.
-Target for the whole simulation including rendering: <= 3 s (this part should leave most of that budget).
++ TruthRecorder (120 Hz), consumed by trivial tasks, and (c) the same plus the D435i mock rendering 640x480 colour
+and depth at 60 Hz (hal.mock.rgbd + hal.sim.render). Target for (c): <= 3 s.
 
     /work/venv/bin/python bench/bench_sim.py [--seconds 50] [--repeat 3] [--dt 0.005]
 """
@@ -40,7 +40,7 @@ def physics_only(seconds: float, dt_s: float) -> float:
     return time.perf_counter() - t0
 
 
-def full(seconds: float, dt_s: float) -> tuple[float, dict[str, int]]:
+def full(seconds: float, dt_s: float, camera: bool = False) -> tuple[float, dict[str, int]]:
     clock = VirtualClock()
     counts: dict[str, int] = {}
 
@@ -51,7 +51,13 @@ def full(seconds: float, dt_s: float) -> tuple[float, dict[str, int]]:
         imu = MockImuSource(MockImuSource.Params(), ctx)
         act = MockActuator(MockActuator.Params(), ctx)
         truth = TruthRecorder(TruthRecorder.Params(), ctx)
-        for dev in (pose, imu, act):
+        devices: list = [pose, imu, act]
+        if camera:
+            from hal.mock.rgbd import MockRgbdSource
+
+            rgbd = MockRgbdSource(MockRgbdSource.Params(), ctx)
+            devices.append(rgbd)
+        for dev in devices:
             await dev.open()
         end = world.t0_ns + round(seconds * NS)
 
@@ -71,8 +77,10 @@ def full(seconds: float, dt_s: float) -> tuple[float, dict[str, int]]:
                 await clock.sleep_until(t)
                 await act.send(ActuatorCommand(t, eq.delta_ff_rad, eq.omega_ff_rad_s))
 
-        await asyncio.gather(consume("zed", pose.poses()), consume("imu", imu.samples()),
-                             consume("feedback", act.feedback()), truth.run(end), control())
+        streams = [consume("zed", pose.poses()), consume("imu", imu.samples()), consume("feedback", act.feedback())]
+        if camera:
+            streams.append(consume("d435i", rgbd.frames()))
+        await asyncio.gather(*streams, truth.run(end), control())
         counts["truth"] = len(truth.samples)
         counts["physics_steps_committed"] = round(seconds / dt_s)
 
@@ -96,6 +104,10 @@ def main() -> None:
     print(f"physics + ZED/IMU/act/truth:  {wall:.3f} s wall (best of {args.repeat}; "
           f"{args.seconds / wall:.0f}x real time)")
     print(f"samples delivered:            {runs[0][1]}")
+    cams = [full(args.seconds, args.dt, camera=True) for _ in range(args.repeat)]
+    cam = min(r[0] for r in cams)
+    print(f"... + D435i rendering 60 Hz:  {cam:.3f} s wall (best of {args.repeat}; target <= 3 s; "
+          f"{cams[0][1].get('d435i', 0)} frame pairs)")
 
 
 if __name__ == "__main__":
