@@ -22,6 +22,7 @@ from driftd.config import ConfigError, DaemonConfig, load
 TOOLS: dict[str, tuple[str, str]] = {
     "vesc-emulator": ("drivers.vesc.emulator:main", "an emulated VESC on a pty or CAN bus (bench and tests)"),
     "calibrate": ("driftd.estimation.calibrate:main", "fit k1', k2 and the depth correspondence from detections"),
+    "config-doc": ("driftd.configdoc:main", "print the configuration reference (every key, default, bounds)"),
     "cmd": ("driftd.cmdclient:main", "send a command (arm, start, estop, set_reference ...) to a car"),
     "router": ("driftd.router:main", "a Zenoh router where cars and dashboards meet (default tcp/127.0.0.1:7448)"),
     "watch": ("driftd.watch:main", "a live terminal dashboard of every car on the bus"),

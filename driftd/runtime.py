@@ -100,6 +100,7 @@ class Daemon:
 
     async def run(self) -> dict[str, Any]:
         wall0 = perf_ns()
+        self._realtime_priority()
         self.t_start_ns = self.clock.now_ns()
         async with contextlib.AsyncExitStack() as stack:
             self.pipeline = Pipeline(self.cfg, self.t_start_ns)
@@ -147,6 +148,19 @@ class Daemon:
         self.log.info("stopped", reason=self.stop_reason, mode=summary["mode_final"],
                       commands_sent=self.commands_sent)
         return summary
+
+    def _realtime_priority(self) -> None:
+        """SCHED_FIFO at ``loop.realtime_priority`` (the systemd unit sets it instead; this is for runs by hand)."""
+        prio = self.cfg.loop.realtime_priority
+        if prio <= 0 or self.clock.virtual:
+            return
+        import os
+
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+            self.log.info("realtime_priority_set", policy="fifo", priority=prio)
+        except (OSError, AttributeError) as exc:  # no CAP_SYS_NICE / RLIMIT_RTPRIO: run on, say so
+            self.log.warning("realtime_priority_refused", priority=prio, error=str(exc))
 
     async def _open_devices(self, stack: contextlib.AsyncExitStack) -> None:
         faults = FaultSchedule(self.cfg.faults, t0_ns=self.t_start_ns)
