@@ -60,6 +60,11 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
+    if argv and argv[0] in TOOLS:
+        # Straight to the tool: argparse's REMAINDER would take a leading option (``watch --car a``) as the
+        # top-level parser's own and refuse it.
+        module, _, func = TOOLS[argv[0]][0].partition(":")
+        return int(getattr(importlib.import_module(module), func)(argv[1:]) or 0)
     parser = _parser()
     args = parser.parse_args(argv)
     if args.command in TOOLS:

@@ -1,0 +1,319 @@
+"""``driftd watch``: a live terminal dashboard of every car on the bus.
+
+Two layers:
+
+- :class:`Fleet` (pure): ``fold(key, payload, recv_ns)`` folds one decoded ``state`` / ``diag`` / ``event`` message
+  into the per-car :class:`CarRow`. Anything malformed (not msgpack, not a map, a wrong schema, a field of the wrong
+  type, a key outside ``driftd/<car>/<topic>``) is counted in ``malformed`` and otherwise ignored.
+- :func:`render` (pure) turns a fleet into text; :func:`main` subscribes (``driftd/<car>/state|diag|event``,
+  callbacks append to a bounded deque), folds and redraws several times per second until Ctrl-C.
+
+Circles are counted here from the state stream: the unwrapped angle of the estimated position around the published
+circle centre while the car is in ``entry`` or ``drift`` (gaps over 0.5 s are not bridged), so a dashboard started
+mid-run counts from when it started. Per-source rates are the differences of the ``diag`` queue counters over the
+diag messages' own ``t_ns`` (so they are right in virtual time too).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import sys
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any
+
+import msgpack
+
+from driftd.telemetry import SCHEMA
+from hal.clock import MonotonicClock
+
+NS = 1_000_000_000
+_CLOCK = MonotonicClock(spin_ns=0)  # receipt times of the watcher (staleness only)
+STATE_NUMBERS = ("x_m", "y_m", "speed_m_s", "beta_rad", "beta_ref_rad", "e_beta_rad", "radius_m", "r_ref_m",
+                 "centre_x_m", "centre_y_m")
+STALE_S = 2.0
+MAX_FAULTS = 4
+
+
+@dataclass
+class CarRow:
+    """What the dashboard knows of one car. Floats are NaN until seen."""
+
+    car: str
+    mode: str = "?"
+    reason: str = ""
+    t_ns: int = 0  # the car's clock, last state
+    recv_ns: int = 0  # the watcher's clock, last message of any topic
+    beta_rad: float = math.nan
+    beta_ref_rad: float = math.nan
+    e_beta_rad: float = math.nan
+    radius_m: float = math.nan
+    r_ref_m: float = math.nan
+    speed_m_s: float = math.nan
+    circles: float = 0.0
+    state_count: int = 0
+    state_rate_hz: float = math.nan
+    rates_hz: dict[str, float] = field(default_factory=dict)
+    deadline_misses: int | None = None
+    telemetry_dropped: int | None = None
+    commands_refused: int | None = None
+    faults: list[str] = field(default_factory=list)
+    # folding state
+    _angle: float | None = None
+    _angle_t_ns: int = 0
+    _rate_window: tuple[int, int] | None = None  # (t_ns, count) at the start of the rate window
+    _last_diag: tuple[int, dict[str, int]] | None = None
+
+
+class Fleet:
+    """Per-car rows from decoded telemetry; ``car_filter`` is a car id or ``*``."""
+
+    def __init__(self, car_filter: str = "*") -> None:
+        self.car_filter = car_filter
+        self.cars: dict[str, CarRow] = {}
+        self.messages = 0
+        self.malformed = 0
+
+    def fold(self, key: str, payload: bytes, recv_ns: int) -> bool:
+        """Fold one message; False (and counted in ``malformed``) when it was ignored as malformed."""
+        self.messages += 1
+        try:
+            ok = self._fold(key, payload, recv_ns)
+        except (TypeError, ValueError, KeyError, AttributeError, OverflowError):
+            ok = False
+        if not ok:
+            self.malformed += 1
+        return ok
+
+    def rows(self) -> list[CarRow]:
+        return [self.cars[c] for c in sorted(self.cars)]
+
+    def _fold(self, key: str, payload: bytes, recv_ns: int) -> bool:
+        parts = key.split("/")
+        if len(parts) != 3 or parts[0] != "driftd" or parts[2] not in ("state", "diag", "event"):
+            return False
+        car, topic = parts[1], parts[2]
+        if self.car_filter not in ("*", car):
+            return True  # not ours: ignored, not malformed
+        try:
+            msg = msgpack.unpackb(payload, raw=False)
+        except Exception:  # noqa: BLE001 - garbage on the bus
+            return False
+        if not isinstance(msg, dict) or msg.get("schema") != SCHEMA or not _int(msg.get("t_ns")):
+            return False
+        if msg.get("topic", topic) != topic:
+            return False
+        if topic == "state":
+            return self._state(car, msg, recv_ns)
+        if topic == "diag":
+            return self._diag(car, msg, recv_ns)
+        return self._event(car, msg, recv_ns)
+
+    def _row(self, car: str) -> CarRow:
+        row = self.cars.get(car)
+        if row is None:
+            row = self.cars[car] = CarRow(car)
+        return row
+
+    def _state(self, car: str, msg: dict[str, Any], recv_ns: int) -> bool:
+        nums = {}
+        for k in STATE_NUMBERS:
+            v = msg.get(k, math.nan)
+            if not _num(v):
+                return False
+            nums[k] = float(v)
+        if not isinstance(msg.get("mode"), str) or not isinstance(msg.get("reason", ""), str):
+            return False
+        row = self._row(car)
+        t_ns = int(msg["t_ns"])
+        row.mode, row.reason, row.recv_ns = msg["mode"], msg.get("reason", ""), recv_ns
+        for k in ("beta_rad", "beta_ref_rad", "e_beta_rad", "radius_m", "r_ref_m", "speed_m_s"):
+            setattr(row, k, nums[k])
+        row.state_count += 1
+        if row._rate_window is None or t_ns < row._rate_window[0]:
+            row._rate_window = (t_ns, row.state_count)
+        elif t_ns - row._rate_window[0] >= NS:
+            t0, n0 = row._rate_window
+            row.state_rate_hz = (row.state_count - n0) / ((t_ns - t0) / NS)
+            row._rate_window = (t_ns, row.state_count)
+        self._circles(row, nums, t_ns, msg["mode"])
+        row.t_ns = t_ns
+        if msg["mode"] in ("fault", "estop") and row.reason:
+            self._fault(row, row.reason)
+        return True
+
+    @staticmethod
+    def _circles(row: CarRow, n: dict[str, float], t_ns: int, mode: str) -> None:
+        x, y, cx, cy = n["x_m"], n["y_m"], n["centre_x_m"], n["centre_y_m"]
+        if mode not in ("entry", "drift") or not all(math.isfinite(v) for v in (x, y, cx, cy)):
+            row._angle = None
+            return
+        a = math.atan2(y - cy, x - cx)
+        if row._angle is not None and 0 < t_ns - row._angle_t_ns <= NS // 2:
+            d = (a - row._angle + math.pi) % (2 * math.pi) - math.pi
+            row.circles += abs(d) / (2 * math.pi)
+        row._angle, row._angle_t_ns = a, t_ns
+
+    def _diag(self, car: str, msg: dict[str, Any], recv_ns: int) -> bool:
+        queue = msg.get("queue", {})
+        accepted = queue.get("accepted", {}) if isinstance(queue, dict) else None
+        if not isinstance(accepted, dict) or not all(isinstance(k, str) and _int(v) for k, v in accepted.items()):
+            return False
+        misses, dropped = msg.get("deadline_misses"), msg.get("telemetry_dropped")
+        if (misses is not None and not _int(misses)) or (dropped is not None and not _int(dropped)):
+            return False
+        row = self._row(car)
+        row.recv_ns = recv_ns
+        t_ns = int(msg["t_ns"])
+        if row._last_diag is not None and t_ns > row._last_diag[0]:
+            t0, prev = row._last_diag
+            dt = (t_ns - t0) / NS
+            row.rates_hz = {src: (n - prev.get(src, 0)) / dt for src, n in sorted(accepted.items())}
+        row._last_diag = (t_ns, dict(accepted))
+        row.deadline_misses, row.telemetry_dropped = misses, dropped
+        cmds = msg.get("commands")
+        if isinstance(cmds, dict) and isinstance(cmds.get("refused"), dict):
+            row.commands_refused = sum(v for v in cmds["refused"].values() if _int(v))
+        if isinstance(msg.get("mode"), str) and row.state_count == 0:
+            row.mode = msg["mode"]
+        return True
+
+    def _event(self, car: str, msg: dict[str, Any], recv_ns: int) -> bool:
+        to, reason = msg.get("to"), msg.get("reason", "")
+        if not isinstance(to, str) or not isinstance(reason, str):
+            return False
+        row = self._row(car)
+        row.recv_ns = recv_ns
+        if to in ("fault", "estop"):
+            self._fault(row, reason or to)
+        return True
+
+    @staticmethod
+    def _fault(row: CarRow, reason: str) -> None:
+        if reason not in row.faults[-1:]:
+            row.faults.append(reason)
+            del row.faults[:-MAX_FAULTS]
+
+
+def _int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
+def _num(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
+def _f(v: float, fmt: str) -> str:
+    return format(v, fmt) if isinstance(v, int | float) and math.isfinite(v) else "-"
+
+
+SOURCE_ORDER = ("zed", "gyro", "heading", "d435i", "wheel")  # driftd.queue.source_of names
+
+
+def render(fleet: Fleet, now_ns: int, endpoint: str = "") -> str:
+    """The dashboard as text (no terminal codes)."""
+    head = (f"{'car':<10} {'mode':<9} {'circles':>7} {'beta':>7} {'e_beta':>7} {'r':>6} {'r_ref':>6} "
+            f"{'speed':>6} {'state':>6}  {'zed':>5} {'gyro':>5} {'head':>5} {'d435i':>5} {'wheel':>5} {'miss':>5} {'age':>5}  faults")
+    units = (f"{'':<10} {'':<9} {'':>7} {'rad':>7} {'rad':>7} {'m':>6} {'m':>6} {'m/s':>6} {'Hz':>6}  "
+             f"{'rates from diag, Hz':>29} {'':>5} {'s':>5}")
+    lines = [f"driftd watch  {endpoint}  cars {len(fleet.cars)}  messages {fleet.messages}  "
+             f"malformed {fleet.malformed}", "", head, units]
+    for r in fleet.rows():
+        age_s = (now_ns - r.recv_ns) / NS
+        rates = " ".join(_f(r.rates_hz.get(s, math.nan), ".0f").rjust(5) for s in SOURCE_ORDER)
+        mode = r.mode if age_s < STALE_S else f"({r.mode})"
+        lines.append(
+            f"{r.car:<10} {mode:<9} {r.circles:7.1f} {_f(r.beta_rad, '+.3f'):>7} {_f(r.e_beta_rad, '+.3f'):>7} "
+            f"{_f(r.radius_m, '.3f'):>6} {_f(r.r_ref_m, '.3f'):>6} {_f(r.speed_m_s, '.2f'):>6} "
+            f"{_f(r.state_rate_hz, '.0f'):>6}  {rates} {r.deadline_misses if r.deadline_misses is not None else '-':>5} "
+            f"{age_s:5.1f}  {','.join(r.faults) or '-'}")
+    if not fleet.cars:
+        lines.append("(no car seen yet)")
+    return "\n".join(lines)
+
+
+def client_config(connect: list[str]) -> Any:
+    import zenoh
+
+    conf = zenoh.Config()
+    conf.insert_json5("mode", json.dumps("client"))
+    conf.insert_json5("connect/endpoints", json.dumps(connect))
+    conf.insert_json5("listen/endpoints", json.dumps([]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+class Feed:
+    """Zenoh subscriptions that append ``(key, payload, recv_ns)`` to a bounded deque (drop-oldest): the zenoh
+    threads never wait for the dashboard. ``drain(fleet)`` folds what came in; ``arrived`` is set on each message."""
+
+    def __init__(self, session: Any, car: str = "*", maxlen: int = 10_000) -> None:
+        self.inbox: deque[tuple[str, bytes, int]] = deque(maxlen=maxlen)
+        self.arrived = threading.Event()
+        self._subs = [session.declare_subscriber(f"driftd/{car}/{topic}", self._on_sample)
+                      for topic in ("state", "diag", "event")]
+
+    def _on_sample(self, sample: Any) -> None:
+        self.inbox.append((str(sample.key_expr), sample.payload.to_bytes(), _CLOCK.now_ns()))
+        self.arrived.set()
+
+    def drain(self, fleet: Fleet) -> int:
+        n = 0
+        while self.inbox:
+            fleet.fold(*self.inbox.popleft())
+            n += 1
+        return n
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+        self._subs.clear()
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    p = argparse.ArgumentParser(prog="driftd watch", description="Live dashboard of every car on the bus.")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="zenoh endpoint: a router or a daemon (default tcp/127.0.0.1:7447)")
+    p.add_argument("--car", default="*", help="one car id, or * for all (default)")
+    p.add_argument("--refresh", type=float, default=5.0, metavar="HZ", help="redraws per second (default 5)")
+    p.add_argument("--once", type=float, metavar="S", help="print one frame after S seconds and exit")
+    args = p.parse_args(argv)
+    connect = args.connect or ["tcp/127.0.0.1:7447"]
+    import zenoh
+
+    try:
+        session = zenoh.open(client_config(connect))
+    except Exception as exc:  # noqa: BLE001
+        print(f"driftd watch: no zenoh session to {connect}: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda signum, frame: stop.set())
+    fleet = Fleet(args.car)
+    feed = Feed(session, args.car)
+    period = 1.0 / max(args.refresh, 0.5)
+    try:
+        if args.once is not None:
+            stop.wait(args.once)
+            feed.drain(fleet)
+            print(render(fleet, _CLOCK.now_ns(), " ".join(connect)))
+            return 0
+        tty = sys.stdout.isatty()
+        while not stop.wait(period):
+            feed.drain(fleet)
+            frame = render(fleet, _CLOCK.now_ns(), " ".join(connect))
+            sys.stdout.write(("\x1b[H\x1b[2J" if tty else "") + frame + "\n")
+            sys.stdout.flush()
+    finally:
+        feed.close()
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
