@@ -66,7 +66,7 @@ def encode_frame(index: int, yaw_deg: float, pitch_deg: float = 0.0, roll_deg: f
         raise ValueError(f"index must be 0..255, got {index}")
     angles = [_to_int16(n, v, 100.0) for n, v in (("yaw_deg", yaw_deg), ("pitch_deg", pitch_deg),
                                                     ("roll_deg", roll_deg))]
-    accel = [_to_int16(f"accel_{a}", v, 1.0 / MG_TO_M_S2) for a, v in zip("xyz", accel_m_s2)]
+    accel = [_to_int16(f"accel_{a}", v, 1.0 / MG_TO_M_S2) for a, v in zip("xyz", accel_m_s2, strict=False)]
     body = _BODY.pack(index, *angles, *accel, *reserved)
     return HEADER + body + bytes((checksum(body),))
 

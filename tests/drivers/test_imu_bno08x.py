@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 import math
 import struct
 from pathlib import Path
@@ -71,7 +72,7 @@ def test_parser_finds_every_frame_through_garbage_and_any_chunking(frames, garba
     encoded = [encode_frame(i, y, p, r) for i, y, p, r in frames]
     # Garbage must not itself end in a header fragment that swallows the next frame's start: strip 0xAA from it.
     junk = [g.replace(b"\xaa", b"\x55") for g in garbage]
-    stream = b"".join(j + f for j, f in zip(junk, encoded)) + junk[-1]
+    stream = b"".join(j + f for j, f in zip(junk, encoded, strict=False)) + junk[-1]
     parser = RvcParser()
     out = []
     pos = 0
@@ -177,11 +178,11 @@ async def test_heading_sign_offset_and_differenced_rate_over_a_pty():
     for h in heads:
         k = (math.degrees(1.0 - h.heading_rad) - 30.0) / 0.9
         assert k == pytest.approx(round(k), abs=0.03) and round(k) >= 1
-    steps = [math.remainder(b.heading_rad - a.heading_rad, 2 * math.pi) for a, b in zip(heads, heads[1:])]
+    steps = [math.remainder(b.heading_rad - a.heading_rad, 2 * math.pi) for a, b in itertools.pairwise(heads)]
     assert sum(steps) / len(steps) == pytest.approx(-math.radians(0.9), rel=0.1)  # it turns right
     for kind in (heads, gyros):
         ts = [s.t_ns for s in kind]
-        assert all(b > a for a, b in zip(ts, ts[1:]))
+        assert all(b > a for a, b in itertools.pairwise(ts))
         assert all(s.t_ns <= s.t_recv_ns for s in kind)
     assert drv.health().state is HealthState.CLOSED
 
@@ -203,7 +204,7 @@ async def test_garbage_and_bad_frames_are_counted_and_batches_are_spaced_back():
         c = drv.health().counters
         assert c["checksum_errors"] >= 1 and c["garbage_bytes"] >= 9 and c["frames"] == 5
         ts = [s.t_ns for s in got]
-        assert all(b > a for a, b in zip(ts, ts[1:]))
+        assert all(b > a for a, b in itertools.pairwise(ts))
         # Five frames in one read: stamped a frame period (10 ms) apart, the last one latency_ms before arrival.
         if got[-1].t_recv_ns == got[0].t_recv_ns:
             assert ts[-1] - ts[0] == 4 * 10_000_000
@@ -223,7 +224,7 @@ async def test_unplug_ends_the_stream_with_device_lost():
         await drv.open()
         await take(drv, 3)
         emu.unplug()
-        with pytest.raises(DeviceLostError, match="hang-up|read failed"):
+        with pytest.raises(DeviceLostError, match=r"hang-up|read failed"):
             await asyncio.wait_for(take(drv, 10_000), 3.0)
         assert drv.health().state is HealthState.LOST
     finally:
@@ -242,7 +243,8 @@ async def test_open_fails_fast_naming_what_came(tmp_path: Path):
         opener = asyncio.ensure_future(drv.open())
         await asyncio.sleep(0)  # open() flushed stale input and is waiting now
         emu.write_raw(b"\x12\x34 not a frame")
-        with pytest.raises(DeviceOpenError, match=r"no UART-RVC frame within 100 ms \(got 14 bytes without a valid frame: 12 34"):
+        want = r"no UART-RVC frame within 100 ms \(got 14 bytes without a valid frame: 12 34"
+        with pytest.raises(DeviceOpenError, match=want):
             await opener
         assert drv.health().state is HealthState.CLOSED
     finally:
