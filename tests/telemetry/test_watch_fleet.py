@@ -1,0 +1,109 @@
+"""The dashboard's data layer on data: per-car rows, rates from diag, circles, malformed messages counted."""
+
+from __future__ import annotations
+
+import math
+
+import msgpack
+
+from driftd.watch import Fleet, render
+
+NS = 1_000_000_000
+
+
+def state(t_ns: int, **kw) -> bytes:
+    body = {"schema": 1, "topic": "state", "t_ns": t_ns, "mode": "drift", "reason": "cmd_start",
+            "x_m": 1.0, "y_m": 0.0, "speed_m_s": 2.0, "beta_rad": -1.38, "beta_ref_rad": -1.4, "e_beta_rad": 0.02,
+            "radius_m": 1.01, "r_ref_m": 1.0, "centre_x_m": 0.0, "centre_y_m": 0.0}
+    body.update(kw)
+    return msgpack.packb(body)
+
+
+def diag(t_ns: int, accepted: dict, **kw) -> bytes:
+    return msgpack.packb({"schema": 1, "topic": "diag", "t_ns": t_ns, "mode": "drift",
+                          "queue": {"accepted": accepted}, "deadline_misses": 0, "telemetry_dropped": 0, **kw})
+
+
+def test_rows_per_car_with_state_fields_and_state_rate():
+    f = Fleet()
+    for k in range(201):  # 2 s at 100 Hz
+        f.fold("driftd/a/state", state(k * NS // 100), recv_ns=k)
+    f.fold("driftd/b/state", state(0, mode="armed", beta_rad=float("nan")), recv_ns=0)
+    a, b = f.rows()
+    assert (a.car, b.car) == ("a", "b")
+    assert a.mode == "drift" and a.beta_rad == -1.38 and a.r_ref_m == 1.0 and a.speed_m_s == 2.0
+    assert math.isclose(a.state_rate_hz, 100.0, rel_tol=1e-6)
+    assert b.mode == "armed" and math.isnan(b.beta_rad) and math.isnan(b.state_rate_hz)
+    assert f.malformed == 0
+
+
+def test_circles_counted_from_the_position_around_the_centre_while_drifting():
+    f = Fleet()
+    n = 400  # two full turns, 200 steps each, 10 ms apart
+    for k in range(n + 1):
+        a = 2 * math.pi * k / 200
+        f.fold("driftd/a/state", state(k * NS // 100, x_m=2 + math.cos(a), y_m=3 + math.sin(a),
+                                       centre_x_m=2.0, centre_y_m=3.0), recv_ns=k)
+    assert math.isclose(f.cars["a"].circles, 2.0, rel_tol=1e-9)
+    # not counted while armed, nor across a gap longer than 0.5 s
+    f.fold("driftd/a/state", state((n + 1) * NS // 100, mode="armed", x_m=2.0, y_m=4.0, centre_x_m=2.0,
+                                   centre_y_m=3.0), recv_ns=0)
+    f.fold("driftd/a/state", state(10 * NS, x_m=1.0, y_m=3.0, centre_x_m=2.0, centre_y_m=3.0), recv_ns=0)
+    assert math.isclose(f.cars["a"].circles, 2.0, rel_tol=1e-9)
+
+
+def test_source_rates_are_counter_differences_over_the_diag_time():
+    f = Fleet()
+    f.fold("driftd/a/diag", diag(10 * NS, {"zed": 1000, "gyro": 2000}), recv_ns=0)
+    assert f.cars["a"].rates_hz == {}
+    f.fold("driftd/a/diag", diag(12 * NS, {"zed": 1200, "gyro": 2400, "d435i": 60},
+                                 commands={"refused": {"unauthenticated": 3, "replayed": 1}}), recv_ns=0)
+    r = f.cars["a"]
+    assert r.rates_hz == {"d435i": 30.0, "gyro": 200.0, "zed": 100.0}
+    assert r.commands_refused == 4 and r.deadline_misses == 0
+
+
+def test_fault_events_and_latched_states_are_listed_once():
+    f = Fleet()
+    ev = {"schema": 1, "topic": "event", "t_ns": 5, "kind": "mode_change", "from": "drift", "to": "stopping",
+          "trigger": "failsafe_stop", "reason": "stale_estimate", "detail": ""}
+    f.fold("driftd/a/event", msgpack.packb(ev), recv_ns=0)
+    assert f.cars["a"].faults == []  # stopping is not a fault yet
+    f.fold("driftd/a/event", msgpack.packb({**ev, "to": "fault"}), recv_ns=0)
+    f.fold("driftd/a/state", state(6, mode="fault", reason="stale_estimate"), recv_ns=0)
+    f.fold("driftd/a/state", state(7, mode="estop", reason="cmd_estop"), recv_ns=0)
+    assert f.cars["a"].faults == ["stale_estimate", "cmd_estop"]
+
+
+def test_malformed_messages_are_counted_and_ignored():
+    f = Fleet()
+    f.fold("driftd/a/state", state(1), recv_ns=0)
+    bad = [
+        ("driftd/a/state", b"\xc1garbage"),
+        ("driftd/a/state", msgpack.packb([1, 2, 3])),
+        ("driftd/a/state", state(2, beta_rad="x")),
+        ("driftd/a/state", state(2, mode=3)),
+        ("driftd/a/state", msgpack.packb({"schema": 2, "topic": "state", "t_ns": 3, "mode": "drift"})),
+        ("driftd/a/state", msgpack.packb({"schema": 1, "topic": "diag", "t_ns": 3})),
+        ("driftd/a/diag", diag(3, {"zed": "many"})),
+        ("driftd/a/diag", msgpack.packb({"schema": 1, "topic": "diag", "t_ns": 3, "queue": 5})),
+        ("driftd/a/event", msgpack.packb({"schema": 1, "topic": "event", "t_ns": 3, "to": None})),
+        ("driftd/a/b/state", state(3)),
+        ("other/a/state", state(3)),
+    ]
+    for key, payload in bad:
+        assert f.fold(key, payload, recv_ns=0) is False, key
+    assert f.malformed == len(bad) and f.messages == len(bad) + 1
+    assert list(f.cars) == ["a"] and f.cars["a"].beta_rad == -1.38 and f.cars["a"].state_count == 1
+
+
+def test_car_filter_and_render():
+    f = Fleet("b")
+    f.fold("driftd/a/state", state(1), recv_ns=0)
+    f.fold("driftd/b/state", state(1, e_beta_rad=-0.031), recv_ns=0)
+    assert list(f.cars) == ["b"] and f.malformed == 0
+    text = render(f, now_ns=3 * NS, endpoint="tcp/127.0.0.1:7448")
+    assert "tcp/127.0.0.1:7448" in text and "-0.031" in text
+    row = text.splitlines()[-1]
+    assert row.startswith("b ") and "(drift)" in row  # 3 s without a message: shown stale
+    assert "(no car seen yet)" in render(Fleet(), 0)
