@@ -95,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         session = zenoh.open(client_config(args.connect))
-    except Exception as exc:  # noqa: BLE001 - zenoh's ZError: no router/daemon there
+    except Exception as exc:
         print(f"driftd cmd: no zenoh session to {args.connect}: {exc}", file=sys.stderr)
         return 2
     try:

@@ -24,6 +24,7 @@ sends the reply itself, so no network call ever runs on the control loop.
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import hashlib
 import hmac
 import math
@@ -173,7 +174,7 @@ class CommandGate:
         if payload:
             try:
                 msg = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
-            except Exception as exc:  # noqa: BLE001 - msgpack raises several types on garbage
+            except Exception as exc:
                 return _refuse(verb, "malformed", f"not msgpack: {type(exc).__name__}")
         if not isinstance(msg, dict):
             return _refuse(verb, "malformed", f"payload is a {type(msg).__name__}, not a map")
@@ -347,7 +348,7 @@ class CommandServer:
         if self._queryable is not None:
             try:
                 self._queryable.undeclare()
-            except Exception as exc:  # noqa: BLE001 - closing must not raise
+            except Exception as exc:
                 self.log.warning("commands_undeclare_failed", error=str(exc))
             self._queryable = None
 
@@ -393,7 +394,7 @@ class CommandServer:
         try:
             res = self._apply(d.verb, now, d.args)
             out = {"ok": bool(res.ok), "mode": str(res.mode), "reason": res.reason, "t_ns": now}
-        except Exception as exc:  # noqa: BLE001 - a command must never take the loop down
+        except Exception as exc:
             self.gate.count("internal")
             self.log.error("command_failed", verb=d.verb, error=f"{type(exc).__name__}: {exc}")
             out = {"ok": False, "mode": self._safe_mode(), "reason": f"internal: {type(exc).__name__}", "t_ns": now}
@@ -415,14 +416,12 @@ class CommandServer:
             reply = self.handle(verb, payload)
             reply_key = key if "*" not in key and "$" not in key else f"driftd/{self.car_id}/cmd/unknown"
             query.reply(reply_key, msgpack.packb(reply, use_bin_type=True))
-        except Exception as exc:  # noqa: BLE001
+        except Exception as exc:
             self.gate.count("internal")
             self.log.error("command_reply_failed", error=f"{type(exc).__name__}: {exc}")
         finally:
-            try:
+            with contextlib.suppress(Exception):  # already finalised
                 query.drop()
-            except Exception:  # noqa: BLE001 - already finalised
-                pass
 
     def _reply(self, verb: str, body: dict[str, Any]) -> dict[str, Any]:
         return {"schema": SCHEMA, "car": self.car_id, "verb": verb[:64], **body}
@@ -430,7 +429,7 @@ class CommandServer:
     def _safe_mode(self) -> str:
         try:
             return str(self._mode())
-        except Exception:  # noqa: BLE001
+        except Exception:
             return "unknown"
 
 
@@ -438,7 +437,7 @@ def decode_reply(payload: bytes) -> dict[str, Any]:
     """A reply map, or ValueError naming what was wrong."""
     try:
         msg = msgpack.unpackb(payload, raw=False)
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         raise ValueError(f"reply is not msgpack: {type(exc).__name__}") from exc
     if not isinstance(msg, dict) or "ok" not in msg:
         raise ValueError(f"reply is not a reply map: {msg!r:.80}")

@@ -49,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         session = zenoh.open(router_config(listen, args.connect))
-    except Exception as exc:  # noqa: BLE001 - zenoh's ZError (port in use, bad endpoint)
+    except Exception as exc:
         print(f"driftd router: did not start on {listen}: {exc}", file=sys.stderr)
         return 1
     log.info("router_started", listen=listen, connect=args.connect, zid=str(session.zid()))

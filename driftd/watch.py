@@ -100,7 +100,7 @@ class Fleet:
             return True  # not ours: ignored, not malformed
         try:
             msg = msgpack.unpackb(payload, raw=False)
-        except Exception:  # noqa: BLE001 - garbage on the bus
+        except Exception:
             return False
         if not isinstance(msg, dict) or msg.get("schema") != SCHEMA or not _int(msg.get("t_ns")):
             return False
@@ -216,7 +216,8 @@ SOURCE_ORDER = ("zed", "gyro", "heading", "d435i", "wheel")  # driftd.queue.sour
 def render(fleet: Fleet, now_ns: int, endpoint: str = "") -> str:
     """The dashboard as text (no terminal codes)."""
     head = (f"{'car':<10} {'mode':<9} {'circles':>7} {'beta':>7} {'e_beta':>7} {'r':>6} {'r_ref':>6} "
-            f"{'speed':>6} {'state':>6}  {'zed':>5} {'gyro':>5} {'head':>5} {'d435i':>5} {'wheel':>5} {'miss':>5} {'age':>5}  faults")
+            f"{'speed':>6} {'state':>6}  {'zed':>5} {'gyro':>5} {'head':>5} {'d435i':>5} {'wheel':>5} "
+            f"{'miss':>5} {'age':>5}  faults")
     units = (f"{'':<10} {'':<9} {'':>7} {'rad':>7} {'rad':>7} {'m':>6} {'m':>6} {'m/s':>6} {'Hz':>6}  "
              f"{'rates from diag, Hz':>29} {'':>5} {'s':>5}")
     lines = [f"driftd watch  {endpoint}  cars {len(fleet.cars)}  messages {fleet.messages}  "
@@ -224,11 +225,12 @@ def render(fleet: Fleet, now_ns: int, endpoint: str = "") -> str:
     for r in fleet.rows():
         age_s = (now_ns - r.recv_ns) / NS
         rates = " ".join(_f(r.rates_hz.get(s, math.nan), ".0f").rjust(5) for s in SOURCE_ORDER)
+        misses = "-" if r.deadline_misses is None else str(r.deadline_misses)
         mode = r.mode if age_s < STALE_S else f"({r.mode})"
         lines.append(
             f"{r.car:<10} {mode:<9} {r.circles:7.1f} {_f(r.beta_rad, '+.3f'):>7} {_f(r.e_beta_rad, '+.3f'):>7} "
             f"{_f(r.radius_m, '.3f'):>6} {_f(r.r_ref_m, '.3f'):>6} {_f(r.speed_m_s, '.2f'):>6} "
-            f"{_f(r.state_rate_hz, '.0f'):>6}  {rates} {r.deadline_misses if r.deadline_misses is not None else '-':>5} "
+            f"{_f(r.state_rate_hz, '.0f'):>6}  {rates} {misses:>5} "
             f"{age_s:5.1f}  {','.join(r.faults) or '-'}")
     if not fleet.cars:
         lines.append("(no car seen yet)")
@@ -288,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         session = zenoh.open(client_config(connect))
-    except Exception as exc:  # noqa: BLE001
+    except Exception as exc:
         print(f"driftd watch: no zenoh session to {connect}: {exc}", file=sys.stderr)
         return 2
     stop = threading.Event()

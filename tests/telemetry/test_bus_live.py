@@ -3,6 +3,7 @@ sessions (written against docs/telemetry.md, not the project's code) subscribe a
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import queue
@@ -13,11 +14,10 @@ import msgpack
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from zenoh_live import DaemonThread, client_session, free_port
 
 from driftd import cmdclient
 from driftd.commands import encode_request
-
-from zenoh_live import DaemonThread, client_session, free_port
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "telemetry.md"
 KEY = b"a-test-key-of-32-bytes-exactly!!"
@@ -83,7 +83,7 @@ def test_plain_subscriber_receives_every_documented_state_field(car):
         assert isinstance(m["brake"], bool) and isinstance(m["estimate_valid"], bool)
     ts = [m["t_ns"] for m in msgs]
     assert ts == sorted(ts) and len(set(ts)) == len(ts)
-    steps = [b - a for a, b in zip(ts, ts[1:])]
+    steps = [b - a for a, b in itertools.pairwise(ts)]
     assert min(steps) >= PERIOD_NS * 0.9  # one per control tick (some may be dropped, never doubled)
     assert any(m["estimate_valid"] for m in msgs)
 

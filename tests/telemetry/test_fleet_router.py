@@ -11,12 +11,11 @@ import time
 from pathlib import Path
 
 import pytest
+from zenoh_live import client_session, free_port
 
 from driftd import cmdclient
 from driftd.config import default_config_path
 from driftd.watch import Feed, Fleet
-
-from zenoh_live import client_session, free_port
 
 CARS = ("a", "b", "c")
 

@@ -61,7 +61,7 @@ class DaemonThread:
 
         try:
             self.summary = run(main(), self.clock)
-        except BaseException as exc:  # noqa: BLE001 - reported by the test
+        except BaseException as exc:
             self.error = exc
             self.ticking.set()
 
