@@ -139,8 +139,10 @@ class SoftwareD435:
 
 @pytest.fixture
 def rs() -> Any:
-    return pytest.importorskip("pyrealsense2", reason="pyrealsense2 cannot be imported (pip install pyrealsense2; "
-                                                      "it needs Debian's libusb-1.0-0)")
+    # exc_type: a wheel without libusb-1.0 raises a plain ImportError, which must skip too.
+    return pytest.importorskip("pyrealsense2", exc_type=ImportError,
+                               reason="pyrealsense2 cannot be imported (pip install pyrealsense2; "
+                                      "it needs Debian's libusb-1.0-0)")
 
 
 def test_scenario_on_real_pyrealsense2(rs: Any) -> None:
