@@ -28,6 +28,7 @@ DRIVERS: dict[str, dict[str, str]] = {
         "mock": "hal.mock.actuator:MockActuator",
         "vesc-serial": "drivers.vesc.serial:VescSerialActuator",
         "vesc-can": "drivers.vesc.can:VescCanActuator",
+        "vesc-serial-sim": "drivers.vesc.simlink:VescSerialSimActuator",
     },
 }
 
