@@ -217,8 +217,7 @@ class Daemon:
             async for sample in stream:
                 self._push(sample)
         except DeviceLostError as exc:
-            self.log.error("source_lost", source=source, error=str(exc))
-            # The estimator's position-lost failsafe and the stale-estimate check take it from here.
+            self._source_lost(source, exc)
 
     async def _ingest_rgbd(self) -> None:
         assert self.pipeline is not None
@@ -232,7 +231,13 @@ class Daemon:
                 for fix in fixes:
                     self._push(fix)
         except DeviceLostError as exc:
-            self.log.error("source_lost", source="d435i", error=str(exc))
+            self._source_lost("d435i", exc)
+
+    def _source_lost(self, source: str, exc: Exception) -> None:
+        if self.stop_event.is_set():  # the stream ended because we are closing it
+            return
+        self.log.error("source_lost", source=source, error=str(exc))
+        # The position-lost failsafe and the stale-estimate check take it from here.
 
     async def _estimator(self) -> None:
         assert self.pipeline is not None
