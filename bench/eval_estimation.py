@@ -210,21 +210,20 @@ def scenario_outliers(seeds: list[int], clean: dict[int, Run] | None) -> None:
     faults = [{"source": "zed", "kind": "outliers", "magnitude": 0.05},
               {"source": "d435i", "kind": "outliers", "magnitude": 0.05}]
     print("\n## outliers: 5 % ZED jumps of 0.5 m, 5 % frames with a distractor (20 % of them barrel-shaped)\n")
-    print("| seed | ZED jumps injected | ZED rejected | distractor frames | extra detections | anchor rejected |"
+    print("| seed | ZED jumps injected | ZED rejected | distractor frames | anchor rejected |"
           " fused pos err (clean) | fused radius err (clean) | fused beta err (clean) |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     for s in seeds:
         r = run_daemon({"faults": faults}, s, 60.0)
         c = r.counts
         base = clean.get(s) if clean else None
-        extra = c["detections"] - (base.counts["detections"] if base else 0)
 
         def both(what: str, r: Run = r, base: Run | None = base) -> str:
             b = base.median("fused", what) if base else math.nan
             return f"{_f(r.median('fused', what))} ({_f(b)})"
 
         print(f"| {s} | {c['zed_outliers_injected']} | {c['zed_rejected']} | {c['distractor_frames']} | "
-              f"{extra if base else '-'} | {c['anchor_rejected']} | {both('pos')} | {both('rad')} | {both('beta')} |")
+              f"{c['anchor_rejected']} | {both('pos')} | {both('rad')} | {both('beta')} |")
 
 
 def main(argv: list[str] | None = None) -> int:
