@@ -256,9 +256,31 @@ def load(path: str | Path | None = None, overrides: dict[str, Any] | None = None
         table = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError([f"{path}: not valid TOML: {exc}"]) from exc
+    table = _resolve_extends(table, path, seen=(path.resolve(),))
     if overrides:
         table = _merge(table, overrides)
     return from_table(table, str(path))
+
+
+def _resolve_extends(table: dict[str, Any], path: Path, seen: tuple[Path, ...]) -> dict[str, Any]:
+    """``extends = "FILE"`` (relative to this file; "builtin:sim" = the packaged sim.toml): this file's tables
+    are merged over the base's, key by key, so a variant states only what differs."""
+    base_name = table.pop("extends", None)
+    if base_name is None:
+        return table
+    if not isinstance(base_name, str):
+        raise ConfigError([f"{path}: extends: expected a file name, got {base_name!r}"])
+    base = default_config_path() if base_name == "builtin:sim" else (path.parent / base_name)
+    if base.resolve() in seen:
+        raise ConfigError([f"{path}: extends: {base_name!r} includes itself"])
+    try:
+        base_table = tomllib.loads(base.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError([f"{path}: extends: cannot read {base}: {exc.strerror or exc}"]) from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError([f"{path}: extends: {base} is not valid TOML: {exc}"]) from exc
+    base_table = _resolve_extends(base_table, base, (*seen, base.resolve()))
+    return _merge(base_table, table)
 
 
 def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:

@@ -69,3 +69,29 @@ def test_check_config_valid_file_exits_0():
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 0, r.stderr
     assert "valid" in r.stdout
+
+
+def test_extends_merges_over_the_base_and_names_problems(tmp_path):
+    base = tmp_path / "base.toml"
+    base.write_text('[commands]\nallow_unauthenticated = true\n[loop]\nperiod_s = 0.02\n[run]\nsettle_s = 5.0\n')
+    child = tmp_path / "child.toml"
+    child.write_text('extends = "base.toml"\n[run]\nsettle_s = 7.0\n')
+    cfg = load(child)
+    assert cfg.loop.period_s == 0.02 and cfg.run.settle_s == 7.0  # base kept, child wins key by key
+    builtin = tmp_path / "variant.toml"
+    builtin.write_text('extends = "builtin:sim"\n[car]\nid = "b"\n')
+    v = load(builtin)
+    assert v.car.id == "b" and v.component("controller").steering.ki == load().component("controller").steering.ki
+    loop = tmp_path / "loop.toml"
+    loop.write_text('extends = "loop.toml"\n')
+    with pytest.raises(ConfigError, match="includes itself"):
+        load(loop)
+    missing = tmp_path / "missing.toml"
+    missing.write_text('extends = "nope.toml"\n')
+    with pytest.raises(ConfigError, match="cannot read"):
+        load(missing)
+
+
+def test_shipped_variants_are_valid():
+    root = Path(__file__).resolve().parents[2]
+    assert load(root / "config" / "sim-vesc.toml").devices["actuator"].driver == "vesc-serial-sim"
