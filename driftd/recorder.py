@@ -1,0 +1,249 @@
+"""The flight recorder: everything the pipeline saw and did, to an MCAP file (``driftd run --record FILE.mcap``).
+
+Contract:
+
+- The daemon's hot paths (``push``, ``fuse``, ``tick``, ``command``, ``diag``) only append a reference to a
+  bounded deque (O(1), no encoding, no I/O; samples and ControlSteps are frozen). When the deque is full the oldest
+  hand-off is dropped and counted (``dropped``); the gap shows in ``seq`` and replay refuses such a file.
+- :meth:`run` (a daemon task) encodes and writes. The control task wakes it right after a tick, so its work falls
+  in the tick's slack; it works for at most ``slice_ms`` per wake and yields. It never sleeps on a timer (a timer
+  would change the order of equal-time callbacks in virtual time, and so the run).
+- Crash safety: the MCAP writer is chunked; the chunk in progress is closed and the file flushed once per second of
+  recorded time (``flush_s``) and at stop, so a killed process loses at most the last second. The file starts with
+  a ``driftd`` metadata record (format version, the effective configuration as a TOML-shaped table in JSON, seed,
+  the pipeline's t0) flushed before any message: a cut file still says how to replay it.
+- :meth:`close` drains what is left, writes ``driftd.end`` metadata (counters, stop reason) and the MCAP summary.
+
+Channels and fields: :mod:`driftd.recschema` and docs/recording.md.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+from collections import deque
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any, BinaryIO
+
+from driftd import __version__, logs
+from driftd import recschema as rs
+from hal.clock import perf_ns
+
+NS = 1_000_000_000
+
+# Hand-off kinds (first element of a deque entry).
+_PUSH, _FUSE, _TICK, _CMD, _DIAG = range(5)
+
+
+def config_table(cfg: Any) -> dict[str, Any]:
+    """The effective configuration as the TOML-shaped table ``driftd.config.from_table`` takes back."""
+
+    def value(v: Any) -> Any:
+        if dataclasses.is_dataclass(v):
+            return {f.name: value(getattr(v, f.name)) for f in dataclasses.fields(v)
+                    if f.init and getattr(v, f.name) is not None}
+        if isinstance(v, list | tuple):
+            return [value(x) for x in v]
+        return v
+
+    table: dict[str, Any] = {k: value(getattr(cfg, k)) for k in ("car", "run", "loop", "telemetry", "commands")}
+    for name, params in cfg.components.items():
+        if params is not None:
+            table[name] = value(params)
+    table["devices"] = {role: {"driver": d.driver, **({"options": value(d.params)} if d.params is not None else {})}
+                        for role, d in cfg.devices.items()}
+    if cfg.faults:
+        table["faults"] = value(cfg.faults)
+    return table
+
+
+class Recorder:
+    """One recording. ``open()`` before the tasks start, ``run()`` as a task, ``close()`` at the very end."""
+
+    def __init__(self, path: str | Path, *, capacity: int = 200_000, flush_s: float = 1.0, slice_ms: float = 2.0,
+                 wake_every: int = 32) -> None:
+        self.path = Path(path)
+        self.capacity = capacity
+        self.flush_ns = int(flush_s * NS)
+        self.slice_ns = int(slice_ms * 1e6)
+        self.wake_every = wake_every
+        self.log = logs.get("recorder")
+        self._q: deque[tuple[Any, ...]] = deque(maxlen=capacity)
+        self._wake = asyncio.Event()
+        self._seq = 0
+        self._stream: BinaryIO | None = None
+        self._writer: Any = None
+        self._channels: dict[str, int] = {}
+        self._last_flush_ns: int | None = None
+        self._truth: Callable[[int], Any] | None = None
+        self.dropped = 0
+        self.written = 0
+        self.flushes = 0
+
+    # -------------------------------------------------------------------------------------------- lifecycle
+
+    def open(self, cfg: Any, *, seed: int, t0_ns: int, virtual_time: bool, truth: Callable[[int], Any] | None) -> None:
+        """Create the file, write the header, schemas, channels and the ``driftd`` metadata; raises OSError."""
+        from mcap.writer import CompressionType, Writer
+
+        self._truth = truth
+        self._stream = open(self.path, "wb")  # noqa: SIM115 - closed in close()
+        # chunk_size far above a second of data: chunks end at our per-second flush, never in the middle of a tick.
+        self._writer = w = Writer(self._stream, chunk_size=1 << 30, compression=CompressionType.ZSTD)
+        w.start(profile=rs.PROFILE, library=f"driftd {__version__}")
+        for topic in rs.ALL_TOPICS:
+            if topic == rs.TRUTH and truth is None:
+                continue
+            sid = w.register_schema(name=rs.SCHEMAS[topic]["title"], encoding="jsonschema",
+                                    data=json.dumps(rs.SCHEMAS[topic]).encode())
+            self._channels[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        w.add_metadata("driftd", {
+            "format": str(rs.SCHEMA_VERSION), "driftd_version": __version__, "seed": str(seed), "t0_ns": str(t0_ns),
+            "virtual_time": json.dumps(bool(virtual_time)), "config_source": str(cfg.source),
+            "config": json.dumps(config_table(cfg), allow_nan=True),
+        })
+        self._stream.flush()
+        self.log.info("recording_open", path=str(self.path), virtual_time=virtual_time)
+
+    def close(self, reason: str = "") -> None:
+        """Write what is queued, the end metadata and the summary; close the file. Never raises."""
+        if self._writer is None:
+            if self._stream is not None:
+                self._stream.close()
+                self._stream = None
+            return
+        try:
+            self._drain(budget_ns=None)
+            self._writer.add_metadata("driftd.end", {
+                "reason": reason, "handoffs": str(self._seq), "dropped": str(self.dropped),
+                "messages": str(self.written)})
+            self._writer.finish()
+        except (OSError, ValueError) as exc:
+            self.log.error("recording_close_failed", path=str(self.path), error=str(exc))
+        finally:
+            self._writer = None
+            if self._stream is not None:
+                self._stream.close()
+                self._stream = None
+        self.log.info("recording_closed", path=str(self.path), messages=self.written, dropped=self.dropped)
+
+    # -------------------------------------------------------------------------------------------- hand-offs
+
+    def _put(self, item: tuple[Any, ...]) -> None:
+        q = self._q
+        if len(q) == self.capacity:
+            self.dropped += 1
+        q.append(item)
+        self._seq += 1
+
+    def push(self, sample: Any, now_ns: int) -> None:
+        """A measurement handed to MeasurementQueue.push at ``now_ns`` (accepted or not)."""
+        self._put((_PUSH, self._seq, now_ns, sample))
+
+    def fuse(self, now_ns: int, n: int) -> None:
+        """The estimator popped ``n`` due samples at ``now_ns`` and fuses them next."""
+        self._put((_FUSE, self._seq, now_ns, n))
+
+    def tick(self, step: Any, missed: int, link_ok: bool) -> None:
+        """Pipeline.control(step.t_ns, missed=, link_ok=) returned ``step``; wakes the writer every few ticks."""
+        truth = self._truth(step.t_ns) if self._truth is not None else None
+        self._put((_TICK, self._seq, step, missed, link_ok, truth))
+        if len(self._q) >= self.wake_every:
+            self._wake.set()
+
+    def command(self, verb: str, now_ns: int, args: dict[str, Any] | None, result: Any) -> None:
+        self._put((_CMD, self._seq, now_ns, verb, dict(args or {}), result))
+
+    def diag(self, now_ns: int, diag: dict[str, Any]) -> None:
+        self._put((_DIAG, self._seq, now_ns, diag))
+
+    def wrap_command(self, apply: Callable[..., Any]) -> Callable[..., Any]:
+        """``apply(verb, now_ns, args)`` that also records the call and its result."""
+
+        def recorded(verb: str, now_ns: int, args: dict[str, Any] | None = None) -> Any:
+            result = apply(verb, now_ns, args)
+            self.command(verb, now_ns, args, result)
+            return result
+
+        return recorded
+
+    # -------------------------------------------------------------------------------------------- writer
+
+    async def run(self) -> None:
+        while True:
+            await self._wake.wait()
+            self._wake.clear()
+            if not self._drain(budget_ns=self.slice_ns):
+                self._wake.set()  # more left: continue on the next loop iteration, after whatever is ready
+
+    def _drain(self, budget_ns: int | None) -> bool:
+        """Encode and write queued hand-offs; True when the queue is empty."""
+        if self._writer is None:
+            self._q.clear()
+            return True
+        q = self._q
+        t_end = None if budget_ns is None else perf_ns() + budget_ns
+        n = 0
+        try:
+            while q:
+                self._write(q.popleft())
+                n += 1
+                if t_end is not None and n % 16 == 0 and perf_ns() > t_end:
+                    return not q
+        except OSError as exc:  # disk full, file gone: the car drives on, the recording stops (and says so)
+            self.log.error("recording_failed", path=str(self.path), error=str(exc), messages=self.written)
+            self._writer = None
+            q.clear()
+        return True
+
+    def _msg(self, topic: str, log_ns: int, body: dict[str, Any], publish_ns: int | None = None) -> None:
+        self._writer.add_message(self._channels[topic], log_time=log_ns, data=rs.dumps(body),
+                                 publish_time=log_ns if publish_ns is None else publish_ns,
+                                 sequence=body["seq"] & 0xFFFFFFFF)
+        self.written += 1
+
+    def _write(self, item: tuple[Any, ...]) -> None:
+        kind, seq = item[0], item[1]
+        if kind == _PUSH:
+            _, _, now, sample = item
+            topic = rs.TOPIC_OF.get(type(sample))
+            if topic is None:
+                return
+            self._msg(topic, now, {"seq": seq, "t_push_ns": now, **rs.sample_body(sample)}, sample.t_ns)
+            t = now
+        elif kind == _FUSE:
+            _, _, now, n = item
+            self._msg(rs.FUSE, now, {"seq": seq, "t_ns": now, "n": n})
+            t = now
+        elif kind == _TICK:
+            _, _, step, missed, link_ok, truth = item
+            t = step.t_ns
+            self._msg(rs.TICK, t, {"seq": seq, "t_ns": t, "missed": int(missed), "link_ok": bool(link_ok)})
+            for topic, body in rs.step_messages(step, seq):
+                self._msg(topic, t, body)
+            if truth is not None:
+                self._msg(rs.TRUTH, t, {"seq": seq, "tick_ns": t, **rs.sample_body(truth)}, truth.t_ns)
+        elif kind == _CMD:
+            _, _, now, verb, args, res = item
+            self._msg(rs.OPERATOR, now, {"seq": seq, "t_ns": now, "verb": verb, "args": rs.plain(args),
+                                         "ok": bool(res.ok), "mode": str(res.mode), "reason": str(res.reason)})
+            t = now
+        else:
+            _, _, now, diag = item
+            self._msg(rs.DIAG, now, {"seq": seq, "t_ns": now, "diag": rs.plain(diag)})
+            t = now
+        if self._last_flush_ns is None:
+            self._last_flush_ns = t
+        elif t - self._last_flush_ns >= self.flush_ns:
+            self._writer.flush()  # closes the chunk and flushes the file: a kill loses at most this second
+            self._last_flush_ns = t
+            self.flushes += 1
+
+    def counters(self) -> dict[str, int]:
+        return {"handoffs": self._seq, "queued": len(self._q), "dropped": self.dropped, "messages": self.written,
+                "flushes": self.flushes}
+
+
+__all__ = ["Recorder", "config_table"]

@@ -1,0 +1,159 @@
+"""Reading a flight recording back: every message in file order, tolerant of a file cut by a crash.
+
+``read_recording(path)`` returns a :class:`Recording`: the ``driftd`` metadata (format, seed, t0, the effective
+configuration), the messages per topic (decoded JSON, in file order = hand-off order) and ``damage``: None for a
+complete file, else one sentence saying where reading stopped and why (a file cut by a kill ends inside its last
+chunk; a corrupted chunk fails its CRC). Messages up to the damage are kept; nothing after it is trusted.
+
+Raises :class:`RecordingError` (a ValueError) with a one-line reason when the file cannot be used at all: not
+readable, not MCAP, not a driftd recording (no metadata), an unknown format version, a message that is not JSON.
+Any exception of the mcap library on damaged bytes is turned into ``damage``, never let through.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from driftd import recschema as rs
+
+_MAX_EXPANSION = 200  # a chunk claiming more than this x its compressed size (+1 MiB) is corrupt
+
+
+class RecordingError(ValueError):
+    """The file is not a usable driftd recording (the message names the file and the reason)."""
+
+
+@dataclass
+class Recording:
+    path: Path
+    meta: dict[str, str]
+    end: dict[str, str] | None
+    messages: dict[str, list[dict[str, Any]]] = field(default_factory=dict)
+    damage: str | None = None
+
+    @property
+    def complete(self) -> bool:
+        return self.damage is None and self.end is not None
+
+    @property
+    def t0_ns(self) -> int:
+        return int(self.meta.get("t0_ns", "0"))
+
+    @property
+    def seed(self) -> int:
+        return int(self.meta.get("seed", "0"))
+
+    def config_table(self) -> dict[str, Any]:
+        try:
+            table = json.loads(self.meta["config"])
+        except (KeyError, ValueError) as exc:
+            raise RecordingError(f"{self.path}: the driftd metadata has no readable config ({exc})") from exc
+        if not isinstance(table, dict):
+            raise RecordingError(f"{self.path}: the recorded config is not a table")
+        return table
+
+    def config(self, *, with_devices: bool = False) -> Any:
+        """The recorded effective configuration (devices dropped by default: replay opens none)."""
+        from driftd.config import ConfigError, from_table
+
+        table = self.config_table()
+        if not with_devices:
+            table.pop("devices", None)
+        try:
+            return from_table(table, f"{self.path}:config")
+        except ConfigError as exc:
+            raise RecordingError(f"{self.path}: the recorded config does not load here: {exc.problems[0]}") from exc
+
+    def topic(self, name: str) -> list[dict[str, Any]]:
+        return self.messages.get(name, [])
+
+    def counts(self) -> dict[str, int]:
+        return {t: len(v) for t, v in self.messages.items()}
+
+
+def _chunk_records(chunk: Any) -> list[Any]:
+    from mcap.stream_reader import breakup_chunk
+
+    if chunk.uncompressed_size > _MAX_EXPANSION * len(chunk.data) + (1 << 20):
+        raise ValueError(f"chunk claims {chunk.uncompressed_size} bytes from {len(chunk.data)}")
+    return breakup_chunk(chunk, validate_crc=True)
+
+
+def read_recording(path: str | Path) -> Recording:
+    from mcap.records import Channel, Chunk, Footer, Message, Metadata
+
+    path = Path(path)
+    try:
+        size = os.path.getsize(path)
+        stream = open(path, "rb")  # noqa: SIM115 - closed below
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read: {exc.strerror or exc}") from exc
+    from mcap.stream_reader import StreamReader
+
+    channels: dict[int, str] = {}
+    meta: dict[str, str] | None = None
+    end: dict[str, str] | None = None
+    messages: dict[str, list[dict[str, Any]]] = {}
+    damage: str | None = None
+    footer = False
+    n_records = 0
+    try:
+        reader = StreamReader(stream, emit_chunks=True, validate_crcs=True, record_size_limit=max(size, 64))
+        records = reader.records
+        while True:
+            try:
+                record = next(records)
+            except StopIteration:
+                break
+            except Exception as exc:  # noqa: BLE001 - the mcap library raises many kinds on damaged bytes
+                if n_records == 0:
+                    raise RecordingError(f"{path}: not an MCAP file ({type(exc).__name__}: {exc})") from exc
+                damage = f"reading stopped after {n_records} records: {type(exc).__name__}: {exc}".rstrip(": ")
+                break
+            n_records += 1
+            inner = [record]
+            if isinstance(record, Chunk):
+                try:
+                    inner = _chunk_records(record)
+                except Exception as exc:  # noqa: BLE001 - CRC, decompression, truncated inner records
+                    damage = f"chunk {n_records} unreadable: {type(exc).__name__}: {exc}"
+                    break
+            for r in inner:
+                if isinstance(r, Channel):
+                    channels[r.id] = r.topic
+                elif isinstance(r, Message):
+                    topic = channels.get(r.channel_id)
+                    if topic is None:
+                        raise RecordingError(f"{path}: message on unknown channel {r.channel_id}")
+                    try:
+                        body = json.loads(r.data)
+                    except ValueError as exc:
+                        raise RecordingError(f"{path}: a {topic} message is not JSON ({exc})") from exc
+                    if not isinstance(body, dict) or not isinstance(body.get("seq"), int):
+                        raise RecordingError(f"{path}: a {topic} message has no integer seq")
+                    messages.setdefault(topic, []).append(body)
+                elif isinstance(r, Metadata):
+                    if r.name == "driftd":
+                        meta = dict(r.metadata)
+                    elif r.name == "driftd.end":
+                        end = dict(r.metadata)
+                elif isinstance(r, Footer):
+                    footer = True
+    finally:
+        stream.close()
+    if meta is None:
+        raise RecordingError(f"{path}: not a driftd recording (no 'driftd' metadata record)"
+                             + (f"; {damage}" if damage else ""))
+    if meta.get("format") != str(rs.SCHEMA_VERSION):
+        raise RecordingError(f"{path}: recording format {meta.get('format')!r}, this driftd reads "
+                             f"{rs.SCHEMA_VERSION}")
+    if damage is None and not footer:
+        damage = "the file ends without an MCAP footer (cut short)"
+    return Recording(path, meta, end, messages, damage)
+
+
+__all__ = ["Recording", "RecordingError", "read_recording"]
