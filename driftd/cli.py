@@ -26,6 +26,8 @@ TOOLS: dict[str, tuple[str, str]] = {
     "cmd": ("driftd.cmdclient:main", "send a command (arm, start, estop, set_reference ...) to a car"),
     "router": ("driftd.router:main", "a Zenoh router where cars and dashboards meet (default tcp/127.0.0.1:7448)"),
     "watch": ("driftd.watch:main", "a live terminal dashboard of every car on the bus"),
+    "replay": ("driftd.replay:main", "replay a recording through a fresh pipeline: exit 0 same outputs, 1 differs"),
+    "report": ("driftd.report:main", "figures (trajectory, error box plots, time series) and a summary from a recording"),
 }
 
 
@@ -42,6 +44,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("--seed", type=int, default=0, help="seed of every random stream (default 0)")
     run.add_argument("--summary", type=Path, metavar="FILE", help="write the run summary as JSON")
     run.add_argument("--no-telemetry", action="store_true", help="do not open the Zenoh session")
+    run.add_argument("--record", type=Path, metavar="FILE.mcap", help="flight recording (MCAP, docs/recording.md)")
 
     chk = sub.add_parser("check-config", help="validate a config file: exit 0 valid, 2 invalid (all problems listed)")
     chk.add_argument("file", type=Path)
@@ -153,7 +156,8 @@ def _run(args: argparse.Namespace) -> int:
     from driftd.sdnotify import Notifier
 
     notifier = Notifier.from_env()
-    daemon = Daemon(cfg, clock, seed=args.seed, duration_s=args.duration, status=status, notifier=notifier)
+    daemon = Daemon(cfg, clock, seed=args.seed, duration_s=args.duration, status=status, notifier=notifier,
+                    record=None if args.record is None else str(args.record))
 
     async def main_task() -> dict[str, Any]:
         loop = asyncio.get_running_loop()

@@ -58,8 +58,10 @@ class Daemon:
     """One run of driftd. ``run()`` returns the summary dict; ``request_stop(reason)`` ends it safely."""
 
     def __init__(self, cfg: DaemonConfig, clock: Clock, *, seed: int = 0, duration_s: float | None = None,
-                 status: Callable[[str], None] | None = None, notifier: Any = None) -> None:
+                 status: Callable[[str], None] | None = None, notifier: Any = None,
+                 record: str | None = None) -> None:
         self.cfg = cfg
+        self.record_path = record  # MCAP flight recording (driftd/recorder.py); None: off, nothing on the tick
         self.clock = clock
         self.seed = seed
         self.duration_s = duration_s
@@ -84,6 +86,7 @@ class Daemon:
         self.hooks: list[Callable[[Any], None]] = []  # called with each ControlStep (telemetry, recorder)
         self.telemetry: TelemetryBus | None = None
         self.commands: CommandServer | None = None  # the cmd queryable, on the telemetry session
+        self.recorder: Any = None
         self._last_good_tick_ns: int | None = None
         self._ready = False
         self._watchdog: WatchdogGate | None = None
@@ -105,6 +108,8 @@ class Daemon:
         async with contextlib.AsyncExitStack() as stack:
             self.pipeline = Pipeline(self.cfg, self.t_start_ns)
             self.collector.set_reference(*self.pipeline.reference())
+            if self.record_path is not None:
+                self._open_recorder(stack)
             if self.cfg.telemetry.enabled:
                 self.telemetry = TelemetryBus(self.cfg.telemetry, self.cfg.car.id)
                 try:
@@ -134,6 +139,8 @@ class Daemon:
                     spawn(tg.create_task(self._status(), name="status"))
                     if self.telemetry is not None:
                         spawn(tg.create_task(self.telemetry.run(), name="telemetry"))
+                    if self.recorder is not None:
+                        spawn(tg.create_task(self.recorder.run(), name="recorder"))
                     if self.duration_s is not None:
                         spawn(tg.create_task(self._stopper(self.duration_s), name="stopper"))
                     await self.stop_event.wait()
@@ -148,6 +155,24 @@ class Daemon:
         self.log.info("stopped", reason=self.stop_reason, mode=summary["mode_final"],
                       commands_sent=self.commands_sent)
         return summary
+
+    def _open_recorder(self, stack: contextlib.AsyncExitStack) -> None:
+        from driftd.recorder import Recorder
+
+        assert self.pipeline is not None
+        rec = Recorder(self.record_path)
+        truth = None
+        if self.cfg.simulated:  # the world is built with the devices, later: look it up at each tick
+            def truth(t_ns: int) -> Any:
+                return self.world.truth_at(t_ns) if self.world is not None else None
+        try:
+            rec.open(self.cfg, seed=self.seed, t0_ns=self.t_start_ns, virtual_time=self.clock.virtual, truth=truth)
+        except OSError as exc:
+            raise StartupError(f"recording {self.record_path!r} not opened: {exc}") from exc
+        stack.callback(lambda: rec.close(self.stop_reason))
+        # Operator commands reach the pipeline through this attribute (CommandServer.for_daemon reads it next).
+        self.pipeline.command = rec.wrap_command(self.pipeline.command)  # type: ignore[method-assign]
+        self.recorder = rec
 
     def _realtime_priority(self) -> None:
         """SCHED_FIFO at ``loop.realtime_priority`` (the systemd unit sets it instead; this is for runs by hand)."""
@@ -209,7 +234,10 @@ class Daemon:
         self.request_stop("duration")
 
     def _push(self, sample: Any) -> None:
-        self.queue.push(sample, self.clock.now_ns())
+        now = self.clock.now_ns()
+        self.queue.push(sample, now)
+        if self.recorder is not None:
+            self.recorder.push(sample, now)
         self._pushed.set()
 
     async def _ingest(self, source: str, stream: AsyncIterator[Any]) -> None:
@@ -245,7 +273,10 @@ class Daemon:
         loop = asyncio.get_running_loop()
         while True:
             now = self.clock.now_ns()
-            for m in self.queue.pop_due(now):
+            due = self.queue.pop_due(now)
+            if due and self.recorder is not None:
+                self.recorder.fuse(now, len(due))
+            for m in due:
                 fuse(m)
             self._pushed.clear()
             due = self.queue.next_due_ns()
@@ -268,8 +299,11 @@ class Daemon:
         while True:
             tick = await ticker.next()
             c0 = perf_ns()
-            step = self.pipeline.control(tick.woke_ns, missed=tick.missed_before, link_ok=self.link_ok)
+            link_ok = self.link_ok
+            step = self.pipeline.control(tick.woke_ns, missed=tick.missed_before, link_ok=link_ok)
             self.tick_compute.add(perf_ns() - c0)
+            if self.recorder is not None:
+                self.recorder.tick(step, tick.missed_before, link_ok)
             try:
                 await actuator.send(step.command)
                 self.commands_sent += 1
@@ -311,8 +345,12 @@ class Daemon:
             await self.clock.sleep_until(self.t_start_ns + k * interval_ns)
             k += 1
             line = self.status_line()
-            if self.telemetry is not None and (k - 1) * interval_ns % NS < interval_ns:
-                self.telemetry.tap("diag", self.clock.now_ns(), self.diag())
+            if (k - 1) * interval_ns % NS < interval_ns and (self.telemetry is not None or self.recorder is not None):
+                diag = self.diag()
+                if self.telemetry is not None:
+                    self.telemetry.tap("diag", self.clock.now_ns(), diag)
+                if self.recorder is not None:
+                    self.recorder.diag(self.clock.now_ns(), diag)
             if self.status_sink is not None:
                 self.status_sink(line)
             if self.notifier is not None:
