@@ -1,6 +1,6 @@
 """EKF update cost: driftd's engine against filterpy's ExtendedKalmanFilter on the same model and data.
 
-Both filters run the default drift model (10 states) over the same 20 s synthetic drift sequence (ZED 100 Hz,
+Both filters run the default drift model (11 states) over the same 20 s synthetic drift sequence (ZED 100 Hz,
 gyro 200 Hz, heading 100 Hz, anchor 60 Hz) from the same initial state, in the same process. The model code
 (transition, Jacobians, innovations) is shared and evaluated once per measurement for both; what differs is the
 filter algebra (prediction, S, gain, Joseph update). Also: EstimatorCore.fuse per measurement (everything:
@@ -100,7 +100,7 @@ def main() -> None:
         dt_fp, x_fp = run_filterpy(core, seq, t0, x0, P0)
         best_ours, best_fp = min(best_ours, dt_ours), min(best_fp, dt_fp)
     n = len(seq)
-    print(f"measurements: {n} (predict + update each), model 'drift' n=10")
+    print(f"measurements: {n} (predict + update each), model 'drift' n={core.model.n}")
     print(f"driftd Ekf      : {best_ours / n * 1e6:6.1f} us per measurement")
     print(f"filterpy EKF    : {best_fp / n * 1e6:6.1f} us per measurement")
     print(
@@ -109,8 +109,8 @@ def main() -> None:
 
     # model cost alone (shared by both), to show what the engines spend on algebra
     xs = x0.copy()
-    F = np.eye(10)
-    Q = np.zeros((10, 10))
+    F = np.eye(core.model.n)
+    Q = np.zeros((core.model.n, core.model.n))
     start = time.perf_counter()
     for m in seq:
         core.model.transition(xs, 0.005, F)
