@@ -17,7 +17,7 @@ import argparse
 import socket
 import tempfile
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -30,7 +30,7 @@ from hal.clock import MonotonicClock, VirtualClock, perf_ns, run
 class _TimedTicker(Ticker):
     """Records the time between one ``next()`` returning and the next call: the control task's tick work."""
 
-    work_ns: list[int] = []
+    work_ns: ClassVar[list[int]] = []
 
     def __init__(self, *a: Any, **kw: Any) -> None:
         super().__init__(*a, **kw)

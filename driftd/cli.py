@@ -27,7 +27,7 @@ TOOLS: dict[str, tuple[str, str]] = {
     "router": ("driftd.router:main", "a Zenoh router where cars and dashboards meet (default tcp/127.0.0.1:7448)"),
     "watch": ("driftd.watch:main", "a live terminal dashboard of every car on the bus"),
     "replay": ("driftd.replay:main", "replay a recording through a fresh pipeline: exit 0 same outputs, 1 differs"),
-    "report": ("driftd.report:main", "figures (trajectory, error box plots, time series) and a summary from a recording"),
+    "report": ("driftd.report:main", "the paper-style figures (trajectory, error boxes, time series) of a recording"),
 }
 
 

@@ -109,7 +109,7 @@ def read_recording(path: str | Path) -> Recording:
                 record = next(records)
             except StopIteration:
                 break
-            except Exception as exc:  # noqa: BLE001 - the mcap library raises many kinds on damaged bytes
+            except Exception as exc:
                 if n_records == 0:
                     raise RecordingError(f"{path}: not an MCAP file ({type(exc).__name__}: {exc})") from exc
                 damage = f"reading stopped after {n_records} records: {type(exc).__name__}: {exc}".rstrip(": ")
@@ -119,7 +119,7 @@ def read_recording(path: str | Path) -> Recording:
             if isinstance(record, Chunk):
                 try:
                     inner = _chunk_records(record)
-                except Exception as exc:  # noqa: BLE001 - CRC, decompression, truncated inner records
+                except Exception as exc:
                     damage = f"chunk {n_records} unreadable: {type(exc).__name__}: {exc}"
                     break
             for r in inner:

@@ -17,8 +17,7 @@ import json
 import math
 from typing import Any
 
-from hal.samples import (ActuatorCommand, ActuatorFeedback, AnchorFix, GyroSample, HeadingSample, PoseSample,
-                         TruthSample)
+from hal.samples import ActuatorCommand, ActuatorFeedback, AnchorFix, GyroSample, HeadingSample, PoseSample, TruthSample
 
 SCHEMA_VERSION = 1
 PROFILE = "driftd"
@@ -211,7 +210,31 @@ def normalised(body: dict[str, Any]) -> dict[str, Any]:
     return json.loads(dumps(body))
 
 
-__all__ = ["ALL_TOPICS", "COMMAND", "CONTROL", "DIAG", "ESTIMATE", "EVENTS", "FUSE", "FieldError", "INPUTS",
-           "MEASUREMENTS", "OPERATOR", "OUTPUTS", "PROFILE", "SCHEMAS", "SCHEMA_VERSION", "TICK", "TOPIC_OF",
-           "TRUTH", "decode_sample", "dumps", "estimate_body", "normalised", "num", "plain", "sample_body",
-           "step_messages"]
+__all__ = [
+    "ALL_TOPICS",
+    "COMMAND",
+    "CONTROL",
+    "DIAG",
+    "ESTIMATE",
+    "EVENTS",
+    "FUSE",
+    "INPUTS",
+    "MEASUREMENTS",
+    "OPERATOR",
+    "OUTPUTS",
+    "PROFILE",
+    "SCHEMAS",
+    "SCHEMA_VERSION",
+    "TICK",
+    "TOPIC_OF",
+    "TRUTH",
+    "FieldError",
+    "decode_sample",
+    "dumps",
+    "estimate_body",
+    "normalised",
+    "num",
+    "plain",
+    "sample_body",
+    "step_messages",
+]

@@ -122,7 +122,7 @@ class Replayer:
                     if [tp for tp, _ in got] != [tp for tp, _ in want]:
                         return Mismatch(seq, (t - t0) / NS, "outputs", f"channels: recorded "
                                         f"{[tp for tp, _ in want]}, replayed {[tp for tp, _ in got]}")
-                    for (tp, body), (_, recorded) in zip(got, want):
+                    for (tp, body), (_, recorded) in zip(got, want, strict=True):
                         d = _diff(recorded, body)
                         if d is not None:
                             return Mismatch(seq, (t - t0) / NS, tp, d)

@@ -13,7 +13,7 @@ from hal.clock import VirtualClock, run
 _DIR = Path(tempfile.mkdtemp(prefix="driftd-rec-"))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def recording(duration_s: float, seed: int = 1) -> Path:
     """A virtual-time run of the default simulated car recorded to MCAP (cached per session)."""
     path = _DIR / f"run-{duration_s:g}s-seed{seed}.mcap"

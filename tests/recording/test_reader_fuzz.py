@@ -3,19 +3,19 @@ another exception; replay on what was read gives equal, a Mismatch, or a named e
 
 from __future__ import annotations
 
+import contextlib
 import functools
 
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from recordings import _DIR, recording
 
 from driftd import recschema as rs
 from driftd.recording import RecordingError, read_recording
 from driftd.replay import Replayer
 
-from recordings import _DIR, recording
 
-
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _bytes() -> bytes:
     return recording(1.0).read_bytes()
 
@@ -66,10 +66,8 @@ def test_replay_on_damaged_files_never_crashes(frac, value):
     rec = _read(bytes(data), "replay.mcap")
     if rec is None:
         return
-    try:
+    with contextlib.suppress(RecordingError, rs.FieldError):  # anything else fails the test
         Replayer(rec).run()
-    except (RecordingError, rs.FieldError):
-        pass
 
 
 def test_the_undamaged_file_reads_complete():

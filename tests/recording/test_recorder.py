@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 
 from mcap.reader import make_reader
@@ -54,7 +55,7 @@ def test_hand_offs_are_contiguous_and_ticks_are_100_hz(rec_short):
     assert seqs == list(range(len(seqs)))
     ticks = [m["t_ns"] for m in rec.topic(rs.TICK)]
     assert len(ticks) == 301
-    assert all(abs(b - a - 10_000_000) <= 2 for a, b in zip(ticks, ticks[1:]))  # the loop's float time: +-1 ns
+    assert all(abs(b - a - 10_000_000) <= 2 for a, b in itertools.pairwise(ticks))  # the loop's float time: +-1 ns
     # Every measurement carries both stamps, and was pushed no earlier than it was received.
     for topic in rs.MEASUREMENTS:
         for m in rec.topic(topic):
@@ -84,4 +85,4 @@ def test_recording_off_leaves_the_run_unchanged(rec_short):
     recorded = read_recording(rec_short).topic(rs.COMMAND)
     assert len(recorded) == len(cmds)
     assert all(m["steering_rad"] == c.steering_rad and m["wheel_speed_rad_s"] == c.wheel_speed_rad_s
-               for m, c in zip(recorded, cmds))
+               for m, c in zip(recorded, cmds, strict=True))
