@@ -184,7 +184,7 @@ class DriftController:
         finite, nf_detail = self._finite(estimate)
         usable = fresh and finite and estimate is not None
         plan: Plan | None = None
-        e_beta = over = yaw = dist = speed = pos_age = math.nan
+        e_beta = yaw = dist = speed = pos_age = math.nan
         if estimate is not None:
             pos_age = (now_ns - estimate.last_fix_ns) / NS_PER_S
             speed = estimate.speed_m_s
@@ -196,11 +196,11 @@ class DriftController:
                 self.planner.snap()
             plan = self.planner.plan(estimate.x_m, estimate.y_m, estimate.theta_rad)
             e_beta = wrap_angle(plan.sign * estimate.beta_rad - plan.beta_ref_rad)
-            over = -e_beta
             yaw, dist = estimate.yaw_rate_rad_s, plan.distance_m
         obs = Observation(now_ns=now_ns, fresh=fresh, stale_detail=stale_detail, finite=finite,
                           nonfinite_detail=nf_detail, position_age_s=pos_age, e_beta_rad=e_beta,
-                          entry_over_rotation_rad=over if sup.mode == Mode.ENTRY else math.nan,
+                          entry_over_rotation_rad=(-self.entry.trusted_e_beta(e_beta, speed, plan.beta_ref_rad)
+                                                   if sup.mode == Mode.ENTRY and plan is not None else math.nan),
                           yaw_rate_rad_s=yaw, distance_m=dist, speed_m_s=speed if math.isfinite(speed) else math.nan,
                           radius_ready=bool(usable and estimate is not None and estimate.radius_ready),
                           consecutive_misses=int(consecutive_misses), actuator_ok=bool(actuator_ok))
@@ -262,7 +262,7 @@ class DriftController:
                diag: dict[str, Any]) -> tuple[float, float]:
         p = self.params
         r = self.entry.step(now_ns, dt, est.speed_m_s, e_beta, p.delta_ff_rad, p.omega_ff_rad_s,
-                            est.radius_ready, est.radius_m, self.planner.active.radius_m)
+                            est.radius_ready, est.radius_m, self.planner.active.radius_m, plan.beta_ref_rad)
         diag["entry_phase"] = r.phase
         steer, wheel = plan.sign * r.steering_rad, r.wheel_speed_rad_s
         if r.status == "done":

@@ -45,6 +45,11 @@ class EntryParams:
     steer_ki: float = param(0.5, doc="entry sideslip loop: integral gain, rad/(rad s)")
     steer_kd: float = param(0.6, doc="entry sideslip loop: derivative gain, rad/(rad/s) (damps over-rotation)")
     steer_tau_s: float = param(0.03, ge=0.0, le=1.0, doc="entry sideslip loop: derivative filter")
+    beta_min_speed_m_s: float = param(
+        0.5, ge=0.0, le=5.0,
+        doc="below this estimated speed the sideslip estimate is not used: beta is taken as 0 (the car accelerates "
+            "along its heading), so the kick steers into the turn and cannot end on the noise of a near-zero "
+            "velocity's direction")
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,10 +90,12 @@ class EntryManeuver:
         return self._wheel
 
     def step(self, now_ns: int, dt_s: float, speed_m_s: float, e_beta_rad: float, delta_ff_rad: float,
-             omega_ff_rad_s: float, radius_ready: bool, radius_m: float, r0_m: float) -> EntryStep:
+             omega_ff_rad_s: float, radius_ready: bool, radius_m: float, r0_m: float,
+             beta_ref_rad: float = -1.4) -> EntryStep:
         """Advance by ``dt_s``. ``e_beta_rad`` = beta - beta_ref in the anticlockwise frame (large and positive at
-        rest)."""
+        rest); below ``beta_min_speed_m_s`` it is replaced by ``-beta_ref_rad`` (beta 0, see :meth:`trusted_e_beta`)."""
         p = self.params
+        e_beta_rad = self.trusted_e_beta(e_beta_rad, speed_m_s, beta_ref_rad)
         t_s = (now_ns - self._t0_ns) / 1e9
         if t_s > p.timeout_s:
             return EntryStep(0.0, self._wheel, self.phase, "failed",
@@ -120,6 +127,15 @@ class EntryManeuver:
                 return EntryStep(steer, self._wheel, self.phase, "done",
                                  f"beta error {e_beta_rad:.3f} rad, radius {radius_m:.2f} m after {t_s:.2f} s")
         return EntryStep(steer, self._wheel, self.phase, "running")
+
+    def trusted_e_beta(self, e_beta_rad: float, speed_m_s: float, beta_ref_rad: float) -> float:
+        """The sideslip error the entry acts on: the estimate's, or ``-beta_ref`` (beta = 0) while the car is slower
+        than ``beta_min_speed_m_s`` (or the speed is not finite). On the onboard estimate at rest the velocity's
+        direction is noise, so beta is anything in (-pi, pi]: measured, the kick then started at full lock the
+        wrong way, or skipped straight to ``catch``."""
+        if not speed_m_s >= self.params.beta_min_speed_m_s:
+            return -beta_ref_rad
+        return e_beta_rad
 
     def _enter(self, phase: str, now_ns: int) -> None:
         self.phase = phase

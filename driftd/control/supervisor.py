@@ -71,6 +71,9 @@ class SupervisorParams:
     link_lost_debounce_s: float = param(0.03, ge=0.0, le=5.0, doc="debounce of actuator_link_lost")
     brake_hold_s: float = param(2.0, ge=0.0, le=60.0, doc="a brake failsafe brakes this long, then neutral")
     rest_speed_m_s: float = param(0.2, gt=0.0, le=5.0, doc="start from rest (entry) below this speed")
+    engage_min_speed_m_s: float = param(0.5, gt=0.0, le=10.0, doc="start goes straight to drift only above this "
+                                        "speed: at rest the onboard estimate's speed (noise up to ~0.25 m/s) and "
+                                        "its beta (the direction of a near-zero velocity) mean nothing")
     engage_beta_error_rad: float = param(0.2, gt=0.0, le=3.2, doc="start on a moving car (straight to drift) needs "
                                          "|beta error| below this and a ready radius fit")
     stopped_speed_m_s: float = param(0.15, gt=0.0, le=5.0, doc="a controlled stop ends below this speed")
@@ -160,7 +163,7 @@ class Supervisor:
             return CommandResult(False, self.mode, why)
         if verb == "stop" and self.mode in (Mode.ENTRY, Mode.DRIFT):
             self._stop_failsafe = ""
-        if verb == "start" and self._last is not None and self._last.speed_m_s > self.params.rest_speed_m_s:
+        if verb == "start" and self._last is not None and self._last.speed_m_s > self.params.engage_min_speed_m_s:
             self._go("start_drifting", now_ns, "cmd_start", "the car already drifts: closed loop at once")
             return CommandResult(True, self.mode)
         self._go(verb, now_ns, f"cmd_{verb}")
@@ -183,7 +186,7 @@ class Supervisor:
             # A car already drifting near the reference is taken over at once (the paper's hand-over): the
             # radius loop itself waits for a full trajectory memory, so the fit need not be ready yet — and
             # waiting for it would let the ESC's own command time-out release the motor mid-drift.
-            if o.speed_m_s > p.rest_speed_m_s and not abs(o.e_beta_rad) < p.engage_beta_error_rad:
+            if o.speed_m_s > p.engage_min_speed_m_s and not abs(o.e_beta_rad) < p.engage_beta_error_rad:
                 return (f"car moving ({o.speed_m_s:.2f} m/s > {p.rest_speed_m_s} m/s) but not drifting near the "
                         f"reference (|beta error| {abs(o.e_beta_rad):.2f} rad)")
             if o.position_age_s > p.position_lost_s:
