@@ -39,9 +39,10 @@ import pstats
 import random
 import sys
 import time
+from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 from driftd.config import load
 from driftd.runtime import Daemon
@@ -269,7 +270,7 @@ def table(rows: list[dict[str, Any]]) -> str:
 
 def _map(pool: ProcessPoolExecutor | None, fn: Callable[..., Any], *args: list[Any]) -> list[Any]:
     if pool is None:
-        return [fn(*a) for a in zip(*args)]
+        return [fn(*a) for a in zip(*args, strict=True)]
     return list(pool.map(fn, *args))
 
 

@@ -167,7 +167,8 @@ def accuracy_table(runs: dict[int, Run], title: str) -> None:
     for seed, r in runs.items():
         c = r.counts
         print(f"- seed {seed}: {_closed_loop(r)}; position updates {c['pos_fused_hz']:.1f} Hz fused of "
-              f"{c['pos_delivered_hz']:.1f} Hz delivered (all sources {c['update_rate_hz']} Hz), late {c['late'] or '-'}")
+              f"{c['pos_delivered_hz']:.1f} Hz delivered (all sources {c['update_rate_hz']} Hz), "
+              f"late {c['late'] or '-'}")
 
 
 def scenario_clean(seeds: list[int]) -> dict[int, Run]:

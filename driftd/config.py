@@ -70,7 +70,8 @@ class RunParams:
 @dataclass(frozen=True, slots=True)
 class LoopParams:
     period_s: float = param(0.01, ge=0.001, le=0.1, doc="control period (100 Hz)")
-    spin_s: float = param(0.0015, ge=0.0, le=0.005, doc="spin this long before each deadline (asyncio wakes ~1 ms late)")
+    spin_s: float = param(0.0015, ge=0.0, le=0.005,
+                          doc="spin this long before each deadline (asyncio wakes ~1 ms late)")
     realtime_priority: int = param(0, ge=0, le=99, doc="SCHED_FIFO priority for the daemon; 0 = leave as is")
 
 
@@ -78,7 +79,8 @@ class LoopParams:
 class TelemetryParams:
     enabled: bool = param(True, doc="publish on Zenoh")
     mode: str = param("peer", choices=("peer", "client"), doc="zenoh session mode")
-    listen: tuple[str, ...] = param(("tcp/127.0.0.1:7447",), doc="zenoh listen endpoints (explicit: never all interfaces)")
+    listen: tuple[str, ...] = param(("tcp/127.0.0.1:7447",),
+                                    doc="zenoh listen endpoints (explicit: never all interfaces)")
     connect: tuple[str, ...] = param((), doc="zenoh endpoints to connect to (a router)")
     multicast_scouting: bool = param(False, doc="zenoh multicast scouting (off: explicit endpoints only)")
     queue_max: int = param(1024, ge=8, le=100_000, doc="bounded hand-off to the publisher; the oldest is dropped")

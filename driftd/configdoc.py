@@ -92,7 +92,7 @@ def markdown() -> str:
         for driver in registry.names(role):
             try:
                 cls = registry.resolve(role, driver)
-            except Exception:  # noqa: BLE001 - a driver whose SDK is absent is still listed by name
+            except Exception:
                 lines.extend([f"## [devices.{role}] driver = \"{driver}\"", "", "(not importable here)", ""])
                 continue
             params = getattr(cls, "Params", None)

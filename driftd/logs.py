@@ -42,7 +42,8 @@ def configure(level: str = "info", stream: TextIO | None = None, json: bool | No
         logger_factory=_factory(stream),
         cache_logger_on_first_use=False,
     )
-    logging.basicConfig(level=getattr(logging, level.upper()), stream=stream, format="%(levelname)s %(name)s %(message)s")
+    logging.basicConfig(level=getattr(logging, level.upper()), stream=stream,
+                        format="%(levelname)s %(name)s %(message)s")
 
 
 class _StreamLogger:

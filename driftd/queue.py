@@ -27,7 +27,8 @@ REJECT_KINDS = ("late", "duplicate", "backwards", "nonfinite", "future", "overfl
 
 @dataclass(frozen=True, slots=True)
 class QueueParams:
-    horizon_s: float = param(0.08, ge=0.0, le=1.0, doc="fusion horizon: samples are fused once older than now - horizon")
+    horizon_s: float = param(0.08, ge=0.0, le=1.0,
+                             doc="fusion horizon: samples are fused once older than now - horizon")
     capacity: int = param(4096, ge=16, le=1_000_000, doc="samples held at most; the oldest is dropped beyond")
     future_tolerance_s: float = param(0.005, ge=0.0, le=1.0, doc="how far ahead of now a t_ns may be (clock skew)")
 

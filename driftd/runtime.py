@@ -31,8 +31,8 @@ from driftd.commands import CommandServer
 from driftd.config import DaemonConfig
 from driftd.pipeline import Pipeline
 from driftd.queue import MeasurementQueue
-from driftd.summary import SummaryCollector, empty
 from driftd.sdnotify import WatchdogGate
+from driftd.summary import SummaryCollector, empty
 from driftd.telemetry import TelemetryBus, event_message, state_message
 from driftd.timing import Histogram, Ticker
 from hal import registry
@@ -328,8 +328,9 @@ class Daemon:
                     self.notifier.ready()
             if tick.missed_before == 0:
                 self._last_good_tick_ns = tick.woke_ns
-            if self._ready and self._watchdog is not None and self._watchdog.update(tick.woke_ns, self._last_good_tick_ns,
-                                                                    tick.missed_before):
+            watchdog = self._watchdog
+            if self._ready and watchdog is not None and watchdog.update(tick.woke_ns, self._last_good_tick_ns,
+                                                                        tick.missed_before):
                 self.notifier.watchdog()
             if self.telemetry is not None:
                 self.telemetry.tap("state", tick.woke_ns, state_message(step))

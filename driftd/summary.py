@@ -79,7 +79,8 @@ class SummaryCollector:
 
     def set_reference(self, centre_x_m: float, centre_y_m: float, radius_m: float, beta_ref_rad: float) -> None:
         """The reference the errors are measured against (the controller's target at the end of the run)."""
-        self.centre_x_m, self.centre_y_m, self.radius_m, self.beta_ref_rad = centre_x_m, centre_y_m, radius_m, beta_ref_rad
+        self.centre_x_m, self.centre_y_m = centre_x_m, centre_y_m
+        self.radius_m, self.beta_ref_rad = radius_m, beta_ref_rad
 
     def truth_block(self) -> dict[str, float | None]:
         if len(self.rows) < 2:
@@ -156,7 +157,7 @@ def format_table(summary: dict[str, Any]) -> str:
     lines: list[str] = []
 
     def put(key: str, value: Any) -> None:
-        if isinstance(value, dict) and value and all(isinstance(v, dict) or v is None or isinstance(v, int | float | str)
+        if isinstance(value, dict) and value and all(v is None or isinstance(v, dict | int | float | str)
                                                      for v in value.values()):
             if all(not isinstance(v, dict) for v in value.values()) and key in ("fused", "rejected", "late"):
                 lines.append(f"{key:<36} {', '.join(f'{k}={v}' for k, v in sorted(value.items())) or '-'}")

@@ -79,7 +79,7 @@ class TelemetryBus:
         for pub in self._pubs.values():
             try:
                 pub.undeclare()
-            except Exception as exc:  # noqa: BLE001 - closing must not raise
+            except Exception as exc:
                 self.log.warning("telemetry_undeclare_failed", error=str(exc))
         self._pubs.clear()
         if self.session is not None:
@@ -101,7 +101,7 @@ class TelemetryBus:
             try:
                 pub.put(encode(topic, t_ns, body))
                 self.published += 1
-            except Exception as exc:  # noqa: BLE001 - a failing put must not take the daemon down
+            except Exception as exc:
                 self.errors += 1
                 if self.errors == 1 or self.errors % 1000 == 0:
                     self.log.warning("telemetry_put_failed", error=str(exc), errors=self.errors)

@@ -30,7 +30,8 @@ def param(
     """A dataclass field with bounds. Mutable defaults are not allowed: use tuples."""
     if isinstance(default, list | dict | set):
         raise TypeError("param defaults must be immutable (use a tuple)")
-    meta = {"ge": ge, "gt": gt, "le": le, "lt": lt, "choices": tuple(choices) if choices is not None else None, "doc": doc}
+    meta = {"ge": ge, "gt": gt, "le": le, "lt": lt, "doc": doc,
+            "choices": tuple(choices) if choices is not None else None}
     return dataclasses.field(default=default, metadata=meta)
 
 

@@ -73,7 +73,7 @@ def test_sigterm_exits_0_and_the_last_command_is_neutral(tmp_path):
         proc.wait(timeout=30)
         pytest.fail("daemon never started:\n" + "".join(lines))
     proc.send_signal(signal.SIGTERM)
-    out, err = proc.communicate(timeout=60)
+    _, err = proc.communicate(timeout=60)
     assert proc.returncode == 0, err
     events = _events("".join(lines) + err)
     stop = [e for e in events if e.get("event") == "stop_requested"]
@@ -85,7 +85,8 @@ def test_sigterm_exits_0_and_the_last_command_is_neutral(tmp_path):
 
 def test_startup_failure_exits_nonzero_with_a_one_line_reason(tmp_path):
     cfg = tmp_path / "car.toml"
-    cfg.write_text('[telemetry]\nenabled = false\n[commands]\nallow_unauthenticated = true\n[devices.actuator]\ndriver = "vesc-serial"\n'
+    cfg.write_text('[telemetry]\nenabled = false\n[commands]\nallow_unauthenticated = true\n'
+                   '[devices.actuator]\ndriver = "vesc-serial"\n'
                    '[devices.actuator.options]\nport = "/dev/does-not-exist-driftd"\n')
     proc = _spawn(["run", "--config", str(cfg), "--duration", "1"])
     _, err = proc.communicate(timeout=60)

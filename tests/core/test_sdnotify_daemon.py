@@ -35,7 +35,7 @@ def test_ready_watchdog_and_stopping(tmp_path, abstract):
         addr = str(tmp_path / "notify.sock")
         sock.bind(addr)
     env = {**os.environ, "NOTIFY_SOCKET": addr, "WATCHDOG_USEC": "200000"}
-    err = open(tmp_path / "stderr.log", "w")  # a file, not a pipe nobody reads: a full pipe would block the logs
+    err = open(tmp_path / "stderr.log", "w")  # noqa: SIM115 - a file, not a pipe nobody reads (it would block the logs)
     proc = subprocess.Popen([sys.executable, "-m", "driftd.cli", "run", "--no-telemetry"], env=env,
                             stdout=subprocess.DEVNULL, stderr=err, text=True)
     log: list[str] = []

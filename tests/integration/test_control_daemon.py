@@ -10,7 +10,8 @@ arms; the entry ignores the sideslip estimate of a car at rest.
 from __future__ import annotations
 
 import math
-from typing import Any, Callable
+from collections.abc import Callable
+from typing import Any
 
 from driftd.config import load
 from driftd.control.entry import EntryManeuver, EntryParams
