@@ -273,10 +273,10 @@ class Daemon:
         loop = asyncio.get_running_loop()
         while True:
             now = self.clock.now_ns()
-            due = self.queue.pop_due(now)
-            if due and self.recorder is not None:
-                self.recorder.fuse(now, len(due))
-            for m in due:
+            ready = self.queue.pop_due(now)
+            if ready and self.recorder is not None:
+                self.recorder.fuse(now, len(ready))
+            for m in ready:
                 fuse(m)
             self._pushed.clear()
             due = self.queue.next_due_ns()
