@@ -1,0 +1,43 @@
+"""Every way a run ends sends the actuator a safe command last: a task's bug, a lost actuator link."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from driftd.config import load
+from driftd.runtime import Daemon
+from hal import registry
+from hal.clock import VirtualClock, run
+
+
+@pytest.fixture
+def boom(monkeypatch):
+    monkeypatch.syspath_prepend(str(Path(__file__).parent))
+    monkeypatch.setitem(registry.DRIVERS["pose"], "boom", "boom_driver:BoomPoseSource")
+
+
+def test_a_task_that_raises_stops_the_daemon_with_neutral_last(boom):
+    cfg = load(None, {"telemetry": {"enabled": False}, "devices": {"pose": {"driver": "boom"}}})
+    daemon = Daemon(cfg, VirtualClock(), seed=1, duration_s=10.0)
+    with pytest.raises(BaseException) as exc:  # an ExceptionGroup from the TaskGroup
+        run(daemon.run(), daemon.clock)
+    assert "injected bug" in repr(exc.value.exceptions if hasattr(exc.value, "exceptions") else exc.value)
+    history = [cmd for _, cmd in daemon.devices["actuator"].history]
+    assert any(c.wheel_speed_rad_s > 0 for c in history)  # it was driving when the bug hit
+    assert history[-1].is_safe and history[-1].steering_rad == 0.0
+    assert daemon.clock.now_ns() - daemon.t_start_ns < 3 * 10**9  # it stopped at the bug, not at the duration
+
+
+def test_actuator_link_loss_goes_to_neutral_and_the_run_ends_safe():
+    faults = {"source": "actuator", "kind": "link_loss", "start_s": 3.0, "duration_s": 1.0}
+    cfg = load(None, {"telemetry": {"enabled": False}, "faults": [faults]})
+    daemon = Daemon(cfg, VirtualClock(), seed=1, duration_s=6.0)
+    summary = run(daemon.run(), daemon.clock)
+    assert "actuator_link_lost" in summary["faults"]
+    assert summary["mode_final"] in ("fault", "estop")
+    history = [(t, cmd) for t, cmd in daemon.devices["actuator"].history]
+    after = [cmd for t, cmd in history if t > daemon.t_start_ns + 4 * 10**9]  # once the link is back
+    assert after and all(c.is_safe for c in after)  # latched: never driven again without a reset
+    assert history[-1][1].is_safe
