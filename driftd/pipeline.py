@@ -78,7 +78,9 @@ class Pipeline:
         for ev in out.events:
             self.events.append(ev)
             self.log.info("mode_change", **ev.to_dict())
-            if out.mode in (Mode.FAULT, Mode.ESTOP) and ev.reason and ev.reason not in self._faults[-1:]:
+            # A failsafe (or an e-stop) that fired, once per episode: it may act through "stopping" before "fault".
+            tripped = ev.trigger.startswith("failsafe") or ev.to_mode in (Mode.FAULT, Mode.ESTOP)
+            if tripped and ev.reason and ev.reason not in self._faults[-1:]:
                 self._faults.append(ev.reason)
         if self._auto_stage:
             self._auto(now_ns, est)

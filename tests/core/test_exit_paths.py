@@ -41,3 +41,19 @@ def test_actuator_link_loss_goes_to_neutral_and_the_run_ends_safe():
     after = [cmd for t, cmd in history if t > daemon.t_start_ns + 4 * 10**9]  # once the link is back
     assert after and all(c.is_safe for c in after)  # latched: never driven again without a reset
     assert history[-1][1].is_safe
+
+
+def test_losing_every_position_source_stops_the_car_within_0_3_s():
+    faults = [{"source": s, "kind": "dropout", "start_s": 4.0} for s in ("zed", "d435i")]
+    cfg = load(None, {"telemetry": {"enabled": False}, "faults": faults})
+    daemon = Daemon(cfg, VirtualClock(), seed=2, duration_s=8.0)
+    events = []
+    daemon.hooks.append(lambda step: events.extend(step.output.events))
+    summary = run(daemon.run(), daemon.clock)
+    assert summary["faults"][:1] == ["position_lost"]
+    stop = next(e for e in events if e.reason == "position_lost")
+    assert str(stop.to_mode) == "stopping"
+    # the last fix was true at ~4.0 s and reached the filter a fusion horizon later; the stop begins within 0.3 s
+    assert (stop.t_ns - daemon.t_start_ns) / 1e9 - 4.0 <= 0.3 + cfg.component("queue").horizon_s
+    history = [cmd for _, cmd in daemon.devices["actuator"].history]
+    assert history[-1].is_safe
