@@ -35,6 +35,7 @@ _SIDES = 64
 _BANDS = (0.55, 0.85)  # shading bands: where the side faces the camera by more than these cosines
 _SHIFT = 4  # fillConvexPoly sub-pixel bits: vertices to 1/16 px
 _NEAR_M = 0.05
+_BG_VARIANTS = 8  # noisy backgrounds (colour, floor depth) to pick from per frame
 _IR_BASELINE_M = 0.050  # D435i left-right imager baseline: sets the stereo depth noise
 _K = np.arange(_SIDES)
 # Edges of the prism (bottom ring vertices 0..N-1, top ring N..2N-1): bottom ring, top ring, verticals.
@@ -101,10 +102,17 @@ class BarrelRenderer:
         self._ray_r = np.ascontiguousarray(xs, dtype=np.float32)
         self._ray_f = (ys * self._sin_p + self._cos_p).astype(np.float32)
         self._ray_u = (-ys * self._cos_p + self._sin_p).astype(np.float32)
-        self._ray_a = self._ray_r ** 2 + self._ray_f ** 2
-        self._ray_inv_a = (1.0 / self._ray_a).astype(np.float32)
+        # The cast works in horizontal distance h along each ray: unit horizontal direction (hr, hf), h -> height
+        # h * tan(elevation), h -> depth (mm) h * 1000 / |horizontal part of (x, y, 1)|.
+        s = np.hypot(xs.astype(np.float64), ys * self._sin_p + self._cos_p)
+        up = -ys.astype(np.float64) * self._cos_p + self._sin_p
+        self._ray_hr = (xs / s).astype(np.float32)
+        self._ray_hf = ((ys * self._sin_p + self._cos_p) / s).astype(np.float32)
+        self._ray_mm = (1000.0 / s).astype(np.float32)
         with np.errstate(divide="ignore"):
-            self._ray_inv_u = (1.0 / self._ray_u).astype(np.float32)  # inf on the horizon row: no cap hit there
+            self._ray_cot = (s / up).astype(np.float32)  # inf on the horizon row
+        # Whether each depth row looks up (+1), down (-1) or along the horizon (0): orders the cap planes' h.
+        self._row_up = np.sign(up[:, 0]).astype(np.int8)
         self._bg_color = self._background_color()
         self._bg_depth = self._background_depth()
         ang = 2.0 * np.pi * (np.arange(_SIDES) + 0.5) / _SIDES
@@ -149,24 +157,39 @@ class BarrelRenderer:
 
     def _make_pools(self) -> None:
         p, rng = self.params, self.rng
-        n = self._h * self._w * 3
+        hw = self._h * self._w
         if p.image_noise_sigma > 0:
-            noise = rng.normal(0.0, p.image_noise_sigma, n + 65536)
+            noise = rng.normal(0.0, p.image_noise_sigma, hw * 3 + 65536)
             self._pool_pos = np.clip(noise, 0, 255).astype(np.uint8)
             self._pool_neg = np.clip(-noise, 0, 255).astype(np.uint8)
-        self._pool_gauss = rng.standard_normal(self._h * self._w + 65536).astype(np.float32)
-        self._pool_unif = rng.random(self._h * self._w + 65536).astype(np.float32)
+            # A few noisy versions of the background: per frame only the drawn region gets fresh noise.
+            self._bg_color_variants = [self._noisy_color(self._bg_color.copy()) for _ in range(_BG_VARIANTS)]
+        # Stereo noise pre-scaled for depth in mm (t_mm += t_mm^2 k / 1000 g) and the hole mask, as pools.
+        k = p.depth_subpixel_px / (self.rig.depth.fx_px * _IR_BASELINE_M)
+        self._pool_gauss = rng.standard_normal(hw + 65536).astype(np.float32)
+        self._pool_gk = (self._pool_gauss * np.float32(k / 1000.0)).astype(np.float32)
+        self._pool_unif = rng.random(hw + 65536).astype(np.float32)
+        self._pool_keep = self._pool_unif >= np.float32(p.depth_hole_prob)
         # A few noisy versions of the floor's depth: the detector never looks at it, so variety is enough.
         self._bg_depth_variants = [self._bg_depth]
         if p.depth_subpixel_px > 0 or p.depth_hole_prob > 0:
             t = self._bg_depth.astype(np.float32) * 0.001
             self._bg_depth_variants = [
-                self._noisy_depth(t, self._bg_depth > 0) for _ in range(4)]
+                self._noisy_depth(t, self._bg_depth > 0) for _ in range(_BG_VARIANTS)]
         self._pools_ready = True
 
     def _pool_slice(self, pool: np.ndarray, size: int) -> np.ndarray:
         off = int(self.rng.integers(0, pool.size - size))
         return pool[off:off + size]
+
+    def _pool_block(self, pool: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+        return self._pool_slice(pool, math.prod(shape)).reshape(shape)
+
+    def _noisy_color(self, img: np.ndarray) -> np.ndarray:
+        """``img`` (uint8, any shape, may be a view) with colour noise added in place, saturating."""
+        cv2.add(img, self._pool_block(self._pool_pos, img.shape), dst=img)
+        cv2.subtract(img, self._pool_block(self._pool_neg, img.shape), dst=img)
+        return img
 
     def _noisy_depth(self, t: np.ndarray, valid: np.ndarray) -> np.ndarray:
         """``t`` (m, float32) with stereo noise and holes where ``valid``, as z16."""
@@ -194,27 +217,49 @@ class BarrelRenderer:
         noisy = p.image_noise_sigma > 0 or p.depth_subpixel_px > 0 or p.depth_hole_prob > 0
         if noisy and not self._pools_ready:
             self._make_pools()
-        color = self._bg_color.copy()
+        items = []
+        for a in anchors:
+            r, f = ground_to_heading(a.x_m - cam_x_m, a.y_m - cam_y_m, heading_rad)
+            z0 = a.bottom_height_m - self.mount.height_m
+            items.append((math.hypot(r, f), r, f, z0, z0 + a.height_m, 0.5 * a.diameter_m, a))
+        items.sort(key=lambda it: -it[0])  # far first: painter's order
+        if p.image_noise_sigma > 0:
+            variants = self._bg_color_variants
+            color = variants[int(self.rng.integers(len(variants)))].copy()
+            # The region drawn into is reset to the clean background, drawn, then given its own noise.
+            box = self._color_region([self._bbox(self.rig.color, r, f, z0, z1, rad, 0)
+                                      for _, r, f, z0, z1, rad, _ in items], blobs)
+            if box is not None:
+                win = (slice(box[2], box[3]), slice(box[0], box[1]))
+                color[win] = self._bg_color[win]
+        else:
+            color, box = self._bg_color.copy(), None
         if noisy:
             variants = self._bg_depth_variants
             depth = variants[int(self.rng.integers(len(variants)))].copy()
         else:
             depth = self._bg_depth.copy()
-        items = []
-        for a in anchors:
-            r, f = ground_to_heading(a.x_m - cam_x_m, a.y_m - cam_y_m, heading_rad)
-            items.append((math.hypot(r, f), r, f, a))
-        for i, (_, r, f, a) in enumerate(sorted(items, key=lambda it: -it[0])):  # far first: painter's order
-            z0 = a.bottom_height_m - self.mount.height_m
-            self._draw_cylinder(color, r, f, z0, z0 + a.height_m, 0.5 * a.diameter_m, a.color_bgr)
-            self._cast_cylinder(depth, r, f, z0, z0 + a.height_m, 0.5 * a.diameter_m, noisy, zbuffer=i > 0)
+        for i, (_, r, f, z0, z1, rad, a) in enumerate(items):
+            self._draw_cylinder(color, r, f, z0, z1, rad, a.color_bgr)
+            self._cast_cylinder(depth, r, f, z0, z1, rad, noisy, zbuffer=i > 0)
         for b in blobs:
             self._draw_blob(color, depth, b)
-        if p.image_noise_sigma > 0:
-            n = color.size
-            cv2.add(color, self._pool_slice(self._pool_pos, n).reshape(color.shape), dst=color)
-            cv2.subtract(color, self._pool_slice(self._pool_neg, n).reshape(color.shape), dst=color)
+        if box is not None:
+            self._noisy_color(color[win])
         return color, depth
+
+    def _color_region(self, boxes: list[tuple[int, int, int, int] | None],
+                      blobs: Sequence[ImageBlob]) -> tuple[int, int, int, int] | None:
+        """One colour-image box [u0, u1) x [v0, v1) around everything drawn (None: nothing)."""
+        boxes = [b for b in boxes if b is not None]
+        for b in blobs:
+            boxes.append((math.floor(b.u_px - b.w_px / 2) - 2, math.ceil(b.u_px + b.w_px / 2) + 3,
+                          math.floor(b.v_px - b.h_px / 2) - 2, math.ceil(b.v_px + b.h_px / 2) + 3))
+        if not boxes:
+            return None
+        u0, v0 = max(min(b[0] for b in boxes), 0), max(min(b[2] for b in boxes), 0)
+        u1, v1 = min(max(b[1] for b in boxes), self._w), min(max(b[3] for b in boxes), self._h)
+        return (u0, u1, v0, v1) if u0 < u1 and v0 < v1 else None
 
     def _draw_cylinder(self, img: np.ndarray, r: float, f: float, z0: float, z1: float, radius: float,
                        color_bgr: Sequence[int]) -> None:
@@ -278,100 +323,109 @@ class BarrelRenderer:
         if len(poly) >= 3:
             cv2.fillPoly(img, [_fixed(self._project(poly))], color, cv2.LINE_8, _SHIFT)
 
-    def _depth_bbox(self, r: float, f: float, z0: float, z1: float, radius: float) -> tuple[int, int, int, int] | None:
-        """Columns/rows [u0, u1) x [v0, v1) of the depth image that can see the cylinder (None: none)."""
-        d = self.rig.depth
-        rr = np.concatenate([r + radius * self._ring_cos] * 2)
-        ff = np.concatenate([f + radius * self._ring_sin] * 2)
-        uu = np.repeat([z0, z1], _SIDES)
-        x, y, z = heading_to_camera(rr, ff, uu, self.mount.pitch_rad)
-        pts = np.stack([x, y, z], axis=1)
-        if z.max() < _NEAR_M:
+    def _bbox(self, cam: Any, r: float, f: float, z0: float, z1: float, radius: float,
+              margin: int = 1) -> tuple[int, int, int, int] | None:
+        """Columns/rows [u0, u1) x [v0, v1) of ``cam``'s image that can see the cylinder (None: none), for a cylinder
+        given relative to that camera's centre in the heading frame; ``margin`` pixels of slack on each side."""
+        cp, sp = self._cos_p, self._sin_p
+        rr = r + radius * self._ring_cos  # the true rims (the prism's vertices are slightly outside: margin)
+        ff = f + radius * self._ring_sin
+        up = np.array([[z0], [z1]])
+        y = ff * sp - up * cp  # (2, N): bottom and top rim, camera optical frame
+        z = ff * cp + up * sp
+        x = np.broadcast_to(rr, z.shape)
+        zmin, zmax = float(z.min()), float(z.max())
+        if zmax < _NEAR_M:
             return None
-        if z.min() < _NEAR_M:
+        if zmin < _NEAR_M:
             # The hull's vertices in front plus where its edges cross the near plane bound what can be seen.
-            za, zb = z[_EDGE_A] - _NEAR_M, z[_EDGE_B] - _NEAR_M
+            pts = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+            zz = pts[:, 2]
+            za, zb = zz[_EDGE_A] - _NEAR_M, zz[_EDGE_B] - _NEAR_M
             cross = za * zb < 0
             s = (za[cross] / (za[cross] - zb[cross]))[:, None]
             extra = pts[_EDGE_A[cross]] + s * (pts[_EDGE_B[cross]] - pts[_EDGE_A[cross]])
-            pts = np.concatenate([pts[z >= _NEAR_M], extra])
-        u = d.cx_px + d.fx_px * pts[:, 0] / pts[:, 2]
-        v = d.cy_px + d.fy_px * pts[:, 1] / pts[:, 2]
-        u0 = max(math.floor(u.min()) - 1, 0)
-        u1 = min(math.ceil(u.max()) + 2, d.width_px)
-        v0 = max(math.floor(v.min()) - 1, 0)
-        v1 = min(math.ceil(v.max()) + 2, d.height_px)
+            pts = np.concatenate([pts[zz >= _NEAR_M], extra])
+            x, y, z = pts[:, 0], pts[:, 1], pts[:, 2]
+        u = x / z
+        v = y / z
+        u0 = max(math.floor(cam.cx_px + cam.fx_px * float(u.min())) - margin, 0)
+        u1 = min(math.ceil(cam.cx_px + cam.fx_px * float(u.max())) + margin + 1, cam.width_px)
+        v0 = max(math.floor(cam.cy_px + cam.fy_px * float(v.min())) - margin, 0)
+        v1 = min(math.ceil(cam.cy_px + cam.fy_px * float(v.max())) + margin + 1, cam.height_px)
         if u0 >= u1 or v0 >= v1:
             return None
         return u0, u1, v0, v1
 
     def _cast_cylinder(self, depth: np.ndarray, r: float, f: float, z0: float, z1: float, radius: float,
                        noisy: bool, zbuffer: bool) -> None:
-        """Ray-cast one closed cylinder into ``depth`` (z16), inside its bounding box only."""
+        """Ray-cast one closed cylinder into ``depth`` (z16), inside its bounding box only.
+
+        Slab method in horizontal distance h along each ray: the ray is inside the infinite cylinder for
+        h in [b - q, b + q] (b = the axis's projection on the ray's horizontal direction, q^2 = b^2 - (r^2 + f^2 -
+        radius^2)) and between the cap planes for h in [z0 cot(el), z1 cot(el)]; the first hit is the larger lower
+        bound when it does not exceed the smaller upper bound. A side and either cap in ~15 array passes.
+        """
         # Everything relative to the depth camera's origin.
         r -= self._depth_off[0]
         f -= self._depth_off[1]
         z0 -= self._depth_off[2]
         z1 -= self._depth_off[2]
-        box = self._depth_bbox(r, f, z0, z1, radius)
+        box = self._bbox(self.rig.depth, r, f, z0, z1, radius)
         if box is None:
             return
         u0, u1, v0, v1 = box
         win = (slice(v0, v1), slice(u0, u1))
-        dr, df, du = self._ray_r[win], self._ray_f[win], self._ray_u[win]
-        b = dr * np.float32(r)
-        b += df * np.float32(f)
-        cc = r * r + f * f - radius * radius
-        disc = b * b
-        disc -= self._ray_a[win] * np.float32(cc)
-        side = disc >= 0
-        np.maximum(disc, 0.0, out=disc)
-        np.sqrt(disc, out=disc)
-        # Outside the footprint the near root is the side seen; inside it (under the barrel) only the far wall.
-        if cc < 0:
-            b += disc
-        else:
-            b -= disc
-        t = b
-        t *= self._ray_inv_a[win]
-        zh = t * du
-        side &= t > 0
-        side &= zh >= z0
-        side &= zh <= z1
-        np.copyto(t, np.float32(np.inf), where=~side)
-        # A closed cylinder seen from below shows its bottom cap (from above its top), in front of any wall behind.
-        zc = z0 if z0 > 0 else (z1 if z1 < 0 else None)
-        if zc is not None:
-            tc = self._ray_inv_u[win] * np.float32(zc)
-            hr = tc * dr
-            hr -= np.float32(r)
-            hf = tc * df
-            hf -= np.float32(f)
-            hr *= hr
-            hf *= hf
-            hr += hf
-            cap = hr <= np.float32(radius * radius)
-            cap &= tc > 0
-            cap &= tc < t
-            np.copyto(t, tc, where=cap)
-        hit = t < np.inf
-        th = t[hit]  # metres along the depth camera's axis, hit pixels only
-        if th.size == 0:
+        cot = self._ray_cot[win]
+        b = cv2.addWeighted(self._ray_hr[win], r, self._ray_hf[win], f, 0.0)
+        q = cv2.multiply(b, b)
+        q -= np.float32(r * r + f * f - radius * radius)
+        rows = self._row_up[v0:v1]
+        # nan marks a miss and fails every comparison below: a ray that passes the cylinder (q^2 < 0), or one along
+        # the horizon row when a cap plane is at the camera's height (inf * 0).
+        with np.errstate(invalid="ignore"):
+            np.sqrt(q, out=q)
+            h_out = b + q
+            h = b
+            h -= q
+            if rows.min() > 0:
+                lo, hi = cot * np.float32(z0), cot * np.float32(z1)
+            elif rows.max() < 0:
+                lo, hi = cot * np.float32(z1), cot * np.float32(z0)
+            else:
+                a0, a1 = cot * np.float32(z0), cot * np.float32(z1)
+                lo, hi = np.minimum(a0, a1), np.maximum(a0, a1)
+            np.minimum(h_out, hi, out=h_out)
+            if r * r + f * f < radius * radius and z0 < 0 < z1:
+                h = h_out  # the camera inside the barrel (never in a real run): its inside, where each ray leaves
+                hit = h > 0
+            else:
+                np.maximum(h, lo, out=h)
+                hit = h <= h_out
+                hit &= h > 0
+        if not hit.any():
             return
+        t = h
+        t *= self._ray_mm[win]  # mm along the depth camera's axis
         if noisy and self.params.depth_subpixel_px > 0:
-            k = self.params.depth_subpixel_px / (self.rig.depth.fx_px * _IR_BASELINE_M)
-            th += th * th * (k * self._pool_slice(self._pool_gauss, th.size))
-        z16 = self._to_z16(th)
-        if noisy and self.params.depth_hole_prob > 0:
-            z16[self._pool_slice(self._pool_unif, th.size) < self.params.depth_hole_prob] = 0
+            tmp = cv2.multiply(t, t)
+            tmp *= self._pool_block(self._pool_gk, t.shape)
+            t += tmp
+        p = self.params
+        ok = t >= np.float32(p.depth_min_m * 1000.0)
+        ok &= t <= np.float32(p.depth_max_m * 1000.0)
+        ok &= hit
+        if noisy and p.depth_hole_prob > 0:
+            ok &= self._pool_block(self._pool_keep, t.shape)
         roi = depth[win]
         if zbuffer:
             # Against another anchor already drawn (0 = nothing there); the barrel is always in front of the floor.
-            old = roi[hit]
-            nearer = (old == 0) | (th * 1000.0 < old)
-            old[nearer] = z16[nearer]
-            z16 = old
-        roi[hit] = z16
+            hit &= (roi == 0) | (t < roi)
+            ok &= hit
+        # A hit is 0 (no data) unless in range and not a hole; OpenCV's masked saturating cast rounds to nearest like
+        # np.rint and, unlike numpy, ignores the nan/inf of the pixels it does not write.
+        np.copyto(roi, 0, where=hit)
+        cv2.add(t, 0.0, dst=roi, mask=ok.view(np.uint8), dtype=cv2.CV_16U)
 
     def _draw_blob(self, color: np.ndarray, depth: np.ndarray, b: ImageBlob) -> None:
         col = tuple(float(ch) for ch in b.color_bgr)
