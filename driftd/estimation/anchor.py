@@ -293,7 +293,7 @@ class AnchorDetector:
         if vs.size < p.min_depth_pixels:
             return math.nan, math.inf
         z = win[vs, us].astype(np.float64) * scale_m
-        zmed = float(np.median(z))
+        zmed = _median(z)
         keep = np.abs(z - zmed) < 0.1 + 0.05 * zmed  # other things in the window (background, a distractor)
         z, us, vs = z[keep], us[keep] + u0, vs[keep] + v0
         if z.size < p.min_depth_pixels:
@@ -311,11 +311,21 @@ class AnchorDetector:
         er, ef = math.sin(bearing), math.cos(bearing)
         along = pr * er + pf * ef
         lateral = pr * ef - pf * er
-        rng = float(np.median(along + np.sqrt(np.maximum(self._radius ** 2 - lateral ** 2, 0.0))))
-        zm = float(np.median(z))
+        rng = _median(along + np.sqrt(np.maximum(self._radius ** 2 - lateral ** 2, 0.0)))
+        zm = _median(z)
         sigma_px = zm * zm * p.depth_subpixel_px / (d.fx_px * 0.050)
         var = p.depth_sigma_m ** 2 + sigma_px ** 2 * (math.pi / 2) / z.size
         return rng, var
+
+
+def _median(a: np.ndarray) -> float:
+    """np.median of a non-empty 1-D float array, by one partition (np.median's own overhead was a third of the
+    depth step's cost)."""
+    n = a.size
+    if n % 2:
+        return float(np.partition(a, n // 2)[n // 2])
+    part = np.partition(a, (n // 2 - 1, n // 2))
+    return 0.5 * (float(part[n // 2 - 1]) + float(part[n // 2]))
 
 
 def to_anchor_fix(det: Detection, frame: RgbdFrame, anchor_id: int = -1) -> AnchorFix:

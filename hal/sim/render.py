@@ -28,7 +28,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from hal.camera import CameraMount, D435iRig, color_to_depth_affine, ground_to_heading, heading_to_camera
+from hal.camera import CameraMount, D435iRig, color_to_depth_affine, ground_to_heading
 from hal.params import param
 
 _SIDES = 64
@@ -266,13 +266,14 @@ class BarrelRenderer:
         rv = radius * self._ring_scale
         ring_r = r + rv * self._ring_cos
         ring_f = f + rv * self._ring_sin
-        verts = np.empty((2, _SIDES, 3))  # [bottom/top, k, (x, y, z) in the camera frame]
-        for i, up in enumerate((z0, z1)):
-            x, y, z = heading_to_camera(ring_r, ring_f, up, self.mount.pitch_rad)
-            verts[i, :, 0], verts[i, :, 1], verts[i, :, 2] = x, y, z
-        if verts[..., 2].max() < _NEAR_M:
+        # Both rims in the camera frame, (2, N) = [bottom/top, k] (heading_to_camera, inlined for two rims at once).
+        up = np.array([[z0], [z1]])
+        vy = ring_f * self._sin_p - up * self._cos_p
+        vz = ring_f * self._cos_p + up * self._sin_p
+        zmin, zmax = float(vz.min()), float(vz.max())
+        if zmax < _NEAR_M:
             return
-        clip = bool(verts[..., 2].min() < _NEAR_M)
+        clip = zmin < _NEAR_M
         base = np.asarray(color_bgr, np.float64)
         # Side face k spans vertices k and k+1; it faces the camera when its outward normal points at the camera.
         face_r = r + radius * self._face_cos
@@ -280,35 +281,43 @@ class BarrelRenderer:
         facing = self._face_cos * face_r + self._face_sin * face_f
         front = facing < 0
         cosang = np.clip(-facing / np.maximum(np.hypot(face_r, face_f), 1e-9), 0.0, 1.0)
+        cap = 0 if z0 > 0 else (1 if z1 < 0 else None)  # the bottom cap shows from below, the top from above
+        cap_color = None if cap is None else tuple(float(ch) for ch in base * (0.4 if cap == 0 else 0.8))
         if clip:
             # Rare (the car under the barrel): each front face clipped at the near plane, filled on its own.
+            verts = np.stack([np.broadcast_to(ring_r, vz.shape), vy, vz], axis=-1)
             for k in np.nonzero(front)[0]:
                 k1 = (k + 1) % _SIDES
                 color = tuple(float(ch) for ch in base * (0.45 + 0.55 * cosang[k]))
                 self._fill_clipped(img, verts[[0, 0, 1, 1], [k, k1, k1, k]], color)
-        elif front.any():
-            uv = self._project(verts.reshape(-1, 3))
+            if cap_color is not None:
+                self._fill_clipped(img, verts[cap], cap_color)
+            return
+        c = self.rig.color
+        uv = np.stack([c.cx_px + c.fx_px * ring_r / vz, c.cy_px + c.fy_px * vy / vz], axis=-1)  # (2, N, 2)
+        polys, fills = [], []  # drawn in this order, inset together (one _fixed_many call)
+        if front.any():
             # The silhouette in the edge shade, then nested brighter bands where the side faces the camera more
             # (head-light Lambert shading in three fills instead of one per face).
-            hull = cv2.convexHull(uv.astype(np.float32))[:, 0, :].astype(np.float64)
-            cv2.fillConvexPoly(img, _fixed(hull), tuple(float(ch) for ch in base * 0.5), cv2.LINE_8, _SHIFT)
-            uv = uv.reshape(2, _SIDES, 2)
+            polys.append(cv2.convexHull(uv.reshape(-1, 2).astype(np.float32))[:, 0, :].astype(np.float64))
+            fills.append((True, tuple(float(ch) for ch in base * 0.5)))
             for level in _BANDS:
                 run = cosang > level
-                if not run.any() or run.all():
+                n_run = int(run.sum())
+                if n_run == 0 or n_run == _SIDES:
                     continue
-                k0 = int(np.argmax(run & ~np.concatenate((run[-1:], run[:-1]))))  # first face of the run
-                ks = (k0 + np.arange(int(run.sum()) + 1)) % _SIDES  # vertices bounding faces k0..k0+n-1
-                pts = np.concatenate([uv[0, ks], uv[1, ks[::-1]]])
-                cv2.fillPoly(img, [_fixed(pts)], tuple(float(ch) for ch in base * (0.45 + 0.55 * level + 0.1)),
-                             cv2.LINE_8, _SHIFT)
-        cap = 0 if z0 > 0 else (1 if z1 < 0 else None)  # the bottom cap shows from below, the top from above
-        if cap is not None:
-            color = tuple(float(ch) for ch in base * (0.4 if cap == 0 else 0.8))
-            if clip:
-                self._fill_clipped(img, verts[cap], color)
+                k0 = int(np.argmax(run & ~np.concatenate((run[-1:], run[:-1]))))  # first face (np.roll: 5x slower)
+                ks = (k0 + np.arange(n_run + 1)) % _SIDES  # vertices bounding faces k0..k0+n-1
+                polys.append(np.concatenate([uv[0, ks], uv[1, ks[::-1]]]))
+                fills.append((False, tuple(float(ch) for ch in base * (0.45 + 0.55 * level + 0.1))))
+        if cap_color is not None:
+            polys.append(uv[cap])
+            fills.append((True, cap_color))
+        for pts, (convex, color) in zip(_fixed_many(polys), fills, strict=True):
+            if convex:
+                cv2.fillConvexPoly(img, pts, color, cv2.LINE_8, _SHIFT)
             else:
-                cv2.fillConvexPoly(img, _fixed(self._project(verts[cap])), color, cv2.LINE_8, _SHIFT)
+                cv2.fillPoly(img, [pts], color, cv2.LINE_8, _SHIFT)
 
     def _project(self, pts: np.ndarray) -> np.ndarray:
         """Colour-camera pixel coordinates (float) of camera-frame points (z > 0)."""
@@ -471,18 +480,35 @@ def _fixed(uv: np.ndarray) -> np.ndarray:
     drawn as is, a barrel would come out a pixel too wide. Each vertex moves inward by the half-pixel square's
     support along its normal, ``0.5 (|n_x| + |n_y|)``, divided by the cosine of half the corner's turn.
     """
-    if len(uv) >= 3:
-        nxt, prv = np.concatenate((uv[1:], uv[:1])), np.concatenate((uv[-1:], uv[:-1]))  # np.roll is 5x slower
-        area2 = float(np.sum(uv[:, 0] * nxt[:, 1] - nxt[:, 0] * uv[:, 1]))
-        sign = 1.0 if area2 > 0 else -1.0
+    return _fixed_many([uv])[0]
 
-        def inward(d: np.ndarray) -> np.ndarray:
-            n = sign * np.stack([-d[:, 1], d[:, 0]], axis=1)
-            return n / np.maximum(np.hypot(n[:, 0], n[:, 1]), 1e-12)[:, None]
 
-        n_prev, n_next = inward(uv - prv), inward(nxt - uv)
-        nv = n_prev + n_next
-        nv /= np.maximum(np.hypot(nv[:, 0], nv[:, 1]), 1e-12)[:, None]
-        cos_half = np.maximum(np.sum(nv * n_next, axis=1), 0.5)
-        uv = uv + nv * (0.5 * (np.abs(nv[:, 0]) + np.abs(nv[:, 1])) / cos_half)[:, None]
-    return np.clip(np.rint(uv * (1 << _SHIFT)), -2**28, 2**28).astype(np.int32)
+def _fixed_many(polys: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """:func:`_fixed` of several polygons (N_i x 2 float arrays) in one pass: the numpy calls, not the vertices,
+    are what a frame's few polygons cost."""
+    if not polys:
+        return []
+    sizes = np.array([len(p) for p in polys])
+    starts = np.concatenate(([0], np.cumsum(sizes)[:-1]))
+    uv = np.concatenate(polys).astype(np.float64)
+    z = uv[:, 0] + 1j * uv[:, 1]
+    first = np.repeat(starts, sizes)
+    n_of = np.repeat(sizes, sizes)
+    local = np.arange(len(z)) - first
+    nxt = first + (local + 1) % n_of
+    prv = first + (local - 1) % n_of
+    e = z[nxt] - z  # edge k: vertex k -> k + 1
+    area2 = np.add.reduceat((np.conj(z) * z[nxt]).imag, starts)
+    sign = np.where(np.repeat(area2, sizes) > 0, 1j, -1j)  # a quarter turn towards the inside
+    n_next = sign * e / np.maximum(np.abs(e), 1e-12)  # inward unit normal of the edge after each vertex
+    n_prev = n_next[prv]
+    nv = n_prev + n_next
+    nv /= np.maximum(np.abs(nv), 1e-12)
+    cos_half = np.maximum((nv * np.conj(n_next)).real, 0.5)
+    shift = nv * (0.5 * (np.abs(nv.real) + np.abs(nv.imag)) / cos_half)
+    shift[np.repeat(sizes < 3, sizes)] = 0.0  # a point or a segment: nothing to inset
+    z = z + shift
+    out = np.empty((len(z), 2))
+    out[:, 0], out[:, 1] = z.real, z.imag
+    fixed = np.clip(np.rint(out * (1 << _SHIFT)), -2**28, 2**28).astype(np.int32)
+    return np.split(fixed, np.cumsum(sizes)[:-1])
