@@ -19,7 +19,7 @@
    thing of the barrel's shape but another size, or a depth window off the barrel) the detection is flagged
    ``consistent=False``, its score drops and its variance covers the disagreement.
 
-Cost: ~0.5 ms per 640x480 frame on one x86 core (``bench/bench_vision.py``).
+Cost: ~0.7 ms per 640x480 frame on one x86 core (``bench/bench_vision.py``).
 """
 
 from __future__ import annotations

@@ -6,14 +6,16 @@ millimetres **along the depth camera's optical axis**, 0 = no data), both from o
 With every noise option off the geometry is exact: the colour silhouette is the projection of a 64-sided prism
 (within 0.1 px of the cylinder at 1 m) and every depth pixel is the ray-cast distance to the cylinder (side or cap).
 
-Why it is cheap (~0.3 ms a pair, ``bench/bench_vision.py``):
+Why it is cheap (~0.8 ms a pair on a loaded 2-core VM, ``bench/bench_vision.py``):
 
 - the background (floor below the horizon, a plain room above) and its depth depend only on the camera's height and
   pitch, not on its position or yaw: they are computed once and copied per frame;
 - a barrel's colour is drawn as its front-facing prism faces with ``cv2.fillConvexPoly`` (faces of a convex body
   seen from outside do not overlap, so no z-buffer is needed), shaded per face;
-- its depth is ray-cast only inside its bounding box, from per-pixel ray directions precomputed for the pitch;
-- noise comes from precomputed pools read at a random offset (drawing 900 k normals per frame would cost 10 ms).
+- its depth is ray-cast only inside its bounding box, from per-pixel ray directions precomputed for the pitch
+  (a slab intersection: side and caps at once);
+- noise comes from precomputed pools read at a random offset (drawing 900 k normals per frame would cost 10 ms),
+  and colour noise is added only where something was drawn, on one of a few precomputed noisy backgrounds.
 
 Distractors are image-space blobs (:class:`ImageBlob`): blue things that are not the anchor, with a depth.
 """
