@@ -6,7 +6,7 @@ import math
 from itertools import pairwise
 
 import pytest
-from conftest import simulate
+from sim_harness import simulate
 
 from hal.clock import VirtualClock, run
 from hal.context import DriverContext

@@ -13,7 +13,7 @@ from collections.abc import Iterable
 from itertools import pairwise
 
 import pytest
-from conftest import simulate
+from sim_harness import simulate
 
 from hal.clock import VirtualClock, run
 from hal.context import DriverContext

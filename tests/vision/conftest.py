@@ -1,25 +1,11 @@
-"""Shared helpers for the vision tests: a renderer, frames at a known relative pose, a fake world."""
+"""Fixtures for the vision tests: a clean and a noisy renderer (helpers: tests/vision/vision_kit.py)."""
 
 from __future__ import annotations
-
-import math
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from hal.samples import RgbdFrame
-from hal.sim.render import BarrelRenderer, Cylinder, RenderParams
-
-
-def anchor_at(range_m: float, bearing_rad: float, **kw: float) -> Cylinder:
-    """A barrel at a horizontal range and bearing (positive right) from a camera at the origin looking east."""
-    return Cylinder(range_m * math.cos(bearing_rad), -range_m * math.sin(bearing_rad), **kw)
-
-
-def frame_of(renderer: BarrelRenderer, anchors, blobs=(), heading_rad: float = 0.0, t_ns: int = 0) -> RgbdFrame:
-    color, depth = renderer.render(0.0, 0.0, heading_rad, anchors, blobs)
-    return RgbdFrame(t_ns=t_ns, t_recv_ns=t_ns + 40_000_000, frame_number=1, color_bgr=color, depth_z16=depth)
+from hal.sim.render import BarrelRenderer, RenderParams
 
 
 @pytest.fixture(scope="session")
@@ -31,17 +17,3 @@ def clean_renderer() -> BarrelRenderer:
 def noisy_renderer() -> BarrelRenderer:
     return BarrelRenderer(params=RenderParams(image_noise_sigma=4.0, depth_subpixel_px=0.08, depth_hole_prob=0.02),
                           rng=np.random.default_rng(7))
-
-
-class FakeWorld:
-    """The shape of hal.sim.world.SimWorld the mock reads: ``state_at`` and ``params.anchors``."""
-
-    def __init__(self, x_m: float = 1.15, y_m: float = 0.0, psi_rad: float = math.pi, anchors=None) -> None:
-        self.params = SimpleNamespace(anchors=anchors or (Cylinder(0.0, 0.0),))
-        self.pose = (x_m, y_m, psi_rad)
-        self.calls: list[int] = []
-
-    def state_at(self, t_ns: int) -> SimpleNamespace:
-        self.calls.append(t_ns)
-        x, y, psi = self.pose
-        return SimpleNamespace(x_m=x, y_m=y, psi_rad=psi)

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import anchor_at, frame_of
+from vision_kit import anchor_at, frame_of
 
 from driftd.estimation.anchor import AnchorDetector, DetectorParams, to_anchor_fix
 from hal.samples import RgbdFrame

@@ -8,7 +8,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import anchor_at, frame_of
+from vision_kit import anchor_at, frame_of
 
 from driftd.estimation import calibrate
 from driftd.estimation.anchor import AnchorDetector, DetectorParams

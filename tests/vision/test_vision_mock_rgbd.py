@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import FakeWorld
+from vision_kit import FakeWorld
 
 from driftd.estimation.anchor import AnchorDetector
 from hal.clock import VirtualClock, run

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from conftest import anchor_at
+from vision_kit import anchor_at
 
 from hal.camera import CameraMount, D435iRig, heading_to_camera
 from hal.sim.render import BarrelRenderer, Cylinder, ImageBlob, RenderParams
