@@ -63,11 +63,15 @@ MODELS: dict[str, dict[str, Any]] = {
 # north 0.8 m right of the barrel and 2.4 m behind it, centre at the barrel: the camera (0.15 m ahead of the car
 # centre) sees the barrel at atan(0.8 / 2.25) = 19.6 deg, its 0.30 m width spanning +-3.5 deg (+-1.7 deg of heading
 # perturbation): inside the image. ``circle_ahead``: the same start, which is the pose (1 m from the circle
-# centre, on its tangent) for a circle centred at (-0.2, -2.4): the barrel is 2.4 m from that centre.
+# centre, on its tangent) for a circle centred at (-0.2, -2.4): the barrel is 2.4 m from that centre. Its seed 2
+# (heading -0.03 rad: barrel at 22 deg + its 3.5 deg half-width) never initialised. ``barrel_ahead``: 0.3 m right
+# of the barrel, 2.4 m behind, heading north, circle centred 1 m to the left at (-0.7, -2.4): the barrel at
+# atan(0.3 / 2.25) = 7.6 deg, well inside the image for any perturbation.
 POSES: dict[str, tuple[float, float, float, float, float]] = {  # x, y, psi, circle centre x, y
     "tangent": (1.0, 0.0, math.pi / 2, 0.0, 0.0),
     "tangent_back": (0.8, -2.4, math.pi / 2, 0.0, 0.0),
     "circle_ahead": (0.8, -2.4, math.pi / 2, -0.2, -2.4),
+    "barrel_ahead": (0.3, -2.4, math.pi / 2, -0.7, -2.4),
 }
 # The entry's sideslip loop on the onboard estimate (like sim.toml's [controller.steering] for the drift loop): the
 # truth-tuned kp 2 / kd 0.6 / tau 0.03 bangs between the steering locks on the estimate's tick-to-tick beta noise.

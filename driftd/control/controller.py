@@ -310,8 +310,11 @@ class DriftController:
         from the fitted circle, then moves to the operator's reference at its rates."""
         p = self.params
         kp_s = p.steering.kp
-        self.steering.reset(integral=plan.sign * steer - p.delta_ff_rad - kp_s * e_beta,
-                            last_output=plan.sign * steer)
+        # The preset integral absorbs what the entry loop had beyond the drift loop's P (its D term, a different
+        # kp). With ki = 0 (the onboard config) nothing ever integrates it away: it would stay as a permanent
+        # steering offset (measured: -0.27 rad, the car then lost its sideslip within 2 s). Then take the small step.
+        integral = plan.sign * steer - p.delta_ff_rad - kp_s * e_beta if p.steering.ki != 0.0 else 0.0
+        self.steering.reset(integral=integral, last_output=plan.sign * steer)
         self.radius.reset(integral=wheel - p.omega_ff_rad_s, last_output=wheel)
         self._start_planner_from_fit(est)
         self._mode_seen = Mode.DRIFT

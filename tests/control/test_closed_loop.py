@@ -108,3 +108,21 @@ def test_entry_from_rest_reaches_drift(eq) -> None:
     results = [_entry_run(seed, eq) for seed in range(5)]
     print("; ".join(r[1] for r in results))
     assert sum(ok for ok, _ in results) >= 4
+
+
+def test_handover_without_steering_integral_leaves_no_offset(eq) -> None:
+    # sim.toml's onboard steering loop has ki = 0: a hand-over integral would never decay (measured on the onboard
+    # pipeline: a -0.27 rad steering offset for good, the drift lost within 2 s), so it must start at 0.
+    steering = replace(_params(eq).steering, ki=0.0)
+    loop = ClosedLoop(VehicleState(x_m=1.0, y_m=0.0, psi_rad=math.pi / 2), _params(eq, steering=steering))
+    ctl = loop.ctl
+    ctl.tick(loop.estimate(), loop.now_ns)
+    assert ctl.command("arm", loop.now_ns).ok and ctl.command("start", loop.now_ns).mode == Mode.ENTRY
+    seen: list[float] = []
+
+    def on_tick(lp, est) -> None:
+        if lp.ctl.mode == Mode.DRIFT and not seen:
+            seen.append(lp.ctl.steering.integral)
+
+    loop.run(6.0, on_tick=on_tick)
+    assert seen == [0.0], seen  # handed over, and with no integral preset
