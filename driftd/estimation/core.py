@@ -31,6 +31,7 @@ from driftd.estimation.models import DriftModel, InitFix, SensorMemory
 from driftd.estimation.paper_model import PaperModel, anchor_to_car
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.sideslip import ResilientSideslip
+from driftd.estimation.vehicle_input import ActuatorInput
 from driftd.estimation.zed_frame import ZedFrame
 from hal.samples import ActuatorFeedback, AnchorFix, GyroSample, HeadingSample, PoseSample
 
@@ -79,6 +80,8 @@ class EstimatorCore:
             max(3, round(p.radius_window_s * p.radius_rate_hz)), p.radius_lam_m2, p.radius_tukey_cut or None
         )
         self.sideslip = ResilientSideslip(p.sideslip_h_rad_s)
+        # vehicle_model: the actuator input the drift model's prediction uses (None: the kinematic turn only)
+        self.actuator = ActuatorInput(p.vehicle.servo_tau_s) if p.vehicle_model and p.model == "drift" else None
         self._F = np.eye(self.model.n)  # output predictor's own work arrays: estimate() never touches the filter
         self._Q = np.zeros((self.model.n, self.model.n))
         self._reset_state()
@@ -96,6 +99,8 @@ class EstimatorCore:
         self.mem.zed_frame = None
         self.radius.reset()
         self.sideslip.reset()
+        if getattr(self, "actuator", None) is not None:
+            self.actuator.reset()
 
     def _ignore(self, source: str, reason: str) -> str:
         self.counters[source]["ignored"] += 1
@@ -139,8 +144,7 @@ class EstimatorCore:
             return self._ignore(source, "out_of_order")
         self._last_seen_ns = t
         if source == "wheel":
-            # In a drift the wheels spin ~7x faster than the car moves: wheel speed says nothing about v.
-            return self._ignore(source, "not_modelled")
+            return self._fuse_actuator(m)
         if source == "gyro":
             return self._fuse_gyro(m)
         if source == "heading":
@@ -151,12 +155,34 @@ class EstimatorCore:
 
     def _predict_to(self, t_ns: int) -> None:
         assert self.t_ns is not None
+        u = self.actuator
+        if u is not None:
+            self.model.u = u
         while self.t_ns < t_ns:
             step = min(self._step_ns, t_ns - self.t_ns)
             x = self.model.transition(self.ekf.x, step * 1e-9, self.ekf.F)
             self.model.noise(self.ekf.x, step * 1e-9, self.ekf.Q)
             self.ekf.predict(x)
             self.t_ns += step
+            if u is not None:
+                u.advance(step * 1e-9)
+
+    def _fuse_actuator(self, m: ActuatorFeedback) -> str:
+        """Steering command and wheel speed: the vehicle model's input from this time on (``vehicle_model``).
+
+        Without it the sample is ignored (``not_modelled``): in a drift the wheels spin ~7x faster than the car
+        moves, so the wheel speed alone says nothing about v; only the tyre model makes use of it."""
+        if self.actuator is None:
+            return self._ignore("wheel", "not_modelled")
+        if not _finite(m.wheel_speed_rad_s, m.steering_rad):
+            return self._ignore("wheel", "non_finite")
+        if self.initialised:
+            self._predict_to(m.t_ns)  # the previous input holds up to this sample's time
+        self.actuator.set(m.steering_rad, m.wheel_speed_rad_s)
+        if not self.initialised:
+            return self._ignore("wheel", "not_initialised")
+        self._after(m.t_ns)
+        return self._count("wheel", True)
 
     def _update(self, source: str, meas: Any, gate_key: tuple[str, int] | None = None) -> bool:
         y, H, R = meas
@@ -365,6 +391,9 @@ class EstimatorCore:
             return Estimate(now_ns, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, valid=False)
         x, P, t = self.ekf.x, self.ekf.P, self.t_ns
         beta_fused = self.model.outputs(x, P, self.mem, t).beta_rad
+        u = self.actuator.copy() if self.actuator is not None else None
+        if u is not None:
+            self.model.u = u  # the last input held to now (the newer feedback is still in the queue)
         while t < now_ns:
             step = min(self._step_ns, now_ns - t)
             dt = step * 1e-9
@@ -373,6 +402,10 @@ class EstimatorCore:
             P = self._F @ P @ self._F.T + self._Q
             x = x_new
             t += step
+            if u is not None:
+                u.advance(dt)
+        if u is not None:
+            self.model.u = self.actuator
         o = self.model.outputs(x, P, self.mem, t)
         beta = o.beta_rad
         if self.p.beta_source == "resilient" and math.isfinite(self.sideslip.beta_rad):

@@ -34,6 +34,7 @@ import numpy as np
 
 from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi, wrap
 from driftd.estimation.params import EstimatorParams
+from driftd.estimation.vehicle_input import ActuatorInput, ground_accel_jacobian
 from driftd.estimation.zed_frame import ZedFrame
 from hal.samples import AnchorFix, PoseSample
 
@@ -127,9 +128,14 @@ class DriftModel:
         self._R_zed = np.zeros((m, m))
         self._H_anchor = np.zeros((2, self.n))
         self._R_anchor = np.zeros((2, 2))
+        # vehicle_model: the actuator input of the step being predicted (set by the core; None = kinematic turn)
+        self.u: ActuatorInput | None = None
 
     # -- process ---------------------------------------------------------------------------------------------
     def transition(self, x: np.ndarray, dt: float, F: np.ndarray) -> np.ndarray:
+        u = self.u
+        if u is not None and u.ready and math.hypot(x[VX], x[VY]) > 0.3:
+            return self._transition_vehicle(x, dt, F, u)
         vx, vy, w = x[VX], x[VY], x[W] + x[BR]  # w here: the velocity's turn rate theta'
         wdt = w * dt
         c, s = math.cos(wdt), math.sin(wdt)
@@ -139,6 +145,7 @@ class DriftModel:
         out[Y] = x[Y] + vy * dt + h * w * vx
         out[VX] = c * vx - s * vy
         out[VY] = s * vx + c * vy
+        F[X : W + 1, X : W + 1] = np.eye(W + 1)  # the vehicle branch writes more of this block
         F[X, VX] = dt
         F[X, VY] = -h * w
         F[X, W] = -h * vy
@@ -156,6 +163,49 @@ class DriftModel:
         F[PSI, W] = dt
         return out
 
+    def _transition_vehicle(self, x: np.ndarray, dt: float, F: np.ndarray, u: ActuatorInput) -> np.ndarray:
+        """The tyre forces at the actuator input accelerate the car; br stays as the model's turn-rate error::
+
+            v+ = R(br dt) v + a dt,  p+ = p + v dt + dt^2/2 (a + br (-vy, vx)),  w+ = w + w' dt,  psi+ = psi + w dt
+        """
+        vx, vy, psi, w, br = x[VX], x[VY], x[PSI], x[W], x[BR]
+        (ax, ay, dw), J = ground_accel_jacobian(vx, vy, psi, w, u.servo_rad, u.wheel_rad_s, self.p.vehicle)
+        bdt = br * dt
+        c, s = math.cos(bdt), math.sin(bdt)
+        h = 0.5 * dt * dt
+        out = x.copy()
+        out[X] = x[X] + vx * dt + h * (ax - br * vy)
+        out[Y] = x[Y] + vy * dt + h * (ay + br * vx)
+        out[VX] = c * vx - s * vy + ax * dt
+        out[VY] = s * vx + c * vy + ay * dt
+        out[PSI] = wrap(psi + w * dt + h * dw)
+        out[W] = w + dw * dt
+        F[X : W + 1, X : W + 1] = np.eye(W + 1)
+        cols = (VX, VY, PSI, W)
+        for j, col in enumerate(cols):
+            F[X, col] = h * J[0, j]
+            F[Y, col] = h * J[1, j]
+            F[VX, col] = dt * J[0, j]
+            F[VY, col] = dt * J[1, j]
+            F[PSI, col] = h * J[2, j]
+            F[W, col] = dt * J[2, j]
+        F[X, VX] += dt
+        F[X, VY] -= h * br
+        F[Y, VX] += h * br
+        F[Y, VY] += dt
+        F[VX, VX] += c
+        F[VX, VY] -= s
+        F[VY, VX] += s
+        F[VY, VY] += c
+        F[PSI, PSI] += 1.0
+        F[PSI, W] += dt
+        F[W, W] += 1.0
+        F[X, BR] = -h * vy
+        F[Y, BR] = h * vx
+        F[VX, BR] = dt * (-s * vx - c * vy)
+        F[VY, BR] = dt * (c * vx - s * vy)
+        return out
+
     def noise(self, x: np.ndarray, dt: float, Q: np.ndarray) -> None:
         p = self.p
         vx, vy = x[VX], x[VY]
@@ -165,6 +215,11 @@ class DriftModel:
         else:  # no meaningful direction: isotropic at the larger density
             ux, uy = 1.0, 0.0
         qa, qc = p.q_accel_along_m2_s3, p.q_accel_cross_m2_s3
+        qw = p.q_yaw_accel_rad2_s3
+        u = self.u
+        if u is not None and u.ready and v > 0.3:  # the same condition as transition's vehicle branch
+            qa = qc = p.q_model_accel_m2_s3
+            qw = p.q_model_yaw_accel_rad2_s3
         if v <= 0.2:
             qa = qc = max(qa, qc)
         # white acceleration a = qa-part along u + qc-part along n = (-uy, ux)
@@ -176,7 +231,6 @@ class DriftModel:
         Q[X, VX], Q[X, VY], Q[Y, VX], Q[Y, VY] = qxx * d2, qxy * d2, qxy * d2, qyy * d2
         Q[VX, X], Q[VY, X], Q[VX, Y], Q[VY, Y] = qxx * d2, qxy * d2, qxy * d2, qyy * d2
         Q[VX, VX], Q[VX, VY], Q[VY, VX], Q[VY, VY] = qxx * d1, qxy * d1, qxy * d1, qyy * d1
-        qw = p.q_yaw_accel_rad2_s3
         Q[PSI, PSI], Q[PSI, W], Q[W, PSI], Q[W, W] = qw * d3, qw * d2, qw * d2, qw * d1
         Q[BG, BG] = p.q_gyro_bias_rad2_s * dt
         Q[DX, DX] = Q[DY, DY] = p.q_zed_xy_m2_s * dt

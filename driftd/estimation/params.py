@@ -6,10 +6,12 @@ levers are body (right, forward) metres from the car centre; anchors are ground 
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 
 from hal.params import param
+from hal.sim.vehicle import VehicleParams
 
 
 @dataclass(frozen=True, slots=True)
@@ -51,6 +53,16 @@ class EstimatorParams:
     )
     q_yaw_accel_rad2_s3: float = param(1.0, gt=0.0, doc="drift model: yaw acceleration noise")
     q_gyro_bias_rad2_s: float = param(1e-6, gt=0.0, doc="drift model: gyro bias random walk")
+    vehicle_model: bool = param(
+        False,
+        doc="drift model: predict with the vehicle model on the actuator feedback (steering, wheel speed); the "
+        "q_model_* densities then replace q_accel_* and q_yaw_accel (they stand for the model's error)",
+    )
+    vehicle: VehicleParams = dataclasses.field(
+        default_factory=VehicleParams, metadata={"doc": "the car's model for vehicle_model (the simulator's defaults)"}
+    )
+    q_model_accel_m2_s3: float = param(0.05, gt=0.0, doc="vehicle_model: acceleration noise (model error)")
+    q_model_yaw_accel_rad2_s3: float = param(1.0, gt=0.0, doc="vehicle_model: yaw acceleration noise (model error)")
     q_zed_xy_m2_s: float = param(2e-5, ge=0.0, doc="drift model: ZED frame translation random walk")
     q_zed_yaw_rad2_s: float = param(2e-6, ge=0.0, doc="drift model: ZED frame rotation random walk")
     gate_prob_zed: float = param(0.9999, gt=0.5, lt=1.0, doc="NIS gate acceptance probability, ZED")
