@@ -33,7 +33,7 @@ from driftd.pipeline import Pipeline
 from driftd.queue import MeasurementQueue
 from driftd.sdnotify import WatchdogGate
 from driftd.summary import SummaryCollector, empty
-from driftd.telemetry import TelemetryBus, event_message, state_message
+from driftd.telemetry import TelemetryBus, anchor_message, event_message, state_message
 from driftd.timing import Histogram, Ticker
 from hal import registry
 from hal.clock import Clock, perf_ns
@@ -258,6 +258,8 @@ class Daemon:
                     fixes = await asyncio.to_thread(detect, frame)
                 for fix in fixes:
                     self._push(fix)
+                if self.telemetry is not None:
+                    self.telemetry.tap("anchor", frame.t_ns, anchor_message(frame, fixes))
         except DeviceLostError as exc:
             self._source_lost("d435i", exc)
 

@@ -138,3 +138,21 @@ def event_message(ev: Any) -> dict[str, Any]:
     d = dict(ev.to_dict())
     d["kind"] = "mode_change"
     return d
+
+
+def anchor_message(frame: Any, fixes: list[Any]) -> dict[str, Any]:
+    """``driftd/<car>/anchor``: every D435i frame's detections (empty when the anchor is not in view).
+
+    Range and bearing are horizontal, from the colour camera, bearing positive to the right; the box is in colour
+    pixels. ``anchor_id`` is -1: association with a configured anchor happens in the estimator.
+    """
+    return {
+        "frame_number": frame.frame_number,
+        "latency_s": (frame.t_recv_ns - frame.t_ns) / 1e9,
+        "detections": [
+            {"range_m": f.range_m, "bearing_rad": f.bearing_rad, "range_std_m": f.range_var_m2 ** 0.5,
+             "bearing_std_rad": f.bearing_var_rad2 ** 0.5, "box_u_px": f.box_u_px, "box_v_px": f.box_v_px,
+             "box_w_px": f.box_w_px, "box_h_px": f.box_h_px, "anchor_id": f.anchor_id}
+            for f in fixes
+        ],
+    }
