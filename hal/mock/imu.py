@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError
-from hal.mock.pose import NS_PER_S, Channel, SampleScheduler
+from hal.mock.delivery import NS_PER_S, Channel, SampleScheduler
 from hal.params import param
 from hal.roles import Health, HealthState
 from hal.samples import GyroSample, HeadingSample, ImuSample

@@ -24,7 +24,7 @@ from typing import Any
 from hal.camera import CameraMount, D435iRig
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError
-from hal.mock.pose import Channel, SampleScheduler
+from hal.mock.delivery import Channel, SampleScheduler
 from hal.params import param
 from hal.roles import Health, HealthState
 from hal.samples import RgbdFrame
