@@ -4,6 +4,7 @@ Not part of pytest (minutes of CPU). Prints one table per scenario; docs/estimat
 
     /work/venv/bin/python bench/eval_estimation.py                 # every scenario, seeds 1-5
     /work/venv/bin/python bench/eval_estimation.py --only clean --seeds 1 2
+    /work/venv/bin/python bench/eval_estimation.py --only zed_drift --jobs 1   # runs go 2 at a time by default
 
 How it works: the daemon runs the default simulation config (plus each scenario's overrides) and its fused estimate
 drives the controller, as on the car. Beside it, two *shadow* estimator cores are fed exactly the measurements the
@@ -29,6 +30,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import multiprocessing
 import sys
 import time
 from dataclasses import dataclass, field, replace
@@ -141,6 +143,21 @@ def run_daemon(overrides: dict[str, Any], seed: int, duration_s: float) -> Run:
     return r
 
 
+JOBS = 2  # --jobs: daemon runs in parallel (one process each; the machine has 2 cores)
+
+
+def _run_args(args: tuple[dict[str, Any], int, float]) -> Run:
+    return run_daemon(*args)
+
+
+def run_many(jobs: list[tuple[dict[str, Any], int, float]]) -> list[Run]:
+    """``run_daemon`` for every (overrides, seed, duration_s), ``JOBS`` at a time (forked workers), in order."""
+    if JOBS <= 1 or len(jobs) <= 1:
+        return [run_daemon(*j) for j in jobs]
+    with multiprocessing.get_context("fork").Pool(min(JOBS, len(jobs))) as pool:
+        return pool.map(_run_args, jobs, chunksize=1)
+
+
 def _f(v: float, nd: int = 4) -> str:
     return "-" if not math.isfinite(v) else f"{v:.{nd}f}"
 
@@ -157,12 +174,12 @@ def accuracy_table(runs: dict[int, Run], title: str) -> None:
     print("|---|---|---|---|---|")
     for seed, r in runs.items():
         for est in ESTIMATES:
-            print(f"| {seed} | {est} | {_f(r.median(est, 'pos'))} | {_f(r.median(est, 'rad'))} | "
-                  f"{_f(r.median(est, 'beta'))} |")
+            print(f"| {seed} | {est} | {_f(r.median(est, 'pos'), 5)} | {_f(r.median(est, 'rad'), 5)} | "
+                  f"{_f(r.median(est, 'beta'), 5)} |")
     for est in ESTIMATES:
         vals = [[r.median(est, w) for r in runs.values()] for w in ("pos", "rad", "beta")]
-        print(f"| median | {est} | {_f(float(np.median(vals[0])))} | {_f(float(np.median(vals[1])))} | "
-              f"{_f(float(np.median(vals[2])))} |")
+        print(f"| median | {est} | {_f(float(np.median(vals[0])), 5)} | {_f(float(np.median(vals[1])), 5)} | "
+              f"{_f(float(np.median(vals[2])), 5)} |")
     print()
     for seed, r in runs.items():
         c = r.counts
@@ -172,7 +189,7 @@ def accuracy_table(runs: dict[int, Run], title: str) -> None:
 
 
 def scenario_clean(seeds: list[int]) -> dict[int, Run]:
-    runs = {s: run_daemon({}, s, 60.0) for s in seeds}
+    runs = dict(zip(seeds, run_many([({}, s, 60.0) for s in seeds])))
     accuracy_table(runs, "clean: default config, 50 s of steady drift")
     return runs
 
@@ -183,8 +200,7 @@ def scenario_zed_drift(seeds: list[int]) -> None:
     print("\n## zed_drift: ZED frame drifting 5 cm/min per axis and 1 deg/min (plus its random walk), 5 min\n")
     print("| seed | estimate | pos err min 1 | pos err min 5 | ratio | radius err min 1 | radius err min 5 | ratio |")
     print("|---|---|---|---|---|---|---|---|")
-    for s in seeds:
-        r = run_daemon({"devices": {"pose": pose}}, s, 310.0)
+    for s, r in zip(seeds, run_many([({"devices": {"pose": pose}}, s, 310.0) for s in seeds])):
         end = float(r.t_s[-1]) if r.t_s.size else 0.0
         for est in ("fused", "zed_only"):
             p1, p5 = r.median(est, "pos", 0, 60), r.median(est, "pos", end - 60, math.inf)
@@ -198,9 +214,9 @@ def scenario_latency(seeds: list[int]) -> None:
     print("| seed | latency ms | late (dropped by the queue) | fused anchor fixes | fused pos err | fused radius err |"
           " dropped pos err | dropped radius err |")
     print("|---|---|---|---|---|---|---|---|")
-    for s in seeds:
-        for lat in (30.0, 60.0):
-            r = run_daemon({"devices": {"rgbd": {"driver": "mock", "options": {"latency_ms": lat}}}}, s, 60.0)
+    cases = [(s, lat) for s in seeds for lat in (30.0, 60.0)]
+    jobs = [({"devices": {"rgbd": {"driver": "mock", "options": {"latency_ms": lat}}}}, s, 60.0) for s, lat in cases]
+    for (s, lat), r in zip(cases, run_many(jobs)):
             fused = r.summary["estimator"]["fused"].get("d435i", 0)
             print(f"| {s} | {lat:.0f} | {r.counts['late'].get('d435i', 0)} | {fused} | {_f(r.median('fused', 'pos'))} |"
                   f" {_f(r.median('fused', 'rad'))} | {_f(r.median('zed_only', 'pos'))} |"
@@ -214,25 +230,27 @@ def scenario_outliers(seeds: list[int], clean: dict[int, Run] | None) -> None:
     print("| seed | ZED jumps injected | ZED rejected | distractor frames | anchor rejected |"
           " fused pos err (clean) | fused radius err (clean) | fused beta err (clean) |")
     print("|---|---|---|---|---|---|---|---|")
-    for s in seeds:
-        r = run_daemon({"faults": faults}, s, 60.0)
+    for s, r in zip(seeds, run_many([({"faults": faults}, s, 60.0) for s in seeds])):
         c = r.counts
         base = clean.get(s) if clean else None
 
         def both(what: str, r: Run = r, base: Run | None = base) -> str:
             b = base.median("fused", what) if base else math.nan
-            return f"{_f(r.median('fused', what))} ({_f(b)})"
+            return f"{_f(r.median('fused', what), 5)} ({_f(b, 5)})"
 
         print(f"| {s} | {c['zed_outliers_injected']} | {c['zed_rejected']} | {c['distractor_frames']} | "
               f"{c['anchor_rejected']} | {both('pos')} | {both('rad')} | {both('beta')} |")
 
 
 def main(argv: list[str] | None = None) -> int:
+    global JOBS
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", type=int, nargs="+", default=[1, 2, 3, 4, 5])
     ap.add_argument("--only", nargs="+", choices=("clean", "zed_drift", "latency", "outliers"),
                     default=["clean", "zed_drift", "latency", "outliers"])
+    ap.add_argument("--jobs", type=int, default=JOBS, help="daemon runs in parallel (processes)")
     args = ap.parse_args(argv)
+    JOBS = max(1, args.jobs)
     import logging
 
     import structlog
