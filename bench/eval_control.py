@@ -7,11 +7,11 @@ Not part of pytest (minutes of CPU). Prints one table per scenario; docs/control
     /work/venv/bin/python bench/eval_control.py --only profile         # cProfile of one 20 s run
     /work/venv/bin/python bench/eval_control.py --jobs 2               # seeds in parallel processes
 
-Every run is ``driftd.runtime.Daemon`` on the shipped driftd/config/sim.toml (its [estimator] and
-[controller.steering] sections are the closed-loop settings) plus the scenario's overrides, telemetry off,
-``hal.clock.VirtualClock``; the controller acts on the fused onboard estimate (mock ZED, IMU, rendered and detected
-D435i frames), and truth comes from the sim world. Commands reach the controller as an operator's would, through
-``Pipeline.command`` (scheduled by a daemon hook at a tick time).
+Every run is ``driftd.runtime.Daemon`` on the shipped driftd/config/sim.toml (its [estimator] and [controller.*]
+sections are the closed-loop settings: steering loop, planner gamma, the entry's loop) plus the scenario's
+overrides, telemetry off, ``hal.clock.VirtualClock``; the controller acts on the fused onboard estimate (mock ZED,
+IMU, rendered and detected D435i frames), and truth comes from the sim world. Commands reach the controller as an
+operator's would, through ``Pipeline.command`` (scheduled by a daemon hook at a tick time).
 
 Scenarios:
 - ``models``: 60 s from steady drift, seeds 1-5, for the default pipeline (11-state drift EKF, 1.5 s resilient
@@ -73,12 +73,6 @@ POSES: dict[str, tuple[float, float, float, float, float]] = {  # x, y, psi, cir
     "circle_ahead": (0.8, -2.4, math.pi / 2, -0.2, -2.4),
     "barrel_ahead": (0.3, -2.4, math.pi / 2, -0.7, -2.4),
 }
-# The entry's sideslip loop on the onboard estimate (like sim.toml's [controller.steering] for the drift loop): the
-# truth-tuned kp 2 / kd 0.6 / tau 0.03 bangs between the steering locks on the estimate's tick-to-tick beta noise.
-# The hand-over is relaxed (|beta error| < 0.3 rad for 1 s instead of 0.15 rad for 1.5 s): the estimate's beta noise
-# (~0.1 rad in the transient) kept the strict test from passing for 9-11 s, by when the slide had drifted away.
-ENTRY_ONBOARD: dict[str, Any] = {"steer_kp": 1.0, "steer_ki": 0.0, "steer_kd": 0.3, "steer_tau_s": 0.1,
-                                 "handover_beta_rad": 0.3, "handover_hold_s": 1.0}
 
 
 @dataclass
@@ -182,7 +176,7 @@ def entry_run(pose: str, seed: int, duration_s: float = 40.0, extra: dict[str, A
     y += rng.uniform(-0.05, 0.05)
     psi += rng.uniform(-0.03, 0.03)
     over = {"sim": {"start": "rest", "start_x_m": x, "start_y_m": y, "start_psi_rad": psi},
-            "controller": {"planner": {"centre_x_m": cx, "centre_y_m": cy}, "entry": dict(ENTRY_ONBOARD)}}
+            "controller": {"planner": {"centre_x_m": cx, "centre_y_m": cy}}}  # entry loop: sim.toml's
     res = run_daemon(_merge(over, extra or {}), seed, duration_s, entry_hook)
     res.marks["cx"], res.marks["cy"] = cx, cy
     s, m = res.summary, res.marks

@@ -15,13 +15,11 @@ from typing import Any
 
 from driftd.config import load
 from driftd.control.entry import EntryManeuver, EntryParams
+from driftd.control.planner import PlannerParams
 from driftd.runtime import Daemon
 from hal.clock import VirtualClock, run
 
 NS = 1_000_000_000
-# bench/eval_control.py ENTRY_ONBOARD: the entry's sideslip loop softened for the estimate's beta noise.
-ENTRY_ONBOARD = {"steer_kp": 1.0, "steer_ki": 0.0, "steer_kd": 0.3, "steer_tau_s": 0.1,
-                 "handover_beta_rad": 0.3, "handover_hold_s": 1.0}
 
 
 def _daemon(overrides: dict[str, Any], duration_s: float, seed: int = 1) -> Daemon:
@@ -62,15 +60,26 @@ def test_set_reference_through_the_pipeline_moves_the_circle() -> None:
     mean_before = sum(seen["before"]) / len(seen["before"])
     mean_after = sum(seen["after"]) / len(seen["after"])
     assert abs(mean_before) < 0.1
-    # the driven circle moved towards +x, but lags the active centre a lot on the onboard pipeline (measured
-    # 0.048 m of the 0.3 m after 10 s; docs/control.md: the 0.5 m move settles in 35-40 s, on truth in 17 s)
-    assert mean_after - mean_before > 0.03, (mean_before, mean_after)
+    # the driven circle moved towards +x behind the active centre: measured 0.143 m of the 0.3 m after 10 s with
+    # sim.toml's gamma 0.9 (0.048 m with the paper's 0.3; docs/control.md: the 0.5 m move settles in 14-16 s)
+    assert mean_after - mean_before > 0.1, (mean_before, mean_after)
     assert s["faults"] == [] and s["mode_final"] == "drift"
 
 
 def _entry_overrides(x: float, y: float, psi: float, cx: float, cy: float) -> dict[str, Any]:
     return {"sim": {"start": "rest", "start_x_m": x, "start_y_m": y, "start_psi_rad": psi},
-            "controller": {"planner": {"centre_x_m": cx, "centre_y_m": cy}, "entry": dict(ENTRY_ONBOARD)}}
+            "controller": {"planner": {"centre_x_m": cx, "centre_y_m": cy}}}
+
+
+def test_shipped_config_carries_the_onboard_entry_and_planner_settings() -> None:
+    # The entry from rest and the centre move hold on the onboard estimate only with sim.toml's [controller.entry]
+    # and [controller.planner] (docs/control.md): the component defaults are the truth-tuned ones.
+    c = load(None, {"telemetry": {"enabled": False}}).components["controller"]
+    e = c.entry
+    assert (e.steer_kp, e.steer_ki, e.steer_kd, e.steer_tau_s) == (1.0, 0.0, 0.3, 0.1)
+    assert (e.handover_beta_rad, e.handover_hold_s) == (0.3, 1.0)
+    assert e != EntryParams()
+    assert c.planner.gamma_m_per_rad == 0.9 != PlannerParams().gamma_m_per_rad
 
 
 def test_entry_from_rest_with_the_barrel_in_view_reaches_drift() -> None:
