@@ -189,7 +189,7 @@ def accuracy_table(runs: dict[int, Run], title: str) -> None:
 
 
 def scenario_clean(seeds: list[int]) -> dict[int, Run]:
-    runs = dict(zip(seeds, run_many([({}, s, 60.0) for s in seeds])))
+    runs = dict(zip(seeds, run_many([({}, s, 60.0) for s in seeds]), strict=True))
     accuracy_table(runs, "clean: default config, 50 s of steady drift")
     return runs
 
@@ -200,7 +200,7 @@ def scenario_zed_drift(seeds: list[int]) -> None:
     print("\n## zed_drift: ZED frame drifting 5 cm/min per axis and 1 deg/min (plus its random walk), 5 min\n")
     print("| seed | estimate | pos err min 1 | pos err min 5 | ratio | radius err min 1 | radius err min 5 | ratio |")
     print("|---|---|---|---|---|---|---|---|")
-    for s, r in zip(seeds, run_many([({"devices": {"pose": pose}}, s, 310.0) for s in seeds])):
+    for s, r in zip(seeds, run_many([({"devices": {"pose": pose}}, s, 310.0) for s in seeds]), strict=True):
         end = float(r.t_s[-1]) if r.t_s.size else 0.0
         for est in ("fused", "zed_only"):
             p1, p5 = r.median(est, "pos", 0, 60), r.median(est, "pos", end - 60, math.inf)
@@ -216,7 +216,7 @@ def scenario_latency(seeds: list[int]) -> None:
     print("|---|---|---|---|---|---|---|---|")
     cases = [(s, lat) for s in seeds for lat in (30.0, 60.0)]
     jobs = [({"devices": {"rgbd": {"driver": "mock", "options": {"latency_ms": lat}}}}, s, 60.0) for s, lat in cases]
-    for (s, lat), r in zip(cases, run_many(jobs)):
+    for (s, lat), r in zip(cases, run_many(jobs), strict=True):
             fused = r.summary["estimator"]["fused"].get("d435i", 0)
             print(f"| {s} | {lat:.0f} | {r.counts['late'].get('d435i', 0)} | {fused} | {_f(r.median('fused', 'pos'))} |"
                   f" {_f(r.median('fused', 'rad'))} | {_f(r.median('zed_only', 'pos'))} |"
@@ -230,7 +230,7 @@ def scenario_outliers(seeds: list[int], clean: dict[int, Run] | None) -> None:
     print("| seed | ZED jumps injected | ZED rejected | distractor frames | anchor rejected |"
           " fused pos err (clean) | fused radius err (clean) | fused beta err (clean) |")
     print("|---|---|---|---|---|---|---|---|")
-    for s, r in zip(seeds, run_many([({"faults": faults}, s, 60.0) for s in seeds])):
+    for s, r in zip(seeds, run_many([({"faults": faults}, s, 60.0) for s in seeds]), strict=True):
         c = r.counts
         base = clean.get(s) if clean else None
 
