@@ -54,7 +54,6 @@ class Pipeline:
         self.frames = 0
         self.detections = 0
         self._faults: list[str] = []
-        self.events: list[Any] = []
 
     # -------------------------------------------------------------------------------------------- estimation
 
@@ -76,7 +75,6 @@ class Pipeline:
         out = self.controller.tick(est, now_ns, consecutive_misses=missed, actuator_ok=link_ok)
         self.last_output = out
         for ev in out.events:
-            self.events.append(ev)
             self.log.info("mode_change", **ev.to_dict())
             # A failsafe (or an e-stop) that fired, once per episode: it may act through "stopping" before "fault".
             tripped = ev.trigger.startswith("failsafe") or ev.to_mode in (Mode.FAULT, Mode.ESTOP)

@@ -65,7 +65,6 @@ class MonotonicClock:
         while time.monotonic_ns() < t_ns:
             if not precise:
                 await asyncio.sleep(0)  # asyncio woke a hair early: yield, do not spin
-            pass
 
 
 class VirtualClock:
