@@ -105,8 +105,9 @@ class Pipeline:
     def faults(self) -> list[str]:
         return list(self._faults)
 
-    def wants_brake(self) -> bool:
-        return self.controller.mode in (Mode.ESTOP,) or self.controller.supervisor.brake_now(self.t0_ns)
+    def wants_brake(self, now_ns: int) -> bool:
+        """Whether the last command of the run should brake: e-stop, or a brake failsafe still in its hold."""
+        return self.controller.supervisor.brake_now(now_ns)
 
     def reference(self) -> tuple[float, float, float, float]:
         ref = self.controller.planner.target

@@ -217,7 +217,7 @@ class Daemon:
         if actuator is None:
             return
         now = self.clock.now_ns()
-        brake = self.pipeline is not None and self.pipeline.wants_brake()
+        brake = self.pipeline is not None and self.pipeline.wants_brake(now)
         cmd = ActuatorCommand.braking(now) if brake else ActuatorCommand.neutral(now)
         try:
             await actuator.send(cmd)

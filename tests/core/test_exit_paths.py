@@ -57,3 +57,19 @@ def test_losing_every_position_source_stops_the_car_within_0_3_s():
     assert (stop.t_ns - daemon.t_start_ns) / 1e9 - 4.0 <= 0.3 + cfg.component("queue").horizon_s
     history = [cmd for _, cmd in daemon.devices["actuator"].history]
     assert history[-1].is_safe
+
+
+def test_the_final_command_brakes_only_while_a_brake_is_due():
+    from driftd.control.modes import Mode
+    from driftd.pipeline import Pipeline
+
+    p = Pipeline(load(None, {"telemetry": {"enabled": False}}), t0_ns=0)
+    sup = p.controller.supervisor
+    sup.mode = Mode.DRIFT  # as if drifting when the brake failsafe trips
+    sup.trip("nonfinite_command", 5 * 10**9, "test")
+    assert sup.mode == Mode.FAULT and sup.fault_reaction == "brake"
+    hold_ns = int(sup.params.brake_hold_s * 1e9)
+    assert p.wants_brake(5 * 10**9 + hold_ns // 2)  # inside the brake hold
+    assert not p.wants_brake(5 * 10**9 + 2 * hold_ns)  # after it: neutral, as the tick does
+    p.command("estop", 10**10)
+    assert p.wants_brake(10**12)  # e-stop brakes for good
