@@ -72,7 +72,9 @@ def test_kill_9_mid_run_leaves_a_readable_replayable_file(tmp_path):
     rec = read_recording(path)
     assert rec.damage is not None and not rec.complete  # no footer: it was cut
     ticks = rec.topic(rs.TICK)
-    assert len(ticks) >= 150
+    # Two 1 s flushes survived: >= 1 s of ticks even when a loaded machine runs the loop well below 100 Hz
+    # (146 ticks seen on a core shared with six test runs).
+    assert len(ticks) >= 90
     last_ns = max(m["t_ns"] for m in ticks)
     # The chunk closes when a hand-off lands >= 1 s after the previous flush; the writer runs every few ticks.
     assert t_kill_ns - last_ns <= 1.2 * NS, f"lost {(t_kill_ns - last_ns) / NS:.2f} s before the kill"
