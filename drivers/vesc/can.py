@@ -5,8 +5,12 @@ speed 0; always 4 data bytes) and the servo position (COMM_SET_SERVO_POS inside 
 the bus. ``open()`` PINGs the controller (no PONG: DeviceOpenError) and reads FW_VERSION through
 PROCESS_SHORT_BUFFER (the reply comes back as FILL_RX_BUFFER chunks + PROCESS_RX_BUFFER). Feedback comes from the
 VESC's STATUS broadcasts, which the firmware does **not** send by default: when none arrives within
-``status_timeout_s`` the driver logs ``vesc_status_missing`` with the setting to change. PING at ``poll_rate_hz``
-keeps proving the link; silence for ``link_timeout_ms``, or a bus error, is a link loss (drivers.vesc.link).
+``status_timeout_s`` the driver logs ``vesc_status_missing`` with the setting to change. When STATUS stops after it
+had flowed (for ``status_timeout_s``) while PONGs still come, health turns DEGRADED (``no STATUS for ...``, counter
+``status_lost``, warning ``vesc_status_lost``): no wheel-speed feedback, but the link works; it turns OK again with
+the next STATUS. PING at ``poll_rate_hz`` keeps proving the link; silence for ``link_timeout_ms``, or a bus error on
+send or receive, is a link loss (drivers.vesc.link). Error frames are counted (``error_frames``) and never read as
+VESC data: they prove nothing about the VESC, so a bus that only carries errors goes silent and is lost.
 
 Reading uses ``loop.add_reader`` when the bus has a file descriptor (socketcan, slcan) and a reader thread handing
 messages over with ``call_soon_threadsafe`` otherwise (virtual). Creating the bus runs in an executor because
@@ -30,6 +34,7 @@ from drivers.vesc.link import LinkParams, VescLink, check_firmware
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError
 from hal.params import param
+from hal.roles import HealthState
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,6 +70,8 @@ class VescCanActuator(VescLink):
         self._fw: asyncio.Future[bytes] | None = None
         self._status_check: asyncio.TimerHandle | None = None
         self.statuses = 0
+        self._last_status_ns = 0
+        self._status_stale = False
         self.status4: cp.Status4 | None = None
         self.status5: cp.Status5 | None = None
 
@@ -92,6 +99,7 @@ class VescCanActuator(VescLink):
             raise DeviceOpenError(f"{self.where}: cannot open the bus: {exc}") from exc
         self._pong, self._fw = loop.create_future(), loop.create_future()
         self._assembler = cp.BufferAssembler()
+        self._last_status_ns, self._status_stale = 0, False
         self._connected = True  # provisional, so that _send works; _up() confirms it
         timeout_s = self.params.open_timeout_ms / 1000.0
         try:
@@ -210,6 +218,23 @@ class VescCanActuator(VescLink):
 
     def _poll(self) -> None:
         self._send(*cp.ping(self.cparams.controller_id, self.cparams.host_id))
+        self._check_status_flow(self.clock.now_ns())
+
+    def _check_status_flow(self, now_ns: int) -> None:
+        """DEGRADED while STATUS, having flowed, is missing for ``status_timeout_s``; OK again once it is back."""
+        if self._last_status_ns == 0 or not self._connected:
+            return  # never seen since (re)connecting: the open-time check warns about the setting
+        stale = now_ns - self._last_status_ns > int(self.cparams.status_timeout_s * 1e9)
+        if stale and not self._status_stale:
+            self._status_stale = True
+            self.counters["status_lost"] += 1
+            self._state, self._detail = HealthState.DEGRADED, (
+                f"no STATUS for {self.cparams.status_timeout_s:g} s (PONG still answered): no wheel-speed feedback")
+            self._log.warning("vesc_status_lost", where=self.where, waited_s=self.cparams.status_timeout_s)
+        elif not stale and self._status_stale:
+            self._status_stale = False
+            self._state, self._detail = HealthState.OK, f"firmware {self.firmware}"
+            self._log.info("vesc_status_restored", where=self.where)
 
     def _write_command(self, kind: str, value: float, servo_pos: float) -> None:
         cid, hid = self.cparams.controller_id, self.cparams.host_id
@@ -224,7 +249,16 @@ class VescCanActuator(VescLink):
 
     # ---- receive ----
     def _on_message(self, msg: Any) -> None:
-        if not msg.is_extended_id or self._bus is None:
+        if self._bus is None:
+            return
+        if msg.is_error_frame:
+            # The bus reports trouble (socketcan: the error class in the id). It proves nothing about the VESC:
+            # only its own frames keep the link alive, so a bus that only carries errors times out as lost.
+            if self.counters["error_frames"] == 0:
+                self._log.warning("vesc_can_error_frames", where=self.where, arbitration_id=msg.arbitration_id)
+            self.counters["error_frames"] += 1
+            return
+        if not msg.is_extended_id:
             return
         node, packet = cp.split_id(msg.arbitration_id)
         data = bytes(msg.data)
@@ -239,6 +273,7 @@ class VescCanActuator(VescLink):
                     return
                 self._on_rx(now)
                 self.statuses += 1
+                self._last_status_ns = now
                 self._emit(self._feedback_sample(now, now, status.erpm))
             elif packet == CanPacketId.STATUS_4 and len(data) >= 8:
                 self._on_rx(now)

@@ -48,6 +48,7 @@ class CanVescEmulator:
         self.clock = clock or MonotonicClock()
         self.pings = 0
         self.status_sent = 0
+        self.broadcast = True  # False: STATUS stops while everything else is answered (a firmware setting lost)
         self._stop = threading.Event()
         self._lock = threading.Lock()
         self._thread: threading.Thread | None = None
@@ -80,7 +81,7 @@ class CanVescEmulator:
                 self._handle(msg)
             now = self.clock.now_ns()
             if period_ns and now >= next_status:
-                if not self.model.mute:
+                if not self.model.mute and self.broadcast:
                     self._broadcast(now)
                 next_status += period_ns * max(1, (now - next_status) // period_ns + 1)
 

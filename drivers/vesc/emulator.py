@@ -175,6 +175,9 @@ class PtyVescEmulator:
         self._loop: asyncio.AbstractEventLoop | None = None
         self.dropped_replies = 0
         self.plugged = False
+        self.corrupt_replies = False  # while True every reply leaves with a wrong CRC (a noisy line)
+        self.corrupted = 0
+        self.injected_bytes = 0
 
     @property
     def path(self) -> str:
@@ -222,6 +225,25 @@ class PtyVescEmulator:
     def close(self) -> None:
         self.unplug()
 
+    def inject(self, data: bytes) -> int:
+        """Write raw ``data`` towards the driver (line noise, a garbled frame) between replies. Returns the bytes
+        written: 0 while unplugged or when the driver's side is full (as a real line drops them)."""
+        if not self.plugged or not data:
+            return 0
+        try:
+            n = os.write(self._master, data)
+        except BlockingIOError:
+            return 0
+        self.injected_bytes += n
+        return n
+
+    def _frame_out(self, reply: bytes) -> bytes:
+        out = protocol.frame(reply)
+        if self.corrupt_replies:
+            self.corrupted += 1
+            out = out[:-3] + bytes((out[-3] ^ 0xFF,)) + out[-2:]  # flip a CRC byte; start, length and end stay valid
+        return out
+
     def _on_readable(self) -> None:
         try:
             data = os.read(self._master, 4096)
@@ -233,7 +255,7 @@ class PtyVescEmulator:
         for payload in self._parser.feed(data):
             for reply in self.model.handle(payload, now):
                 try:
-                    os.write(self._master, protocol.frame(reply))
+                    os.write(self._master, self._frame_out(reply))
                 except BlockingIOError:
                     self.dropped_replies += 1  # nobody reads the slave: a real VESC drops them too
 

@@ -17,6 +17,12 @@ emulator's own motor model. Every command therefore crosses the pty: framing, CR
 1/1000, ERPM in whole units) and pty latency are the real driver's.
 
 Real time only: pty I/O does not follow a virtual clock (``open()`` refuses one).
+
+:class:`VescCanSimActuator` (``vesc-can-sim``) is the same for CAN: the real :class:`drivers.vesc.can.VescCanActuator`
+on a python-can virtual bus of its own, with a :class:`drivers.vesc.can_emulator.CanVescEmulator` serving a
+:class:`ThreadedWorldVescModel`. That emulator runs on its own thread, so the model hands each command to the world
+on the daemon's loop (``call_soon_threadsafe``) and reads the world's committed state for STATUS without advancing
+it: the world is only ever touched from the loop.
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from typing import Any
 
 import structlog
 
+from drivers.vesc.can import VescCanActuator, VescCanParams
 from drivers.vesc.emulator import ModelConfig, PtyVescEmulator, VescModel
 from drivers.vesc.protocol import CommPacketId, VescValues
 from drivers.vesc.serial import VescSerialActuator, VescSerialParams
@@ -150,3 +157,116 @@ class VescSerialSimActuator(VescSerialActuator):
                 "motor_commands_per_s": round(motor / elapsed_s, 2),
                 "servo_commands_per_s": round(m.counts["SET_SERVO_POS"] / elapsed_s, 2),
                 "elapsed_s": round(elapsed_s, 3), "emulator_timeouts": m.timeouts, "last_applied": m.last_applied}
+
+
+class ThreadedWorldVescModel(WorldVescModel):
+    """A :class:`WorldVescModel` driven from another thread: commands reach ``world`` on ``loop``; feedback reads the
+    world's last committed state (``state_at`` of a past time never advances the world)."""
+
+    def __init__(self, world: Any, units: VescUnits, loop: asyncio.AbstractEventLoop,
+                 config: ModelConfig | None = None, t0_ns: int = 0) -> None:
+        super().__init__(world, units, config, t0_ns)
+        self.loop = loop
+
+    def _apply(self, t_ns: int) -> None:
+        steering = self.units.servo_to_steering(self.servo_pos)
+        brake = self.mode == "brake"
+        wheel = self.units.erpm_to_wheel(self.target) if self.mode == "rpm" else 0.0
+        try:
+            self.loop.call_soon_threadsafe(self._apply_on_loop, t_ns, steering, wheel, brake)
+        except RuntimeError:  # the loop is closed: the run is over
+            return
+
+    def _apply_on_loop(self, t_ns: int, steering: float, wheel: float, brake: bool) -> None:
+        try:
+            self.world.apply_command(t_ns, steering, wheel, brake)
+        except ValueError as exc:
+            self.apply_errors += 1
+            log.warning("vesc_sim_apply_failed", error=str(exc))
+            return
+        self.applied += 1
+        self.last_applied = (t_ns, steering, wheel, brake)
+
+    def values(self) -> VescValues:
+        v = VescModel.values(self)
+        wheel = self.world.state_at(0).wheel_speed_rad_s  # the committed state: no integration off the loop
+        return dataclasses.replace(v, erpm=round(wheel * self.units.erpm_per_rad_s))
+
+
+@dataclass(frozen=True, slots=True)
+class VescCanSimParams(VescCanParams):
+    interface: str = param("virtual", choices=("virtual",), doc="always a python-can virtual bus of its own")
+    channel: str = param("", doc="virtual channel name; empty: a unique one per driver")
+    emulator_timeout_ms: float = param(1000.0, gt=0.0, le=10000.0, doc="the emulated firmware's command time-out")
+    emulator_status_rate_hz: float = param(50.0, ge=0.0, le=1000.0, doc="STATUS broadcast rate, 0 = off")
+
+
+class VescCanSimActuator(VescCanActuator):
+    """``vesc-can-sim``: the real CAN VESC driver talking over a virtual bus to an emulated VESC driving ctx.world.
+
+    ``emulator`` (a :class:`CanVescEmulator`) and ``model`` exist from ``open()`` on, for tests to inject faults
+    (``model.mute``, ``emulator.status_rate_hz``, frames on ``channel``).
+    """
+
+    Params = VescCanSimParams
+    name = "vesc_can_sim"
+
+    def __init__(self, params: VescCanSimParams, ctx: DriverContext) -> None:
+        if not params.channel:
+            params = dataclasses.replace(params, channel=f"driftd-sim-{id(self):x}")
+        super().__init__(params, ctx)
+        self.simparams = params
+        self.emulator: Any = None
+        self.model: ThreadedWorldVescModel | None = None
+        self._emu_bus: Any = None
+        self._pairs_written = 0
+
+    async def open(self) -> None:
+        if self._state.value != "closed":
+            return
+        if self.ctx.world is None:
+            raise DeviceOpenError("vesc-can-sim: needs the simulated world (a config with at least one mock device)")
+        if self.clock.virtual:
+            raise DeviceOpenError("vesc-can-sim: the emulator thread runs in real time; run without --virtual-time")
+        if self.emulator is None:
+            import can
+
+            from drivers.vesc.can_emulator import CanVescEmulator
+
+            p = self.simparams
+            cfg = ModelConfig(timeout_ms=p.emulator_timeout_ms, controller_id=p.controller_id)
+            self.model = ThreadedWorldVescModel(self.ctx.world, p.units, asyncio.get_running_loop(), cfg,
+                                                t0_ns=self.clock.now_ns())
+            self._emu_bus = can.Bus(interface="virtual", channel=p.channel, receive_own_messages=False)
+            self.emulator = CanVescEmulator(self._emu_bus, self.model, status_rate_hz=p.emulator_status_rate_hz,
+                                            clock=self.clock)
+            self.emulator.start()
+        try:
+            await super().open()
+        except BaseException:
+            self._stop_emulator()
+            raise
+
+    def _write_command(self, kind: str, value: float, servo_pos: float) -> None:
+        super()._write_command(kind, value, servo_pos)
+        self._pairs_written += 1
+
+    async def close(self) -> None:
+        was_open = self._state.value != "closed"
+        await super().close()
+        model = self.model
+        if was_open and model is not None:
+            for _ in range(500):  # the emulator thread reads the last neutral (bounded: 0.5 s)
+                if model.counts["SET_SERVO_POS"] >= self._pairs_written:
+                    break
+                await asyncio.sleep(0.001)
+            await asyncio.sleep(0)  # and the world gets it on this loop
+        self._stop_emulator()
+
+    def _stop_emulator(self) -> None:
+        if self.emulator is not None:
+            self.emulator.stop()
+            self.emulator = None
+        if self._emu_bus is not None:
+            self._emu_bus.shutdown()
+            self._emu_bus = None

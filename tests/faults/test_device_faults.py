@@ -1,0 +1,335 @@
+"""Fault matrix, group "actuator": the real VESC drivers on their emulators under a real-time daemon.
+
+The daemon runs the simulated car in **real time** (the drivers do pty and bus I/O) with its actuator behind the real
+serial driver (``vesc-serial-sim``: an emulated VESC on a pty that drives the simulated world) or the real CAN driver
+(``vesc-can-sim``: the same on a python-can virtual bus). Faults are injected from the control hook when a condition
+on the run holds; every wait is on the run's own progress with the run's duration as the time-out, never a sleep.
+Latencies are real time on a shared 2-core machine: the rows print what was measured, the asserts use generous
+bounds. The failsafes that CPU contention from other suites can trip (a stalled loop) are relaxed so that they do not
+fire before the fault under test: deadline misses 25 in a row instead of 3, position lost after 0.6 s instead of 0.2
+(the judge of "driven without a fresh estimate" uses the same 0.6 s). Counts and latencies are taken from the
+moment of injection: a spurious link loss while the loop starts up (before the car is armed) is not the row's.
+"""
+
+from __future__ import annotations
+
+import random
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import can
+import pytest
+from daemon_kit import DaemonRun, driven_without_fresh_estimate
+from fault_matrix import Row
+
+from driftd.config import load
+from driftd.pipeline import ControlStep
+from driftd.runtime import Daemon, StartupError
+from drivers.vesc.emulator import ModelConfig, PtyVescEmulator, VescModel
+from drivers.vesc.protocol import FirmwareVersion
+from hal import registry
+from hal.clock import MonotonicClock, run
+from hal.roles import HealthState
+
+pytestmark = pytest.mark.hardware_emulator
+
+NS = 1_000_000_000
+ROOT = Path(__file__).resolve().parents[2]
+SIM_VESC = ROOT / "config" / "sim-vesc.toml"
+RELAXED = {"telemetry": {"enabled": False},
+           "controller": {"supervisor": {"max_consecutive_misses": 25, "position_lost_s": 0.6}}}
+SLACK_MS = 300.0  # scheduling slack on a loaded 2-core machine, on top of each requirement
+
+
+class RealRun:
+    """A real-time daemon whose control hook fires ``when(cond, act)`` actions in order, once each."""
+
+    def __init__(self, config: Path | None, overrides: dict[str, Any] | None = None, *, limit_s: float = 10.0,
+                 seed: int = 1) -> None:
+        self.cfg = load(config, {**RELAXED, **(overrides or {})})
+        self.clock = MonotonicClock(spin_ns=int(self.cfg.loop.spin_s * NS))
+        self.daemon = Daemon(self.cfg, self.clock, seed=seed, duration_s=limit_s)
+        self.steps: list[ControlStep] = []
+        self.actions: list[tuple[str, Callable[[ControlStep], bool], Callable[[ControlStep], None]]] = []
+        self.marks: dict[str, int] = {}
+        self.daemon.hooks.append(self._hook)
+        self.summary: dict[str, Any] = {}
+
+    def when(self, name: str, cond: Callable[[ControlStep], bool], act: Callable[[ControlStep], None]) -> None:
+        self.actions.append((name, cond, act))
+
+    def stop_when(self, name: str, cond: Callable[[ControlStep], bool]) -> None:
+        self.when(name, cond, lambda s: self.daemon.request_stop("test done"))
+
+    def _hook(self, step: ControlStep) -> None:
+        self.steps.append(step)
+        if self.actions and self.actions[0][1](step):
+            name, _, act = self.actions.pop(0)
+            self.marks[name] = self.clock.now_ns()
+            act(step)
+
+    def since(self, name: str) -> float:
+        """Seconds since the action ``name`` fired (inf before)."""
+        return (self.clock.now_ns() - self.marks[name]) / NS if name in self.marks else float("inf")
+
+    def run(self) -> RealRun:
+        self.summary = run(self.daemon.run(), self.clock)
+        pending = [name for name, _, _ in self.actions]
+        assert not pending, f"the run hit its time limit before: {pending} (modes {self.modes()})"
+        return self
+
+    @property
+    def actuator(self) -> Any:
+        return self.daemon.devices["actuator"]
+
+    def drifting_for(self, s: float) -> Callable[[ControlStep], bool]:
+        def cond(step: ControlStep) -> bool:
+            since = self.daemon.drift_since_ns
+            return step.mode == "drift" and since is not None and step.t_ns - since >= s * NS
+        return cond
+
+    def first_event(self, reason: str) -> Any:
+        return next((ev for s in self.steps for ev in s.output.events if ev.reason == reason), None)
+
+    def modes(self) -> list[str]:
+        out: list[str] = []
+        for s in self.steps:
+            if not out or out[-1] != s.mode:
+                out.append(s.mode)
+        return out
+
+    def kit(self) -> DaemonRun:
+        return DaemonRun(daemon=self.daemon, summary=self.summary, steps=self.steps)
+
+    def after(self, name: str) -> list[ControlStep]:
+        return [s for s in self.steps if s.t_ns >= self.marks[name]]
+
+
+def ms(a_ns: int, b_ns: int) -> float:
+    return (b_ns - a_ns) / 1e6
+
+
+def assert_latched_safe(r: RealRun, since_ns: int) -> None:
+    """From ``since_ns`` on every command was safe, the run never drove blind, and it ended safe."""
+    after = [s for s in r.steps if s.t_ns >= since_ns]
+    assert after and all(s.command.is_safe for s in after), "a drive command after the fault"
+    assert driven_without_fresh_estimate(r.kit()) == []
+    assert r.daemon.last_command is not None and r.daemon.last_command.is_safe
+
+
+# ------------------------------------------------------------------------------------------------ serial VESC
+
+def test_vesc_serial_unplug_and_replug(fault_row):
+    r = RealRun(SIM_VESC)
+    seen: dict[str, Any] = {}
+
+    def unplug(step: ControlStep) -> None:
+        seen["before"] = dict(r.actuator.health().counters)
+        r.actuator.emulator.unplug()
+
+    def replug(step: ControlStep) -> None:
+        seen["lost_at_ns"] = r.actuator.lost_at_ns
+        r.actuator.emulator.replug()
+
+    r.when("unplug", r.drifting_for(0.5), unplug)
+    r.when("replug", lambda s: r.actuator.health().state == HealthState.LOST and r.since("unplug") >= 0.3, replug)
+    r.stop_when("done", lambda s: r.actuator.health().state == HealthState.OK and r.since("replug") >= 0.5)
+    r.run()
+    drv = r.actuator
+    t_unplug = r.marks["unplug"]
+    detect_ms = ms(t_unplug, seen["lost_at_ns"])
+    ev = r.first_event("actuator_link_lost")
+    assert ev is not None and str(ev.to_mode) == "fault", r.modes()
+    react_ms = ms(t_unplug, ev.t_ns)
+    assert detect_ms <= 50.0 + SLACK_MS and react_ms <= 50.0 + 30.0 + SLACK_MS  # + the failsafe's debounce
+    before, c = seen["before"], drv.health().counters
+    assert c["link_lost"] - before.get("link_lost", 0) >= 1 and c["reconnects"] > before.get("reconnects", 0)
+    assert drv.model.counts["FW_VERSION"] >= 2  # the firmware was checked again on re-plug
+    assert r.summary["mode_final"] == "fault"  # latched: the re-plugged VESC is not driven again without a reset
+    assert_latched_safe(r, ev.t_ns)
+    assert drv.model.mode == "current" and drv.model.target == 0.0  # the emulator's last command: neutral
+    fault_row(Row("actuator", "VESC (serial) unplugged while drifting, re-plugged 0.3 s later",
+                  "hang-up -> link lost; failsafe actuator_link_lost -> fault, neutral; reconnect + firmware check on "
+                  "re-plug; stays latched (neutral only)",
+                  f"{detect_ms:.1f} ms to detect, {react_ms:.1f} ms to neutral (real)", True, True))
+
+
+def test_vesc_serial_no_replies(fault_row):
+    r = RealRun(SIM_VESC)
+    seen: dict[str, Any] = {}
+
+    def mute(step: ControlStep) -> None:
+        seen["before"] = dict(r.actuator.health().counters)
+        r.actuator.model.mute = True
+
+    def unmute(step: ControlStep) -> None:
+        seen["lost_at_ns"] = r.actuator.lost_at_ns
+        r.actuator.model.mute = False
+
+    r.when("mute", r.drifting_for(0.5), mute)
+    r.when("unmute", lambda s: r.actuator.health().state == HealthState.LOST, unmute)
+    r.stop_when("done", lambda s: r.actuator.health().state == HealthState.OK and r.since("unmute") >= 0.3)
+    r.run()
+    drv = r.actuator
+    timeout_ms = drv.params.link_timeout_ms
+    detect_ms = ms(r.marks["mute"], seen["lost_at_ns"])
+    ev = r.first_event("actuator_link_lost")
+    assert ev is not None and str(ev.to_mode) == "fault", r.modes()
+    react_ms = ms(r.marks["mute"], ev.t_ns)
+    c, before = drv.health().counters, seen["before"]
+    assert c["link_lost"] > before.get("link_lost", 0) and c["reconnects"] > before.get("reconnects", 0)
+    assert timeout_ms - 25.0 <= detect_ms <= timeout_ms + SLACK_MS  # not before the time-out, not much after
+    assert react_ms <= timeout_ms + 30.0 + SLACK_MS
+    assert r.summary["mode_final"] == "fault"
+    assert_latched_safe(r, ev.t_ns)
+    fault_row(Row("actuator", "VESC (serial) stops answering (powered, mute) while drifting",
+                  f"silence for link_timeout_ms ({timeout_ms:g} ms) -> link lost; fault, neutral, latched; reconnects "
+                  "when it answers again",
+                  f"{detect_ms:.0f} ms to detect, {react_ms:.0f} ms to neutral (real)", True, True))
+
+
+def test_vesc_serial_corrupted_bytes(fault_row):
+    rng = random.Random(7)
+    r = RealRun(SIM_VESC)
+    state = {"garbage": 0}
+
+    def noise(step: ControlStep) -> bool:  # a burst of line noise every tick for 0.5 s, then done
+        if r.since("noise") < 0.5:
+            state["garbage"] += r.actuator.emulator.inject(bytes(rng.randrange(256) for _ in range(48)))
+            return False
+        return True
+
+    r.when("noise", r.drifting_for(0.5), lambda s: None)
+    r.when("bad_crc", noise, lambda s: setattr(r.actuator.emulator, "corrupt_replies", True))
+    r.when("clean", lambda s: r.since("bad_crc") >= 0.08, lambda s: setattr(r.actuator.emulator, "corrupt_replies",
+                                                                             False))
+    r.stop_when("done", lambda s: r.since("clean") >= 0.5)
+    r.run()
+    drv = r.actuator
+    c = drv.health().counters
+    assert state["garbage"] > 1000 and drv.emulator.corrupted >= 1
+    assert c["crc_errors"] >= drv.emulator.corrupted and c.get("link_lost", 0) == 0
+    assert r.first_event("actuator_link_lost") is None and r.summary["faults"] == []
+    assert all(s.mode == "drift" for s in r.after("noise"))  # drove on through it
+    assert driven_without_fresh_estimate(r.kit()) == []
+    assert r.daemon.last_command is not None and r.daemon.last_command.is_safe
+    fault_row(Row("actuator", f"VESC (serial) line noise: {state['garbage']} random bytes over 0.5 s, then every "
+                  "reply with a bad CRC for 80 ms",
+                  f"parser resyncs; {c['crc_errors']} CRC and {c.get('framing_errors', 0)} framing errors counted; "
+                  "link kept (80 ms < link time-out), drift held", "- (no reaction due)", True, True))
+
+
+def test_vesc_firmware_mismatch_refuses_to_start(tmp_path, fault_row):
+    emu = PtyVescEmulator(VescModel(ModelConfig(fw=FirmwareVersion(3, 40, "410"))), link_path=str(tmp_path / "vesc"))
+    cfg = load(None, {**RELAXED, "devices": {"actuator": {"driver": "vesc-serial", "options": {
+        "port": emu.link_path, "open_timeout_ms": 500.0}}}})
+    clock = MonotonicClock()
+    daemon = Daemon(cfg, clock, seed=1, duration_s=5.0)
+    t = {}
+
+    async def main() -> None:
+        emu.start()
+        t["start"] = clock.now_ns()
+        try:
+            await daemon.run()
+        finally:
+            t["refused"] = clock.now_ns()
+            emu.close()
+
+    with pytest.raises(StartupError) as info:
+        run(main(), clock)
+    msg = str(info.value)
+    assert "actuator" in msg and "3.40" in msg and "5, 6" in msg and emu.link_path in msg
+    assert dict(emu.model.counts) == {"FW_VERSION": 1}  # asked for its version, never commanded
+    assert daemon.commands_sent == 0 and daemon.last_command is None and daemon.ticker is None
+    refuse_ms = ms(t["start"], t["refused"])
+    assert refuse_ms <= 500.0 + SLACK_MS + 2000.0  # the other devices open first (real time)
+    fault_row(Row("actuator", "VESC reports firmware 3.40 at open (supported: 5, 6)",
+                  "start-up refused: StartupError naming the port, the version and the accepted ones; no task "
+                  "started, no command sent (the emulator saw FW_VERSION only)",
+                  f"{refuse_ms:.0f} ms from start to refusal (real)", True, True))
+
+
+# ------------------------------------------------------------------------------------------------ CAN VESC
+
+@pytest.fixture
+def can_sim(monkeypatch):
+    monkeypatch.setitem(registry.DRIVERS["actuator"], "vesc-can-sim", "drivers.vesc.simlink:VescCanSimActuator")
+    return {"devices": {"actuator": {"driver": "vesc-can-sim", "options": {
+        "link_timeout_ms": 200.0, "status_timeout_s": 0.3, "units": {
+            "gear_ratio": 13.65, "pole_pairs": 2, "forward_sign": 1, "erpm_limit": 100000.0,
+            "servo_gain_per_rad": -1.2135, "servo_offset": 0.5304, "servo_min": 0.0, "servo_max": 1.0}}}}}
+
+
+def test_vesc_can_error_frames_then_bus_off(can_sim, fault_row):
+    r = RealRun(None, can_sim)
+    other: dict[str, Any] = {}
+
+    def flood(step: ControlStep) -> bool:  # error frames on the bus for 0.3 s while the VESC still answers
+        if r.since("errors") < 0.3:
+            for _ in range(10):
+                other["bus"].send(can.Message(arbitration_id=0x20000040 & 0x1FFFFFFF, is_error_frame=True,
+                                              data=bytes(8)))
+            return False
+        return True
+
+    def start_flood(step: ControlStep) -> None:
+        other["bus"] = can.Bus(interface="virtual", channel=r.actuator.cparams.channel, receive_own_messages=False)
+
+    def bus_off(step: ControlStep) -> None:
+        def refuse(*args: Any, **kw: Any) -> None:
+            raise can.CanOperationError("Transmit failed: bus-off (No buffer space available)")
+        r.actuator._bus.send = refuse  # this bus instance is dead; a reconnect opens a fresh one
+
+    r.when("errors", r.drifting_for(0.5), start_flood)
+    r.when("bus_off", flood, bus_off)
+    r.stop_when("done", lambda s: r.actuator.health().counters.get("reconnects", 0) >= 1
+                and r.since("bus_off") >= 0.5)
+    try:
+        r.run()
+    finally:
+        if "bus" in other:
+            other["bus"].shutdown()
+    drv = r.actuator
+    c = drv.health().counters
+    errors_ev = r.first_event("actuator_link_lost")
+    assert c["error_frames"] >= 30 and c["link_lost"] >= 1
+    assert errors_ev is not None and errors_ev.t_ns >= r.marks["bus_off"], "error frames alone took the link down"
+    assert all(s.mode == "drift" for s in r.steps if r.marks["errors"] <= s.t_ns < r.marks["bus_off"])
+    detect_ms = ms(r.marks["bus_off"], drv.lost_at_ns)
+    react_ms = ms(r.marks["bus_off"], errors_ev.t_ns)
+    assert detect_ms <= 20.0 + SLACK_MS and react_ms <= 20.0 + 30.0 + SLACK_MS
+    assert r.summary["mode_final"] == "fault"
+    assert_latched_safe(r, errors_ev.t_ns)
+    fault_row(Row("actuator", f"CAN: {c['error_frames']} error frames in 0.3 s, then the bus goes bus-off (send fails)",
+                  "error frames counted, ignored as data, drift held; bus-off -> link lost at the failed send -> "
+                  "fault, neutral, latched; reconnects on a fresh bus",
+                  f"{detect_ms:.1f} ms to detect, {react_ms:.1f} ms to neutral (real)", True, True))
+
+
+def test_vesc_can_missing_status(can_sim, fault_row):
+    r = RealRun(None, can_sim)
+    r.when("status_off", r.drifting_for(0.5), lambda s: setattr(r.actuator.emulator, "broadcast", False))
+    r.when("status_on", lambda s: r.actuator.health().state == HealthState.DEGRADED,
+           lambda s: setattr(r.actuator.emulator, "broadcast", True))
+    r.when("pong_off", lambda s: r.actuator.health().state == HealthState.OK and r.since("status_on") >= 0.2,
+           lambda s: setattr(r.actuator.model, "mute", True))
+    r.stop_when("done", lambda s: r.since("pong_off") >= 0.6)
+    r.run()
+    drv = r.actuator
+    c = drv.health().counters
+    degraded_ms = ms(r.marks["status_off"], r.marks["status_on"])  # when the hook saw DEGRADED
+    status_s = drv.cparams.status_timeout_s
+    assert c["status_lost"] == 1
+    assert status_s * 1e3 - 25.0 <= degraded_ms <= status_s * 1e3 + SLACK_MS
+    assert all(s.mode == "drift" for s in r.steps if r.marks["status_off"] <= s.t_ns < r.marks["pong_off"])
+    ev = r.first_event("actuator_link_lost")
+    assert ev is not None and ev.t_ns >= r.marks["pong_off"]
+    react_ms = ms(r.marks["pong_off"], ev.t_ns)
+    assert react_ms <= drv.params.link_timeout_ms + 30.0 + SLACK_MS
+    assert_latched_safe(r, ev.t_ns)
+    fault_row(Row("actuator", "CAN: STATUS broadcasts stop (PONG still answered), later every VESC frame stops",
+                  f"STATUS missing {status_s:g} s -> actuator health DEGRADED (no wheel feedback), drift held; "
+                  "STATUS back -> OK; all frames gone -> link lost -> fault, neutral, latched",
+                  f"{degraded_ms:.0f} ms to DEGRADED, {react_ms:.0f} ms to neutral (real)", True, True))
