@@ -38,6 +38,7 @@ from typing import Any
 
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError
+from hal.feed import LatestFeed
 from hal.params import param
 from hal.roles import Health, HealthState
 from hal.samples import PoseSample
@@ -121,7 +122,8 @@ class ZedPoseSource:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._queue: asyncio.Queue[PoseSample | BaseException | None] | None = None
+        self._feed: LatestFeed[PoseSample] | None = None
+        self._dropped_before = 0  # by feeds of earlier opens
         self._first: asyncio.Future[None] | None = None
         self._mapper = DeviceClockMapper(params.clock_mapping)
         self._last_t_ns = 0
@@ -158,7 +160,9 @@ class ZedPoseSource:
             raise DeviceOpenError(f"ZED: enable_positional_tracking failed: {err}")
         self._cam = cam
         self._mapper = DeviceClockMapper(p.clock_mapping)
-        self._queue = asyncio.Queue(p.queue_len)
+        if self._feed is not None:
+            self._dropped_before += self._feed.dropped
+        self._feed = LatestFeed(p.queue_len)
         self._first = loop.create_future()
         self._last_t_ns = self._last_frame_ns = self._fails_in_row = 0
         self._state, self._detail = HealthState.OK, "waiting for the first frame"
@@ -180,7 +184,8 @@ class ZedPoseSource:
             return
         await self._shutdown()
         self._state, self._detail = HealthState.CLOSED, "closed"
-        self._put(None)
+        if self._feed is not None:
+            self._feed.end()
         self._log.info("zed_closed", **dict(self.counters))
 
     def health(self) -> Health:
@@ -195,21 +200,13 @@ class ZedPoseSource:
                 state, detail = HealthState.DEGRADED, f"no frame for {silent_ns / 1e6:.0f} ms"
         counters = dict(self.counters)
         counters["clock_mapping_switches"] = self._mapper.switches
+        counters["dropped"] = self._dropped()
         return Health(state, detail, counters)
 
     def poses(self) -> AsyncIterator[PoseSample]:
-        if self._queue is None or self._state is HealthState.CLOSED:
+        if self._feed is None or self._state is HealthState.CLOSED:
             raise DeviceLostError("ZED: not open (call open() first)")
-        return self._stream(self._queue)
-
-    async def _stream(self, queue: asyncio.Queue[PoseSample | BaseException | None]) -> AsyncIterator[PoseSample]:
-        while True:
-            item = await queue.get()
-            if item is None:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
+        return self._feed.stream()
 
     # ---- set-up and tear-down ----
     def _request_monotonic_stamps(self, sl: Any) -> bool:
@@ -272,14 +269,16 @@ class ZedPoseSource:
                 loop.call_soon_threadsafe(self._on_lost, f"reader thread failed: {exc!r}")
 
     # ---- loop side ----
-    def _put(self, item: PoseSample | BaseException | None) -> None:
-        q = self._queue
-        if q is None:
+    def _put(self, item: PoseSample | BaseException) -> None:
+        if self._feed is None:
             return
-        if q.full():
-            q.get_nowait()
-            self.counters["dropped"] += 1
-        q.put_nowait(item)
+        if isinstance(item, BaseException):
+            self._feed.fail(item)
+        else:
+            self._feed.put(item)
+
+    def _dropped(self) -> int:
+        return self._dropped_before + (self._feed.dropped if self._feed is not None else 0)
 
     def _on_grab_error(self, err: str, fails: int) -> None:
         if self._state is not HealthState.OK:

@@ -44,6 +44,7 @@ from drivers.imu.rvc import RvcFrame, RvcParser
 from drivers.imu.yawrate import YawRateDifferencer, wrap_angle
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError
+from hal.feed import LatestFeed
 from hal.params import param
 from hal.roles import Health, HealthState
 from hal.samples import GyroSample, HeadingSample, ImuSample
@@ -86,7 +87,8 @@ class Bno08xRvcImuSource:
         self._ser: Any = None
         self._fd = -1
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._queue: asyncio.Queue[ImuSample | BaseException | None] | None = None
+        self._feed: LatestFeed[ImuSample] | None = None
+        self._dropped_before = 0  # by feeds of earlier opens
         self._first: asyncio.Future[None] | None = None
         self._watchdog: asyncio.TimerHandle | None = None
         self._last_rx_ns = 0
@@ -121,7 +123,9 @@ class Bno08xRvcImuSource:
         self._parser = RvcParser()
         self._rate.reset()
         self._rx_log.clear()
-        self._queue = asyncio.Queue(QUEUE_LEN)
+        if self._feed is not None:
+            self._dropped_before += self._feed.dropped
+        self._feed = LatestFeed(QUEUE_LEN)
         self._first = loop.create_future()
         self._last_heading_ns = self._last_gyro_ns = 0
         self._state, self._detail = HealthState.OK, "waiting for the first frame"
@@ -149,7 +153,8 @@ class Bno08xRvcImuSource:
             return
         self._teardown()
         self._state, self._detail = HealthState.CLOSED, "closed"
-        self._put(None)
+        if self._feed is not None:
+            self._feed.end()
         self._log.info("imu_closed", where=self.where, **dict(self.counters))
 
     def health(self) -> Health:
@@ -163,34 +168,28 @@ class Bno08xRvcImuSource:
         return Health(state, detail, self._counter_snapshot())
 
     def samples(self) -> AsyncIterator[ImuSample]:
-        if self._queue is None or self._state is HealthState.CLOSED:
+        if self._feed is None or self._state is HealthState.CLOSED:
             raise DeviceLostError(f"{self.where}: not open (call open() first)")
-        return self._stream(self._queue)
-
-    async def _stream(self, queue: asyncio.Queue[ImuSample | BaseException | None]) -> AsyncIterator[ImuSample]:
-        while True:
-            item = await queue.get()
-            if item is None:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            yield item
+        return self._feed.stream()
 
     # ---- internals ----
     def _counter_snapshot(self) -> dict[str, int]:
         c = dict(self.counters)
+        c["dropped"] = self._dropped()
         c.update(frames=self._parser.frames, checksum_errors=self._parser.checksum_errors,
                  garbage_bytes=self._parser.garbage_bytes, missed_frames=self._rate.missed_frames)
         return c
 
-    def _put(self, item: ImuSample | BaseException | None) -> None:
-        q = self._queue
-        if q is None:
+    def _put(self, item: ImuSample | BaseException) -> None:
+        if self._feed is None:
             return
-        if q.full():
-            q.get_nowait()  # the estimator wants the newest
-            self.counters["dropped"] += 1
-        q.put_nowait(item)
+        if isinstance(item, BaseException):
+            self._feed.fail(item)
+        else:
+            self._feed.put(item)
+
+    def _dropped(self) -> int:
+        return self._dropped_before + (self._feed.dropped if self._feed is not None else 0)
 
     def _teardown(self) -> None:
         if self._watchdog is not None:
