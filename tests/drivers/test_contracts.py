@@ -427,7 +427,8 @@ def test_daemon_on_sim_vesc_config_sends_every_command_through_the_pty() -> None
     counters = act.emulator_counters()
     counts = counters["counts"]
     sent = act.health().counters["commands"]  # every send() the daemon made, including the final neutral
-    assert sent >= 500  # ~100 Hz for 8 s, loaded-CI slack
+    # ~800 at 100 Hz for 8 s; a core shared with other test runs gave 363. The counts below are the assertion.
+    assert sent >= 200
     # Each send is one motor frame and one servo frame, none lost or garbled; close() adds one more neutral pair
     # unless the link was down at that moment.
     motor = counts.get("SET_RPM", 0) + counts.get("SET_CURRENT", 0) + counts.get("SET_CURRENT_BRAKE", 0)
@@ -435,7 +436,7 @@ def test_daemon_on_sim_vesc_config_sends_every_command_through_the_pty() -> None
     assert sent <= motor <= sent + 1
     assert counters["applied"] == counts["SET_SERVO_POS"] and counters["apply_errors"] == 0
     assert counts["SET_RPM"] > 100  # it did drive through the ERPM path
-    assert counts["GET_VALUES"] >= 200  # polled at 50 Hz
+    assert counts["GET_VALUES"] >= 100  # polled at 50 Hz (~400), loaded-machine slack
     _, steering, wheel, brake = counters["last_applied"]
     assert abs(steering) < 1e-3 and wheel == 0.0 and not brake  # neutral last
     assert summary["sim_duration_s"] == pytest.approx(8.0, abs=0.5)
