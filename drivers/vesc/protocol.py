@@ -86,7 +86,10 @@ def frame(payload: bytes) -> bytes:
 def _i32(name: str, value: float, scale: float) -> bytes:
     if not math.isfinite(value):
         raise ValueError(f"{name}: {value!r} is not a finite number")
-    scaled = round(value * scale)
+    product = value * scale
+    if not math.isfinite(product):  # a finite value can overflow when scaled (round() raised OverflowError)
+        raise ValueError(f"{name}: {value!r} does not fit an int32 after scaling by {scale:g}")
+    scaled = round(product)
     if not -(2**31) <= scaled < 2**31:
         raise ValueError(f"{name}: {value!r} does not fit an int32 after scaling by {scale:g}")
     return struct.pack(">i", scaled)
@@ -147,6 +150,13 @@ class FrameParser:
         self.max_payload = max_payload
         self._buf = bytearray()
         self._payload_len = 0
+        # Memo of the forward scan behind a pending start (absolute stream offsets, so it survives the
+        # buffer's trimming): every start byte before ``_frontier`` was checked and is either final-bad or in
+        # ``_pending`` (incomplete then, with the total length it needs). Without it each feed rescanned the
+        # whole buffer: noise read one byte at a time cost ~1 ms per byte.
+        self._base = 0
+        self._frontier = 0
+        self._pending: list[tuple[int, int]] = []
         self.frames = 0
         self.bytes_skipped = 0
         self.crc_errors = 0
@@ -160,6 +170,8 @@ class FrameParser:
     def reset(self) -> None:
         """Drop buffered bytes (after a reconnect: a half frame from the old link must not join the new one)."""
         self._buf.clear()
+        self._base = self._frontier = 0
+        self._pending.clear()
 
     def feed(self, data: bytes) -> list[bytes]:
         """Append ``data`` and return every complete, valid payload now available, in order."""
@@ -188,6 +200,7 @@ class FrameParser:
             i += 1
             self.bytes_skipped += 1
         del buf[:i]
+        self._base += i
         return out
 
     def _check(self, i: int) -> tuple[int, int]:
@@ -224,13 +237,45 @@ class FrameParser:
         return _OK, total
 
     def _next_complete(self, j: int) -> int | None:
-        """Index of the first complete valid frame at or after ``j``, without counting errors on the way."""
+        """Index of the first complete valid frame at or after ``j``, without counting errors on the way.
+
+        Amortised: a start byte is classified once when bad, rechecked only once its frame can be complete."""
         saved = (self.length_errors, self.end_errors, self.crc_errors)
+        buf, base, n = self._buf, self._base, len(self._buf)
         try:
-            for k in range(j, len(self._buf)):
-                if self._buf[k] in (START_SHORT, START_LONG) and self._check(k)[0] == _OK:
-                    return k
-            return None
+            if self._frontier < base + j:  # nothing memoised at or after j
+                self._frontier, self._pending = base + j, []
+            pending: list[tuple[int, int]] = []
+            found = None
+            for idx, (k_abs, total) in enumerate(self._pending):
+                k = k_abs - base
+                if k < j:
+                    continue
+                if total and k + total > n:
+                    pending.append((k_abs, total))  # still cannot be complete
+                    continue
+                status, total = self._check(k)
+                if status == _OK:
+                    found = k
+                    pending.extend(self._pending[idx:])
+                    break
+                if status == _INCOMPLETE:
+                    pending.append((k_abs, total))
+            if found is None:
+                for k in range(self._frontier - base, n):
+                    if buf[k] not in (START_SHORT, START_LONG):
+                        continue
+                    status, total = self._check(k)
+                    if status == _OK:
+                        found = k
+                        self._frontier = base + k  # rescanned (and found again) next time
+                        break
+                    if status == _INCOMPLETE:
+                        pending.append((base + k, total))
+                else:
+                    self._frontier = base + n
+            self._pending = pending
+            return found
         finally:
             self.length_errors, self.end_errors, self.crc_errors = saved
 
@@ -297,14 +342,18 @@ def decode_values(payload: bytes) -> VescValues:
 
 
 def encode_values(values: VescValues) -> bytes:
-    """The GET_VALUES reply payload for ``values`` (what the firmware sends; used by the emulator)."""
+    """The GET_VALUES reply payload for ``values`` (what the firmware sends; used by the emulator). ValueError when a
+    value is not finite or does not fit its scaled field."""
     fields = (values.temp_fet_c, values.temp_motor_c, values.avg_motor_current_a, values.avg_input_current_a,
               values.avg_id_a, values.avg_iq_a, values.duty, values.erpm, values.v_in_v, values.amp_hours,
               values.amp_hours_charged, values.watt_hours, values.watt_hours_charged, values.tachometer,
               values.tachometer_abs, values.fault_code, values.pid_pos_deg, values.controller_id,
               *values.temp_mos_c, values.avg_vd_v, values.avg_vq_v, values.status)
-    scaled = (round(f * s) for f, s in zip(fields, _VALUES_SCALE, strict=True))
-    return bytes((CommPacketId.GET_VALUES,)) + _VALUES.pack(*scaled)
+    try:
+        scaled = [round(f * s) for f, s in zip(fields, _VALUES_SCALE, strict=True)]
+        return bytes((CommPacketId.GET_VALUES,)) + _VALUES.pack(*scaled)
+    except (OverflowError, ValueError, TypeError, struct.error) as exc:  # the documented error is ValueError
+        raise ValueError(f"GET_VALUES reply: a value does not fit its field ({exc})") from exc
 
 
 @dataclass(frozen=True, slots=True)
