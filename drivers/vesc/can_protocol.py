@@ -66,7 +66,10 @@ def split_id(arbitration_id: int) -> tuple[int, int]:
 def _i32(name: str, value: float, scale: float) -> bytes:
     if not math.isfinite(value):
         raise ValueError(f"{name}: {value!r} is not a finite number")
-    return struct.pack(">i", max(-(2**31), min(2**31 - 1, round(value * scale))))
+    product = value * scale
+    if not math.isfinite(product):  # 1e306 A x 1000 overflows: clamp like every other too-large value
+        product = math.copysign(2.0**31, product)
+    return struct.pack(">i", max(-(2**31), min(2**31 - 1, round(product))))
 
 
 def set_rpm(controller_id: int, erpm: float) -> CanMessage:
@@ -189,6 +192,18 @@ class Status5:
     v_in_v: float
 
 
+def _scaled(name: str, value: float, scale: float, fmt: str) -> int:
+    """``value * scale`` rounded for a struct field ``fmt`` ('i' or 'h'); ValueError naming the field otherwise
+    (round() raised OverflowError on an infinity and struct.error on an out-of-range value)."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise ValueError(f"{name}: {value!r} is not a finite number")
+    lo, hi = (-(2**31), 2**31 - 1) if fmt == "i" else (-(2**15), 2**15 - 1)
+    product = value * scale
+    if not (math.isfinite(product) and lo <= round(product) <= hi):
+        raise ValueError(f"{name}: {value!r} does not fit an int{32 if fmt == 'i' else 16} after scaling by {scale:g}")
+    return round(product)
+
+
 def _need(name: str, data: bytes, n: int) -> None:
     if len(data) < n:
         raise ValueError(f"{name} frame too short: {len(data)} bytes, need {n}")
@@ -202,7 +217,8 @@ def decode_status(data: bytes) -> Status:
 
 def encode_status(controller_id: int, s: Status) -> CanMessage:
     return can_id(controller_id, CanPacketId.STATUS), struct.pack(
-        ">ihh", round(s.erpm), round(s.current_a * 10), round(s.duty * 1000))
+        ">ihh", _scaled("erpm", s.erpm, 1, "i"), _scaled("current_a", s.current_a, 10, "h"),
+        _scaled("duty", s.duty, 1000, "h"))
 
 
 def decode_status4(data: bytes) -> Status4:
@@ -213,8 +229,8 @@ def decode_status4(data: bytes) -> Status4:
 
 def encode_status4(controller_id: int, s: Status4) -> CanMessage:
     return can_id(controller_id, CanPacketId.STATUS_4), struct.pack(
-        ">hhhh", round(s.temp_fet_c * 10), round(s.temp_motor_c * 10), round(s.current_in_a * 10),
-        round(s.pid_pos_deg * 50))
+        ">hhhh", _scaled("temp_fet_c", s.temp_fet_c, 10, "h"), _scaled("temp_motor_c", s.temp_motor_c, 10, "h"),
+        _scaled("current_in_a", s.current_in_a, 10, "h"), _scaled("pid_pos_deg", s.pid_pos_deg, 50, "h"))
 
 
 def decode_status5(data: bytes) -> Status5:
@@ -225,4 +241,5 @@ def decode_status5(data: bytes) -> Status5:
 
 def encode_status5(controller_id: int, s: Status5) -> CanMessage:
     # The firmware appends two reserved zero bytes.
-    return can_id(controller_id, CanPacketId.STATUS_5), struct.pack(">ihh", s.tachometer, round(s.v_in_v * 10), 0)
+    return can_id(controller_id, CanPacketId.STATUS_5), struct.pack(
+        ">ihh", _scaled("tachometer", s.tachometer, 1, "i"), _scaled("v_in_v", s.v_in_v, 10, "h"), 0)
