@@ -22,6 +22,7 @@ power-up, and it drifts slowly. RVC mode sends no angular rate: :mod:`drivers.im
 
 from __future__ import annotations
 
+import math
 import struct
 from dataclasses import dataclass
 
@@ -52,10 +53,13 @@ def checksum(body: bytes) -> int:
 
 
 def _to_int16(name: str, value: float, scale: float) -> int:
-    raw = round(value * scale)
-    if not _INT16[0] <= raw <= _INT16[1]:
+    if not isinstance(value, int | float) or isinstance(value, bool) or not math.isfinite(value):
+        # round() raised OverflowError on an infinity (and TypeError on a non-number), not the documented ValueError
+        raise ValueError(f"{name} {value!r} is not a finite number")
+    product = value * scale  # finite values can overflow here too (1e306 m/s^2 in milli-g)
+    if not (math.isfinite(product) and _INT16[0] <= round(product) <= _INT16[1]):
         raise ValueError(f"{name} {value!r} does not fit the RVC frame's int16 (x{scale:g})")
-    return raw
+    return round(product)
 
 
 def encode_frame(index: int, yaw_deg: float, pitch_deg: float = 0.0, roll_deg: float = 0.0,
@@ -66,7 +70,11 @@ def encode_frame(index: int, yaw_deg: float, pitch_deg: float = 0.0, roll_deg: f
         raise ValueError(f"index must be 0..255, got {index}")
     angles = [_to_int16(n, v, 100.0) for n, v in (("yaw_deg", yaw_deg), ("pitch_deg", pitch_deg),
                                                     ("roll_deg", roll_deg))]
-    accel = [_to_int16(f"accel_{a}", v, 1.0 / MG_TO_M_S2) for a, v in zip("xyz", accel_m_s2, strict=False)]
+    if len(accel_m_s2) != 3 or len(reserved) != 3:
+        raise ValueError(f"accel_m_s2 and reserved need 3 values each, got {len(accel_m_s2)} and {len(reserved)}")
+    if not all(isinstance(r, int) and 0 <= r <= 255 for r in reserved):
+        raise ValueError(f"reserved bytes must be 0..255, got {reserved!r}")
+    accel = [_to_int16(f"accel_{a}", v, 1.0 / MG_TO_M_S2) for a, v in zip("xyz", accel_m_s2, strict=True)]
     body = _BODY.pack(index, *angles, *accel, *reserved)
     return HEADER + body + bytes((checksum(body),))
 
