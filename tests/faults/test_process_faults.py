@@ -1,0 +1,190 @@
+"""Fault matrix, group "process": SIGTERM and SIGKILL of a recording daemon.
+
+``driftd run --record`` runs as a child process in **real time**: the simulated car (mock pose, D435i, IMU) with its
+actuator the real serial VESC driver, talking to an emulated VESC served by *this* process on a pty. The emulator
+therefore outlives the daemon and shows what the ESC itself saw last: neutral after SIGTERM, and after SIGKILL the
+firmware's own command time-out releasing the motor. This emulator does not move the child's simulated car (that car
+coasts from its initial drift, so the estimator's vehicle model, fed by the ESC's feedback, is off): the controller
+drifts for about 1.5 s before its spin-out failsafe, and the signal lands after 1 s of driving, while the ESC is
+commanded to spin. Every wait is on the emulator's state or the child's exit, with
+a time-out. Latencies are real time on a shared machine: generous bounds.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+from fault_matrix import Row
+
+from driftd import recschema as rs
+from driftd.recording import read_recording
+from drivers.vesc.emulator import ModelConfig, PtyVescEmulator, VescModel
+from hal.clock import MonotonicClock
+
+pytestmark = pytest.mark.hardware_emulator
+
+NS = 1_000_000_000
+ESC_TIMEOUT_MS = 300.0  # the emulated firmware's command time-out (the VESC's default is 1000 ms)
+
+
+async def until(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
+    """Return as soon as ``cond()`` holds (checked every 5 ms: the emulator's pty is served on this loop)."""
+    loop = asyncio.get_running_loop()
+    end = loop.time() + timeout_s
+    while not cond():
+        if loop.time() > end:
+            pytest.fail(f"timed out after {timeout_s} s waiting for {what}")
+        await asyncio.sleep(0.005)
+
+
+def car_config(tmp: Path, port: str) -> Path:
+    path = tmp / "car.toml"
+    path.write_text(f'''extends = "builtin:sim"
+[telemetry]
+enabled = false
+[controller.supervisor]
+max_consecutive_misses = 25
+[devices.actuator]
+driver = "vesc-serial"
+[devices.actuator.options]
+port = "{port}"
+link_timeout_ms = 400.0
+[estimator]
+vehicle_model = false
+''', encoding="utf-8")
+    return path
+
+
+class Child:
+    """A recording daemon on the emulator; ``drive()`` returns once the ESC has been driven for ``driven_s``."""
+
+    def __init__(self, tmp: Path, timeout_ms: float = 1000.0) -> None:
+        self.emu = PtyVescEmulator(VescModel(ModelConfig(timeout_ms=timeout_ms)), link_path=str(tmp / "vesc"))
+        self.rec = tmp / "run.mcap"
+        self.log = tmp / "daemon.log"
+        self.tmp = tmp
+        self.proc: subprocess.Popen | None = None
+        self.clock = MonotonicClock()
+
+    async def drive(self, driven_s: float = 1.0) -> None:
+        """Start the emulator and the daemon; return while the ESC is driven, ``driven_s`` after its first SET_RPM."""
+        self.emu.start()
+        with self.log.open("w") as err:
+            self.proc = subprocess.Popen(
+                [sys.executable, "-m", "driftd.cli", "run", "--config", str(car_config(self.tmp, self.emu.path)),
+                 "--duration", "60", "--record", str(self.rec)], stdout=subprocess.DEVNULL, stderr=err)
+        m = self.emu.model
+        need_ns = int(driven_s * NS)
+
+        def driven() -> bool:
+            first = m._stamps["SET_RPM"][0] if m.counts["SET_RPM"] else None
+            return (self._alive() and first is not None and m.mode == "rpm" and m.target > 0
+                    and self.clock.now_ns() - first >= need_ns)
+        await until(driven, 30.0, f"{driven_s} s of drive commands at the emulated VESC")
+
+    def _alive(self) -> bool:
+        assert self.proc is not None
+        if self.proc.poll() is not None:
+            pytest.fail(f"daemon exited {self.proc.returncode}: {self.log.read_text()[-2000:]}")
+        return True
+
+    def close(self) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            self.proc.kill()
+            self.proc.wait(10)
+        self.emu.close()
+
+
+def run_async(coro) -> None:
+    asyncio.run(coro)
+
+
+def test_sigterm_while_recording(tmp_path, fault_row):
+    child = Child(tmp_path)
+
+    async def scenario() -> dict:
+        try:
+            await child.drive(1.0)
+            assert child.proc is not None
+            t_term = child.clock.now_ns()
+            child.proc.send_signal(signal.SIGTERM)
+            await until(lambda: child.proc.poll() is not None, 30.0, "the daemon to exit after SIGTERM")
+            return {"t_term": t_term, "t_exit": child.clock.now_ns(), "rc": child.proc.returncode}
+        finally:
+            child.close()
+
+    out: dict = {}
+
+    async def main() -> None:
+        out.update(await scenario())
+
+    run_async(main())
+    assert out["rc"] == 0, child.log.read_text()[-2000:]
+    m = child.emu.model
+    assert m.mode == "current" and m.target == 0.0, "the ESC's last motor command was not neutral"
+    t_neutral = m._stamps["SET_CURRENT"][-1]
+    neutral_ms = (t_neutral - out["t_term"]) / 1e6
+    assert 0 < neutral_ms <= 3000.0
+    rec = read_recording(child.rec)
+    assert rec.complete and rec.end is not None and rec.end["reason"] == "SIGTERM"
+    assert rec.end["dropped"] == "0"
+    ticks = rec.topic(rs.TICK)
+    t_last = max(t["t_ns"] for t in ticks)
+    assert 0 <= out["t_term"] - t_last <= 0.5 * NS or t_last >= out["t_term"]  # recorded up to the stop
+    seqs = [t["seq"] for t in ticks]
+    assert seqs == sorted(seqs) and len(rec.topic(rs.COMMAND)) == len(ticks)  # every tick with its command
+    fault_row(Row("process", "SIGTERM to a recording daemon while the car drives (real VESC driver, emulated ESC)",
+                  "exit 0; neutral is the ESC's last command; the recording is complete (footer, end reason SIGTERM, "
+                  f"0 dropped, {len(ticks)} ticks, readable to the end)",
+                  f"{neutral_ms:.0f} ms from SIGTERM to neutral at the ESC, exit after "
+                  f"{(out['t_exit'] - out['t_term']) / 1e6:.0f} ms (real)", True, True))
+
+
+def test_sigkill_while_recording(tmp_path, fault_row):
+    child = Child(tmp_path, timeout_ms=ESC_TIMEOUT_MS)
+    out: dict = {}
+
+    async def main() -> None:
+        try:
+            await child.drive(1.1)
+            assert child.proc is not None
+            m = child.emu.model
+            m.advance(child.clock.now_ns())
+            out["timeouts_before"] = m.timeouts  # a start-up hiccup may already have timed it out once
+            out["t_kill"] = child.clock.now_ns()
+            os.kill(child.proc.pid, signal.SIGKILL)
+            await until(lambda: child.proc.poll() is not None, 10.0, "the killed daemon to go")
+            out["rc"] = child.proc.returncode
+
+            def released() -> bool:  # the firmware's own time-out, applied at its exact instant by advance()
+                m.advance(child.clock.now_ns())
+                return m.mode == "released"
+            await until(released, 5.0, "the ESC's command time-out")
+            out["last_reset_ns"] = m._last_reset_ns
+        finally:
+            child.close()
+
+    run_async(main())
+    assert out["rc"] == -signal.SIGKILL
+    m = child.emu.model
+    assert m.timeouts == out["timeouts_before"] + 1 and m.timed_out and m.mode == "released" and m.target == 0.0
+    release_ns = out["last_reset_ns"] + int(ESC_TIMEOUT_MS * 1e6)
+    release_ms = (release_ns - out["t_kill"]) / 1e6
+    assert out["last_reset_ns"] <= out["t_kill"] and release_ms <= ESC_TIMEOUT_MS
+    rec = read_recording(child.rec)
+    assert rec.damage is not None and not rec.complete  # cut: no footer
+    ticks = rec.topic(rs.TICK)
+    lost_s = (out["t_kill"] - max(t["t_ns"] for t in ticks)) / NS
+    assert len(ticks) >= 50 and lost_s <= 1.3, f"lost {lost_s:.2f} s before the kill"
+    fault_row(Row("process", "SIGKILL of a recording daemon while the car drives",
+                  f"no final command (cannot be): the ESC's own command time-out ({ESC_TIMEOUT_MS:g} ms here, "
+                  "VESC default 1000 ms) releases the motor; the cut recording reads to its last flushed chunk",
+                  f"motor released {release_ms:.0f} ms after the kill (real); recording ends {lost_s:.2f} s "
+                  "before the kill", False, True))
