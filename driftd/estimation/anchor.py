@@ -125,6 +125,14 @@ class AnchorDetector:
         self._k2 = p.k2_rad_px or 1.0 / c.fx_px
         ox, oy, oz = p.rig.depth_offset_x_m, p.rig.depth_offset_y_m, p.rig.depth_offset_z_m
         self._depth_off = camera_to_heading(ox, oy, oz, p.mount.pitch_rad)
+        # Depth pixel (u, v) at depth z is z * (col_r[u], row_f[v], row_u[v]) in the heading frame (camera_to_heading
+        # of z * ((u - cx) / fx, (v - cy) / fy, 1)), relative to the depth camera.
+        d = p.rig.depth
+        cp, sp = math.cos(p.mount.pitch_rad), math.sin(p.mount.pitch_rad)
+        yr = (np.arange(d.height_px, dtype=np.float64) - d.cy_px) / d.fy_px
+        self._col_r = (np.arange(d.width_px, dtype=np.float64) - d.cx_px) / d.fx_px
+        self._row_f = (yr * sp + cp)[:, None]
+        self._row_u = (-yr * cp + sp)[:, None]
 
     # ---------------------------------------------------------------------------------------------- pipeline
 
@@ -288,33 +296,44 @@ class AnchorDetector:
         v1 = min(round(p.depth_av * v1c + p.depth_bv_px) + 1, d.height_px)
         if u0 >= u1 or v0 >= v1:
             return math.nan, math.inf
+        # On the window as a whole (a few passes over ~5k pixels), selecting points only at the end: the heading-frame
+        # point of pixel (u, v) at depth z is z * (col_r[u], row_f[v], row_u[v]) + the depth origin, separable.
         win = depth[v0:v1, u0:u1]
-        vs, us = np.nonzero(win)
-        if vs.size < p.min_depth_pixels:
+        valid = win != 0
+        if int(np.count_nonzero(valid)) < p.min_depth_pixels:
             return math.nan, math.inf
-        z = win[vs, us].astype(np.float64) * scale_m
-        zmed = _median(z)
+        z = win.astype(np.float64)
+        z *= scale_m
+        zmed = _median(z[valid])
         keep = np.abs(z - zmed) < 0.1 + 0.05 * zmed  # other things in the window (background, a distractor)
-        z, us, vs = z[keep], us[keep] + u0, vs[keep] + v0
-        if z.size < p.min_depth_pixels:
+        keep &= valid
+        n_keep = int(np.count_nonzero(keep))
+        if n_keep < p.min_depth_pixels:
             return math.nan, math.inf
-        xr, yr = (us - d.cx_px) / d.fx_px, (vs - d.cy_px) / d.fy_px
-        pr, pf, pu = camera_to_heading(z * xr, z * yr, z, p.mount.pitch_rad)
-        pr = pr + self._depth_off[0]
-        pf = pf + self._depth_off[1]
-        pu = pu + self._depth_off[2]
-        side = (pu > self._z0) & (pu < self._z1)
-        if int(side.sum()) < p.min_depth_pixels:
+        pu = z * self._row_u[v0:v1]
+        side = pu > self._z0 - self._depth_off[2]
+        side &= pu < self._z1 - self._depth_off[2]
+        side &= keep
+        if int(np.count_nonzero(side)) < p.min_depth_pixels:
             return math.nan, math.inf
+        pr = z * self._col_r[u0:u1]
+        pr += self._depth_off[0]
+        pf = z * self._row_f[v0:v1]
+        pf += self._depth_off[1]
         pr, pf = pr[side], pf[side]
         # Each surface point puts the axis (on the bearing's line) at the range that makes it one radius away.
         er, ef = math.sin(bearing), math.cos(bearing)
         along = pr * er + pf * ef
         lateral = pr * ef - pf * er
-        rng = _median(along + np.sqrt(np.maximum(self._radius ** 2 - lateral ** 2, 0.0)))
-        zm = _median(z)
+        lateral *= lateral
+        np.subtract(self._radius ** 2, lateral, out=lateral)
+        np.maximum(lateral, 0.0, out=lateral)
+        np.sqrt(lateral, out=lateral)
+        along += lateral
+        rng = _median(along)
+        zm = _median(z[keep])
         sigma_px = zm * zm * p.depth_subpixel_px / (d.fx_px * 0.050)
-        var = p.depth_sigma_m ** 2 + sigma_px ** 2 * (math.pi / 2) / z.size
+        var = p.depth_sigma_m ** 2 + sigma_px ** 2 * (math.pi / 2) / n_keep
         return rng, var
 
 

@@ -114,16 +114,20 @@ class _Consts:
         self.rwd = p.drive == "rwd"
 
 
-_cache: _Consts | None = None
+# A few parameter sets are live at once (the world's, the estimator's model of the car, a test's): one cached entry
+# per object, so that alternating between them does not rebuild the constants on every call.
+_cache: dict[int, _Consts] = {}
+_CACHE_MAX = 16
 
 
 def _consts(p: VehicleParams) -> _Consts:
-    global _cache
-    k = _cache
-    if k is None or k.params is not p:
+    k = _cache.get(id(p))
+    if k is None or k.params is not p:  # the entry holds p, so its id cannot be reused while cached
         if not isinstance(p, VehicleParams):
             raise TypeError(f"params must be a VehicleParams, got {type(p).__name__}")
-        k = _cache = _Consts(p)
+        if len(_cache) >= _CACHE_MAX:
+            _cache.clear()
+        k = _cache[id(p)] = _Consts(p)
     return k
 
 
