@@ -4,7 +4,7 @@ Two layers:
 
 - :class:`Fleet` (pure): ``fold(key, payload, recv_ns)`` folds one decoded ``state`` / ``diag`` / ``event`` message
   into the per-car :class:`CarRow`. Anything malformed (not msgpack, not a map, a wrong schema, a field of the wrong
-  type, a key outside ``driftd/<car>/<topic>``) is counted in ``malformed`` and otherwise ignored.
+  type or infinite, a key outside ``driftd/<car>/<topic>``) is counted in ``malformed`` and otherwise ignored.
 - :func:`render` (pure) turns a fleet into text; :func:`main` subscribes (``driftd/<car>/state|diag|event``,
   callbacks append to a bounded deque), folds and redraws several times per second until Ctrl-C.
 
@@ -125,6 +125,8 @@ class Fleet:
             if not _num(v):
                 return False
             nums[k] = float(v)
+            if math.isinf(nums[k]):  # NaN means "not computed this tick"; an infinity is no value any car sends
+                return False
         if not isinstance(msg.get("mode"), str) or not isinstance(msg.get("reason", ""), str):
             return False
         row = self._row(car)
