@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
+import math
 import re
 import sys
 import types
@@ -157,8 +158,15 @@ def _convert(value: Any, tp: Any, path: str, problems: list[str]) -> Any:
         if not isinstance(value, list | tuple):
             problems.append(f"{path}: expected an array, got {type(value).__name__}")
             return _BAD
-        inner = args[0] if args else Any
-        out = [_convert(v, inner, f"{path}[{i}]", problems) for i, v in enumerate(value)]
+        if not args or (len(args) == 2 and args[1] is Ellipsis):
+            inners = [args[0] if args else Any] * len(value)
+        elif len(value) != len(args):
+            problems.append(f"{path}: expected an array of {len(args)} items, got {len(value)}")
+            return _BAD
+        else:
+            inners = list(args)
+        out = [_convert(v, tp_i, f"{path}[{i}]", problems) for i, (v, tp_i) in enumerate(zip(value, inners,
+                                                                                                strict=True))]
         return _BAD if any(v is _BAD for v in out) else tuple(out)
     if dataclasses.is_dataclass(tp):
         if not isinstance(value, dict):
@@ -169,22 +177,30 @@ def _convert(value: Any, tp: Any, path: str, problems: list[str]) -> Any:
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            problems.append(f"{path}: expected a number, got {value!r}")
+            problems.append(f"{path}: expected a number, got {value!r:.80}")
             return _BAD
-        return float(value)
+        try:
+            number = float(value)
+        except OverflowError:  # an integer beyond any float
+            number = math.inf
+        if not math.isfinite(number) and path.endswith("]"):
+            # Scalars are checked against their bounds (which refuse non-finite values); array items have none.
+            problems.append(f"{path}: {value!r} is not a finite number")
+            return _BAD
+        return number
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            problems.append(f"{path}: expected an integer, got {value!r}")
+            problems.append(f"{path}: expected an integer, got {value!r:.80}")
             return _BAD
         return value
     if tp is bool:
         if not isinstance(value, bool):
-            problems.append(f"{path}: expected true or false, got {value!r}")
+            problems.append(f"{path}: expected true or false, got {value!r:.80}")
             return _BAD
         return value
     if tp is str:
         if not isinstance(value, str):
-            problems.append(f"{path}: expected a string, got {value!r}")
+            problems.append(f"{path}: expected a string, got {value!r:.80}")
             return _BAD
         return value
     return value
@@ -233,10 +249,19 @@ def build(cls: Any, table: dict[str, Any], path: str, problems: list[str], base:
     if not ok:
         return _BAD
     try:
-        return dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
-    except (ValueError, TypeError) as exc:
+        obj = dataclasses.replace(base, **kwargs) if base is not None else cls(**kwargs)
+    except (ValueError, TypeError, OverflowError, ArithmeticError) as exc:
         problems.append(f"{path or cls.__name__}: {exc}")
         return _BAD
+    # The component's own cross-field rules (e.g. PidParams.problems, EstimatorParams.problems): without this,
+    # check-config passed a file whose daemon then refused to start.
+    check = getattr(obj, "problems", None)
+    if callable(check):
+        found = check()
+        problems.extend(f"{prefix}{p}" for p in found)
+        if found:
+            return _BAD
+    return obj
 
 
 # ---------------------------------------------------------------------------------------------------- loading
@@ -250,15 +275,8 @@ def default_config_path() -> Path:
 def load(path: str | Path | None = None, overrides: dict[str, Any] | None = None) -> DaemonConfig:
     """Load and validate ``path`` (default: the packaged ``sim.toml``), merging ``overrides`` (a nested dict)."""
     path = Path(path) if path is not None else default_config_path()
-    try:
-        text = path.read_text(encoding="utf-8")
-    except OSError as exc:
-        raise ConfigError([f"{path}: cannot read: {exc.strerror or exc}"]) from exc
-    try:
-        table = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError([f"{path}: not valid TOML: {exc}"]) from exc
-    table = _resolve_extends(table, path, seen=(path.resolve(),))
+    table = _read_toml(path, f"{path}: ")
+    table = _resolve_extends(table, path, seen=(_resolved(path, f"{path}: "),))
     if overrides:
         table = _merge(table, overrides)
     return from_table(table, str(path))
@@ -273,16 +291,63 @@ def _resolve_extends(table: dict[str, Any], path: Path, seen: tuple[Path, ...]) 
     if not isinstance(base_name, str):
         raise ConfigError([f"{path}: extends: expected a file name, got {base_name!r}"])
     base = default_config_path() if base_name == "builtin:sim" else (path.parent / base_name)
-    if base.resolve() in seen:
-        raise ConfigError([f"{path}: extends: {base_name!r} includes itself"])
-    try:
-        base_table = tomllib.loads(base.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ConfigError([f"{path}: extends: cannot read {base}: {exc.strerror or exc}"]) from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError([f"{path}: extends: {base} is not valid TOML: {exc}"]) from exc
-    base_table = _resolve_extends(base_table, base, (*seen, base.resolve()))
+    where = f"{path}: extends: "
+    resolved = _resolved(base, where)
+    if resolved in seen:
+        raise ConfigError([f"{where}{base_name!r} includes itself"])
+    if len(seen) >= MAX_EXTENDS:
+        raise ConfigError([f"{where}more than {MAX_EXTENDS} files deep"])
+    base_table = _read_toml(base, where, base)
+    base_table = _resolve_extends(base_table, base, (*seen, resolved))
     return _merge(base_table, table)
+
+
+MAX_EXTENDS = 16
+MAX_DEPTH = 32  # tables and arrays nested deeper than this are refused (no config needs more than ~5)
+
+
+def _resolved(path: Path, where: str) -> Path:
+    try:
+        return path.resolve()
+    except (OSError, ValueError, RuntimeError) as exc:  # NUL byte, symlink loop, name too long
+        raise ConfigError([f"{where}bad file name {str(path)!r:.200}: {exc}"]) from exc
+
+
+def _read_toml(path: Path, where: str, name: Path | None = None) -> dict[str, Any]:
+    """The TOML table of ``path``; a ConfigError starting with ``where`` for anything unreadable."""
+    label = f"{name} " if name is not None else ""
+    try:
+        text = path.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError([f"{where}cannot read {label}: {exc.strerror or exc}".replace(" : ", ": ")]) from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError([f"{where}{label}is not UTF-8 text (byte {exc.start})"]) from exc
+    except ValueError as exc:  # an embedded NUL in the name
+        raise ConfigError([f"{where}cannot read {label}: {exc}".replace(" : ", ": ")]) from exc
+    try:
+        table = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError([f"{where}{label}not valid TOML: {exc}".replace("} not", "} is not")]) from exc
+    except RecursionError as exc:  # tomllib recurses into nested arrays and inline tables
+        raise ConfigError([f"{where}{label}not valid TOML: nested too deep"]) from exc
+    deep = _too_deep(table, MAX_DEPTH)
+    if deep:
+        raise ConfigError([f"{where}{label}{deep}: nested more than {MAX_DEPTH} levels"])
+    return table
+
+
+def _too_deep(value: Any, depth: int, path: str = "") -> str:
+    """The key path where ``value`` nests deeper than ``depth`` levels, or "" (iterative: never recurses)."""
+    stack = [(value, path, 0)]
+    while stack:
+        v, p, d = stack.pop()
+        if d > depth:
+            return p or "<top>"
+        if isinstance(v, dict):
+            stack.extend((x, f"{p}.{k}" if p else str(k), d + 1) for k, x in v.items())
+        elif isinstance(v, list):
+            stack.extend((x, f"{p}[{i}]", d + 1) for i, x in enumerate(v))
+    return ""
 
 
 def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
