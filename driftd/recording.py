@@ -41,16 +41,23 @@ class Recording:
 
     @property
     def t0_ns(self) -> int:
-        return int(self.meta.get("t0_ns", "0"))
+        return self._meta_int("t0_ns")
 
     @property
     def seed(self) -> int:
-        return int(self.meta.get("seed", "0"))
+        return self._meta_int("seed")
+
+    def _meta_int(self, key: str) -> int:
+        raw = self.meta.get(key, "0")
+        try:
+            return int(raw)
+        except ValueError:  # int() said only "invalid literal": name the file and the field
+            raise RecordingError(f"{self.path}: the driftd metadata's {key} {raw!r:.40} is not an integer") from None
 
     def config_table(self) -> dict[str, Any]:
         try:
             table = json.loads(self.meta["config"])
-        except (KeyError, ValueError) as exc:
+        except (KeyError, ValueError, RecursionError) as exc:
             raise RecordingError(f"{self.path}: the driftd metadata has no readable config ({exc})") from exc
         if not isinstance(table, dict):
             raise RecordingError(f"{self.path}: the recorded config is not a table")
@@ -131,8 +138,9 @@ def read_recording(path: str | Path) -> Recording:
                         raise RecordingError(f"{path}: message on unknown channel {r.channel_id}")
                     try:
                         body = json.loads(r.data)
-                    except ValueError as exc:
-                        raise RecordingError(f"{path}: a {topic} message is not JSON ({exc})") from exc
+                    except (ValueError, RecursionError) as exc:  # RecursionError: arrays nested ~1000 deep
+                        raise RecordingError(f"{path}: a {topic} message is not JSON "
+                                             f"({type(exc).__name__}: {str(exc)[:120]})") from exc
                     if not isinstance(body, dict) or not isinstance(body.get("seq"), int):
                         raise RecordingError(f"{path}: a {topic} message has no integer seq")
                     messages.setdefault(topic, []).append(body)

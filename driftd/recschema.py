@@ -195,7 +195,12 @@ def decode_sample(topic: str, body: dict[str, Any]) -> tuple[int, Any]:
             if v is None:
                 v = math.nan
             elif isinstance(v, int | float) and not isinstance(v, bool):
-                v = float(v)
+                try:
+                    v = float(v)
+                except OverflowError:
+                    v = math.inf
+                if not math.isfinite(v):  # the recorder writes null for non-finite: Infinity/1e999 is not ours
+                    raise FieldError(f"{topic}: field {f.name!r} must be a finite number or null, got {v!r:.40}")
             else:
                 raise FieldError(f"{topic}: field {f.name!r} must be a number or null, got {v!r:.40}")
         kwargs[f.name] = v
