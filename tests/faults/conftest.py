@@ -6,7 +6,7 @@ import dataclasses
 import os
 
 import pytest
-from fault_matrix import ENV, ROWS, Row, write
+from fault_matrix import ENV, KNOWN_BUGS, ROWS, Row, write
 
 
 @pytest.fixture
@@ -15,6 +15,12 @@ def fault_row(request):
         ROWS.append(dataclasses.replace(row, test=request.node.nodeid))
 
     return record
+
+
+def pytest_runtest_logreport(report):
+    """A strict xfail that failed as expected is a known bug: the page lists it (``fault_matrix.KNOWN_BUGS``)."""
+    if report.when == "call" and report.skipped and hasattr(report, "wasxfail"):
+        KNOWN_BUGS.append({"test": report.nodeid, "reason": report.wasxfail.removeprefix("reason: ")})
 
 
 def pytest_sessionfinish(session, exitstatus):

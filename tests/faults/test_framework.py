@@ -18,3 +18,10 @@ def test_the_page_has_one_line_per_row_and_flags_an_unsafe_end():
             asdict(Row("actuator", "VESC unplug", "neutral", "0.4 ms", True, False, "t.py::test_b"))]
     page = render(rows)
     assert page.count("\n| sensors |") == 1 and "| NO | `test_b` |" in page
+
+
+def test_known_bugs_are_listed_under_the_table_but_not_as_a_kept_section():
+    rows = [asdict(Row("sensors", "ZED dropout", "D435i only", "0 s", True, True, "t.py::test_a"))]
+    page = render(rows, [{"test": "t.py::test_bug", "reason": "queue refuses a frame's second fix"}])
+    assert "- `t.py::test_bug`: queue refuses a frame's second fix" in page
+    assert "\n## " not in page  # main() keeps everything from the first "## " as the hand-written part
