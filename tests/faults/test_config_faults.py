@@ -44,6 +44,13 @@ CASES = [
 ]
 
 
+def _named(needle: str) -> str:
+    key = needle.split(":")[0].split(" ")[0]
+    if "." in key:
+        return f"`{key}`"
+    return {"extends": "`extends` and the file", "includes": "`extends` and the file"}.get(key, "the file")
+
+
 @pytest.fixture
 def no_daemon(monkeypatch):
     """Fails the test if ``driftd run`` gets as far as building the daemon (devices, ticks, commands)."""
@@ -77,7 +84,7 @@ def test_a_bad_config_is_refused_with_exit_2_naming_the_key_and_nothing_driven(t
     assert needle in err, err
     assert no_daemon == []  # refused before the daemon existed: no device opened, no tick, no command
     fault_row(Row("config", f"bad config: {fault}",
-                  f"check-config and run exit 2 naming `{needle.split(':')[0]}`; the daemon is never built",
+                  f"check-config and run exit 2 naming {_named(needle)}; the daemon is never built",
                   f"0 ticks (refused at load; check-config {check_ms:.0f} ms real)", True, True))
 
 
