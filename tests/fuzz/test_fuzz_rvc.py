@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 
 from fuzzkit import HOSTILE_NUMBERS, fuzz
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from drivers.imu import rvc
@@ -56,6 +56,10 @@ def test_decode_frame_raises_only_value_error(data):
 @fuzz(200)
 @given(st.integers(-5, 300), NUMBER, st.tuples(NUMBER, NUMBER, NUMBER) | st.lists(NUMBER, max_size=5).map(tuple),
        st.tuples(st.integers(-2, 300), st.integers(0, 255), st.integers(0, 255)))
+@example(0, math.inf, (0.0, 0.0, 9.8), (0, 0, 0))  # round(inf): OverflowError
+@example(0, 0.0, (0.0, 0.0, 1.7629437265654273e306), (0, 0, 0))  # finite, overflows when scaled
+@example(0, 0.0, (), (0, 0, 0))  # wrong length: struct.error
+@example(0, 0.0, (0.0, 0.0, 9.8), (300, 0, 0))  # reserved out of range: struct.error
 def test_encode_frame_round_trips_or_raises_value_error(index, yaw, accel, reserved):
     try:
         data = rvc.encode_frame(index, yaw, 0.0, 0.0, accel, reserved)

@@ -12,7 +12,7 @@ import math
 import struct
 
 from fuzzkit import HOSTILE_NUMBERS, fuzz
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from drivers.vesc import can_protocol as c
@@ -78,6 +78,7 @@ def test_status_decoders_raise_only_value_error_and_give_finite_values(data):
 
 @fuzz(200)
 @given(NUMBER)
+@example(1.797693134862316e305)  # finite, x 1000 overflows: round() raised OverflowError
 def test_command_builders_clamp_finite_numbers_and_refuse_the_rest(x):
     for build in (c.set_rpm, c.set_current, c.set_current_brake):
         try:
@@ -94,6 +95,8 @@ def test_command_builders_clamp_finite_numbers_and_refuse_the_rest(x):
 
 @fuzz(80)
 @given(NUMBER, NUMBER, NUMBER, NUMBER)
+@example(0.0, 0.0, 0.0, 3.595386269724632e306)  # x 50 overflows: round() raised OverflowError
+@example(1e6, 4000.0, 0.0, 0.0)  # out of int16 range: struct.error
 def test_status_encoders_raise_value_error_naming_the_field(a, b, d, e):
     for make, build in ((lambda: c.Status(a, b, d), c.encode_status),
                         (lambda: c.Status4(a, b, d, e), c.encode_status4),

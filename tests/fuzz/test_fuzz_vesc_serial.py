@@ -9,10 +9,9 @@ the reply encoder refuse non-finite and out-of-range values with ValueError. Bud
 from __future__ import annotations
 
 import math
-import time
 
 from fuzzkit import HOSTILE_NUMBERS, fuzz
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
 
 from drivers.vesc import protocol as p
@@ -66,21 +65,30 @@ def test_reset_between_feeds_forgets_the_half_frame(stream, cut):
     assert parser.feed(frame) == [b"\x04hello"]
 
 
-def test_worst_noise_read_byte_by_byte_costs_microseconds_per_byte():
+class CountingParser(p.FrameParser):
+    """Counts the candidate checks (each may CRC up to 512 bytes): the parser's work, independent of the CPU."""
+
+    checks = 0
+
+    def _check(self, i: int) -> tuple[int, int]:
+        self.checks += 1
+        return super()._check(i)
+
+
+class CountingNaive(NaiveParser, CountingParser):
+    pass
+
+
+def test_worst_noise_read_byte_by_byte_costs_a_bounded_number_of_checks_per_byte():
     """Found by fuzzing: a false start pending behind start-byte noise made every 1-byte feed rescan (and re-CRC)
-    the whole buffer: 20 kB took 26 s. Bound it against the same bytes fed in 64-byte reads (a ratio measured in
-    the same run, so the shared CPU does not matter)."""
-    noise = bytes([0x03, 0x01, 0xFF]) + bytes((0x02, 0x03, 0xFF, 0x01)[(i * 7 + i // 5) % 4] for i in range(6000))
-    t0 = time.perf_counter()
-    p.FrameParser().feed(noise)
-    t_bulk = time.perf_counter() - t0
-    parser = p.FrameParser()
-    t0 = time.perf_counter()
+    the whole buffer: 20 kB took 26 s (~1 ms per byte). Counted in checks, so the assert does not time anything."""
+    noise = bytes([0x03, 0x01, 0xFF]) + bytes((0x02, 0x03, 0xFF, 0x01)[(i * 7 + i // 5) % 4] for i in range(3000))
+    fast, slow = CountingParser(), CountingNaive()
     for i in range(len(noise)):
-        parser.feed(noise[i:i + 1])
-    t_bytes = time.perf_counter() - t0
-    assert t_bytes < 40 * t_bulk + 0.5, (t_bytes, t_bulk)  # was ~100x and growing with the length
-    assert len(parser._buf) <= 3 + p.MAX_PAYLOAD + 3
+        assert fast.feed(noise[i:i + 1]) == slow.feed(noise[i:i + 1])
+    assert fast.checks <= 4 * len(noise), fast.checks
+    assert slow.checks > 5 * fast.checks  # what the memo saves (in time: 26 s -> 0.7 s for 20 kB)
+    assert len(fast._buf) <= 3 + p.MAX_PAYLOAD + 3
 
 
 @fuzz(200)
@@ -105,6 +113,7 @@ NUMBER = st.floats() | HOSTILE_NUMBERS | st.integers(-(2**70), 2**70)
 
 @fuzz(200)
 @given(NUMBER)
+@example(1.797693134862316e305)  # finite, but x 1000 overflows: round() raised OverflowError
 def test_builders_take_any_number_or_raise_value_error(x):
     for build in (p.set_rpm, p.set_current, p.set_current_brake, p.set_servo_pos):
         try:
