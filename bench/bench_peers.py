@@ -12,7 +12,8 @@ radius error |r - 1|, centre error; cost also as a ratio to ``resilient_fit`` in
 
 Telemetry: msgpack encoding (``driftd.telemetry.encode``) of one message of each kind (state, diag, event, anchor,
 built by the real builders from a short virtual-time daemon run) against ``json.dumps(...).encode()`` of the same
-dict, best of several rounds, and the payload sizes.
+dict, best of several rounds, and the payload sizes; also the cost of building the dict (``state_message`` runs on
+the control tick, the encoding in the publisher task).
 
 Unless ``--no-existing``: the EKF vs filterpy (bench/bench_ekf.py) and anchor detection vs a naive full-frame
 pipeline (bench/bench_vision.py) run as subprocesses and their ratio lines are quoted.
@@ -172,8 +173,8 @@ def circle_bench(trials: int, seed: int) -> list[dict[str, Any]]:
 
 # ---------------------------------------------------------------------------------------------------- telemetry
 
-def telemetry_messages() -> dict[str, dict[str, Any]]:
-    """One real message body of each kind, from a 4 s virtual-time daemon run (telemetry off, builders called)."""
+def telemetry_messages() -> dict[str, Callable[[], dict[str, Any]]]:
+    """A builder call for each message kind (it returns a real body), from a 4 s virtual-time daemon run."""
     from driftd.config import load
     from driftd.runtime import Daemon
     from driftd.telemetry import anchor_message, event_message, state_message
@@ -192,22 +193,27 @@ def telemetry_messages() -> dict[str, dict[str, Any]]:
                                                                            daemon.world.params.anchors)
     frame = RgbdFrame(truth.t_ns, truth.t_ns + 40_000_000, 1, color, depth)
     fixes = daemon.pipeline.detect_fixes(frame)
-    return {"state": state_message(state), "diag": daemon.diag(), "event": event_message(event),
-            "anchor": anchor_message(frame, fixes)}
+    return {"state": lambda: state_message(state), "diag": daemon.diag, "event": lambda: event_message(event),
+            "anchor": lambda: anchor_message(frame, fixes)}
 
 
 def telemetry_bench(rounds: int = 5, reps: int = 5000) -> list[dict[str, Any]]:
     from driftd.telemetry import SCHEMA, encode
 
     rows = []
-    for topic, body in telemetry_messages().items():
+    for topic, build in telemetry_messages().items():
         t_ns = 123_456_789_000
+        body = build()
 
         def as_json(topic: str = topic, body: dict[str, Any] = body, t_ns: int = t_ns) -> bytes:
             return json.dumps({"schema": SCHEMA, "topic": topic, "t_ns": t_ns, **body}).encode()
 
-        best_mp = best_js = math.inf
+        best_mp = best_js = best_build = math.inf
         for _ in range(rounds):  # interleaved rounds: the load moves both alike
+            tb = time.perf_counter_ns()
+            for _ in range(reps // 5):
+                build()
+            best_build = min(best_build, (time.perf_counter_ns() - tb) / (reps // 5))
             t0 = time.perf_counter_ns()
             for _ in range(reps):
                 encode(topic, t_ns, body)
@@ -217,8 +223,8 @@ def telemetry_bench(rounds: int = 5, reps: int = 5000) -> list[dict[str, Any]]:
             t2 = time.perf_counter_ns()
             best_mp, best_js = min(best_mp, (t1 - t0) / reps), min(best_js, (t2 - t1) / reps)
         rows.append({"group": "telemetry", "topic": topic, "msgpack_us": best_mp / 1e3, "json_us": best_js / 1e3,
-                     "json_vs_msgpack": best_js / best_mp, "msgpack_bytes": len(encode(topic, t_ns, body)),
-                     "json_bytes": len(as_json())})
+                     "json_vs_msgpack": best_js / best_mp, "build_us": best_build / 1e3,
+                     "msgpack_bytes": len(encode(topic, t_ns, body)), "json_bytes": len(as_json())})
     return rows
 
 
@@ -262,11 +268,12 @@ def markdown(rows: list[dict[str, Any]]) -> str:
     tele = [r for r in rows if r["group"] == "telemetry"]
     if tele:
         out.append("\nTelemetry encoding per message (best of 5 rounds of 5000)\n")
-        out.append("| message | msgpack us | json.dumps us | json / msgpack | msgpack bytes | json bytes |")
-        out.append("|---|---|---|---|---|---|")
+        out.append("| message | msgpack us | json.dumps us | json / msgpack | msgpack bytes | json bytes | "
+                   "building the dict us |")
+        out.append("|---|---|---|---|---|---|---|")
         for r in tele:
             out.append(f"| {r['topic']} | {r['msgpack_us']:.2f} | {r['json_us']:.2f} | {r['json_vs_msgpack']:.2f}x | "
-                       f"{r['msgpack_bytes']} | {r['json_bytes']} |")
+                       f"{r['msgpack_bytes']} | {r['json_bytes']} | {r['build_us']:.2f} |")
     ex = [r for r in rows if r["group"] == "existing"]
     if ex:
         out.append("\nExisting peer benches (run by path)\n")

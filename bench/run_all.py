@@ -20,6 +20,7 @@ import argparse
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import tempfile
@@ -40,6 +41,7 @@ class Bench:
     json_out: bool = False  # takes --json PATH (ours): its rows go into the summary table
     long: bool = False
     timeout_s: float = 900.0
+    ratio: tuple[str, str] | None = None  # (regex with the ratio as group 1, figure): quoted in the summary table
 
 
 def benches(long_seconds: float) -> list[Bench]:
@@ -47,8 +49,10 @@ def benches(long_seconds: float) -> list[Bench]:
     return [
         Bench("peers", "bench_peers.py", ("--no-existing",), json_out=True),
         Bench("scaling", "bench_scaling.py", (), json_out=True),
-        Bench("ekf", "bench_ekf.py"),
-        Bench("vision", "bench_vision.py"),
+        Bench("ekf", "bench_ekf.py", ratio=(r"ratio filterpy/driftd: ([0-9.]+)x",
+                                            "EKF predict + update, 11 states: filterpy's cost / driftd's")),
+        Bench("vision", "bench_vision.py", ratio=(r"naive / detect\s+median ([0-9.]+)x",
+                                                  "anchor detection 640x480: naive full-frame cost / driftd's")),
         Bench("sim", "bench_sim.py", ("--repeat", "1")),
         Bench("loop", "bench_loop.py", ("--seconds", "5")),
         Bench("recording", "bench_recording.py", ("--duration", "10", "--rounds", "1")),
@@ -84,6 +88,11 @@ def run_one(b: Bench, tmp: Path) -> tuple[int | None, list[dict[str, Any]]]:
     rows: list[dict[str, Any]] = []
     if b.json_out and code == 0 and out_json.exists():
         rows = [dict(r, command=cmd) for r in json.loads(out_json.read_text())]
+    if b.ratio is not None:
+        m = re.search(b.ratio[0], text)
+        line = next((ln.strip() for ln in text.splitlines() if m and m.group(0) in ln), "(not found in its output)")
+        rows.append({"group": "existing", "figure": b.ratio[1], "ratio": float(m.group(1)) if m else None,
+                     "line": line, "command": cmd})
     return code, rows
 
 
@@ -109,7 +118,8 @@ def table_rows(rows: list[dict[str, Any]]) -> list[tuple[str, str, str, str]]:
         elif g == "telemetry":
             out.append((f"telemetry encode, {r['topic']} message",
                         f"msgpack {r['msgpack_us']:.2f} us, {r['msgpack_bytes']} B; json {r['json_us']:.2f} us, "
-                        f"{r['json_bytes']} B", f"json {_x(r['json_vs_msgpack'])} msgpack's cost", cmd))
+                        f"{r['json_bytes']} B; building the dict {_us(r.get('build_us'))}",
+                        f"json {_x(r['json_vs_msgpack'])} msgpack's cost", cmd))
         elif g == "window":
             out.append((f"radius window N={r['n']}: fit per 100 Hz tick (component / in the daemon)",
                         f"{_us(r['component_fit_us'])} / {_us(r['fit_us'])}; control step {_us(r['control_us'])}",
@@ -119,6 +129,8 @@ def table_rows(rows: list[dict[str, Any]]) -> list[tuple[str, str, str, str]]:
             out.append((f"{r['anchors']} anchor(s): fuse per anchor fix / detect per frame{init}",
                         f"{_us(r['fuse_anchor_us'])} / {_us(r['detect_us'])}",
                         f"{_x(r['fuse_anchor_us_x'])} / {_x(r['detect_us_x'])} 1 anchor's", cmd))
+        elif g == "existing":
+            out.append((r["figure"], r["line"].replace("|", "/"), _x(r["ratio"]), cmd))
         elif g == "cars":
             what = "physics + 60 Hz rendering" if r["render"] else "physics only"
             out.append((f"{r['cars']} car(s) in one process, {what}",
