@@ -20,8 +20,12 @@ neutral; the error is then re-raised for a non-zero exit.
 from __future__ import annotations
 
 import asyncio
+import concurrent.futures
 import contextlib
+import ctypes
 import math
+import os
+import resource
 import sys
 from collections.abc import AsyncIterator, Callable
 from typing import Any
@@ -48,6 +52,7 @@ else:  # pragma: no cover
     from taskgroup import TaskGroup
 
 NS = 1_000_000_000
+MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h>
 
 
 class StartupError(RuntimeError):
@@ -77,6 +82,11 @@ class Daemon:
         self.pipeline: Pipeline | None = None
         self.collector = SummaryCollector()
         self.tick_compute = Histogram()
+        # t_recv_ns of the newest (by t_ns) measurement fused so far, and per command its age when the send returned
+        # (the queue's fusion horizon is most of it: a sample is fused once older than now - horizon_s).
+        self.sensor_to_command = Histogram(bin_ns=10_000, max_ns=2 * NS)
+        self._newest_fused_recv_ns = 0
+        self._detect_executor: concurrent.futures.ThreadPoolExecutor | None = None
         self.ticker: Ticker | None = None
         self.last_command: ActuatorCommand | None = None
         self.commands_sent = 0
@@ -103,7 +113,7 @@ class Daemon:
 
     async def run(self) -> dict[str, Any]:
         wall0 = perf_ns()
-        self._realtime_priority()
+        ru0 = resource.getrusage(resource.RUSAGE_SELF)
         self.t_start_ns = self.clock.now_ns()
         async with contextlib.AsyncExitStack() as stack:
             self.pipeline = Pipeline(self.cfg, self.t_start_ns)
@@ -123,6 +133,7 @@ class Daemon:
                     raise StartupError(str(exc)) from exc
                 stack.callback(self.commands.close)
             await self._open_devices(stack)
+            self._realtime_setup(stack)
             self.log.info("started", car=self.cfg.car.id, simulated=self.cfg.simulated, seed=self.seed,
                           virtual_time=self.clock.virtual)
             tasks: list[asyncio.Task[Any]] = []
@@ -151,7 +162,9 @@ class Daemon:
                     self.notifier.stopping()
                 await self._final_command()
         summary = self.summary()
-        summary["wall_s"] = round((perf_ns() - wall0) / 1e9, 3)
+        wall_ns = perf_ns() - wall0
+        summary["wall_s"] = round(wall_ns / 1e9, 3)
+        summary["process"] = process_block(ru0, resource.getrusage(resource.RUSAGE_SELF), wall_ns)
         self.log.info("stopped", reason=self.stop_reason, mode=summary["mode_final"],
                       commands_sent=self.commands_sent)
         return summary
@@ -174,18 +187,46 @@ class Daemon:
         self.pipeline.command = rec.wrap_command(self.pipeline.command)  # type: ignore[method-assign]
         self.recorder = rec
 
-    def _realtime_priority(self) -> None:
-        """SCHED_FIFO at ``loop.realtime_priority`` (the systemd unit sets it instead; this is for runs by hand)."""
-        prio = self.cfg.loop.realtime_priority
-        if prio <= 0 or self.clock.virtual:
-            return
-        import os
+    def _realtime_setup(self, stack: contextlib.AsyncExitStack) -> None:
+        """Real time only, once the devices are open: ``loop.mlockall``, ``loop.cpu``, ``loop.realtime_priority``.
 
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-            self.log.info("realtime_priority_set", policy="fifo", priority=prio)
-        except (OSError, AttributeError) as exc:  # no CAP_SYS_NICE / RLIMIT_RTPRIO: run on, say so
-            self.log.warning("realtime_priority_refused", priority=prio, error=str(exc))
+        Affinity and SCHED_FIFO are per thread on Linux: they are set on the event loop's thread *after* the devices
+        and Zenoh started theirs, so those keep the default policy and every core. The frame-detection worker is
+        started here on its own executor, back at SCHED_OTHER and off ``loop.cpu``: OpenCV at the loop's priority
+        on the loop's core would delay its wake-ups by a frame's detection (~1 ms). A refusal (no CAP_SYS_NICE,
+        CAP_IPC_LOCK, a CPU not in the cpuset) is logged and the daemon runs on without it.
+        (bench/bench_realtime.py and docs/realtime.md measure each choice.)
+        """
+        if self.clock.virtual:
+            return
+        loop_cfg = self.cfg.loop
+        # Fields the config section may not have yet (driftd/config.py's LoopParams): off unless present.
+        mlock = bool(getattr(loop_cfg, "mlockall", False))
+        cpu = int(getattr(loop_cfg, "cpu", -1))
+        prio = int(loop_cfg.realtime_priority)
+        if mlock:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
+                self.log.info("memory_locked")
+            else:
+                self.log.warning("memory_lock_refused", error=os.strerror(ctypes.get_errno()))
+        if cpu >= 0:
+            try:
+                os.sched_setaffinity(0, {cpu})
+                self.log.info("loop_cpu_set", cpu=cpu)
+            except (OSError, AttributeError) as exc:
+                self.log.warning("loop_cpu_refused", cpu=cpu, error=str(exc))
+                cpu = -1
+        if prio > 0:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+                self.log.info("realtime_priority_set", policy="fifo", priority=prio)
+            except (OSError, AttributeError) as exc:  # no CAP_SYS_NICE / RLIMIT_RTPRIO: run on, say so
+                self.log.warning("realtime_priority_refused", priority=prio, error=str(exc))
+        others = set(range(os.cpu_count() or 1)) - {cpu} if cpu >= 0 else set()
+        self._detect_executor = concurrent.futures.ThreadPoolExecutor(
+            1, thread_name_prefix="driftd-detect", initializer=_worker_thread_setup, initargs=(others,))
+        stack.callback(self._detect_executor.shutdown, wait=False, cancel_futures=True)
 
     async def _open_devices(self, stack: contextlib.AsyncExitStack) -> None:
         faults = FaultSchedule(self.cfg.faults, t0_ns=self.t_start_ns)
@@ -255,7 +296,7 @@ class Daemon:
                 if self.clock.virtual:
                     fixes = detect(frame)
                 else:  # keep the 100 Hz loop free while OpenCV works (it releases the GIL)
-                    fixes = await asyncio.to_thread(detect, frame)
+                    fixes = await asyncio.get_running_loop().run_in_executor(self._detect_executor, detect, frame)
                 for fix in fixes:
                     self._push(fix)
                 if self.telemetry is not None:
@@ -280,6 +321,8 @@ class Daemon:
                 self.recorder.fuse(now, len(ready))
             for m in ready:
                 fuse(m)
+            if ready:  # released in t_ns order: the last is the newest observation of the car in the estimate
+                self._newest_fused_recv_ns = ready[-1].t_recv_ns
             self._pushed.clear()
             due = self.queue.next_due_ns()
             # Wake on a new sample or when the oldest one comes due. A timer that sets the event, not
@@ -302,12 +345,15 @@ class Daemon:
             tick = await ticker.next()
             c0 = perf_ns()
             link_ok = self.link_ok
+            newest_recv_ns = self._newest_fused_recv_ns  # the estimate below is built from these measurements
             step = self.pipeline.control(tick.woke_ns, missed=tick.missed_before, link_ok=link_ok)
             self.tick_compute.add(perf_ns() - c0)
             if self.recorder is not None:
                 self.recorder.tick(step, tick.missed_before, link_ok)
             try:
                 await actuator.send(step.command)
+                if newest_recv_ns:
+                    self.sensor_to_command.add(self.clock.now_ns() - newest_recv_ns)
                 self.commands_sent += 1
                 self.last_command = step.command
                 if not self.link_ok:
@@ -374,8 +420,6 @@ class Daemon:
 
     def diag(self) -> dict[str, Any]:
         """``driftd/<car>/diag`` (1 Hz): per-source counters, loop timing, queue depth, CPU seconds."""
-        import os
-
         assert self.pipeline is not None
         t = os.times()
         lat = self.ticker.lateness.summary_ms() if self.ticker else {}
@@ -409,13 +453,40 @@ class Daemon:
             s["estimate"] = self.collector.estimate_block()
         if self.ticker is not None and self.ticker.ticks:
             rate = self.ticker.rate_hz()
+            compute = self.tick_compute.summary_ms()
+            latency = self.sensor_to_command.summary_ms()
             s["control"] = {
                 "rate_hz": None if rate is None else round(rate, 3),
                 "period_error_p99_ms": self.ticker.lateness.summary_ms()["p99_ms"],
                 "deadline_misses": self.ticker.missed,
-                "tick_compute_p99_ms": self.tick_compute.summary_ms()["p99_ms"],
+                "tick_compute_p50_ms": compute["p50_ms"],
+                "tick_compute_p99_ms": compute["p99_ms"],
+                "sensor_to_command_p50_ms": latency["p50_ms"],
+                "sensor_to_command_p99_ms": latency["p99_ms"],
             }
         return s
 
 
-__all__ = ["Daemon", "DeviceOpenError", "StartupError"]
+def _worker_thread_setup(cpus: set[int]) -> None:
+    """A worker thread of a real-time daemon: the default policy (it inherits the loop thread's SCHED_FIFO), and
+    ``cpus`` (every core but the loop's) when the loop is pinned."""
+    try:
+        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        if cpus:
+            os.sched_setaffinity(0, cpus)
+    except (OSError, AttributeError):  # not permitted or not Linux: the worker runs as it was started
+        pass
+
+
+def process_block(ru0: resource.struct_rusage, ru1: resource.struct_rusage, wall_ns: int) -> dict[str, float | None]:
+    """The summary's ``process`` block: CPU seconds of every thread between two getrusage readings, their share of
+    the wall time (1.0 = one core busy), and the peak resident set (ru_maxrss, KiB on Linux)."""
+    user = ru1.ru_utime - ru0.ru_utime
+    system = ru1.ru_stime - ru0.ru_stime
+    return {"cpu_user_s": round(user, 3), "cpu_system_s": round(system, 3),
+            "cpu_share": round((user + system) / (wall_ns / NS), 4) if wall_ns > 0 else None,
+            "rss_peak_mb": round(ru1.ru_maxrss / 1024.0, 1)}
+
+
+__all__ = ["Daemon", "DeviceOpenError", "StartupError", "process_block"]

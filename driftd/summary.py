@@ -11,10 +11,18 @@ Keys::
                             sideslip_error_mean_rad, centre_offset_m  (truth against the reference)
     estimate                position_error_median_m, radius_error_median_m, sideslip_error_median_rad
                             (estimate against truth)
-    control                 rate_hz, period_error_p99_ms, deadline_misses, tick_compute_p99_ms
+    control                 rate_hz, period_error_p99_ms, deadline_misses, tick_compute_p50_ms, tick_compute_p99_ms,
+                            sensor_to_command_p50_ms, sensor_to_command_p99_ms
     estimator               update_rate_hz, fused, rejected, late (each a map source -> count)
     mode_final              the controller mode when the run ended
     faults                  the failsafe reasons that fired, in order
+    process                 cpu_user_s, cpu_system_s, cpu_share, rss_peak_mb (wall-clock figures, like wall_s)
+
+Control figures: ``period_error`` is each tick's wake-up minus its deadline; ``tick_compute`` is estimate ->
+command (the pipeline's control step, wall clock); ``sensor_to_command`` is, per command sent, the time from the
+``t_recv_ns`` of the newest measurement (by ``t_ns``) fused into the estimate it used to when ``actuator.send``
+returned (daemon clock; most of it is the queue's fusion horizon). ``cpu_share`` is the process's CPU seconds
+(every thread) over the wall seconds of the run: 1.0 = one core busy.
 
 Evaluation window ("after the drift is established"): from ``settle_s`` (config ``run.settle_s``, default 10 s)
 after the controller first entered the ``drift`` mode until the end of the run. Radius error is
@@ -34,6 +42,9 @@ from typing import Any
 import numpy as np
 
 SCHEMA = 1
+CONTROL_KEYS = ("rate_hz", "period_error_p99_ms", "deadline_misses", "tick_compute_p50_ms", "tick_compute_p99_ms",
+                "sensor_to_command_p50_ms", "sensor_to_command_p99_ms")
+PROCESS_KEYS = ("cpu_user_s", "cpu_system_s", "cpu_share", "rss_peak_mb")
 
 
 def wrap(a: float) -> float:
@@ -145,10 +156,11 @@ def empty() -> dict[str, Any]:
         "circles": None,
         "truth": SummaryCollector().truth_block(),
         "estimate": SummaryCollector().estimate_block(),
-        "control": {"rate_hz": None, "period_error_p99_ms": None, "deadline_misses": None, "tick_compute_p99_ms": None},
+        "control": dict.fromkeys(CONTROL_KEYS),
         "estimator": {"update_rate_hz": None, "fused": {}, "rejected": {}, "late": {}},
         "mode_final": None,
         "faults": [],
+        "process": dict.fromkeys(PROCESS_KEYS),
     }
 
 

@@ -40,6 +40,23 @@ def test_empty_summary_has_every_key_null():
     s = empty()
     assert s["schema"] == 1
     assert set(s) == {"schema", "sim_duration_s", "wall_s", "seed", "circles", "truth", "estimate", "control",
-                      "estimator", "mode_final", "faults"}
+                      "estimator", "mode_final", "faults", "process"}
     assert all(v is None for v in s["truth"].values())
     assert "truth.radius_error_median_m" in format_table(s)
+
+
+def test_empty_control_and_process_blocks_list_every_key():
+    s = empty()
+    assert set(s["control"]) == {"rate_hz", "period_error_p99_ms", "deadline_misses", "tick_compute_p50_ms",
+                                 "tick_compute_p99_ms", "sensor_to_command_p50_ms", "sensor_to_command_p99_ms"}
+    assert set(s["process"]) == {"cpu_user_s", "cpu_system_s", "cpu_share", "rss_peak_mb"}
+    assert all(v is None for v in (*s["control"].values(), *s["process"].values()))
+
+
+def test_process_block_is_cpu_seconds_over_wall_seconds():
+    from driftd.runtime import process_block
+
+    ru0 = SimpleNamespace(ru_utime=1.0, ru_stime=0.5, ru_maxrss=0)
+    ru1 = SimpleNamespace(ru_utime=4.0, ru_stime=1.5, ru_maxrss=204_800)
+    p = process_block(ru0, ru1, 10 * 1_000_000_000)  # type: ignore[arg-type]
+    assert p == {"cpu_user_s": 3.0, "cpu_system_s": 1.0, "cpu_share": 0.4, "rss_peak_mb": 200.0}
