@@ -16,6 +16,7 @@ import threading
 from typing import Any
 
 from driftd import logs
+from driftd.telemetry import RECONNECT_RETRY
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7448"
 
@@ -28,6 +29,7 @@ def router_config(listen: list[str], connect: list[str]) -> Any:
     conf.insert_json5("listen/endpoints", json.dumps(listen))
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("connect/retry", RECONNECT_RETRY)  # a peer router that restarts is found again within ~1 s
     return conf
 
 

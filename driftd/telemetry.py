@@ -6,7 +6,10 @@ a slow subscriber never blocks the daemon. Every message carries ``schema`` (the
 ``t_ns``. Topics and fields: docs/telemetry.md.
 
 Sessions are opened from :class:`driftd.config.TelemetryParams`: explicit listen/connect endpoints, multicast
-scouting off unless the config turns it on.
+scouting off unless the config turns it on. A connect endpoint that goes away (a router restarted) is retried every
+0.25 s, doubling up to :data:`RECONNECT_MAX_MS`: with zenoh's default back-off (1 s doubling to 4 s) on both ends, a
+car and its watchers stayed dark for 1.4-2.7 s after their router was back, with it on both ends for ~10-300 ms
+(tests/faults/test_bus_faults.py).
 """
 
 from __future__ import annotations
@@ -23,6 +26,12 @@ from driftd.config import TelemetryParams
 
 SCHEMA = 1
 TOPICS = ("state", "diag", "event", "anchor")
+RECONNECT_INIT_MS = 250
+RECONNECT_MAX_MS = 1000
+RECONNECT_RETRY = json.dumps({"period_init_ms": RECONNECT_INIT_MS, "period_max_ms": RECONNECT_MAX_MS,
+                              "period_increase_factor": 2})
+"""zenoh's ``connect/retry`` for every long-lived session (car, router, dashboards): both ends of a link retry, so
+both need it for a quick resume."""
 
 
 def zenoh_config(params: TelemetryParams, mode: str | None = None, listen: tuple[str, ...] | None = None,
@@ -35,6 +44,7 @@ def zenoh_config(params: TelemetryParams, mode: str | None = None, listen: tuple
     conf.insert_json5("listen/endpoints", json.dumps(list(params.listen if listen is None else listen)))
     conf.insert_json5("connect/endpoints", json.dumps(list(params.connect if connect is None else connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(params.multicast_scouting))
+    conf.insert_json5("connect/retry", RECONNECT_RETRY)
     return conf
 
 

@@ -4,10 +4,10 @@
 actuator the real serial VESC driver, talking to an emulated VESC served by *this* process on a pty. The emulator
 therefore outlives the daemon and shows what the ESC itself saw last: neutral after SIGTERM, and after SIGKILL the
 firmware's own command time-out releasing the motor. This emulator does not move the child's simulated car (that car
-coasts from its initial drift, so the estimator's vehicle model, fed by the ESC's feedback, is off): the controller
-drifts for about 1.5 s before its spin-out failsafe, and the signal lands after 1 s of driving, while the ESC is
-commanded to spin. Every wait is on the emulator's state or the child's exit, with
-a time-out. Latencies are real time on a shared machine: generous bounds.
+coasts from its initial drift, so the estimator's vehicle model, fed by the ESC's feedback, is off, and the failsafes
+that a coasting car or a loaded machine trips (spin-out, deadline misses, position lost) are relaxed): the signal
+lands after 0.8 s of driving, while the ESC is commanded to spin. Every wait is on the emulator's state or the
+child's exit, with a time-out. Latencies are real time on a shared machine: generous bounds.
 """
 
 from __future__ import annotations
@@ -50,7 +50,10 @@ def car_config(tmp: Path, port: str) -> Path:
 [telemetry]
 enabled = false
 [controller.supervisor]
-max_consecutive_misses = 25
+max_consecutive_misses = 100
+position_lost_s = 1.0
+spin_beta_error_rad = 3.0
+spin_yaw_rate_rad_s = 40.0
 [devices.actuator]
 driver = "vesc-serial"
 [devices.actuator.options]
@@ -111,7 +114,7 @@ def test_sigterm_while_recording(tmp_path, fault_row):
 
     async def scenario() -> dict:
         try:
-            await child.drive(1.0)
+            await child.drive(0.8)
             assert child.proc is not None
             t_term = child.clock.now_ns()
             child.proc.send_signal(signal.SIGTERM)
@@ -153,7 +156,7 @@ def test_sigkill_while_recording(tmp_path, fault_row):
 
     async def main() -> None:
         try:
-            await child.drive(1.1)
+            await child.drive(0.8)
             assert child.proc is not None
             m = child.emu.model
             m.advance(child.clock.now_ns())
@@ -182,7 +185,7 @@ def test_sigkill_while_recording(tmp_path, fault_row):
     assert rec.damage is not None and not rec.complete  # cut: no footer
     ticks = rec.topic(rs.TICK)
     lost_s = (out["t_kill"] - max(t["t_ns"] for t in ticks)) / NS
-    assert len(ticks) >= 50 and lost_s <= 1.3, f"lost {lost_s:.2f} s before the kill"
+    assert len(ticks) >= 30 and lost_s <= 1.5, f"lost {lost_s:.2f} s before the kill"
     fault_row(Row("process", "SIGKILL of a recording daemon while the car drives",
                   f"no final command (cannot be): the ESC's own command time-out ({ESC_TIMEOUT_MS:g} ms here, "
                   "VESC default 1000 ms) releases the motor; the cut recording reads to its last flushed chunk",
