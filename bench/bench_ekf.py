@@ -7,12 +7,24 @@ filter algebra (prediction, S, gain, Joseph update). Also: EstimatorCore.fuse pe
 bookkeeping, gating, the 100 Hz radius and sideslip taps) and the resilient circle fit at N = 150.
 
     /work/venv/bin/python bench/bench_ekf.py          (needs filterpy: pip install filterpy)
+
+The daemon's configuration (``vehicle_model = true``: 5 tyre-model calls per prediction step) is measured apart:
+``EstimatorCore.fuse`` and ``estimate`` on the same synthetic drift plus 50 Hz actuator feedback at the drift
+equilibrium, with the sim.toml ``[estimator]`` table. ``--baseline DIR`` runs that part also on another checkout
+(``git worktree add DIR <commit>``; DIR holds ``driftd/`` and ``hal/``), alternating the two in subprocesses so that
+both are measured in the same minute, and prints the ratios::
+
+    /work/venv/bin/python bench/bench_ekf.py --vehicle-only --baseline /tmp/base
 """
 
 from __future__ import annotations
 
+import argparse
+import json
 import logging
+import os
 import pathlib
+import subprocess
 import sys
 import time
 
@@ -82,7 +94,72 @@ def run_filterpy(core, seq, t0, x0, P0):
     return time.perf_counter() - start, f.x.copy()
 
 
+def vehicle_model_costs(repeats: int = 3) -> dict[str, float]:
+    """us per fuse() and per estimate() 80 ms ahead, with the daemon's [estimator] (vehicle model on).
+
+    CPU time of this process (``time.process_time``), not wall time: the machine is shared, and a wall clock
+    charges this process for the time others ran."""
+    from driftd.config import load
+    from hal.samples import ActuatorFeedback
+    from hal.sim.equilibrium import solve_equilibrium
+
+    params = load(None, {"telemetry": {"enabled": False}}).component("estimator")
+    eq = solve_equilibrium(params.vehicle, 1.0, -1.4, 1)
+    run = generate(SynthConfig(duration_s=10.0, seed=1, speed_m_s=eq.speed_m_s))
+    fb = [ActuatorFeedback(t, t, eq.omega_ff_rad_s, eq.delta_ff_rad) for t in range(0, 10_000_000_000, 20_000_000)]
+    meas = sorted([*run.measurements, *fb], key=lambda m: m.t_ns)
+    best_fuse = best_est = np.inf
+    for _ in range(repeats):
+        c = EstimatorCore(params)
+        start = time.process_time()
+        for m in meas:
+            c.fuse(m)
+        best_fuse = min(best_fuse, (time.process_time() - start) / len(meas))
+        start = time.process_time()
+        for k in range(500):
+            c.estimate(c.t_ns + 80_000_000 + k)
+        best_est = min(best_est, (time.process_time() - start) / 500)
+    assert c.actuator is not None and c.actuator.ready and c.initialised
+    return {"fuse_us": best_fuse * 1e6, "estimate_us": best_est * 1e6}
+
+
+def compare_vehicle(baseline: str | None, rounds: int = 3) -> None:
+    """The vehicle-model costs of this tree (and of ``baseline``), alternating subprocesses, best of ``rounds``."""
+    here = pathlib.Path(__file__).resolve()
+    trees = {"this tree": str(here.parents[1])}
+    if baseline:
+        trees["baseline"] = str(pathlib.Path(baseline).resolve())
+    best: dict[str, dict[str, float]] = {}
+    for _ in range(rounds):
+        for name, root in trees.items():
+            env = dict(os.environ, PYTHONPATH=root)
+            out = subprocess.run([sys.executable, str(here), "--vehicle-json"], env=env, capture_output=True,
+                                 text=True, check=True, cwd=root).stdout
+            r = json.loads(out.strip().splitlines()[-1])
+            b = best.setdefault(name, r)
+            for k, v in r.items():
+                b[k] = min(b[k], v)
+    for name, r in best.items():
+        print(f"vehicle model ({name}): EstimatorCore.fuse {r['fuse_us']:.1f} us per measurement, "
+              f"estimate() 80 ms ahead {r['estimate_us']:.1f} us")
+    if baseline:
+        a, b = best["baseline"], best["this tree"]
+        print(f"  ratio baseline/this tree: fuse {a['fuse_us'] / b['fuse_us']:.2f}x, "
+              f"estimate {a['estimate_us'] / b['estimate_us']:.2f}x")
+
+
 def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--vehicle-only", action="store_true", help="only the vehicle-model fuse/estimate costs")
+    ap.add_argument("--baseline", help="another checkout (driftd/, hal/) to measure in the same run")
+    ap.add_argument("--vehicle-json", action="store_true", help=argparse.SUPPRESS)  # the subprocess mode
+    args = ap.parse_args()
+    if args.vehicle_json:
+        print(json.dumps(vehicle_model_costs()))
+        return
+    compare_vehicle(args.baseline)
+    if args.vehicle_only:
+        return
     run = generate(SynthConfig(duration_s=20.0, seed=1))
     meas = run.measurements
     core = EstimatorCore()

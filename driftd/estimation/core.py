@@ -390,14 +390,19 @@ class EstimatorCore:
         if not self.initialised or self.t_ns is None:
             return Estimate(now_ns, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, valid=False)
         x, P, t = self.ekf.x, self.ekf.P, self.t_ns
-        beta_fused = self.model.outputs(x, P, self.mem, t).beta_rad
+        resilient = self.p.beta_source == "resilient" and math.isfinite(self.sideslip.beta_rad)
+        beta_fused = self.model.outputs(x, P, self.mem, t).beta_rad if resilient else _NAN
         u = self.actuator.copy() if self.actuator is not None else None
         if u is not None:
             self.model.u = u  # the last input held to now (the newer feedback is still in the queue)
+        first = True
         while t < now_ns:
             step = min(self._step_ns, now_ns - t)
             dt = step * 1e-9
-            x_new = self.model.transition(x, dt, self._F)
+            # After the first step the tyre model's Jacobian is reused (1 model call per step instead of 5): over
+            # the ~80 ms horizon it changes little, and it only enters the reported variances, not the state.
+            x_new = self.model.transition(x, dt, self._F, reuse_jacobian=not first)
+            first = False
             self.model.noise(x, dt, self._Q)
             P = self._F @ P @ self._F.T + self._Q
             x = x_new
@@ -408,7 +413,7 @@ class EstimatorCore:
             self.model.u = self.actuator
         o = self.model.outputs(x, P, self.mem, t)
         beta = o.beta_rad
-        if self.p.beta_source == "resilient" and math.isfinite(self.sideslip.beta_rad):
+        if resilient:
             # the resilient value is at the fused time: carry it across the horizon by the model's predicted change
             # (the sideslip-rate state), not as a constant - holding it adds the whole horizon to beta's lag.
             beta = wrap(self.sideslip.beta_rad + wrap(o.beta_rad - beta_fused))

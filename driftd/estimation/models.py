@@ -34,11 +34,19 @@ import numpy as np
 
 from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi, wrap
 from driftd.estimation.params import EstimatorParams
-from driftd.estimation.vehicle_input import ActuatorInput, ground_accel_jacobian
+from driftd.estimation.vehicle_input import (
+    ActuatorInput,
+    ground_accel_at,
+    ground_accel_jacobian_rows,
+    model_constants,
+)
 from driftd.estimation.zed_frame import ZedFrame
 from hal.samples import AnchorFix, PoseSample
 
-X, Y, VX, VY, PSI, W, BG, DX, DY, DA, BR = range(11)
+X, Y, VX, VY, PSI, W, BG, DX, DY, DA, BR, BA = range(12)
+_EYE6 = np.eye(W + 1)
+_EYE6x2 = _EYE6[:, X:VX]  # columns x, y of the identity on the rows x..w
+_Q_DIAG = tuple(i * (BA + 2) for i in (BG, DX, DY, DA, BR, BA))  # flat indices of Q's random-walk diagonal
 
 
 @dataclass(slots=True)
@@ -109,7 +117,7 @@ class DriftModel:
     (y, H, R) with y the wrapped innovation, or None when the measurement cannot be formed."""
 
     name = "drift"
-    n = 11
+    n = 12
     fuses_imu = True  # gyro and heading are EKF measurements
 
     def __init__(self, p: EstimatorParams) -> None:
@@ -130,12 +138,19 @@ class DriftModel:
         self._R_anchor = np.zeros((2, 2))
         # vehicle_model: the actuator input of the step being predicted (set by the core; None = kinematic turn)
         self.u: ActuatorInput | None = None
+        self._vk = model_constants(p.vehicle) if p.vehicle_model else None
+        self._last_jac: tuple[tuple[float, ...], ...] | None = None  # the tyre model's last Jacobian rows
 
     # -- process ---------------------------------------------------------------------------------------------
-    def transition(self, x: np.ndarray, dt: float, F: np.ndarray) -> np.ndarray:
+    def transition(self, x: np.ndarray, dt: float, F: np.ndarray, reuse_jacobian: bool = False) -> np.ndarray:
+        """The predicted state after ``dt`` s; fills F (the Jacobian) for that step.
+
+        ``reuse_jacobian``: in the vehicle branch, take the tyre model's Jacobian from the previous vehicle step
+        instead of 4 more model calls (F's kinematic terms are still exact for this step). Only the output
+        predictor uses it, for the covariance it reports: the predicted state is the same either way."""
         u = self.u
         if u is not None and u.ready and math.hypot(x[VX], x[VY]) > 0.3:
-            return self._transition_vehicle(x, dt, F, u)
+            return self._transition_vehicle(x, dt, F, u, reuse_jacobian)
         vx, vy, w = x[VX], x[VY], x[W] + x[BR]  # w here: the velocity's turn rate theta'
         wdt = w * dt
         c, s = math.cos(wdt), math.sin(wdt)
@@ -145,7 +160,7 @@ class DriftModel:
         out[Y] = x[Y] + vy * dt + h * w * vx
         out[VX] = c * vx - s * vy
         out[VY] = s * vx + c * vy
-        F[X : W + 1, X : W + 1] = np.eye(W + 1)  # the vehicle branch writes more of this block
+        F[X : W + 1, X : W + 1] = _EYE6  # the vehicle branch writes more of this block
         F[X, VX] = dt
         F[X, VY] = -h * w
         F[X, W] = -h * vy
@@ -163,13 +178,22 @@ class DriftModel:
         F[PSI, W] = dt
         return out
 
-    def _transition_vehicle(self, x: np.ndarray, dt: float, F: np.ndarray, u: ActuatorInput) -> np.ndarray:
+    def _transition_vehicle(
+        self, x: np.ndarray, dt: float, F: np.ndarray, u: ActuatorInput, reuse_jacobian: bool = False
+    ) -> np.ndarray:
         """The tyre forces at the actuator input accelerate the car; br stays as the model's turn-rate error::
 
             v+ = R(br dt) v + a dt,  p+ = p + v dt + dt^2/2 (a + br (-vy, vx)),  w+ = w + w' dt,  psi+ = psi + w dt
         """
         vx, vy, psi, w, br = x[VX], x[VY], x[PSI], x[W], x[BR]
-        (ax, ay, dw), J = ground_accel_jacobian(vx, vy, psi, w, u.servo_rad, u.wheel_rad_s, self.p.vehicle)
+        if reuse_jacobian and self._last_jac is not None:
+            ax, ay, dw = ground_accel_at(vx, vy, psi, w, u.servo_rad, u.wheel_rad_s, self.p.vehicle, self._vk)
+            J0, J1, J2 = self._last_jac
+        else:
+            (ax, ay, dw), jac = ground_accel_jacobian_rows(
+                vx, vy, psi, w, u.servo_rad, u.wheel_rad_s, self.p.vehicle, self._vk
+            )
+            J0, J1, J2 = self._last_jac = jac
         bdt = br * dt
         c, s = math.cos(bdt), math.sin(bdt)
         h = 0.5 * dt * dt
@@ -180,26 +204,18 @@ class DriftModel:
         out[VY] = s * vx + c * vy + ay * dt
         out[PSI] = wrap(psi + w * dt + h * dw)
         out[W] = w + dw * dt
-        F[X : W + 1, X : W + 1] = np.eye(W + 1)
-        cols = (VX, VY, PSI, W)
-        for j, col in enumerate(cols):
-            F[X, col] = h * J[0, j]
-            F[Y, col] = h * J[1, j]
-            F[VX, col] = dt * J[0, j]
-            F[VY, col] = dt * J[1, j]
-            F[PSI, col] = h * J[2, j]
-            F[W, col] = dt * J[2, j]
-        F[X, VX] += dt
-        F[X, VY] -= h * br
-        F[Y, VX] += h * br
-        F[Y, VY] += dt
-        F[VX, VX] += c
-        F[VX, VY] -= s
-        F[VY, VX] += s
-        F[VY, VY] += c
-        F[PSI, PSI] += 1.0
-        F[PSI, W] += dt
-        F[W, W] += 1.0
+        # F rows X..W: the identity on (x, y), then the model's Jacobian on (vx, vy, psi, w) scaled by h or dt plus
+        # the kinematic terms; one block write (the same float operations as entry by entry, so bit-identical)
+        hbr = h * br
+        F[X : W + 1, X:VX] = _EYE6x2
+        F[X : W + 1, VX : W + 1] = (
+            (h * J0[0] + dt, h * J0[1] - hbr, h * J0[2], h * J0[3]),
+            (h * J1[0] + hbr, h * J1[1] + dt, h * J1[2], h * J1[3]),
+            (dt * J0[0] + c, dt * J0[1] - s, dt * J0[2], dt * J0[3]),
+            (dt * J1[0] + s, dt * J1[1] + c, dt * J1[2], dt * J1[3]),
+            (h * J2[0], h * J2[1], h * J2[2] + 1.0, h * J2[3] + dt),
+            (dt * J2[0], dt * J2[1], dt * J2[2], dt * J2[3] + 1.0),
+        )
         F[X, BR] = -h * vy
         F[Y, BR] = h * vx
         F[VX, BR] = dt * (-s * vx - c * vy)
@@ -227,15 +243,27 @@ class DriftModel:
         qyy = qa * uy * uy + qc * ux * ux
         qxy = (qa - qc) * ux * uy
         d1, d2, d3 = dt, 0.5 * dt * dt, dt * dt * dt / 3.0
-        Q[X, X], Q[X, Y], Q[Y, X], Q[Y, Y] = qxx * d3, qxy * d3, qxy * d3, qyy * d3
-        Q[X, VX], Q[X, VY], Q[Y, VX], Q[Y, VY] = qxx * d2, qxy * d2, qxy * d2, qyy * d2
-        Q[VX, X], Q[VY, X], Q[VX, Y], Q[VY, Y] = qxx * d2, qxy * d2, qxy * d2, qyy * d2
-        Q[VX, VX], Q[VX, VY], Q[VY, VX], Q[VY, VY] = qxx * d1, qxy * d1, qxy * d1, qyy * d1
-        Q[PSI, PSI], Q[PSI, W], Q[W, PSI], Q[W, W] = qw * d3, qw * d2, qw * d2, qw * d1
-        Q[BG, BG] = p.q_gyro_bias_rad2_s * dt
-        Q[DX, DX] = Q[DY, DY] = p.q_zed_xy_m2_s * dt
-        Q[DA, DA] = p.q_zed_yaw_rad2_s * dt
-        Q[BR, BR] = p.q_beta_rate_rad2_s3 * dt
+        # block writes instead of ~45 element writes (numpy's per-element cost dominates at this size)
+        a, b, e = qxx * d2, qxy * d2, qyy * d2
+        Q[X : VY + 1, X : VY + 1] = (
+            (qxx * d3, qxy * d3, a, b),
+            (qxy * d3, qyy * d3, b, e),
+            (a, b, qxx * d1, qxy * d1),
+            (b, e, qxy * d1, qyy * d1),
+        )
+        Q[PSI : W + 1, PSI : W + 1] = ((qw * d3, qw * d2), (qw * d2, qw * d1))
+        zq = p.q_zed_xy_m2_s * dt
+        Q.put(
+            _Q_DIAG,
+            (
+                p.q_gyro_bias_rad2_s * dt,
+                zq,
+                zq,
+                p.q_zed_yaw_rad2_s * dt,
+                p.q_beta_rate_rad2_s3 * dt,
+                p.q_anchor_range_bias_m2_s * dt,
+            ),
+        )
 
     # -- initialisation --------------------------------------------------------------------------------------
     def initial(self, f: InitFix) -> tuple[np.ndarray, np.ndarray]:
@@ -250,6 +278,9 @@ class DriftModel:
         P[DX, DX] = P[DY, DY] = 1.0  # unobserved until the ZED frame is set (on_zed_frame)
         P[DA, DA] = 0.1
         P[BR, BR] = 0.3**2
+        # The range bias is observable only against the ZED's rigid trajectory shape: without the ZED it would
+        # wander on the vehicle model's errors (measured: D435i-only radius error 1.17 -> 1.28 mm), so it stays 0.
+        P[BA, BA] = self.p.anchor_range_bias_std_m**2 if self.p.use_zed else 0.0
         return x, P
 
     def on_zed_frame(self, x: np.ndarray, P: np.ndarray) -> None:
@@ -326,10 +357,11 @@ class DriftModel:
         H[0, PSI] = -(gr_x * sx + gr_y * sy)
         H[1, X], H[1, Y] = -gb_x, -gb_y
         H[1, PSI] = 1.0 - (gb_x * sx + gb_y * sy)
+        H[0, BA] = 1.0
         R = self._R_anchor
         R[0, 0] = max(fix.range_var_m2, self.p.anchor_range_std_min_m**2)
         R[1, 1] = max(fix.bearing_var_rad2, self.p.anchor_bearing_std_min_rad**2)
-        return np.array([fix.range_m - rng, wrap(fix.bearing_rad - brg)]), H, R
+        return np.array([fix.range_m - rng - x[BA], wrap(fix.bearing_rad - brg)]), H, R
 
     # -- outputs ---------------------------------------------------------------------------------------------
     def outputs(self, x: np.ndarray, P: np.ndarray, mem: SensorMemory, t_ns: int) -> Outputs:

@@ -46,7 +46,7 @@ class PaperModel:
         self._H_pos[0, X] = 1.0
         self._H_pos[1, Y] = 1.0
 
-    def transition(self, x: np.ndarray, dt: float, F: np.ndarray) -> np.ndarray:
+    def transition(self, x: np.ndarray, dt: float, F: np.ndarray, reuse_jacobian: bool = False) -> np.ndarray:
         th, v = x[TH], x[V]
         c, s = math.cos(th), math.sin(th)
         out = x.copy()

@@ -63,6 +63,14 @@ class EstimatorParams:
     )
     q_model_accel_m2_s3: float = param(0.05, gt=0.0, doc="vehicle_model: acceleration noise (model error)")
     q_model_yaw_accel_rad2_s3: float = param(1.0, gt=0.0, doc="vehicle_model: yaw acceleration noise (model error)")
+    anchor_range_bias_std_m: float = param(
+        0.0,
+        ge=0.0,
+        le=1.0,
+        doc="drift model: prior std of the anchor range bias state (a slowly varying offset of every fix's range, "
+        "observed through the ZED's trajectory shape); 0 keeps it at 0",
+    )
+    q_anchor_range_bias_m2_s: float = param(0.0, ge=0.0, doc="drift model: anchor range bias random walk")
     q_zed_xy_m2_s: float = param(2e-5, ge=0.0, doc="drift model: ZED frame translation random walk")
     q_zed_yaw_rad2_s: float = param(2e-6, ge=0.0, doc="drift model: ZED frame rotation random walk")
     gate_prob_zed: float = param(0.9999, gt=0.5, lt=1.0, doc="NIS gate acceptance probability, ZED")

@@ -8,8 +8,9 @@ show it, so the cross-track process noise can be small without lag.
 Contract:
 - :func:`ground_accel` returns (ax, ay) m/s^2 (ground, inertial acceleration of the CG) and the yaw acceleration
   rad/s^2 for ground velocity (vx, vy) m/s, heading psi rad, yaw rate w rad/s, actual steering rad (positive left)
-  and wheel speed rad/s, through ``hal.sim.vehicle.body_accelerations`` (the simulator's model; on the car the same
-  model with calibrated :class:`~hal.sim.vehicle.VehicleParams`).
+  and wheel speed rad/s, through the simulator's tyre model (``hal.sim.vehicle``: ``_accel``, the function behind
+  ``body_accelerations``, called directly for speed; on the car the same model with calibrated
+  :class:`~hal.sim.vehicle.VehicleParams`).
 - :func:`ground_accel_jacobian` adds the 3 x 4 Jacobian on (vx, vy, psi, w) by forward differences.
 - :class:`ActuatorInput` holds the last steering command and wheel speed and the servo's first-order lag
   (``servo_tau_s``): the feedback reports the *command*, the tyres see the lagged angle.
@@ -21,7 +22,7 @@ import math
 
 import numpy as np
 
-from hal.sim.vehicle import VehicleParams, body_accelerations
+from hal.sim.vehicle import VehicleParams, _accel, _consts
 
 _EPS = (1e-4, 1e-4, 1e-5, 1e-5)  # forward-difference steps on vx, vy (m/s), psi (rad), w (rad/s)
 
@@ -30,10 +31,23 @@ def ground_accel(
     vx: float, vy: float, psi: float, w: float, steer_rad: float, wheel_rad_s: float, vp: VehicleParams
 ) -> tuple[float, float, float]:
     """(ax, ay, yaw accel): the CG's inertial acceleration in ground axes and d(yaw rate)/dt."""
+    return _ground_accel(_consts(vp), vx, vy, psi, w, steer_rad, wheel_rad_s)
+
+
+def _ground_accel(
+    k: object, vx: float, vy: float, psi: float, w: float, steer_rad: float, wheel_rad_s: float
+) -> tuple[float, float, float]:
+    """:func:`ground_accel` on the simulator's cached constants ``k`` (``hal.sim.vehicle._consts``).
+
+    Why not ``body_accelerations``: it only swaps axes around ``_accel`` and looks the constants up on every call;
+    the estimator makes 5 of these calls per prediction step (the Jacobian), ~1000 steps a second. The arithmetic
+    is the same operations in the same order, so the result is bit-identical."""
     c, s = math.cos(psi), math.sin(psi)
     v_fwd = vx * c + vy * s
     v_right = vx * s - vy * c
-    dvr, dvf, dr = body_accelerations(v_right, v_fwd, w, steer_rad, wheel_rad_s, vp)
+    # _accel is x-forward / y-left: (dv_fwd, -dv_right, dr)
+    dvf, dvl, dr = _accel(k, v_fwd, -v_right, w, steer_rad, wheel_rad_s)
+    dvr = -dvl
     # body components rotate with the car: the inertial acceleration adds w x v
     a_fwd = dvf + w * v_right
     a_right = dvr - w * v_fwd
@@ -44,17 +58,45 @@ def ground_accel_jacobian(
     vx: float, vy: float, psi: float, w: float, steer_rad: float, wheel_rad_s: float, vp: VehicleParams
 ) -> tuple[tuple[float, float, float], np.ndarray]:
     """:func:`ground_accel` and its Jacobian (3 x 4, rows ax, ay, dr; columns vx, vy, psi, w)."""
-    g0 = ground_accel(vx, vy, psi, w, steer_rad, wheel_rad_s, vp)
-    J = np.empty((3, 4))
-    args = [vx, vy, psi, w]
-    for j, eps in enumerate(_EPS):
-        a = list(args)
-        a[j] += eps
-        g = ground_accel(a[0], a[1], a[2], a[3], steer_rad, wheel_rad_s, vp)
-        J[0, j] = (g[0] - g0[0]) / eps
-        J[1, j] = (g[1] - g0[1]) / eps
-        J[2, j] = (g[2] - g0[2]) / eps
-    return g0, J
+    g0, rows = ground_accel_jacobian_rows(vx, vy, psi, w, steer_rad, wheel_rad_s, vp)
+    return g0, np.array(rows)
+
+
+def model_constants(vp: VehicleParams) -> object:
+    """The simulator's derived constants of ``vp``, for :func:`ground_accel_jacobian_rows` (the model keeps them:
+    ``hal.sim.vehicle`` caches only a few parameter sets, and the world's alternate with the estimator's)."""
+    return _consts(vp)
+
+
+def ground_accel_at(
+    vx: float, vy: float, psi: float, w: float, steer_rad: float, wheel_rad_s: float, vp: VehicleParams,
+    k: object = None,
+) -> tuple[float, float, float]:
+    """:func:`ground_accel` with the constants ``k`` of :func:`model_constants` (looked up when None)."""
+    return _ground_accel(_consts(vp) if k is None else k, vx, vy, psi, w, steer_rad, wheel_rad_s)
+
+
+def ground_accel_jacobian_rows(
+    vx: float, vy: float, psi: float, w: float, steer_rad: float, wheel_rad_s: float, vp: VehicleParams,
+    k: object = None,
+) -> tuple[tuple[float, float, float], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]]:
+    """:func:`ground_accel_jacobian` with the Jacobian as three row tuples of floats (no numpy: the prediction step
+    writes them straight into F, and a 3 x 4 array costs more to build and index than the arithmetic). ``k``:
+    :func:`model_constants` of ``vp``, looked up when None."""
+    if k is None:
+        k = _consts(vp)
+    g0 = _ground_accel(k, vx, vy, psi, w, steer_rad, wheel_rad_s)
+    e0, e1, e2, e3 = _EPS
+    a0, a1, a2 = g0
+    g = _ground_accel(k, vx + e0, vy, psi, w, steer_rad, wheel_rad_s)
+    j00, j10, j20 = (g[0] - a0) / e0, (g[1] - a1) / e0, (g[2] - a2) / e0
+    g = _ground_accel(k, vx, vy + e1, psi, w, steer_rad, wheel_rad_s)
+    j01, j11, j21 = (g[0] - a0) / e1, (g[1] - a1) / e1, (g[2] - a2) / e1
+    g = _ground_accel(k, vx, vy, psi + e2, w, steer_rad, wheel_rad_s)
+    j02, j12, j22 = (g[0] - a0) / e2, (g[1] - a1) / e2, (g[2] - a2) / e2
+    g = _ground_accel(k, vx, vy, psi, w + e3, steer_rad, wheel_rad_s)
+    j03, j13, j23 = (g[0] - a0) / e3, (g[1] - a1) / e3, (g[2] - a2) / e3
+    return g0, ((j00, j01, j02, j03), (j10, j11, j12, j13), (j20, j21, j22, j23))
 
 
 class ActuatorInput:

@@ -14,7 +14,7 @@ from driftd.estimation.params import EstimatorParams
 from driftd.estimation.zed_frame import ZedFrame
 from hal.samples import AnchorFix, PoseSample
 
-X0 = np.array([0.8, 0.4, -0.3, 1.3, 2.9, 1.38, 0.004, 0.02, -0.03, 0.01, 0.05])  # last: sideslip rate
+X0 = np.array([0.8, 0.4, -0.3, 1.3, 2.9, 1.38, 0.004, 0.02, -0.03, 0.01, 0.05, 0.002])  # sideslip rate, range bias
 POSE = PoseSample(0, 0, 0.3, -0.2, 0.0, 0.7, True)
 FIX = AnchorFix(0, 0, 0, 0.9, -0.1, 1e-4, 1e-5)
 
@@ -58,6 +58,7 @@ def test_anchor_fix_converts_back_to_the_predicted_range_and_bearing():
     (cx, cy), J = anchor_to_car(FIX.range_m, FIX.bearing_rad, X0[4], m.cam_lever, (0.5, 0.2))
     x = X0.copy()
     x[0], x[1] = cx, cy
+    x[11] = 0.0  # no range bias
     y, _, _ = m.anchor(x, FIX, (0.5, 0.2), SensorMemory())
     np.testing.assert_allclose(y, 0.0, atol=1e-12)
     Jn = numeric_jacobian(

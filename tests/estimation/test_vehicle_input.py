@@ -42,7 +42,7 @@ def test_vehicle_transition_jacobian_matches_finite_differences():
     u.set(ST.steering_rad + 0.05, ST.wheel_speed_rad_s)
     m.u = u
     vx, vy = ground_velocity(ST)
-    x0 = np.array([ST.x_m, ST.y_m, vx, vy, ST.psi_rad, ST.yaw_rate_rad_s, 0.004, 0.02, -0.03, 0.01, 0.05])
+    x0 = np.array([ST.x_m, ST.y_m, vx, vy, ST.psi_rad, ST.yaw_rate_rad_s, 0.004, 0.02, -0.03, 0.01, 0.05, 0.0])
     F = np.eye(m.n)
     out = m.transition(x0, 0.01, F)
     assert out[5] != x0[5]  # the yaw rate moved: the vehicle branch ran
@@ -72,3 +72,20 @@ def test_feedback_is_counted_fused_only_with_the_vehicle_model():
     assert on.actuator is not None and on.actuator.ready  # kept for after initialisation
     nan = ActuatorFeedback(2_000, 2_000, math.nan, math.nan)
     assert on.fuse(nan) == "ignored" and on.ignore_reasons["wheel.non_finite"] == 1
+
+
+def test_reused_jacobian_changes_only_f_not_the_predicted_state():
+    m = DriftModel(EstimatorParams(vehicle_model=True))
+    u = ActuatorInput(VP.servo_tau_s)
+    u.set(ST.steering_rad, ST.wheel_speed_rad_s)
+    m.u = u
+    vx, vy = ground_velocity(ST)
+    x = np.zeros(m.n)
+    x[:6] = (ST.x_m, ST.y_m, vx, vy, ST.psi_rad, ST.yaw_rate_rad_s)
+    F0, F1, F2 = np.eye(m.n), np.eye(m.n), np.eye(m.n)
+    x1 = m.transition(x, 0.02, F0)
+    x2r = m.transition(x1, 0.02, F2, reuse_jacobian=True)  # x's Jacobian again
+    x2 = m.transition(x1, 0.02, F1)  # fresh Jacobian at x1
+    assert np.array_equal(x2, x2r)
+    assert not np.array_equal(F1, F2)
+    np.testing.assert_allclose(F1, F2, atol=2e-3)  # 20 ms of turning (0.03 rad) apart
