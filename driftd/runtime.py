@@ -84,7 +84,7 @@ class Daemon:
         self.tick_compute = Histogram()
         # t_recv_ns of the newest (by t_ns) measurement fused so far, and per command its age when the send returned
         # (the queue's fusion horizon is most of it: a sample is fused once older than now - horizon_s).
-        self.sensor_to_command = Histogram(bin_ns=10_000, max_ns=2 * NS)
+        self.sensor_to_command = Histogram(bin_ns=10_000, max_ns=NS)
         self._newest_fused_recv_ns = 0
         self._detect_executor: concurrent.futures.ThreadPoolExecutor | None = None
         self.ticker: Ticker | None = None
