@@ -55,6 +55,7 @@ class SynthConfig:
     heading_noise_rad: float = 0.005
     anchor_rate_hz: float = 60.0
     range_noise_frac: float = 0.015
+    range_bias_m: float = 0.0  # added to every fix's range (a detector calibration error)
     bearing_noise_rad: float = 0.005
     fov_half_rad: float = 0.6
     zed_outlier_frac: float = 0.0
@@ -175,7 +176,7 @@ def generate(cfg: SynthConfig) -> SynthRun:
             if abs(brg) > cfg.fov_half_rad or not 0.3 < rng_m < 8.0:
                 continue
             sd_r = cfg.range_noise_frac * rng_m
-            zr = rng_m + rng.normal(0, sd_r)
+            zr = rng_m + cfg.range_bias_m + rng.normal(0, sd_r)
             zb = brg + rng.normal(0, cfg.bearing_noise_rad)
             if cfg.anchor_outlier_frac > 0 and rng.random() < cfg.anchor_outlier_frac:
                 if rng.random() < 0.5:

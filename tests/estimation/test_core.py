@@ -153,3 +153,17 @@ def test_invalid_parameters_name_the_field():
     with pytest.raises(ValueError, match="anchors_xy_m"):
         EstimatorCore(EstimatorParams(anchors_xy_m=()))
     assert dataclasses.is_dataclass(EstimatorParams)
+
+
+def test_anchor_range_bias_is_estimated_against_the_zed_and_left_alone_without_it():
+    # 1 cm of range bias on every fix: the ZED's trajectory shape (no scale error) says how far the car really is
+    run = generate(SynthConfig(duration_s=20.0, seed=3, range_bias_m=0.01))
+    on = EstimatorCore(EstimatorParams(anchor_range_bias_std_m=0.02))
+    e_on = run_core(run, on)
+    e_off = run_core(run, EstimatorCore())
+    bias = on.ekf.x[11]
+    assert abs(bias - 0.01) < 0.003, bias
+    assert med(e_on.pos) < 0.8 * med(e_off.pos)
+    no_zed = EstimatorCore(EstimatorParams(anchor_range_bias_std_m=0.02, use_zed=False))
+    run_core(run, no_zed)
+    assert no_zed.ekf.x[11] == 0.0  # not observable without the ZED: kept at 0
