@@ -50,7 +50,7 @@ def benches(long_seconds: float) -> list[Bench]:
         Bench("peers", "bench_peers.py", ("--no-existing",), json_out=True),
         Bench("scaling", "bench_scaling.py", (), json_out=True),
         Bench("ekf", "bench_ekf.py", ratio=(r"ratio filterpy/driftd: ([0-9.]+)x",
-                                            "EKF predict + update, 11 states: filterpy's cost / driftd's")),
+                                            "EKF predict + update, drift model: filterpy's cost / driftd's")),
         Bench("vision", "bench_vision.py", ratio=(r"naive / detect\s+median ([0-9.]+)x",
                                                   "anchor detection 640x480: naive full-frame cost / driftd's")),
         Bench("sim", "bench_sim.py", ("--repeat", "1")),
