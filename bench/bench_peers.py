@@ -186,8 +186,11 @@ def telemetry_messages() -> dict[str, Callable[[], dict[str, Any]]]:
     daemon = Daemon(load(None, {"telemetry": {"enabled": False}}), VirtualClock(), seed=1, duration_s=4.0)
     daemon.hooks.append(steps.append)
     run(daemon.run(), daemon.clock)
-    state = next(s for s in reversed(steps) if s.estimate is not None and s.estimate.valid)
-    event = next(ev for s in steps for ev in s.output.events)
+    state = next((s for s in reversed(steps) if s.estimate is not None and s.estimate.valid), None)
+    event = next((ev for s in steps for ev in s.output.events), None)
+    if state is None or event is None:
+        raise RuntimeError("the 4 s daemon run gave no valid estimate or no mode change (is run.auto_start off in "
+                           "the sim config?): no state/event message to encode")
     truth = daemon.world.truth_at(daemon.clock.now_ns())
     color, depth = BarrelRenderer(rng=np.random.default_rng(1)).render_car(truth.x_m, truth.y_m, truth.psi_rad,
                                                                            daemon.world.params.anchors)
