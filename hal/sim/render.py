@@ -22,6 +22,7 @@ Distractors are image-space blobs (:class:`ImageBlob`): blue things that are not
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -170,6 +171,7 @@ class BarrelRenderer:
         k = p.depth_subpixel_px / (self.rig.depth.fx_px * _IR_BASELINE_M)
         self._pool_gauss = rng.standard_normal(hw + 65536).astype(np.float32)
         self._pool_gk = (self._pool_gauss * np.float32(k / 1000.0)).astype(np.float32)
+        self._pool_gk_max = float(np.abs(self._pool_gk).max())
         self._pool_unif = rng.random(hw + 65536).astype(np.float32)
         self._pool_keep = self._pool_unif >= np.float32(p.depth_hole_prob)
         # A few noisy versions of the floor's depth: the detector never looks at it, so variety is enough.
@@ -276,7 +278,6 @@ class BarrelRenderer:
         if zmax < _NEAR_M:
             return
         clip = zmin < _NEAR_M
-        base = np.asarray(color_bgr, np.float64)
         # Side face k spans vertices k and k+1; it faces the camera when its outward normal points at the camera.
         face_r = r + radius * self._face_cos
         face_f = f + radius * self._face_sin
@@ -284,13 +285,13 @@ class BarrelRenderer:
         front = facing < 0
         cosang = np.clip(-facing / np.maximum(np.hypot(face_r, face_f), 1e-9), 0.0, 1.0)
         cap = 0 if z0 > 0 else (1 if z1 < 0 else None)  # the bottom cap shows from below, the top from above
-        cap_color = None if cap is None else tuple(float(ch) for ch in base * (0.4 if cap == 0 else 0.8))
+        cap_color = None if cap is None else _shade(color_bgr, 0.4 if cap == 0 else 0.8)
         if clip:
             # Rare (the car under the barrel): each front face clipped at the near plane, filled on its own.
             verts = np.stack([np.broadcast_to(ring_r, vz.shape), vy, vz], axis=-1)
             for k in np.nonzero(front)[0]:
                 k1 = (k + 1) % _SIDES
-                color = tuple(float(ch) for ch in base * (0.45 + 0.55 * cosang[k]))
+                color = _shade(color_bgr, 0.45 + 0.55 * float(cosang[k]))
                 self._fill_clipped(img, verts[[0, 0, 1, 1], [k, k1, k1, k]], color)
             if cap_color is not None:
                 self._fill_clipped(img, verts[cap], cap_color)
@@ -302,7 +303,7 @@ class BarrelRenderer:
             # The silhouette in the edge shade, then nested brighter bands where the side faces the camera more
             # (head-light Lambert shading in three fills instead of one per face).
             polys.append(cv2.convexHull(uv.reshape(-1, 2).astype(np.float32))[:, 0, :].astype(np.float64))
-            fills.append((True, tuple(float(ch) for ch in base * 0.5)))
+            fills.append((True, _shade(color_bgr, 0.5)))
             for level in _BANDS:
                 run = cosang > level
                 n_run = int(run.sum())
@@ -311,7 +312,7 @@ class BarrelRenderer:
                 k0 = int(np.argmax(run & ~np.concatenate((run[-1:], run[:-1]))))  # first face (np.roll: 5x slower)
                 ks = (k0 + np.arange(n_run + 1)) % _SIDES  # vertices bounding faces k0..k0+n-1
                 polys.append(np.concatenate([uv[0, ks], uv[1, ks[::-1]]]))
-                fills.append((False, tuple(float(ch) for ch in base * (0.45 + 0.55 * level + 0.1))))
+                fills.append((False, _shade(color_bgr, 0.45 + 0.55 * level + 0.1)))
         if cap_color is not None:
             polys.append(uv[cap])
             fills.append((True, cap_color))
@@ -344,13 +345,13 @@ class BarrelRenderer:
         up = np.array([[z0], [z1]])
         y = ff * sp - up * cp  # (2, N): bottom and top rim, camera optical frame
         z = ff * cp + up * sp
-        x = np.broadcast_to(rr, z.shape)
+        x = rr  # broadcast against the (2, N) rims
         zmin, zmax = float(z.min()), float(z.max())
         if zmax < _NEAR_M:
             return None
         if zmin < _NEAR_M:
             # The hull's vertices in front plus where its edges cross the near plane bound what can be seen.
-            pts = np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
+            pts = np.stack([np.broadcast_to(x, z.shape).ravel(), y.ravel(), z.ravel()], axis=1)
             zz = pts[:, 2]
             za, zb = zz[_EDGE_A] - _NEAR_M, zz[_EDGE_B] - _NEAR_M
             cross = za * zb < 0
@@ -413,21 +414,35 @@ class BarrelRenderer:
             else:
                 np.maximum(h, lo, out=h)
                 hit = h <= h_out
-                hit &= h > 0
+                # In front of the camera: implied when both cap planes bound h from below by a positive amount (the
+                # usual case, a barrel hanging above a camera that looks up), a pass otherwise.
+                if not ((rows.min() > 0 and z0 > 1e-6) or (rows.max() < 0 and z1 < -1e-6)):
+                    hit &= h > 0
         if not hit.any():
             return
         t = h
         t *= self._ray_mm[win]  # mm along the depth camera's axis
-        if noisy and self.params.depth_subpixel_px > 0:
+        p = self.params
+        noise = noisy and p.depth_subpixel_px > 0
+        if noise:
             tmp = cv2.multiply(t, t)
             tmp *= self._pool_block(self._pool_gk, t.shape)
             t += tmp
-        p = self.params
-        ok = t >= np.float32(p.depth_min_m * 1000.0)
-        ok &= t <= np.float32(p.depth_max_m * 1000.0)
-        ok &= hit
-        if noisy and p.depth_hole_prob > 0:
-            ok &= self._pool_block(self._pool_keep, t.shape)
+        # Every point of the cylinder has an axis depth in [(f - R) cos + min(z) sin, (f + R) cos + max(z) sin]; the
+        # noise moves it by at most t^2 max|g k|. Inside the camera's range as a whole: no per-pixel check needed.
+        zc0, zc1 = sorted((z0 * self._sin_p, z1 * self._sin_p))
+        t_lo = 1000.0 * ((f - radius) * self._cos_p + zc0)
+        t_hi = 1000.0 * ((f + radius) * self._cos_p + zc1)
+        slack = t_hi * self._pool_gk_max if noise else 0.0
+        holes = noisy and p.depth_hole_prob > 0
+        if t_lo * (1.0 - slack) > p.depth_min_m * 1000.0 + 1.0 and t_hi * (1.0 + slack) < p.depth_max_m * 1000.0 - 1.0:
+            ok = hit & self._pool_block(self._pool_keep, t.shape) if holes else hit
+        else:
+            ok = t >= np.float32(p.depth_min_m * 1000.0)
+            ok &= t <= np.float32(p.depth_max_m * 1000.0)
+            ok &= hit
+            if holes:
+                ok &= self._pool_block(self._pool_keep, t.shape)
         roi = depth[win]
         if zbuffer:
             # Against another anchor already drawn (0 = nothing there); the barrel is always in front of the floor.
@@ -457,6 +472,12 @@ class BarrelRenderer:
             roi = depth[vd0:vd1, ud0:ud1]
             mm = round(b.depth_m * 1000)
             roi[(roi == 0) | (roi > mm)] = mm
+
+
+def _shade(color_bgr: Sequence[int], k: float) -> tuple[float, float, float]:
+    """``color_bgr`` scaled by ``k``, as OpenCV's fill colour (numpy on three numbers costs more than this)."""
+    b, g, r = color_bgr
+    return float(b) * k, float(g) * k, float(r) * k
 
 
 def _clip_near(poly: np.ndarray) -> np.ndarray:
@@ -490,9 +511,12 @@ def _fixed_many(polys: Sequence[np.ndarray]) -> list[np.ndarray]:
     are what a frame's few polygons cost."""
     if not polys:
         return []
-    sizes = np.array([len(p) for p in polys])
-    starts = np.concatenate(([0], np.cumsum(sizes)[:-1]))
-    uv = np.concatenate(polys).astype(np.float64)
+    bounds = [0]
+    for p in polys:
+        bounds.append(bounds[-1] + len(p))
+    sizes = np.diff(bounds)
+    starts = np.array(bounds[:-1])
+    uv = np.concatenate(polys).astype(np.float64, copy=False)
     z = uv[:, 0] + 1j * uv[:, 1]
     first = np.repeat(starts, sizes)
     n_of = np.repeat(sizes, sizes)
@@ -508,9 +532,10 @@ def _fixed_many(polys: Sequence[np.ndarray]) -> list[np.ndarray]:
     nv /= np.maximum(np.abs(nv), 1e-12)
     cos_half = np.maximum((nv * np.conj(n_next)).real, 0.5)
     shift = nv * (0.5 * (np.abs(nv.real) + np.abs(nv.imag)) / cos_half)
-    shift[np.repeat(sizes < 3, sizes)] = 0.0  # a point or a segment: nothing to inset
+    if min(len(p) for p in polys) < 3:
+        shift[np.repeat(sizes < 3, sizes)] = 0.0  # a point or a segment: nothing to inset
     z = z + shift
     out = np.empty((len(z), 2))
     out[:, 0], out[:, 1] = z.real, z.imag
     fixed = np.clip(np.rint(out * (1 << _SHIFT)), -2**28, 2**28).astype(np.int32)
-    return np.split(fixed, np.cumsum(sizes)[:-1])
+    return [fixed[a:b] for a, b in itertools.pairwise(bounds)]  # np.split: 5x slower for a few parts
