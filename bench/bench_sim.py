@@ -5,6 +5,9 @@ world + MockPoseSource (100 Hz) + MockImuSource (200 + 100 Hz) + MockActuator (c
 + TruthRecorder (120 Hz), consumed by trivial tasks, and (c) the same plus the D435i mock rendering 640x480 colour
 and depth at 60 Hz (hal.mock.rgbd + hal.sim.render). Target for (c): <= 3 s.
 
+Each figure is wall time and, in brackets, the process's CPU time over the same stretch: on a shared machine the wall
+time also counts the other processes' turns, the CPU time mostly does not (compare that one across runs).
+
     /work/venv/bin/python bench/bench_sim.py [--seconds 50] [--repeat 3] [--dt 0.005]
 """
 
@@ -30,17 +33,19 @@ from hal.sim.world import SimWorld, WorldParams
 NS = 1_000_000_000
 
 
-def physics_only(seconds: float, dt_s: float) -> float:
+def physics_only(seconds: float, dt_s: float) -> tuple[float, float]:
+    """(wall s, CPU s)."""
     w = SimWorld(WorldParams(physics_dt_s=dt_s), VirtualClock())
     eq = w.equilibrium
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for k in range(1, round(seconds * 100) + 1):
         t = w.t0_ns + k * 10_000_000
         w.apply_command(t, eq.delta_ff_rad, eq.omega_ff_rad_s)
-    return time.perf_counter() - t0
+    return time.perf_counter() - t0, time.process_time() - c0
 
 
-def full(seconds: float, dt_s: float, camera: bool = False) -> tuple[float, dict[str, int]]:
+def full(seconds: float, dt_s: float, camera: bool = False) -> tuple[float, dict[str, int], float]:
+    """(wall s, samples delivered per stream, CPU s)."""
     clock = VirtualClock()
     counts: dict[str, int] = {}
 
@@ -84,9 +89,9 @@ def full(seconds: float, dt_s: float, camera: bool = False) -> tuple[float, dict
         counts["truth"] = len(truth.samples)
         counts["physics_steps_committed"] = round(seconds / dt_s)
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     run(main(), clock)
-    return time.perf_counter() - t0, counts
+    return time.perf_counter() - t0, counts, time.process_time() - c0
 
 
 def main() -> None:
@@ -96,19 +101,23 @@ def main() -> None:
     ap.add_argument("--dt", type=float, default=0.005, help="physics step, s")
     args = ap.parse_args()
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
-    phys = min(physics_only(args.seconds, args.dt) for _ in range(args.repeat))
+    phys = [physics_only(args.seconds, args.dt) for _ in range(args.repeat)]
     runs = [full(args.seconds, args.dt) for _ in range(args.repeat)]
-    wall = min(r[0] for r in runs)
     print(f"simulated seconds:            {args.seconds:.0f} (physics step {args.dt * 1e3:.1f} ms)")
-    print(f"physics alone:                {phys:.3f} s wall ({phys / args.seconds * 1e3:.2f} ms per simulated s)")
-    print(f"physics + ZED/IMU/act/truth:  {wall:.3f} s wall (best of {args.repeat}; "
-          f"{args.seconds / wall:.0f}x real time)")
+    print(f"physics alone:                {_fig(phys)} ({min(p[0] for p in phys) / args.seconds * 1e3:.2f} ms "
+          "per simulated s)")
+    print(f"physics + ZED/IMU/act/truth:  {_fig([(r[0], r[2]) for r in runs])} "
+          f"({args.seconds / min(r[0] for r in runs):.0f}x real time)")
     print(f"samples delivered:            {runs[0][1]}")
     cams = [full(args.seconds, args.dt, camera=True) for _ in range(args.repeat)]
-    cam = min(r[0] for r in cams)
-    print(f"... + D435i rendering 60 Hz:  {cam:.3f} s wall (best of {args.repeat}; target <= 3 s; "
+    print(f"... + D435i rendering 60 Hz:  {_fig([(r[0], r[2]) for r in cams])} (target <= 3 s; "
           f"{cams[0][1].get('d435i', 0)} frame pairs)")
 
+
+def _fig(runs: list[tuple[float, float]]) -> str:
+    """Best wall of the runs and the range of their CPU times."""
+    cpu = sorted(r[1] for r in runs)
+    return f"{min(r[0] for r in runs):.3f} s wall, best of {len(runs)} (CPU {cpu[0]:.2f}-{cpu[-1]:.2f} s)"
 
 if __name__ == "__main__":
     main()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import heapq
+import operator
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass
 from typing import Any
@@ -22,6 +23,7 @@ from hal.clock import Clock
 from hal.errors import DeviceLostError
 
 NS_PER_S = 1_000_000_000
+_next_ns = operator.attrgetter("next_ns")
 
 
 @dataclass(slots=True, eq=False)
@@ -76,6 +78,12 @@ class SampleScheduler:
 
     def _sample(self, ch: Channel, t_ns: int) -> None:
         src = ch.source
+        if src not in self._fault_sources:  # no fault can touch it: the ~1,100 samples per simulated second
+            deliver = t_ns + ch.latency_ns
+            ch.last = sample = ch.produce(t_ns, deliver)
+            self._seq += 1
+            heapq.heappush(self._heap, (deliver, self._seq, sample))
+            return
         if any(self._active(src, kind, t_ns) for kind in ch.drop_kinds):
             self.counters["dropped"] += 1
             return
@@ -117,8 +125,9 @@ class SampleScheduler:
     async def stream(self) -> AsyncIterator[Any]:
         """Samples in delivery order, each yielded at its delivery time. Raises DeviceLostError once closed."""
         clock = self.clock
+        channels = self.channels
         while not self.closed:
-            ch = min(self.channels, key=lambda c: c.next_ns)
+            ch = channels[0] if len(channels) == 1 else min(channels, key=_next_ns)
             t_ns = ch.next_ns
             if self._heap and self._heap[0][0] <= t_ns:
                 deliver, _, sample = heapq.heappop(self._heap)
