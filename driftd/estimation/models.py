@@ -1,13 +1,15 @@
 """The default EKF model for drifting: position, ground velocity, heading, yaw rate, gyro bias, ZED frame drift.
 
-State (11): ``x, y`` (m, ground, car centre), ``vx, vy`` (m/s, ground), ``psi`` (rad, heading), ``w`` (rad/s, yaw
+State (12): ``x, y`` (m, ground, car centre), ``vx, vy`` (m/s, ground), ``psi`` (rad, heading), ``w`` (rad/s, yaw
 rate), ``bg`` (rad/s, gyro bias), ``dx, dy, dyaw`` (m, m, rad: the ZED frame's drift against its nominal
-:class:`~driftd.estimation.zed_frame.ZedFrame`), ``br`` (rad/s, sideslip rate beta').
+:class:`~driftd.estimation.zed_frame.ZedFrame`), ``br`` (rad/s, sideslip rate beta'), ``ba`` (m, the anchor fixes'
+range bias: observable only against the ZED's rigid trajectory shape, so it stays 0 without the ZED or with
+``anchor_range_bias_std_m = 0``).
 
 Dynamics (a turn whose velocity rotates at theta' = w + br: the steady drift is br = 0)::
 
     v+ = R((w + br) dt) v,  p+ = p + v dt + 1/2 dt^2 (w + br) (-vy, vx),  psi+ = psi + w dt,
-    w, bg, d, br: random walks
+    w, bg, d, br, ba: random walks
 
 Why the sideslip-rate state: with br fixed at 0 (the coordinated turn) every change of beta must come through the
 cross-track acceleration noise, so the velocity direction - and beta - lags a transient by ~100 ms at the noise that
