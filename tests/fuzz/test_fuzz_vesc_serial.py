@@ -51,7 +51,8 @@ def test_memoised_parser_equals_the_naive_rescan(stream, cuts):
     fast, slow = p.FrameParser(), NaiveParser()
     got, want = _feed_all(fast, stream, cuts), _feed_all(slow, stream, cuts)
     assert got == want
-    assert (fast.frames, fast.bytes_skipped) == (slow.frames, slow.bytes_skipped)
+    assert (fast.frames, fast.bytes_skipped, fast.crc_errors, fast.length_errors, fast.end_errors) == (
+        slow.frames, slow.bytes_skipped, slow.crc_errors, slow.length_errors, slow.end_errors)
     assert all(1 <= len(x) <= p.MAX_PAYLOAD for x in got)
 
 
