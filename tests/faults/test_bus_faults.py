@@ -238,3 +238,14 @@ def test_router_gone_and_back(fault_row):
                   f"state back {resume_ms:.0f} ms after the router logged its start "
                   f"({(t_resume - t_spawn) / 1e6:.0f} ms after its spawn, its own Python start-up included) (real)",
                   False, True))
+
+
+def test_car_and_router_sessions_retry_a_lost_endpoint_within_a_second():
+    """The fix the row above measures: zenoh's default (1 s doubling to 4 s) left 1.4-2.7 s of dark bus."""
+    from driftd.router import router_config
+    from driftd.telemetry import zenoh_config
+
+    params = load(None, {"telemetry": {"connect": ["tcp/127.0.0.1:7448"]}}).telemetry
+    for conf in (zenoh_config(params), router_config(["tcp/127.0.0.1:7448"], [])):
+        retry = json.loads(conf.get_json("connect/retry"))
+        assert retry["period_init_ms"] <= 250 and retry["period_max_ms"] <= 1000
