@@ -10,6 +10,7 @@ accounted for (``daemon_kit.unaccounted``).
 
 from __future__ import annotations
 
+import numpy as np
 import pytest
 from daemon_kit import DaemonRun, driven_without_fresh_estimate, nonfinite_commands, run_daemon, unaccounted
 from fault_matrix import Row
@@ -138,11 +139,42 @@ def _stuck(r: DaemonRun, src: str, err: float) -> tuple[str, str]:
         heading_rejected = r.outcomes("heading", START_S, END_S + 0.1)["rejected"]
         return (f"not detected: fused (a steady circle's yaw rate is constant); the heading gate rejects "
                 f"{heading_rejected} headings; drift held (position error <= {err * 100:.1f} cm)", "-")
-    # D435i: range and bearing to the anchor at the circle's centre stay ~constant in a steady circle.
-    rejected = r.outcomes(src)["rejected"]
-    return (f"mostly not detected: {c['fused']} fixes fused (range and bearing to the centre anchor barely change "
-            f"in a steady circle), {rejected} rejected by the gate; drift held (position error <= "
-            f"{err * 100:.1f} cm)", "-")
+    # D435i: a replayed frame's fixes would look right in a steady circle around the anchor (constant range and
+    # bearing) and the gate let them in; the pipeline refuses frozen frames (driftd/pipeline.py).
+    p = r.daemon.pipeline
+    assert p.frozen_frames == n
+    assert r.outcomes(src, START_S + 0.15, END_S) == {}  # past the fixes in flight at the start: none at all
+    t = r.t_s(p.frozen_since_ns) - START_S
+    assert t < 0.1  # the first replayed frame, at its delivery (one period + the D435i's 40 ms)
+    after = r.outcomes(src, END_S + 0.1)
+    assert after["rejected"] <= 2 and after["fused"] >= 50  # the live frames after it are fused, no rejection run
+    return (f"every replayed frame refused by the pipeline (frozen_frames {p.frozen_frames}, counted, no fixes "
+            f"from them); drift held on the ZED (position error <= {err * 100:.1f} cm); live fixes fused again",
+            f"{t:.3f} s to the first refused frame")
+
+
+def test_a_replayed_frame_gives_no_fixes_and_a_live_one_does() -> None:
+    """The fix the stuck-D435i row asked for, on data: same frame number or same image -> frozen, no detection."""
+    from driftd.config import load
+    from driftd.pipeline import Pipeline
+    from hal.samples import RgbdFrame
+    from hal.sim.render import BarrelRenderer, Cylinder, RenderParams
+
+    renderer = BarrelRenderer(params=RenderParams(image_noise_sigma=3.0), rng=np.random.default_rng(1))
+    barrel = (Cylinder(1.1, 0.0),)
+
+    def frame(number: int, image=None) -> RgbdFrame:
+        color, depth = image or renderer.render(0.0, 0.0, 0.0, barrel)
+        return RgbdFrame(t_ns=number * 16_666_667, t_recv_ns=number * 16_666_667 + 40_000_000, frame_number=number,
+                         color_bgr=color, depth_z16=depth)
+
+    p = Pipeline(load(None, {"telemetry": {"enabled": False}}), 0)
+    first = frame(1)
+    assert len(p.detect_fixes(first)) == 1
+    assert p.detect_fixes(first) == []  # the same frame again (same number)
+    assert p.detect_fixes(frame(2, (first.color_bgr.copy(), first.depth_z16))) == []  # renumbered, same image
+    assert len(p.detect_fixes(frame(3))) == 1  # a live frame: fixes again
+    assert p.frames == 4 and p.frozen_frames == 2 and p.detections == 2 and p.frozen_since_ns == first.t_recv_ns
 
 
 REACTIONS = {"dropout": _dropout, "burst": _burst, "reorder": _reorder, "extra_latency": _extra_latency,
