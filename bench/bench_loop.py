@@ -2,8 +2,10 @@
 
 Three measurements, one after the other, each ``--seconds`` long:
 
-1. *steal*: a busy loop that only reads the monotonic clock; every gap > 2 ms is time the process did not run
-   (host preemption of the VM's vCPU, other processes). No loop can be more punctual than this.
+1. *gaps*: a busy loop that only reads the monotonic clock; every gap > 2 ms is time the process did not run
+   (other tasks on its core, the host not running the VM's vCPU). No loop can be more punctual than this.
+   ``bench/bench_realtime.py`` splits those gaps by cause (on this VM about half is other tasks on the core,
+   reported host steal under 1 %) and compares SCHED_FIFO, mlockall and a loop thread; docs/realtime.md.
 2. *naive*: ``await asyncio.sleep(period)`` per tick (donkeycar's relative sleep): drifts and bursts.
 3. *driftd*: :class:`driftd.timing.Ticker` on :class:`hal.clock.MonotonicClock` (absolute deadlines, short spin).
 
@@ -25,19 +27,19 @@ from hal.clock import MonotonicClock, run
 PERIOD_NS = 10_000_000
 
 
-def steal(seconds: float) -> dict[str, float]:
+def gaps(seconds: float) -> dict[str, float]:
     end = time.monotonic_ns() + int(seconds * 1e9)
     last = time.monotonic_ns()
-    gaps: list[int] = []
+    seen: list[int] = []
     while True:
         now = time.monotonic_ns()
         if now - last > 2_000_000:
-            gaps.append(now - last)
+            seen.append(now - last)
         last = now
         if now > end:
             break
-    return {"gaps_over_2ms": len(gaps), "lost_ms": round(sum(gaps) / 1e6, 1),
-            "longest_ms": round(max(gaps, default=0) / 1e6, 1), "lost_share": round(sum(gaps) / (seconds * 1e9), 4)}
+    return {"gaps_over_2ms": len(seen), "lost_ms": round(sum(seen) / 1e6, 1),
+            "longest_ms": round(max(seen, default=0) / 1e6, 1), "lost_share": round(sum(seen) / (seconds * 1e9), 4)}
 
 
 async def naive(seconds: float) -> dict[str, float | None]:
@@ -76,7 +78,7 @@ def main() -> None:
     if hog:
         hog.start()
     try:
-        print(f"steal  (busy loop, {args.seconds:.0f} s): {steal(args.seconds)}")
+        print(f"gaps   (busy loop, {args.seconds:.0f} s): {gaps(args.seconds)}")
         print(f"naive  asyncio.sleep(period):        {run(naive(args.seconds), MonotonicClock())}")
         print(f"driftd Ticker (absolute + spin):     {run(ticker(args.seconds), MonotonicClock())}")
     finally:
