@@ -48,10 +48,16 @@ def source_of(m: Measurement) -> str:
     raise TypeError(f"not a measurement: {type(m).__name__}")
 
 
+_CHECKED: dict[type, tuple[str, ...]] = {}  # per sample type, the fields whose floats must be finite
+
+
 def _finite(m: Measurement) -> bool:
-    for f in fields(m):  # type: ignore[arg-type]
-        v = getattr(m, f.name)
-        if isinstance(v, float) and not math.isfinite(v) and not f.name.startswith("box_"):
+    names = _CHECKED.get(type(m))
+    if names is None:  # dataclasses.fields() on every push: 0.3 % of a daemon run
+        names = _CHECKED[type(m)] = tuple(f.name for f in fields(m) if not f.name.startswith("box_"))  # type: ignore[arg-type]
+    for name in names:
+        v = getattr(m, name)
+        if isinstance(v, float) and not math.isfinite(v):
             return False
     return True
 
