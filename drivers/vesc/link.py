@@ -13,7 +13,8 @@ Contract of a :class:`VescLink` (hal.roles.Actuator):
 - ``send`` never blocks: it converts the command (:func:`motor_command`) and hands two small writes to the
   transport without waiting.
 - ``feedback()`` yields :class:`hal.samples.ActuatorFeedback` across reconnects (it simply waits while the link is
-  down) and ends when the driver is closed.
+  down) and ends when the driver is closed: samples still queued then are dropped, and a ``feedback()`` asked for
+  after ``close()`` ends at once.
 - ``close()`` sends neutral (or brake, ``close_command``) when the link still works, then closes; idempotent.
 """
 
@@ -139,6 +140,8 @@ class VescLink:
         if self._feedback is None:
             raise DeviceLostError(f"{self.where}: feedback() before open()")
         queue = self._feedback
+        if self._state == HealthState.CLOSED and queue.empty():
+            return  # asked for after close(): nothing more will come
         while True:
             item = await queue.get()
             if item is None:
@@ -167,7 +170,7 @@ class VescLink:
         self._disconnect()
         self._state, self._detail = HealthState.CLOSED, "closed"
         if self._feedback is not None:
-            if self._feedback.full():
+            while not self._feedback.empty():  # a sample queued before close() must not come out after it
                 self._feedback.get_nowait()
             self._feedback.put_nowait(None)
         self._log.info("vesc_closed", where=self.where)

@@ -335,3 +335,30 @@ def test_vesc_can_missing_status(can_sim, fault_row):
                   f"STATUS missing {status_s:g} s -> actuator health DEGRADED (no wheel feedback), drift held; "
                   "STATUS back -> OK; all frames gone -> link lost -> fault, neutral, latched",
                   f"{degraded_ms:.0f} ms to DEGRADED, {react_ms:.0f} ms to neutral (real)", True, True))
+
+
+def test_feedback_queued_before_close_does_not_come_out_after_it(tmp_path):
+    """The driver fix behind a race the contract suite hit (a STATUS sample queued just before close)."""
+    import asyncio
+
+    from drivers.vesc.serial import VescSerialActuator
+    from hal.context import DriverContext
+    from hal.samples import ActuatorFeedback
+
+    async def drain(drv: VescSerialActuator) -> list[ActuatorFeedback]:
+        return [fb async for fb in drv.feedback()]
+
+    async def body() -> tuple[list[ActuatorFeedback], list[ActuatorFeedback]]:
+        emu = PtyVescEmulator(VescModel(), link_path=str(tmp_path / "vesc"))
+        emu.start()
+        try:
+            drv = VescSerialActuator(VescSerialActuator.Params(port=emu.path), DriverContext(clock=MonotonicClock()))
+            await drv.open()
+            drv._emit(ActuatorFeedback(t_ns=1, t_recv_ns=1, wheel_speed_rad_s=1.0, steering_rad=0.0))
+            await drv.close()
+            # both end at once (the time-out only turns a hang into a failure)
+            return await asyncio.wait_for(drain(drv), 2.0), await asyncio.wait_for(drain(drv), 2.0)
+        finally:
+            emu.close()
+
+    assert asyncio.run(body()) == ([], [])
