@@ -125,6 +125,7 @@ class BarrelRenderer:
         mid = 2.0 * np.pi * (np.arange(_SIDES) + 1.0) / _SIDES
         self._face_cos, self._face_sin = np.cos(mid), np.sin(mid)
         self._pools_ready = False
+        self._last_variant = 0
         self._h, self._w = c.height_px, c.width_px
 
     # ------------------------------------------------------------------------------------------ precomputation
@@ -228,8 +229,11 @@ class BarrelRenderer:
             items.append((math.hypot(r, f), r, f, z0, z0 + a.height_m, 0.5 * a.diameter_m, a))
         items.sort(key=lambda it: -it[0])  # far first: painter's order
         if p.image_noise_sigma > 0:
+            # Never the previous frame's variant: with nothing drawn, a repeat would be a byte-identical frame,
+            # which the pipeline rightly reads as a frozen camera (a real sensor's noise never repeats).
             variants = self._bg_color_variants
-            color = variants[int(self.rng.integers(len(variants)))].copy()
+            self._last_variant = (self._last_variant + 1 + int(self.rng.integers(len(variants) - 1))) % len(variants)
+            color = variants[self._last_variant].copy()
             # The region drawn into is reset to the clean background, drawn, then given its own noise.
             box = self._color_region([self._bbox(self.rig.color, r, f, z0, z1, rad, 0)
                                       for _, r, f, z0, z1, rad, _ in items], blobs)

@@ -128,3 +128,10 @@ def test_noise_is_seeded_and_of_the_configured_size() -> None:
     err_mm = noisy[noisy > 0].astype(int) - clean[1][:400][barrel][noisy > 0].astype(int)
     # Stereo noise at ~1 m: z^2 * 0.08 / (385 * 0.05) ~ 4 mm.
     assert 2.5 < err_mm.std() < 6.5
+
+
+def test_an_empty_view_never_repeats_a_frame_byte_for_byte():
+    """With no barrel in view only the background's noise varies; a repeat would read as a frozen camera."""
+    r = BarrelRenderer(params=RenderParams(image_noise_sigma=3.0), rng=np.random.default_rng(0))
+    frames = [r.render(0.0, 0.0, 0.0, [])[0] for _ in range(40)]
+    assert not any(np.array_equal(frames[i], frames[i + 1]) for i in range(len(frames) - 1))
