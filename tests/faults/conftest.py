@@ -6,7 +6,7 @@ import dataclasses
 import os
 
 import pytest
-from fault_matrix import ENV, KNOWN_BUGS, ROWS, Row, write
+from fault_matrix import ENV, FAILED, KNOWN_BUGS, ROWS, Row, write
 
 
 @pytest.fixture
@@ -18,9 +18,11 @@ def fault_row(request):
 
 
 def pytest_runtest_logreport(report):
-    """A strict xfail that failed as expected is a known bug: the page lists it (``fault_matrix.KNOWN_BUGS``)."""
+    """A strict xfail that failed as expected is a known bug, a failure a missing row: the page lists both."""
     if report.when == "call" and report.skipped and hasattr(report, "wasxfail"):
         KNOWN_BUGS.append({"test": report.nodeid, "reason": report.wasxfail.removeprefix("reason: ")})
+    elif report.failed:
+        FAILED.append({"test": report.nodeid, "when": report.when})
 
 
 def pytest_sessionfinish(session, exitstatus):

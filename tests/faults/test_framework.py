@@ -25,3 +25,8 @@ def test_known_bugs_are_listed_under_the_table_but_not_as_a_kept_section():
     page = render(rows, [{"test": "t.py::test_bug", "reason": "queue refuses a frame's second fix"}])
     assert "- `t.py::test_bug`: queue refuses a frame's second fix" in page
     assert "\n## " not in page  # main() keeps everything from the first "## " as the hand-written part
+
+
+def test_a_failing_test_is_named_on_a_page_written_anyway():
+    page = render([], [], [{"test": "t.py::test_c", "when": "call"}])
+    assert "**Failing in the run" in page and "- `t.py::test_c` (call)" in page
