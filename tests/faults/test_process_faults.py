@@ -5,9 +5,10 @@ actuator the real serial VESC driver, talking to an emulated VESC served by *thi
 therefore outlives the daemon and shows what the ESC itself saw last: neutral after SIGTERM, and after SIGKILL the
 firmware's own command time-out releasing the motor. This emulator does not move the child's simulated car (that car
 coasts from its initial drift, so the estimator's vehicle model, fed by the ESC's feedback, is off, and the failsafes
-that a coasting car or a loaded machine trips (spin-out, deadline misses, position lost) are relaxed): the signal
-lands after 0.8 s of driving, while the ESC is commanded to spin. Every wait is on the emulator's state or the
-child's exit, with a time-out. Latencies are real time on a shared machine: generous bounds.
+that a coasting car or a loaded machine trips - spin-out, geofence, deadline misses, position lost - are relaxed):
+the signal lands after at least 0.8 s of driving and two recorder flushes, while the ESC is commanded to spin. Every
+wait is on the emulator's state, the recording's size or the child's exit, with a time-out. Latencies are real time
+on a shared machine: generous bounds.
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ max_consecutive_misses = 100
 position_lost_s = 1.0
 spin_beta_error_rad = 3.0
 spin_yaw_rate_rad_s = 40.0
+geofence_m = 100.0
 [devices.actuator]
 driver = "vesc-serial"
 [devices.actuator.options]
@@ -77,7 +79,8 @@ class Child:
         self.clock = MonotonicClock()
 
     async def drive(self, driven_s: float = 1.0) -> None:
-        """Start the emulator and the daemon; return while the ESC is driven, ``driven_s`` after its first SET_RPM."""
+        """Start the emulator and the daemon; return while the ESC is driven, ``driven_s`` after its first SET_RPM
+        and once the recorder has flushed a chunk written after it."""
         self.emu.start()
         with self.log.open("w") as err:
             self.proc = subprocess.Popen(
@@ -86,16 +89,24 @@ class Child:
         m = self.emu.model
         need_ns = int(driven_s * NS)
 
+        size_at_first: list[int] = []
+
         def driven() -> bool:
             first = m._stamps["SET_RPM"][0] if m.counts["SET_RPM"] else None
-            return (self._alive() and first is not None and m.mode == "rpm" and m.target > 0
-                    and self.clock.now_ns() - first >= need_ns)
+            if first is None or not self._alive():
+                return False
+            size = self.rec.stat().st_size
+            if not size_at_first or size > size_at_first[-1]:
+                size_at_first.append(size)
+            flushed = len(size_at_first) >= 3  # grew twice: the first chunk is wholly on disk, whatever the kill cuts
+            return flushed and m.mode == "rpm" and m.target > 0 and self.clock.now_ns() - first >= need_ns
         await until(driven, 30.0, f"{driven_s} s of drive commands at the emulated VESC")
 
     def _alive(self) -> bool:
         assert self.proc is not None
         if self.proc.poll() is not None:
-            pytest.fail(f"daemon exited {self.proc.returncode}: {self.log.read_text()[-2000:]}")
+            lines = [x for x in self.log.read_text().splitlines() if '"level": "info"' not in x]
+            pytest.fail(f"daemon exited {self.proc.returncode}: " + "\n".join(lines)[-3000:])
         return True
 
     def close(self) -> None:
