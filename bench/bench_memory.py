@@ -141,6 +141,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--no-sim-meter", action="store_true", help="do not meter the simulator (its wrappers cost "
                     "~1 us per call)")
+    ap.add_argument("--tolerant", action="store_true", help="supervisor position_lost_s 1.0 and "
+                    "max_consecutive_misses 1000: this VM's loop stalls would otherwise stop the drift in seconds")
     ap.add_argument("--json", action="store_true")
     ap.add_argument("--rss-series", action="store_true", help="print every RSS sample")
     args = ap.parse_args()
@@ -156,6 +158,8 @@ def main() -> None:
     over: dict[str, Any] = {"telemetry": {"enabled": False}, "run": {"status_interval_s": 5.0}}
     if args.fifo:
         over["loop"] = {"realtime_priority": args.fifo}
+    if args.tolerant:
+        over["controller"] = {"supervisor": {"position_lost_s": 1.0, "max_consecutive_misses": 1000}}
     cfg = load(None, over)
     daemon = Daemon(cfg, MonotonicClock(spin_ns=int(cfg.loop.spin_s * NS)), seed=args.seed,
                     duration_s=args.seconds)
@@ -168,7 +172,8 @@ def main() -> None:
     cpu_s = proc["cpu_user_s"] + proc["cpu_system_s"]
     sim_s = meter.cpu_ns / NS
     out = {"bench": "memory", "utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()), "seconds": args.seconds,
-           "cpu": args.cpu, "fifo": args.fifo, "mlock": args.mlock, **rss_figures(samples, args.warmup_s),
+           "cpu": args.cpu, "fifo": args.fifo, "mlock": args.mlock, "tolerant": args.tolerant,
+           **rss_figures(samples, args.warmup_s),
            "cpu_share": proc["cpu_share"], "cpu_s": round(cpu_s, 2),
            "sim_cpu_s": None if args.no_sim_meter else round(sim_s, 2),
            "sim_cpu_share": None if args.no_sim_meter else round(sim_s / summary["wall_s"], 4),
@@ -177,7 +182,7 @@ def main() -> None:
            "control": ctl, "mode_final": summary["mode_final"], "faults": summary["faults"],
            "circles": summary["circles"]}
     print(f"real-time daemon run, {args.seconds:.0f} s, core {args.cpu}, fifo {args.fifo}, mlock {args.mlock}, "
-          f"seed {args.seed} ({out['utc']} UTC)")
+          f"tolerant {args.tolerant}, seed {args.seed} ({out['utc']} UTC)")
     print("| figure | value |\n|---|---|")
     for k in ("rss_first_mb", "rss_startup_mb", "rss_end_mb", "rss_peak_mb", "rss_end_minus_startup_mb",
               "rss_slope_mb_per_h", "cpu_share", "sim_cpu_share", "driftd_cpu_share", "steal_s", "mode_final",

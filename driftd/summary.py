@@ -55,38 +55,69 @@ def wrap(a: float) -> float:
     return w - math.pi
 
 
-@dataclass
-class _Row:
-    t_ns: int
-    true_x: float
-    true_y: float
-    true_beta: float
-    est_x: float
-    est_y: float
-    est_beta: float
+# Columns of the evaluation window's table (one row per control tick).
+_T, _TX, _TY, _TB, _EX, _EY, _EB = range(7)
+MAX_ROWS = 1 << 16  # ~3.7 MB of float64 at most: a 100 Hz run keeps every tick for 11 minutes, then thins out
 
 
 @dataclass
 class SummaryCollector:
-    """Fed once per control tick in the evaluation window; turns into the summary dict at the end."""
+    """Fed once per control tick in the evaluation window; turns into the summary dict at the end.
+
+    Bounded memory however long the daemon runs: the rows live in one float64 table that grows to ``max_rows``;
+    when full, every second row is dropped and from then on only every ``stride``-th tick is kept (a uniform
+    thinning of the whole window, so medians and means stay those of the window). The circle count does not
+    depend on it (accumulated at every tick).
+    """
 
     centre_x_m: float = 0.0
     centre_y_m: float = 0.0
     radius_m: float = 1.0
     beta_ref_rad: float = -1.4
-    rows: list[_Row] = field(default_factory=list)
+    max_rows: int = MAX_ROWS
+    _table: np.ndarray = field(init=False, repr=False)
+    _n: int = 0
+    _stride: int = 1  # keep one tick in this many
+    _seen: int = 0
     _turned_rad: float = 0.0  # signed angle swept around the centre, accumulated per row (O(1) for the status line)
     _last_angle: float | None = None
 
+    def __post_init__(self) -> None:
+        if self.max_rows < 2:
+            raise ValueError(f"max_rows must be >= 2, got {self.max_rows}")
+        self._table = np.empty((min(1024, self.max_rows), 7))
+
     def add(self, t_ns: int, truth: Any, estimate: Any) -> None:
-        ex = ey = eb = math.nan
-        if estimate is not None and getattr(estimate, "valid", False):
-            ex, ey, eb = estimate.x_m, estimate.y_m, estimate.beta_rad
-        self.rows.append(_Row(t_ns, truth.x_m, truth.y_m, truth.beta_rad, ex, ey, eb))
         angle = math.atan2(truth.y_m - self.centre_y_m, truth.x_m - self.centre_x_m)
         if self._last_angle is not None:
             self._turned_rad += wrap(angle - self._last_angle)
         self._last_angle = angle
+        self._seen += 1
+        if (self._seen - 1) % self._stride:
+            return
+        ex = ey = eb = math.nan
+        if estimate is not None and getattr(estimate, "valid", False):
+            ex, ey, eb = estimate.x_m, estimate.y_m, estimate.beta_rad
+        if self._n == len(self._table):
+            self._make_room()
+        self._table[self._n] = (t_ns, truth.x_m, truth.y_m, truth.beta_rad, ex, ey, eb)
+        self._n += 1
+
+    def _make_room(self) -> None:
+        if len(self._table) < self.max_rows:
+            grown = np.empty((min(2 * len(self._table), self.max_rows), 7))
+            grown[: self._n] = self._table[: self._n]
+            self._table = grown
+            return
+        kept = self._table[: self._n : 2].copy()  # rows 0, 2, 4, ...: ticks 0, 2s, 4s, ... of the window
+        self._n = len(kept)
+        self._table[: self._n] = kept
+        self._stride *= 2
+
+    @property
+    def rows(self) -> np.ndarray:
+        """The kept rows (a view): columns t_ns, true x, y, beta, estimated x, y, beta (NaN without an estimate)."""
+        return self._table[: self._n]
 
     def set_reference(self, centre_x_m: float, centre_y_m: float, radius_m: float, beta_ref_rad: float) -> None:
         """The reference the errors are measured against (the controller's target at the end of the run)."""
@@ -94,14 +125,14 @@ class SummaryCollector:
         self.radius_m, self.beta_ref_rad = radius_m, beta_ref_rad
 
     def truth_block(self) -> dict[str, float | None]:
-        if len(self.rows) < 2:
+        rows = self.rows
+        if len(rows) < 2:
             return dict.fromkeys(("radius_error_median_m", "radius_error_mean_m", "sideslip_error_median_rad",
                                   "sideslip_error_mean_rad", "centre_offset_m"))
-        x = np.array([r.true_x for r in self.rows])
-        y = np.array([r.true_y for r in self.rows])
+        x, y = rows[:, _TX], rows[:, _TY]
         d = np.hypot(x - self.centre_x_m, y - self.centre_y_m)
         rad_err = np.abs(d - self.radius_m)
-        beta_err = np.abs([wrap(r.true_beta - self.beta_ref_rad) for r in self.rows])
+        beta_err = np.abs(_wrap_array(rows[:, _TB] - self.beta_ref_rad))
         cx, cy, _ = _kasa(x, y)
         return {
             "radius_error_median_m": _r(np.median(rad_err)),
@@ -112,16 +143,13 @@ class SummaryCollector:
         }
 
     def estimate_block(self) -> dict[str, float | None]:
-        rows = [r for r in self.rows if math.isfinite(r.est_x)]
-        if not rows:
+        rows = self.rows[np.isfinite(self.rows[:, _EX])]
+        if not len(rows):
             return dict.fromkeys(("position_error_median_m", "radius_error_median_m", "sideslip_error_median_rad"))
-        tx = np.array([r.true_x for r in rows])
-        ty = np.array([r.true_y for r in rows])
-        ex = np.array([r.est_x for r in rows])
-        ey = np.array([r.est_y for r in rows])
+        tx, ty, ex, ey = rows[:, _TX], rows[:, _TY], rows[:, _EX], rows[:, _EY]
         d_true = np.hypot(tx - self.centre_x_m, ty - self.centre_y_m)
         d_est = np.hypot(ex - self.centre_x_m, ey - self.centre_y_m)
-        beta_err = np.abs([wrap(r.est_beta - r.true_beta) for r in rows])
+        beta_err = np.abs(_wrap_array(rows[:, _EB] - rows[:, _TB]))
         return {
             "position_error_median_m": _r(np.median(np.hypot(ex - tx, ey - ty))),
             "radius_error_median_m": _r(np.median(np.abs(d_est - d_true))),
@@ -130,9 +158,16 @@ class SummaryCollector:
 
     def circles(self) -> float | None:
         """Full turns around the desired centre so far (the sweep is accumulated as rows arrive)."""
-        if len(self.rows) < 2:
+        if self._seen < 2:
             return None
         return _r(abs(self._turned_rad) / (2.0 * math.pi), 3)
+
+
+def _wrap_array(a: np.ndarray) -> np.ndarray:
+    """:func:`wrap` on every element."""
+    w = np.fmod(a + math.pi, 2.0 * math.pi)
+    w = np.where(w <= 0.0, w + 2.0 * math.pi, w)
+    return w - math.pi
 
 
 def _kasa(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:

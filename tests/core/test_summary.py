@@ -60,3 +60,23 @@ def test_process_block_is_cpu_seconds_over_wall_seconds():
     ru1 = SimpleNamespace(ru_utime=4.0, ru_stime=1.5, ru_maxrss=204_800)
     p = process_block(ru0, ru1, 10 * 1_000_000_000)  # type: ignore[arg-type]
     assert p == {"cpu_user_s": 3.0, "cpu_system_s": 1.0, "cpu_share": 0.4, "rss_peak_mb": 200.0}
+
+
+def test_a_long_window_is_thinned_uniformly_to_bounded_memory():
+    full = SummaryCollector(radius_m=1.0, beta_ref_rad=-1.4)
+    small = SummaryCollector(radius_m=1.0, beta_ref_rad=-1.4, max_rows=64)
+    n = 5000
+    for k in range(n):  # 4 turns; the radius error grows along the run, so a biased thinning would show
+        a = 4 * 2 * math.pi * k / n
+        r = 1.0 + 0.1 * k / n
+        for c in (full, small):
+            c.add(k, truth(r * math.cos(a), r * math.sin(a), -1.4 + 0.02 * k / n),
+                  est(r * math.cos(a), r * math.sin(a), -1.4))
+    assert len(full.rows) == n and len(small.rows) <= 64
+    assert small.rows[:, 0].tolist() == list(range(0, n, small._stride))[: len(small.rows)]  # every stride-th tick
+    assert small.circles() == full.circles() == pytest.approx(4.0, abs=1e-3)
+    ts, tf = small.truth_block(), full.truth_block()
+    assert ts["radius_error_median_m"] == pytest.approx(tf["radius_error_median_m"], abs=0.003)
+    assert ts["sideslip_error_mean_rad"] == pytest.approx(tf["sideslip_error_mean_rad"], abs=0.001)
+    assert small.estimate_block()["sideslip_error_median_rad"] == pytest.approx(
+        full.estimate_block()["sideslip_error_median_rad"], abs=0.001)
