@@ -1,6 +1,6 @@
 """EKF update cost: driftd's engine against filterpy's ExtendedKalmanFilter on the same model and data.
 
-Both filters run the default drift model (11 states) over the same 20 s synthetic drift sequence (ZED 100 Hz,
+Both filters run the default drift model (12 states) over the same 20 s synthetic drift sequence (ZED 100 Hz,
 gyro 200 Hz, heading 100 Hz, anchor 60 Hz) from the same initial state, in the same process. The model code
 (transition, Jacobians, innovations) is shared and evaluated once per measurement for both; what differs is the
 filter algebra (prediction, S, gain, Joseph update). Also: EstimatorCore.fuse per measurement (everything:

@@ -257,7 +257,8 @@ def main(argv: list[str] | None = None) -> int:
 
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
     t0 = time.perf_counter()
-    clean = scenario_clean(args.seeds) if "clean" in args.only or "outliers" in args.only else None
+    # outliers compares with clean; without "clean" in --only its bracketed figures are left blank (saves 5 runs)
+    clean = scenario_clean(args.seeds) if "clean" in args.only else None
     if "zed_drift" in args.only:
         scenario_zed_drift(args.seeds[:1])
     if "latency" in args.only:
