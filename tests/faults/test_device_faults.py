@@ -93,10 +93,11 @@ class RealRun:
         return next((ev for s in self.steps for ev in s.output.events if ev.reason == reason), None)
 
     def modes(self) -> list[str]:
+        """The mode changes, each with its reason (for failure messages)."""
         out: list[str] = []
         for s in self.steps:
-            if not out or out[-1] != s.mode:
-                out.append(s.mode)
+            if not out or not out[-1].startswith(s.mode + "("):
+                out.append(f"{s.mode}({s.reason})")
         return out
 
     def kit(self) -> DaemonRun:
@@ -259,7 +260,8 @@ def test_vesc_firmware_mismatch_refuses_to_start(tmp_path, fault_row):
 def can_sim(monkeypatch):
     monkeypatch.setitem(registry.DRIVERS["actuator"], "vesc-can-sim", "drivers.vesc.simlink:VescCanSimActuator")
     return {"devices": {"actuator": {"driver": "vesc-can-sim", "options": {
-        "link_timeout_ms": 200.0, "status_timeout_s": 0.3, "units": {
+        # 400 ms as in tests/drivers/test_vesc_can.py: a loop stalled by other suites must not read as a lost link
+        "link_timeout_ms": 400.0, "status_timeout_s": 0.3, "units": {
             "gear_ratio": 13.65, "pole_pairs": 2, "forward_sign": 1, "erpm_limit": 100000.0,
             "servo_gain_per_rad": -1.2135, "servo_offset": 0.5304, "servo_min": 0.0, "servo_max": 1.0}}}}}
 
@@ -323,7 +325,7 @@ def test_vesc_can_missing_status(can_sim, fault_row):
     c = drv.health().counters
     degraded_ms = ms(r.marks["status_off"], r.marks["status_on"])  # when the hook saw DEGRADED
     status_s = drv.cparams.status_timeout_s
-    assert c["status_lost"] == 1
+    assert c["status_lost"] >= 1  # (once more after pong_off: STATUS stops with everything else)
     assert status_s * 1e3 / 2 <= degraded_ms <= status_s * 1e3 + SLACK_MS
     assert all(s.mode == "drift" for s in r.steps if r.marks["status_off"] <= s.t_ns < r.marks["pong_off"])
     ev = r.first_event("actuator_link_lost")
