@@ -338,11 +338,14 @@ class EstimatorCore:
             math.isfinite(mem.heading_rad) and 0 <= m.t_ns - mem.heading_t_ns <= self.p.init_heading_max_age_s * 1e9
         ):
             return self._ignore("anchor", "no_heading_for_init")
-        if m.anchor_id == -1 and len(self.anchors) > 1:
-            return self._ignore("anchor", "ambiguous_before_init")
-        aid = max(m.anchor_id, 0)
         rate = mem.gyro_rad_s if math.isfinite(mem.gyro_rad_s) else 0.0
         psi = mem.heading_rad + rate * (m.t_ns - mem.heading_t_ns) * 1e-9
+        if m.anchor_id == -1 and len(self.anchors) > 1:
+            aid = self._anchor_near_start(m, psi)
+            if aid < 0:
+                return self._ignore("anchor", "ambiguous_before_init")
+        else:
+            aid = max(m.anchor_id, 0)
         (cx, cy), J = anchor_to_car(m.range_m, m.bearing_rad, psi, self.model.cam_lever, self.anchors[aid])
         if self._first_fix is None or m.t_ns - self._first_fix[0] > self.p.init_max_gap_s * 1e9:
             self._first_fix = (m.t_ns, cx, cy)
@@ -382,6 +385,20 @@ class EstimatorCore:
             speed_m_s=round(math.hypot(vx, vy), 3),
         )
         return self._count("anchor", True)
+
+    def _anchor_near_start(self, m: AnchorFix, psi: float) -> int:
+        """With several anchors and no filter yet: the one anchor that puts the car within
+        ``init_position_tol_m`` of ``init_position_m``, or -1 (start position unknown, none, or several fit)."""
+        p = self.p
+        if not p.init_position_known:
+            return -1
+        x0, y0 = p.init_position_m
+        near = []
+        for i, a in enumerate(self.anchors):
+            (cx, cy), _ = anchor_to_car(m.range_m, m.bearing_rad, psi, self.model.cam_lever, a)
+            if math.hypot(cx - x0, cy - y0) <= p.init_position_tol_m:
+                near.append(i)
+        return near[0] if len(near) == 1 else -1
 
     # -- output ----------------------------------------------------------------------------------------------
     def estimate(self, now_ns: int) -> Estimate:

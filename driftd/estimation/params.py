@@ -80,6 +80,15 @@ class EstimatorParams:
     init_heading_max_age_s: float = param(0.1, gt=0.0, le=1.0, doc="a heading this old or newer may initialise")
     init_baseline_s: float = param(0.1, gt=0.0, le=1.0, doc="time between the two anchor fixes that initialise")
     init_max_gap_s: float = param(0.5, gt=0.0, le=5.0, doc="two initialising fixes further apart start over")
+    init_position_known: bool = param(
+        False,
+        doc="the car starts near init_position_m: with several anchors, that tells which anchor an unlabelled "
+        "first fix is (without it only a single-anchor setup can initialise from unlabelled fixes)",
+    )
+    init_position_m: tuple[float, float] = param((0.0, 0.0), doc="where the car starts, ground (east, north) m")
+    init_position_tol_m: float = param(
+        1.0, gt=0.0, le=100.0, doc="an initialising fix must put the car this close to init_position_m"
+    )
     max_predict_step_s: float = param(0.02, gt=0.0, le=0.5, doc="longer predictions are split into steps")
     zed_reframe_after_rejections: int = param(50, ge=1, doc="consecutive ZED rejections that re-anchor its frame")
     reinit_after_anchor_rejections: int = param(120, ge=1, doc="consecutive anchor rejections that restart the filter")

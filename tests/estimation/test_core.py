@@ -127,6 +127,19 @@ def test_unlabelled_fixes_are_associated_to_the_right_anchor():
     assert med(e.pos) <= 0.03
 
 
+def test_several_anchors_initialise_from_unlabelled_fixes_given_the_start_position():
+    anchors = ((0.0, 0.0), (2.5, 0.4))
+    run = generate(SynthConfig(duration_s=12.0, seed=5, anchors=anchors, report_anchor_id=False, fov_half_rad=0.8))
+    blind = EstimatorCore(EstimatorParams(anchors_xy_m=anchors))
+    run_core(run, blind)
+    assert not blind.initialised and blind.ignore_reasons["anchor.ambiguous_before_init"] > 100
+    start = run.truth(run.measurements[0].t_ns)
+    told = EstimatorCore(EstimatorParams(anchors_xy_m=anchors, init_position_known=True,
+                                         init_position_m=(start.x + 0.3, start.y - 0.3)))
+    e = run_core(run, told)
+    assert told.initialised and med(e.pos) <= 0.03
+
+
 def test_output_predictor_carries_the_state_forward_without_touching_it():
     run = generate(SynthConfig(duration_s=6.0, seed=6))
     core = EstimatorCore()
