@@ -119,10 +119,10 @@ def _nonfinite(r: DaemonRun, src: str, err: float) -> tuple[str, str]:
 def _stuck(r: DaemonRun, src: str, err: float) -> tuple[str, str]:
     n = _n(src)
     est = r.daemon.pipeline.estimator
-    c = r.outcomes(src, START_S, END_S + 0.1)
     if src in ("zed", "heading"):
         # A frozen pose / heading while the car turns at ~1.4 rad/s: the NIS gate rejects it within a few samples.
-        assert c["rejected"] >= 0.9 * n
+        stuck = r.outcomes(src, START_S, END_S + HORIZON_S)["rejected"]  # judged one horizon after they were true
+        assert stuck >= 0.9 * n
         t = r.first_outcome(src, "rejected", after_s=START_S)
         assert t is not None and t - START_S < HORIZON_S + 0.05  # the verdict comes at the fusion horizon
         extra = ""
@@ -130,8 +130,10 @@ def _stuck(r: DaemonRun, src: str, err: float) -> tuple[str, str]:
             # each run of 50 rejections re-anchors the ZED frame (to the frozen pose): rejected again; after the
             # window the next runs re-anchor it to the real pose and it is fused again
             assert est.zed_reframes >= 1
-            extra = f", the ZED frame re-anchored {est.zed_reframes} times; fused again {_after(r, src):.2f} s after"
-        return (f"{c['rejected']} of {n} rejected by the NIS gate (counted){extra}; drift held",
+            live = r.outcomes(src, END_S + HORIZON_S)["rejected"]
+            extra = (f"; the ZED frame, re-anchored {est.zed_reframes} times on the frozen pose, rejects {live} live "
+                     f"poses after it, then re-anchors and fuses again {_after(r, src):.2f} s after")
+        return (f"{stuck} of {n} stuck values rejected by the NIS gate (counted){extra}; drift held",
                 f"{t - START_S:.3f} s to the first rejection")
     if src == "gyro":
         # A steady circle has a constant yaw rate: a frozen gyro is almost right, so it is fused. The heading gate
