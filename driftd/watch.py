@@ -27,7 +27,7 @@ from typing import Any
 
 import msgpack
 
-from driftd.telemetry import SCHEMA
+from driftd.telemetry import RECONNECT_RETRY, SCHEMA
 from hal.clock import MonotonicClock
 
 NS = 1_000_000_000
@@ -247,6 +247,8 @@ def client_config(connect: list[str]) -> Any:
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("listen/endpoints", json.dumps([]))
     conf.insert_json5("scouting/multicast/enabled", "false")
+    # The car's own retry period: with zenoh's 1-4 s default a dashboard came back 1.4-1.9 s after the car did.
+    conf.insert_json5("connect/retry", RECONNECT_RETRY)
     return conf
 
 

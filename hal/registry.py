@@ -29,6 +29,7 @@ DRIVERS: dict[str, dict[str, str]] = {
         "vesc-serial": "drivers.vesc.serial:VescSerialActuator",
         "vesc-can": "drivers.vesc.can:VescCanActuator",
         "vesc-serial-sim": "drivers.vesc.simlink:VescSerialSimActuator",
+        "vesc-can-sim": "drivers.vesc.simlink:VescCanSimActuator",
     },
 }
 
