@@ -9,7 +9,8 @@ order any more: it is dropped and counted ``late`` (choose ``horizon_s`` above t
 
 Rejected and counted, never raised: non-finite values (``nonfinite``), a ``t_ns`` in the future beyond a tolerance
 (``future``), a ``t_ns`` not after the previous one of the same source (``duplicate`` when equal, ``backwards`` when
-earlier), a full queue (``overflow``: the oldest sample is dropped, so the newest information wins).
+earlier; the fixes of one D435i frame share its ``t_ns``: among them only a repeat of the very same fix is a
+``duplicate``), a full queue (``overflow``: the oldest sample is dropped, so the newest information wins).
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ class MeasurementQueue:
         self._seq = 0  # ties on t_ns come out in arrival order
         self._released_ns = -1  # t_ns of the newest sample handed to the estimator
         self._last_by_source: dict[str, int] = {}
+        self._frame_fixes: set[tuple[int, float, float]] = set()  # (anchor_id, range, bearing) at the last fix t_ns
         self.accepted: Counter[str] = Counter()
         self.rejected: dict[str, Counter[str]] = {k: Counter() for k in REJECT_KINDS}
         self.max_depth = 0
@@ -87,6 +89,10 @@ class MeasurementQueue:
         if reason is not None:
             self.rejected[reason][source] += 1
             return reason
+        if isinstance(m, AnchorFix):
+            if self._last_by_source.get(source) != m.t_ns:
+                self._frame_fixes.clear()
+            self._frame_fixes.add((m.anchor_id, m.range_m, m.bearing_rad))
         self._last_by_source[source] = m.t_ns
         if len(self._heap) >= self.params.capacity:
             _, _, dropped = heapq.heappop(self._heap)
@@ -104,7 +110,8 @@ class MeasurementQueue:
             return "future"
         last = self._last_by_source.get(source)
         if last is not None:
-            if m.t_ns == last:
+            if m.t_ns == last and not (isinstance(m, AnchorFix)
+                                       and (m.anchor_id, m.range_m, m.bearing_rad) not in self._frame_fixes):
                 return "duplicate"
             if m.t_ns < last:
                 return "backwards"

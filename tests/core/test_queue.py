@@ -96,3 +96,17 @@ def test_drain_returns_everything_in_order():
         assert q.push(m, 100 * MS) is None
     assert [m.t_ns for m in q.drain()] == [10 * MS, 20 * MS, 30 * MS]
     assert len(q) == 0
+
+
+def test_the_fixes_of_one_frame_share_its_time_but_a_repeated_fix_is_a_duplicate():
+    from hal.samples import AnchorFix
+
+    q = MeasurementQueue()
+    now = 10 * 10**9
+    t = now - 40 * MS
+    a = AnchorFix(t, now, -1, 1.0, 0.10, 1e-4, 1e-5)
+    b = AnchorFix(t, now, -1, 2.5, -0.30, 1e-4, 1e-5)
+    assert q.push(a, now) is None and q.push(b, now) is None
+    assert q.push(a, now) == "duplicate"
+    assert q.push(AnchorFix(t + MS, now, -1, 1.0, 0.10, 1e-4, 1e-5), now) is None  # the next frame: a new set
+    assert q.push(b, now) == "backwards"

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import math
 
-import pytest
 from daemon_kit import DaemonRun, driven_without_fresh_estimate, nonfinite_commands, run_daemon, unaccounted
 from fault_matrix import Row
 
@@ -148,11 +147,6 @@ def test_every_position_source_lost_stops_the_car(fault_row) -> None:
                   f"{r.t_s(latched.t_ns) - START_S:.1f} s to fault", _safe_and_complete(r), r.ends_safe()))
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "driftd/queue.py refuses a second AnchorFix with the same t_ns as 'duplicate': every fix of one D435i frame "
-    "carries the frame's time, so only the first detection of a frame (best score) reaches the estimator: with two "
-    "anchors in view one is always lost, and a distractor that outscores the anchor hides it (its gate rejects the "
-    "distractor, the anchor never gets there). The duplicate check should compare (t_ns, anchor/box) for d435i."))
 def test_every_fix_of_one_frame_reaches_the_estimator() -> None:
     q = MeasurementQueue()
     frame_ns = 1_000_000_000
