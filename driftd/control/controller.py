@@ -203,7 +203,9 @@ class DriftController:
                                                    if sup.mode == Mode.ENTRY and plan is not None else math.nan),
                           yaw_rate_rad_s=yaw, distance_m=dist, speed_m_s=speed if math.isfinite(speed) else math.nan,
                           radius_ready=bool(usable and estimate is not None and estimate.radius_ready),
-                          consecutive_misses=int(consecutive_misses), actuator_ok=bool(actuator_ok))
+                          consecutive_misses=int(consecutive_misses), actuator_ok=bool(actuator_ok),
+                          position_std_m=(math.sqrt(estimate.pos_var_m2) if usable and estimate is not None
+                                          and estimate.pos_var_m2 >= 0.0 else math.nan))
         failsafe = sup.assess(obs)
         if self._on_mode_change(now_ns, estimate, plan, e_beta) and usable:
             assert estimate is not None

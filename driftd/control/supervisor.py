@@ -46,6 +46,8 @@ FAILSAFES: dict[str, Failsafe] = {f.name: f for f in (
              "invalid or from the future"),
     Failsafe("actuator_link_lost", "neutral", _ACTIVE, "the runtime reports the actuator link down"),
     Failsafe("position_lost", "stop", _DRIVING, "no position fix (ZED or anchor) for position_lost_s"),
+    Failsafe("position_uncertain", "stop", _DRIVING, "the estimate's position std > position_std_max_m: fixes "
+             "still come but none pins the position (e.g. the ZED alone, every anchor gone)"),
     Failsafe("deadline_misses", "stop", _DRIVING, "max_consecutive_misses control deadlines missed in a row"),
     Failsafe("spin_out", "brake", _DRIVING, "|beta error| > spin_beta_error_rad (drift) or over-rotation past the "
              "reference (entry), or |yaw rate| > spin_yaw_rate_rad_s"),
@@ -62,6 +64,9 @@ class SupervisorParams:
     stale_debounce_s: float = param(0.0, ge=0.0, le=1.0, doc="stale for this long before the failsafe trips")
     position_lost_s: float = param(0.2, gt=0.0, le=10.0, doc="no position fix for this long = all sources lost")
     position_lost_debounce_s: float = param(0.0, ge=0.0, le=5.0, doc="debounce of position_lost")
+    position_std_max_m: float = param(0.3, gt=0.0, le=10.0, doc="the estimate's position std (per axis, "
+                                      "sqrt(pos_var_m2)) beyond this = position uncertain")
+    position_std_debounce_s: float = param(0.5, ge=0.0, le=10.0, doc="debounce of position_uncertain")
     spin_beta_error_rad: float = param(0.7, gt=0.0, le=3.2, doc="|beta - beta_ref| beyond this is a spin-out")
     spin_yaw_rate_rad_s: float = param(8.0, gt=0.0, le=50.0, doc="|yaw rate| beyond this is a spin-out")
     spin_debounce_s: float = param(0.3, ge=0.0, le=5.0, doc="debounce of spin_out")
@@ -102,6 +107,7 @@ class Observation:
     radius_ready: bool
     consecutive_misses: int
     actuator_ok: bool
+    position_std_m: float = 0.0  # sqrt(estimate.pos_var_m2); NaN (never trips) without a fresh finite estimate
 
 
 class Supervisor:
@@ -247,6 +253,7 @@ class Supervisor:
     def _debounce(self, name: str) -> float:
         p = self.params
         return {"stale_estimate": p.stale_debounce_s, "position_lost": p.position_lost_debounce_s,
+                "position_uncertain": p.position_std_debounce_s,
                 "spin_out": p.spin_debounce_s, "geofence": p.geofence_debounce_s,
                 "actuator_link_lost": p.link_lost_debounce_s}.get(name, 0.0)
 
@@ -264,6 +271,10 @@ class Supervisor:
         if name == "position_lost":
             if o.position_age_s > p.position_lost_s:
                 return f"last position fix {o.position_age_s:.3f} s ago > {p.position_lost_s} s"
+            return ""
+        if name == "position_uncertain":
+            if o.position_std_m > p.position_std_max_m:
+                return f"position std {o.position_std_m:.3f} m > {p.position_std_max_m} m"
             return ""
         if name == "deadline_misses":
             if o.consecutive_misses >= p.max_consecutive_misses:

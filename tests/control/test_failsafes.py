@@ -73,6 +73,18 @@ def test_position_lost_starts_a_controlled_stop_within_0_3_s() -> None:
     assert b.cmd("reset").ok and b.mode == Mode.DISARMED
 
 
+def test_position_uncertain_debounced_then_a_controlled_stop() -> None:
+    b = drive_to(Mode.DRIFT)
+    sure = [b.tick(drifting(b.now_ns + PERIOD_NS, pos_var_m2=0.29**2)) for _ in range(100)]
+    assert all(o.mode == Mode.DRIFT for o in sure)  # fixes every tick, std under the bound: drive on
+    t0 = b.now_ns
+    outs = [b.tick(drifting(b.now_ns + PERIOD_NS, pos_var_m2=0.31**2)) for _ in range(80)]
+    i = _first(outs, lambda o: o.mode == Mode.STOPPING)
+    assert outs[i].reason == "position_uncertain"
+    assert 0.5 <= (outs[i].t_ns - t0) / 1e9 <= 0.52  # the 0.5 s debounce, then the next tick
+    assert all(o.command.wheel_speed_rad_s <= outs[i].command.wheel_speed_rad_s for o in outs[i:])
+
+
 def test_spin_out_debounced_then_brake_then_neutral() -> None:
     p = ControllerParams(supervisor=SupervisorParams(spin_debounce_s=0.3, brake_hold_s=0.5))
     b = drive_to(Mode.DRIFT, p)
@@ -179,4 +191,4 @@ def test_entry_timeout_stops_and_rearms() -> None:
 def test_every_failsafe_has_a_documented_reaction() -> None:
     assert {f.reaction for f in FAILSAFES.values()} <= {"neutral", "stop", "brake"}
     assert set(FAILSAFES) == {"nonfinite_estimate", "nonfinite_command", "stale_estimate", "actuator_link_lost",
-                              "position_lost", "deadline_misses", "spin_out", "geofence"}
+                              "position_lost", "position_uncertain", "deadline_misses", "spin_out", "geofence"}

@@ -106,22 +106,36 @@ def test_anchor_lost_for_5_s_drifts_on_the_zed_and_takes_the_anchor_back(fault_r
                   f"- (anchor fused again {back - end:.2f} s after)", _safe_and_complete(r), r.ends_safe()))
 
 
-def test_anchor_lost_for_good_drifts_on_the_zed_alone_unbounded(fault_row) -> None:
-    run_s = 8.0
-    r = run_daemon(run_s, [{"source": "d435i", "kind": "dropout", "start_s": START_S, "duration_s": 0.0}])
-    err = _drift_held(r, START_S, run_s)
-    # Known gap (no failsafe bounds it): the estimate's position variance grows linearly with the ZED frame's random
-    # walk (q_zed_xy_m2_s) while the drift goes on. Asserted so a future bound shows up here.
-    var = [(r.t_s(s.t_ns), s.estimate.pos_var_m2) for s in r.steps if r.t_s(s.t_ns) >= START_S + 1.0]
-    (t1, v1), (t2, v2) = var[0], var[-1]
+def test_anchor_lost_for_good_drifts_on_the_zed_until_the_position_is_uncertain(fault_row) -> None:
+    # The estimate's position variance grows with the ZED frame's random walk (q_zed_xy_m2_s) once no anchor pins
+    # it; position_uncertain stops the car when its std passes position_std_max_m. Shipped 0.3 m is ~70 s of ZED
+    # alone; this row sets 0.08 m so the stop comes within seconds (same mechanism).
+    std_max = 0.08
+    r = run_daemon(12.0, [{"source": "d435i", "kind": "dropout", "start_s": START_S, "duration_s": 0.0}],
+                   overrides={"controller": {"supervisor": {"position_std_max_m": std_max}}})
+    sup = r.daemon.cfg.component("controller").supervisor
     q = r.daemon.cfg.component("estimator").q_zed_xy_m2_s
+    stop = r.first_event("position_uncertain")
+    assert stop is not None and str(stop.to_mode) == "stopping"
+    t_stop = r.t_s(stop.t_ns)
+    # drove on the ZED alone until then, the drift held
+    assert r.modes_between(0.5, t_stop - 0.05) == {"drift"}
+    errs = r.position_errors_m(START_S, t_stop)
+    assert errs and max(errs) < POS_ERR_MAX_M
+    # the std crossed the bound where the variance's growth rate says, then the debounce
+    var = [(r.t_s(s.t_ns), s.estimate.pos_var_m2) for s in r.steps if START_S + 1.0 <= r.t_s(s.t_ns) < t_stop]
+    (t1, v1), (t2, v2) = var[0], var[-1]
     rate = (v2 - v1) / (t2 - t1)
     assert 0.5 * q < rate < 2.0 * q
+    crossed = next(t for t, v in var if v > std_max**2)
+    assert 0.0 <= t_stop - crossed - sup.position_std_debounce_s <= 0.02
+    assert driven_without_fresh_estimate(r) == [] and r.ends_safe()
     fault_row(Row("estimation", "anchor lost for good (D435i dropout)",
-                  f"drift goes on on the ZED alone, no failsafe: position error <= {err * 100:.1f} cm after "
-                  f"{run_s - START_S:g} s, but the estimate's position variance grows {rate * 1000:.1f}e-3 m^2/s "
-                  f"without bound (std {math.sqrt(v2) * 100:.0f} cm at the end; see 'Not covered')", "-",
-                  _safe_and_complete(r), r.ends_safe()))
+                  f"drift goes on on the ZED alone (position error <= {max(errs) * 100:.1f} cm) while the position "
+                  f"variance grows {rate * 1000:.1f}e-3 m^2/s; std > position_std_max_m ({std_max} m in this row, "
+                  f"0.3 m shipped: ~{0.09 / rate:.0f} s) for {sup.position_std_debounce_s} s -> position_uncertain, "
+                  "controlled stop",
+                  f"{t_stop - START_S:.2f} s to the stop", _safe_and_complete(r), r.ends_safe()))
 
 
 def test_every_position_source_lost_stops_the_car(fault_row) -> None:
