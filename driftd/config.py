@@ -9,7 +9,7 @@ Layout of a file (every table optional; defaults are the simulated car's)::
 
     [car]          id
     [run]          auto_start, settle_s, status_interval_s
-    [loop]         period_s, spin_s, realtime_priority
+    [loop]         period_s, spin_s, realtime_priority, cpu, mlockall
     [queue]        horizon_s, capacity, future_tolerance_s
     [estimator]    see driftd.estimation.core.EstimatorParams
     [detector]     see driftd.estimation.anchor.DetectorParams
@@ -73,7 +73,12 @@ class LoopParams:
     period_s: float = param(0.01, ge=0.001, le=0.1, doc="control period (100 Hz)")
     spin_s: float = param(0.0015, ge=0.0, le=0.005,
                           doc="spin this long before each deadline (asyncio wakes ~1 ms late)")
-    realtime_priority: int = param(0, ge=0, le=99, doc="SCHED_FIFO priority for the daemon; 0 = leave as is")
+    realtime_priority: int = param(0, ge=0, le=99, doc="SCHED_FIFO priority for the event loop's thread; 0 = leave "
+                                   "as is")
+    cpu: int = param(-1, ge=-1, le=1023, doc="pin the event loop's thread to this core (-1 = leave); frame "
+                     "detection runs on the others")
+    mlockall: bool = param(False, doc="mlockall(MCL_CURRENT|MCL_FUTURE) once the devices are open (no page faults "
+                           "in the loop)")
 
 
 @dataclass(frozen=True, slots=True)

@@ -200,9 +200,7 @@ class Daemon:
         if self.clock.virtual:
             return
         loop_cfg = self.cfg.loop
-        # Fields the config section may not have yet (driftd/config.py's LoopParams): off unless present.
-        mlock = bool(getattr(loop_cfg, "mlockall", False))
-        cpu = int(getattr(loop_cfg, "cpu", -1))
+        mlock, cpu = loop_cfg.mlockall, loop_cfg.cpu
         prio = int(loop_cfg.realtime_priority)
         if mlock:
             libc = ctypes.CDLL(None, use_errno=True)
@@ -421,7 +419,8 @@ class Daemon:
     def diag(self) -> dict[str, Any]:
         """``driftd/<car>/diag`` (1 Hz): per-source counters, loop timing, queue depth, CPU seconds."""
         assert self.pipeline is not None
-        t = os.times()
+        # getrusage, not os.times(): the latter took 0.05-5 ms a call here (bench_scaling), on the loop, once a second.
+        ru = resource.getrusage(resource.RUSAGE_SELF)
         lat = self.ticker.lateness.summary_ms() if self.ticker else {}
         return {
             "queue": self.queue.counters(), "queue_depth": len(self.queue), "queue_max_depth": self.queue.max_depth,
@@ -429,10 +428,11 @@ class Daemon:
             "loop_period_error_p99_ms": lat.get("p99_ms"), "loop_period_error_max_ms": lat.get("max_ms"),
             "deadline_misses": self.ticker.missed if self.ticker else 0,
             "tick_compute_p99_ms": self.tick_compute.summary_ms()["p99_ms"],
-            "cpu_user_s": t.user, "cpu_system_s": t.system, "actuator_link_ok": self.link_ok,
+            "cpu_user_s": ru.ru_utime, "cpu_system_s": ru.ru_stime, "actuator_link_ok": self.link_ok,
             "devices": {role: dev.health().state.value for role, dev in self.devices.items()},
             "telemetry_dropped": self.telemetry.dropped if self.telemetry else 0,
             "commands": self.commands.counters() if self.commands else None,
+            "recorder": self.recorder.counters() if self.recorder is not None else None,
         }
 
     def summary(self) -> dict[str, Any]:
