@@ -81,12 +81,13 @@ def test_d435i_distractors_are_dropped_or_gated(fault_row) -> None:
     assert distractors >= 0.3 * 120  # p = 0.5 over 120 frames
     c = r.outcomes("d435i", START_S, START_S + 2.2)
     # Every fix is accounted for: fused (the anchor), rejected by the gate, or refused by the queue.
-    rejected, dup = c["rejected"], c["queue.duplicate"]
+    rejected = c["rejected"]
+    assert c["queue.duplicate"] == 0  # every fix of a frame reaches the estimator (the anchor and a distractor)
     assert c["fused"] >= 0.9 * 120
     fault_row(Row("estimation", "D435i distractors (a blue blob in view in 50 % of frames), 2 s",
                   f"{distractors} distractors: the detector's shape/size checks drop most, {rejected} fixes rejected "
-                  f"by the gate, {dup} refused as duplicate (second fix of a frame: queue bug, xfail below); "
-                  f"drift held (position error <= {err * 100:.1f} cm)", "-", _safe_and_complete(r), r.ends_safe()))
+                  f"by the gate, none refused by the queue (a frame's fixes share its time); drift held (position "
+                  f"error <= {err * 100:.1f} cm)", "-", _safe_and_complete(r), r.ends_safe()))
 
 
 def test_anchor_lost_for_5_s_drifts_on_the_zed_and_takes_the_anchor_back(fault_row) -> None:
