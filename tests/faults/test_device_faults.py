@@ -193,7 +193,9 @@ def test_vesc_serial_no_replies(fault_row):
 
 def test_vesc_serial_corrupted_bytes(fault_row):
     rng = random.Random(7)
-    r = RealRun(SIM_VESC)
+    # 500 ms link time-out (sim-vesc.toml: 200): 80 ms of bad replies plus a stall of this loaded machine's loop
+    # tripped the 200 ms one now and then (a lost link is the mute row's subject, not this one's).
+    r = RealRun(SIM_VESC, {"devices": {"actuator": {"options": {"link_timeout_ms": 500.0}}}})
     state = {"garbage": 0}
 
     def noise(step: ControlStep) -> bool:  # a burst of line noise every tick for 0.5 s, then done
