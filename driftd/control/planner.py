@@ -51,10 +51,14 @@ class Reference:
         return 1 if self.direction == "ccw" else -1
 
 
+CENTRE_LIMIT_M = 1000.0
+"""A circle centre (configured or commanded) lies within this of the ground origin, per axis."""
+
+
 @dataclass(frozen=True, slots=True)
 class PlannerParams:
-    centre_x_m: float = param(0.0, ge=-1000.0, le=1000.0, doc="initial circle centre, ground X (east)")
-    centre_y_m: float = param(0.0, ge=-1000.0, le=1000.0, doc="initial circle centre, ground Y (north)")
+    centre_x_m: float = param(0.0, ge=-CENTRE_LIMIT_M, le=CENTRE_LIMIT_M, doc="initial circle centre, ground X (east)")
+    centre_y_m: float = param(0.0, ge=-CENTRE_LIMIT_M, le=CENTRE_LIMIT_M, doc="initial circle centre, ground Y (north)")
     radius_m: float = param(1.0, gt=0.0, le=20.0, doc="initial reference radius r0")
     beta_ref_rad: float = param(-1.4, ge=-1.55, le=0.0, doc="sideslip reference, anticlockwise sense (paper: -1.4)")
     direction: str = param("ccw", choices=DIRECTIONS, doc="ccw: anticlockwise circle; cw: its mirror image")
@@ -111,6 +115,9 @@ class CirclePlanner:
             v = getattr(ref, name)
             if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
                 return f"{name} must be a finite number, got {v!r}"
+        for name in ("centre_x_m", "centre_y_m"):
+            if abs(getattr(ref, name)) > CENTRE_LIMIT_M:
+                return f"{name} {getattr(ref, name)} is outside [-{CENTRE_LIMIT_M:g}, {CENTRE_LIMIT_M:g}] m"
         if not p.radius_min_m <= ref.radius_m <= p.radius_max_m:
             return f"radius_m {ref.radius_m} is outside [{p.radius_min_m}, {p.radius_max_m}] m"
         if not -1.55 <= ref.beta_ref_rad <= 0.0:

@@ -78,6 +78,7 @@ def test_skipped_ticks_move_proportionally() -> None:
 @pytest.mark.parametrize("bad, word", [
     (Reference(radius_m=0.1), "radius_m"),
     (Reference(centre_x_m=math.nan), "centre_x_m"),
+    (Reference(centre_y_m=1e300), "centre_y_m"),  # finite but absurd: a signed command found by the fuzzing
     (Reference(beta_ref_rad=0.5), "beta_ref_rad"),
     (Reference(direction="up"), "direction"),
 ])
