@@ -122,8 +122,7 @@ class ZedPoseSource:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._feed: LatestFeed[PoseSample] | None = None
-        self._dropped_before = 0  # by feeds of earlier opens
+        self._feed: LatestFeed[PoseSample] = LatestFeed(params.queue_len)
         self._first: asyncio.Future[None] | None = None
         self._mapper = DeviceClockMapper(params.clock_mapping)
         self._last_t_ns = 0
@@ -160,9 +159,7 @@ class ZedPoseSource:
             raise DeviceOpenError(f"ZED: enable_positional_tracking failed: {err}")
         self._cam = cam
         self._mapper = DeviceClockMapper(p.clock_mapping)
-        if self._feed is not None:
-            self._dropped_before += self._feed.dropped
-        self._feed = LatestFeed(p.queue_len)
+        self._feed.reset()
         self._first = loop.create_future()
         self._last_t_ns = self._last_frame_ns = self._fails_in_row = 0
         self._state, self._detail = HealthState.OK, "waiting for the first frame"
@@ -184,8 +181,7 @@ class ZedPoseSource:
             return
         await self._shutdown()
         self._state, self._detail = HealthState.CLOSED, "closed"
-        if self._feed is not None:
-            self._feed.end()
+        self._feed.end()
         self._log.info("zed_closed", **dict(self.counters))
 
     def health(self) -> Health:
@@ -200,11 +196,11 @@ class ZedPoseSource:
                 state, detail = HealthState.DEGRADED, f"no frame for {silent_ns / 1e6:.0f} ms"
         counters = dict(self.counters)
         counters["clock_mapping_switches"] = self._mapper.switches
-        counters["dropped"] = self._dropped()
+        counters["dropped"] = self._feed.dropped
         return Health(state, detail, counters)
 
     def poses(self) -> AsyncIterator[PoseSample]:
-        if self._feed is None or self._state is HealthState.CLOSED:
+        if self._state is HealthState.CLOSED:
             raise DeviceLostError("ZED: not open (call open() first)")
         return self._feed.stream()
 
@@ -269,16 +265,6 @@ class ZedPoseSource:
                 loop.call_soon_threadsafe(self._on_lost, f"reader thread failed: {exc!r}")
 
     # ---- loop side ----
-    def _put(self, item: PoseSample | BaseException) -> None:
-        if self._feed is None:
-            return
-        if isinstance(item, BaseException):
-            self._feed.fail(item)
-        else:
-            self._feed.put(item)
-
-    def _dropped(self) -> int:
-        return self._dropped_before + (self._feed.dropped if self._feed is not None else 0)
 
     def _on_grab_error(self, err: str, fails: int) -> None:
         if self._state is not HealthState.OK:
@@ -299,7 +285,7 @@ class ZedPoseSource:
         self._state, self._detail = HealthState.LOST, reason
         self.counters["lost"] += 1
         self._log.error("zed_lost", reason=reason)
-        self._put(DeviceLostError(f"ZED: {reason}"))
+        self._feed.fail(DeviceLostError(f"ZED: {reason}"))
 
     def _on_frame(self, device_ns: int, recv_ns: int, x: float, y: float, z: float, yaw: float, tracking_ok: bool,
                   state: str, var: float) -> None:
@@ -320,7 +306,7 @@ class ZedPoseSource:
             return
         self._last_t_ns = t_ns
         var_xy = max(self.params.min_var_xy_m2, var) if math.isfinite(var) else 1e-4
-        self._put(PoseSample(t_ns=t_ns, t_recv_ns=recv_ns, x_m=x, y_m=y, z_m=z, yaw_rad=yaw,
+        self._feed.put(PoseSample(t_ns=t_ns, t_recv_ns=recv_ns, x_m=x, y_m=y, z_m=z, yaw_rad=yaw,
                              tracking_ok=tracking_ok, var_xy_m2=var_xy))
         if self._first is not None and not self._first.done():
             self._detail = "frames arriving"

@@ -1,10 +1,12 @@
 """A driver's hand-off of samples to the daemon: bounded, newest wins, ends cleanly or with the driver's error.
 
-A driver's reader (a loop callback, or a thread through ``loop.call_soon_threadsafe``) calls :meth:`LatestFeed.put`;
+A driver's reader (a loop callback, or a thread through ``loop.call_soon_threadsafe``) calls :meth:`LatestFeed.put`
+(or :meth:`fail` with the driver's error);
 the daemon's ingest task iterates :meth:`LatestFeed.stream`. When the buffer is full the *oldest* sample is
 dropped and counted (the estimator wants the newest; a backlog only adds latency). :meth:`end` finishes the
-stream after what is buffered; :meth:`fail` raises the error to the consumer once the buffer before it is read.
-Loop-side only: not thread-safe by itself.
+stream after what is buffered; :meth:`fail` raises the error to the consumer once the buffer before it is read;
+:meth:`reset` empties it for the next open (``dropped`` counts on over every open). Loop-side only: not
+thread-safe by itself.
 """
 
 from __future__ import annotations
@@ -27,8 +29,13 @@ class LatestFeed(Generic[T]):
         self._queue: asyncio.Queue[object] = asyncio.Queue(maxlen)
         self.dropped = 0
 
+    def reset(self) -> None:
+        """Empty, for a new open of the device (what was buffered, an end or an error, is gone)."""
+        self._queue = asyncio.Queue(self._queue.maxsize)
+
     def put(self, item: T) -> None:
         self._push(item)
+
 
     def end(self) -> None:
         """No more samples: the stream returns once the buffered ones are read."""

@@ -87,8 +87,7 @@ class Bno08xRvcImuSource:
         self._ser: Any = None
         self._fd = -1
         self._loop: asyncio.AbstractEventLoop | None = None
-        self._feed: LatestFeed[ImuSample] | None = None
-        self._dropped_before = 0  # by feeds of earlier opens
+        self._feed: LatestFeed[ImuSample] = LatestFeed(QUEUE_LEN)
         self._first: asyncio.Future[None] | None = None
         self._watchdog: asyncio.TimerHandle | None = None
         self._last_rx_ns = 0
@@ -123,9 +122,7 @@ class Bno08xRvcImuSource:
         self._parser = RvcParser()
         self._rate.reset()
         self._rx_log.clear()
-        if self._feed is not None:
-            self._dropped_before += self._feed.dropped
-        self._feed = LatestFeed(QUEUE_LEN)
+        self._feed.reset()
         self._first = loop.create_future()
         self._last_heading_ns = self._last_gyro_ns = 0
         self._state, self._detail = HealthState.OK, "waiting for the first frame"
@@ -153,8 +150,7 @@ class Bno08xRvcImuSource:
             return
         self._teardown()
         self._state, self._detail = HealthState.CLOSED, "closed"
-        if self._feed is not None:
-            self._feed.end()
+        self._feed.end()
         self._log.info("imu_closed", where=self.where, **dict(self.counters))
 
     def health(self) -> Health:
@@ -168,28 +164,18 @@ class Bno08xRvcImuSource:
         return Health(state, detail, self._counter_snapshot())
 
     def samples(self) -> AsyncIterator[ImuSample]:
-        if self._feed is None or self._state is HealthState.CLOSED:
+        if self._state is HealthState.CLOSED:
             raise DeviceLostError(f"{self.where}: not open (call open() first)")
         return self._feed.stream()
 
     # ---- internals ----
     def _counter_snapshot(self) -> dict[str, int]:
         c = dict(self.counters)
-        c["dropped"] = self._dropped()
+        c["dropped"] = self._feed.dropped
         c.update(frames=self._parser.frames, checksum_errors=self._parser.checksum_errors,
                  garbage_bytes=self._parser.garbage_bytes, missed_frames=self._rate.missed_frames)
         return c
 
-    def _put(self, item: ImuSample | BaseException) -> None:
-        if self._feed is None:
-            return
-        if isinstance(item, BaseException):
-            self._feed.fail(item)
-        else:
-            self._feed.put(item)
-
-    def _dropped(self) -> int:
-        return self._dropped_before + (self._feed.dropped if self._feed is not None else 0)
 
     def _teardown(self) -> None:
         if self._watchdog is not None:
@@ -214,7 +200,7 @@ class Bno08xRvcImuSource:
         self._state, self._detail = HealthState.LOST, reason
         self.counters["lost"] += 1
         self._log.warning("imu_lost", where=self.where, reason=reason)
-        self._put(DeviceLostError(f"{self.where}: {reason}"))
+        self._feed.fail(DeviceLostError(f"{self.where}: {reason}"))
 
     def _arm_watchdog(self) -> None:
         if self._loop is not None:
@@ -268,7 +254,8 @@ class Bno08xRvcImuSource:
         yaw_rad = p.yaw_sign * math.radians(frame.yaw_deg)
         t_ns = max(t_ns, self._last_heading_ns + 1)
         self._last_heading_ns = t_ns
-        self._put(HeadingSample(t_ns=t_ns, t_recv_ns=t_recv_ns, heading_rad=wrap_angle(p.heading_offset_rad + yaw_rad)))
+        self._feed.put(HeadingSample(t_ns=t_ns, t_recv_ns=t_recv_ns,
+                                     heading_rad=wrap_angle(p.heading_offset_rad + yaw_rad)))
         if not p.emit_gyro:
             return
         rate = self._rate.update(frame.index, yaw_rad)
@@ -276,4 +263,4 @@ class Bno08xRvcImuSource:
             return
         t_gyro = max(t_ns - rate.lag_ns, self._last_gyro_ns + 1)
         self._last_gyro_ns = t_gyro
-        self._put(GyroSample(t_ns=t_gyro, t_recv_ns=t_recv_ns, yaw_rate_rad_s=rate.rate_rad_s))
+        self._feed.put(GyroSample(t_ns=t_gyro, t_recv_ns=t_recv_ns, yaw_rate_rad_s=rate.rate_rad_s))

@@ -42,3 +42,17 @@ def test_an_error_is_raised_after_the_buffered_samples():
 def test_a_zero_length_feed_is_refused():
     with pytest.raises(ValueError, match="maxlen"):
         LatestFeed(0)
+
+
+def test_reset_empties_it_for_the_next_open_and_keeps_counting_drops():
+    async def main() -> tuple[list[int], int]:
+        feed: LatestFeed[int] = LatestFeed(2)
+        for i in range(4):
+            feed.put(i)
+        feed.fail(DeviceLostError("unplugged"))  # the first open ended with the device gone
+        feed.reset()
+        feed.put(9)
+        feed.end()
+        return await _read(feed), feed.dropped
+
+    assert asyncio.run(main()) == ([9], 3)
