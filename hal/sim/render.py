@@ -39,6 +39,7 @@ _BANDS = (0.55, 0.85)  # shading bands: where the side faces the camera by more 
 _SHIFT = 4  # fillConvexPoly sub-pixel bits: vertices to 1/16 px
 _NEAR_M = 0.05
 _BG_VARIANTS = 8  # noisy backgrounds (colour, floor depth) to pick from per frame
+_FRESH_ROWS = 4  # rows of fresh colour noise in a frame with nothing drawn
 _IR_BASELINE_M = 0.050  # D435i left-right imager baseline: sets the stereo depth noise
 _K = np.arange(_SIDES)
 # Edges of the prism (bottom ring vertices 0..N-1, top ring N..2N-1): bottom ring, top ring, verticals.
@@ -240,6 +241,12 @@ class BarrelRenderer:
             if box is not None:
                 win = (slice(box[2], box[3]), slice(box[0], box[1]))
                 color[win] = self._bg_color[win]
+            else:
+                # Nothing drawn: a band of fresh noise, so that no two frames are byte-identical even when
+                # delivered out of order (a real sensor's noise never repeats; a repeat reads as a frozen camera).
+                r0 = int(self.rng.integers(self._h - _FRESH_ROWS + 1))
+                band = slice(r0, r0 + _FRESH_ROWS)
+                color[band] = self._noisy_color(self._bg_color[band].copy())
         else:
             color, box = self._bg_color.copy(), None
         if noisy:

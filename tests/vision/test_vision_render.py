@@ -134,4 +134,7 @@ def test_an_empty_view_never_repeats_a_frame_byte_for_byte():
     """With no barrel in view only the background's noise varies; a repeat would read as a frozen camera."""
     r = BarrelRenderer(params=RenderParams(image_noise_sigma=3.0), rng=np.random.default_rng(0))
     frames = [r.render(0.0, 0.0, 0.0, [])[0] for _ in range(40)]
-    assert not any(np.array_equal(frames[i], frames[i + 1]) for i in range(len(frames) - 1))
+    # Not only consecutive frames: a reordering fault delivers frame k after k + 3 (seen in the soak run).
+    stride = frames[0].reshape(-1)[::97].size  # the pipeline's frozen-frame fingerprint
+    prints = {frame.reshape(-1)[::97].tobytes() for frame in frames}
+    assert stride > 0 and len(prints) == len(frames)
