@@ -140,13 +140,6 @@ class MeasurementQueue:
             out.append(m)
         return out
 
-    def drain(self) -> list[Measurement]:
-        """Everything still queued, in order (at shutdown: nothing is lost from the record)."""
-        out = [heapq.heappop(self._heap)[2] for _ in range(len(self._heap))]
-        if out:
-            self._released_ns = out[-1].t_ns
-        return out
-
     def counters(self) -> dict[str, dict[str, int]]:
         """``{"accepted": {source: n}, "late": {...}, ...}`` for diagnostics and the run summary."""
         out = {"accepted": dict(self.accepted)}

@@ -90,14 +90,6 @@ def test_released_in_order_at_the_horizon_and_late_ones_dropped():
     assert q.push(fix(t0 + 5 * MS), t0 + 95 * MS) == "late"
 
 
-def test_drain_returns_everything_in_order():
-    q = MeasurementQueue()
-    for m in (gyro(30 * MS), pose(10 * MS), fix(20 * MS)):
-        assert q.push(m, 100 * MS) is None
-    assert [m.t_ns for m in q.drain()] == [10 * MS, 20 * MS, 30 * MS]
-    assert len(q) == 0
-
-
 def test_the_fixes_of_one_frame_share_its_time_but_a_repeated_fix_is_a_duplicate():
     from hal.samples import AnchorFix
 
