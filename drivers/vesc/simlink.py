@@ -84,13 +84,34 @@ class WorldVescModel(VescModel):
         return dataclasses.replace(v, erpm=round(wheel * self.units.erpm_per_rad_s))
 
 
+class _EmulatorDrain:
+    """For a VESC driver whose far end is an emulator in this process: count the motor + servo pairs written, and
+    wait (bounded: 0.5 s) until the emulator has read them all, so the last neutral reaches the simulated car."""
+
+    model: WorldVescModel | None
+    _pairs_written: int
+
+    def _write_command(self, kind: str, value: float, servo_pos: float) -> None:
+        super()._write_command(kind, value, servo_pos)  # type: ignore[misc]
+        self._pairs_written += 1
+
+    async def _wait_emulator_read(self) -> None:
+        model = self.model
+        if model is None:
+            return
+        for _ in range(500):
+            if model.counts["SET_SERVO_POS"] >= self._pairs_written:
+                return
+            await asyncio.sleep(0.001)
+
+
 @dataclass(frozen=True, slots=True)
 class VescSerialSimParams(VescSerialParams):
     port: str = param("", doc="ignored: the driver opens the emulator's pty")
     emulator_timeout_ms: float = param(1000.0, gt=0.0, le=10000.0, doc="the emulated firmware's command time-out")
 
 
-class VescSerialSimActuator(VescSerialActuator):
+class VescSerialSimActuator(_EmulatorDrain, VescSerialActuator):
     """``vesc-serial-sim``: the real serial VESC driver talking to an emulated VESC that drives ``ctx.world``."""
 
     Params = VescSerialSimParams
@@ -129,20 +150,12 @@ class VescSerialSimActuator(VescSerialActuator):
             self.emulator.close()
             raise
 
-    def _write_command(self, kind: str, value: float, servo_pos: float) -> None:
-        super()._write_command(kind, value, servo_pos)
-        self._pairs_written += 1
-
     async def close(self) -> None:
         was_open = self._state.value != "closed"
         await super().close()
-        model = self.model
-        if was_open and self.emulator is not None and model is not None:
-            # close() wrote neutral: let the emulator read everything written before the pty goes (bounded: 0.5 s).
-            for _ in range(500):
-                if model.counts["SET_SERVO_POS"] >= self._pairs_written:
-                    break
-                await asyncio.sleep(0.001)
+        if was_open and self.emulator is not None and self.model is not None:
+            # close() wrote neutral: let the emulator read everything written before the pty goes.
+            await self._wait_emulator_read()
             self.emulator.close()
             log.info("vesc_sim_closed", **self.emulator_counters())
 
@@ -201,7 +214,7 @@ class VescCanSimParams(VescCanParams):
     emulator_status_rate_hz: float = param(50.0, ge=0.0, le=1000.0, doc="STATUS broadcast rate, 0 = off")
 
 
-class VescCanSimActuator(VescCanActuator):
+class VescCanSimActuator(_EmulatorDrain, VescCanActuator):
     """``vesc-can-sim``: the real CAN VESC driver talking over a virtual bus to an emulated VESC driving ctx.world.
 
     ``emulator`` (a :class:`CanVescEmulator`) and ``model`` exist from ``open()`` on, for tests to inject faults
@@ -247,19 +260,11 @@ class VescCanSimActuator(VescCanActuator):
             self._stop_emulator()
             raise
 
-    def _write_command(self, kind: str, value: float, servo_pos: float) -> None:
-        super()._write_command(kind, value, servo_pos)
-        self._pairs_written += 1
-
     async def close(self) -> None:
         was_open = self._state.value != "closed"
         await super().close()
-        model = self.model
-        if was_open and model is not None:
-            for _ in range(500):  # the emulator thread reads the last neutral (bounded: 0.5 s)
-                if model.counts["SET_SERVO_POS"] >= self._pairs_written:
-                    break
-                await asyncio.sleep(0.001)
+        if was_open and self.model is not None:
+            await self._wait_emulator_read()  # the emulator thread reads the last neutral
             await asyncio.sleep(0)  # and the world gets it on this loop
         self._stop_emulator()
 
