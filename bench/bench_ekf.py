@@ -101,7 +101,7 @@ def vehicle_model_costs(repeats: int = 3) -> dict[str, float]:
     charges this process for the time others ran."""
     from driftd.config import load
     from hal.samples import ActuatorFeedback
-    from hal.sim.equilibrium import solve_equilibrium
+    from hal.vehicle.equilibrium import solve_equilibrium
 
     params = load(None, {"telemetry": {"enabled": False}}).component("estimator")
     eq = solve_equilibrium(params.vehicle, 1.0, -1.4, 1)

@@ -111,7 +111,7 @@ def _check_config(path: Path) -> int:
 
 
 def _equilibrium(args: argparse.Namespace) -> int:
-    from hal.sim.equilibrium import solve_equilibrium
+    from hal.vehicle.equilibrium import solve_equilibrium
 
     cfg = _load(args.config)
     if cfg is None:

@@ -46,7 +46,7 @@ _ESTIMATE_FIELDS = ("x_m", "y_m", "vx_m_s", "vy_m_s", "speed_m_s", "theta_rad", 
 @dataclass(frozen=True, slots=True)
 class ControllerParams:
     delta_ff_rad: float = param(0.0895, ge=-1.0, le=1.0, doc="feed-forward steering of the drift equilibrium "
-                                "(anticlockwise sense; hal.sim.equilibrium.solve_equilibrium)")
+                                "(anticlockwise sense; hal.vehicle.equilibrium.solve_equilibrium)")
     omega_ff_rad_s: float = param(178.4, ge=0.0, le=2000.0, doc="feed-forward wheel speed of the drift equilibrium")
     nominal_period_s: float = param(0.01, gt=0.0, le=0.1, doc="control period, used for the first tick's dt")
     planner: PlannerParams = field(default_factory=PlannerParams)

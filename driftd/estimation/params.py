@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 
 from hal.params import param
-from hal.sim.vehicle import VehicleParams
+from hal.vehicle.model import VehicleParams
 
 
 @dataclass(frozen=True, slots=True)

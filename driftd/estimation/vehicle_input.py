@@ -8,9 +8,9 @@ show it, so the cross-track process noise can be small without lag.
 Contract:
 - :func:`ground_accel` returns (ax, ay) m/s^2 (ground, inertial acceleration of the CG) and the yaw acceleration
   rad/s^2 for ground velocity (vx, vy) m/s, heading psi rad, yaw rate w rad/s, actual steering rad (positive left)
-  and wheel speed rad/s, through the simulator's tyre model (``hal.sim.vehicle``: ``_accel``, the function behind
-  ``body_accelerations``, called directly for speed; on the car the same model with calibrated
-  :class:`~hal.sim.vehicle.VehicleParams`).
+  and wheel speed rad/s, through the car's one model (``hal.vehicle.model``: ``accel_forward_left``, the function
+  behind ``body_accelerations``, called directly for speed) with the nominal :class:`~hal.vehicle.model.VehicleParams`
+  (the config's ``[vehicle]``; the simulator integrates the same model with ``[sim.vehicle]``).
 - :func:`ground_accel_jacobian` adds the 3 x 4 Jacobian on (vx, vy, psi, w) by forward differences.
 - :class:`ActuatorInput` holds the last steering command and wheel speed and the servo's first-order lag
   (``servo_tau_s``): the feedback reports the *command*, the tyres see the lagged angle.
@@ -22,7 +22,7 @@ import math
 
 import numpy as np
 
-from hal.sim.vehicle import VehicleParams, _accel, _consts
+from hal.vehicle.model import Constants, VehicleParams, accel_forward_left, constants
 
 _EPS = (1e-4, 1e-4, 1e-5, 1e-5)  # forward-difference steps on vx, vy (m/s), psi (rad), w (rad/s)
 
@@ -31,22 +31,22 @@ def ground_accel(
     vx: float, vy: float, psi: float, w: float, steer_rad: float, wheel_rad_s: float, vp: VehicleParams
 ) -> tuple[float, float, float]:
     """(ax, ay, yaw accel): the CG's inertial acceleration in ground axes and d(yaw rate)/dt."""
-    return _ground_accel(_consts(vp), vx, vy, psi, w, steer_rad, wheel_rad_s)
+    return _ground_accel(constants(vp), vx, vy, psi, w, steer_rad, wheel_rad_s)
 
 
 def _ground_accel(
-    k: object, vx: float, vy: float, psi: float, w: float, steer_rad: float, wheel_rad_s: float
+    k: Constants, vx: float, vy: float, psi: float, w: float, steer_rad: float, wheel_rad_s: float
 ) -> tuple[float, float, float]:
-    """:func:`ground_accel` on the simulator's cached constants ``k`` (``hal.sim.vehicle._consts``).
+    """:func:`ground_accel` on the model's constants ``k`` (``hal.vehicle.model.constants``).
 
-    Why not ``body_accelerations``: it only swaps axes around ``_accel`` and looks the constants up on every call;
-    the estimator makes 5 of these calls per prediction step (the Jacobian), ~1000 steps a second. The arithmetic
-    is the same operations in the same order, so the result is bit-identical."""
+    Why not ``body_accelerations``: it only swaps axes around ``accel_forward_left`` and looks the constants up on
+    every call; the estimator makes 5 of these calls per prediction step (the Jacobian), ~1000 steps a second. The
+    arithmetic is the same operations in the same order, so the result is bit-identical."""
     c, s = math.cos(psi), math.sin(psi)
     v_fwd = vx * c + vy * s
     v_right = vx * s - vy * c
-    # _accel is x-forward / y-left: (dv_fwd, -dv_right, dr)
-    dvf, dvl, dr = _accel(k, v_fwd, -v_right, w, steer_rad, wheel_rad_s)
+    # accel_forward_left is x-forward / y-left: (dv_fwd, -dv_right, dr)
+    dvf, dvl, dr = accel_forward_left(k, v_fwd, -v_right, w, steer_rad, wheel_rad_s)
     dvr = -dvl
     # body components rotate with the car: the inertial acceleration adds w x v
     a_fwd = dvf + w * v_right
@@ -62,29 +62,29 @@ def ground_accel_jacobian(
     return g0, np.array(rows)
 
 
-def model_constants(vp: VehicleParams) -> object:
-    """The simulator's derived constants of ``vp``, for :func:`ground_accel_jacobian_rows` (the model keeps them:
-    ``hal.sim.vehicle`` caches only a few parameter sets, and the world's alternate with the estimator's)."""
-    return _consts(vp)
+def model_constants(vp: VehicleParams) -> Constants:
+    """The model's derived constants of ``vp``, for :func:`ground_accel_jacobian_rows` (the filter keeps them:
+    ``hal.vehicle.model`` caches only a few parameter sets, and the world's alternate with the estimator's)."""
+    return constants(vp)
 
 
 def ground_accel_at(
     vx: float, vy: float, psi: float, w: float, steer_rad: float, wheel_rad_s: float, vp: VehicleParams,
-    k: object = None,
+    k: Constants | None = None,
 ) -> tuple[float, float, float]:
     """:func:`ground_accel` with the constants ``k`` of :func:`model_constants` (looked up when None)."""
-    return _ground_accel(_consts(vp) if k is None else k, vx, vy, psi, w, steer_rad, wheel_rad_s)
+    return _ground_accel(constants(vp) if k is None else k, vx, vy, psi, w, steer_rad, wheel_rad_s)
 
 
 def ground_accel_jacobian_rows(
     vx: float, vy: float, psi: float, w: float, steer_rad: float, wheel_rad_s: float, vp: VehicleParams,
-    k: object = None,
+    k: Constants | None = None,
 ) -> tuple[tuple[float, float, float], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]]:
     """:func:`ground_accel_jacobian` with the Jacobian as three row tuples of floats (no numpy: the prediction step
     writes them straight into F, and a 3 x 4 array costs more to build and index than the arithmetic). ``k``:
     :func:`model_constants` of ``vp``, looked up when None."""
     if k is None:
-        k = _consts(vp)
+        k = constants(vp)
     g0 = _ground_accel(k, vx, vy, psi, w, steer_rad, wheel_rad_s)
     e0, e1, e2, e3 = _EPS
     a0, a1, a2 = g0

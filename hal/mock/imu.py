@@ -21,7 +21,7 @@ from hal.mock.delivery import NS_PER_S, Channel, SampleScheduler
 from hal.params import param
 from hal.roles import Health, HealthState
 from hal.samples import GyroSample, HeadingSample, ImuSample
-from hal.sim.vehicle import wrap_angle
+from hal.vehicle.model import wrap_angle
 
 
 @dataclass(frozen=True, slots=True)

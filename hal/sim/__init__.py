@@ -1,1 +1,1 @@
-"""The simulated car and world: vehicle dynamics, drift equilibrium, camera rendering."""
+"""The simulated world: the car (hal.vehicle's model) on a floor with anchors, camera rendering, injected faults."""

@@ -1,4 +1,4 @@
-"""The simulated world: one car (hal.sim.vehicle) on a flat floor with hanging anchors, integrated lazily.
+"""The simulated world: one car (hal.vehicle) on a flat floor with hanging anchors, integrated lazily.
 
 **Lazy physics.** There is no world task: :meth:`SimWorld.state_at` integrates fixed physics steps from the last
 committed state up to the asked time, so whichever mock asks first moves the world, and virtual time stays
@@ -28,8 +28,8 @@ import structlog
 from hal.clock import Clock, VirtualClock
 from hal.params import param, validate
 from hal.samples import TruthSample
-from hal.sim.equilibrium import Equilibrium, equilibrium_state, solve_equilibrium
-from hal.sim.vehicle import VehicleParams, VehicleState, beta_rad, ground_velocity, step
+from hal.vehicle.equilibrium import Equilibrium, equilibrium_state, solve_equilibrium
+from hal.vehicle.model import VehicleParams, VehicleState, beta_rad, ground_velocity, step
 
 log = structlog.get_logger("hal.sim.world")
 

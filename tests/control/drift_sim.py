@@ -1,4 +1,4 @@
-"""Closed-loop harness for the control tests: the vehicle model (hal.sim.vehicle) as truth, an Estimate built from
+"""Closed-loop harness for the control tests: the vehicle model (hal.vehicle.model) as truth, an Estimate built from
 it (radius from a local Kasa fit over a sliding window), the DriftController in the loop.
 
 Kept here (not in hal/sim) because it bypasses the estimator on purpose: it tests the controller on truth.
@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 from driftd.control.controller import ControllerParams, ControlOutput, DriftController
 from driftd.estimation.estimate import Estimate
-from hal.sim.vehicle import VehicleParams, VehicleState, beta_rad, ground_velocity, step
+from hal.vehicle.model import VehicleParams, VehicleState, beta_rad, ground_velocity, step
 
 NS_PER_S = 1_000_000_000
 

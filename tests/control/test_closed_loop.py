@@ -1,4 +1,4 @@
-"""The controller on TRUTH: vehicle model (hal.sim.vehicle, RK4 at 200 Hz), controller at 100 Hz, radius from a
+"""The controller on TRUTH: vehicle model (hal.vehicle.model, RK4 at 200 Hz), controller at 100 Hz, radius from a
 Kasa fit over 1.5 s of true positions. Targets: DESIGN.md section 9 and issue 5."""
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from drift_sim import ClosedLoop, engage, laps, prefill_circle
 from driftd.control.controller import ControllerParams
 from driftd.control.modes import Mode
 from driftd.control.planner import PlannerParams, Reference
-from hal.sim.equilibrium import equilibrium_state, solve_equilibrium
-from hal.sim.vehicle import VehicleParams, VehicleState
+from hal.vehicle.equilibrium import equilibrium_state, solve_equilibrium
+from hal.vehicle.model import VehicleParams, VehicleState
 
 VEHICLE = VehicleParams()
 

@@ -12,8 +12,8 @@ from driftd.estimation.models import DriftModel
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.vehicle_input import ActuatorInput, ground_accel, ground_accel_jacobian
 from hal.samples import ActuatorFeedback
-from hal.sim.equilibrium import equilibrium_state, solve_equilibrium
-from hal.sim.vehicle import VehicleParams, ground_velocity
+from hal.vehicle.equilibrium import equilibrium_state, solve_equilibrium
+from hal.vehicle.model import VehicleParams, ground_velocity
 
 VP = VehicleParams()
 EQ = solve_equilibrium(VP, 1.0, -1.4, 1)

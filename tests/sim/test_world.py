@@ -8,8 +8,8 @@ import math
 import pytest
 
 from hal.clock import MonotonicClock, VirtualClock
-from hal.sim.vehicle import VehicleParams, step
 from hal.sim.world import AnchorSpec, SimWorld, WorldParams
+from hal.vehicle.model import VehicleParams, step
 
 MS = 1_000_000
 

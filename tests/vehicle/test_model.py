@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from hal.sim.equilibrium import equilibrium_state, solve_equilibrium
-from hal.sim.vehicle import VehicleParams, VehicleState, beta_rad, ground_velocity, step, wrap_angle
+from hal.vehicle.equilibrium import equilibrium_state, solve_equilibrium
+from hal.vehicle.model import VehicleParams, VehicleState, beta_rad, ground_velocity, step, wrap_angle
 
 P = VehicleParams()
 

@@ -7,8 +7,8 @@ import math
 
 import pytest
 
-from hal.sim.equilibrium import equilibrium_state, solve_equilibrium
-from hal.sim.vehicle import VehicleParams, beta_rad, body_accelerations, ground_velocity, wrap_angle
+from hal.vehicle.equilibrium import equilibrium_state, solve_equilibrium
+from hal.vehicle.model import VehicleParams, beta_rad, body_accelerations, ground_velocity, wrap_angle
 
 
 def test_paper_operating_point_4wd_d020() -> None:

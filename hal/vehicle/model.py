@@ -1,11 +1,16 @@
 """Single-track (bicycle) model of the drifting car: Pacejka tyres on combined slip, first-order servo and ESC.
 
-Public API in the project's frames (DESIGN.md section 1): ground X east, Y north; body X right, Y forward; heading
+The one model of the car: the simulator integrates it (:func:`step`), the estimator predicts with it
+(:func:`constants` + :func:`accel_forward_left`), the equilibrium solver (:mod:`hal.vehicle.equilibrium`) finds the
+steady drift of it. Its parameters (:class:`VehicleParams`) are the config's ``[vehicle]`` table (the car the daemon
+believes) and ``[sim.vehicle]`` (the simulated car's true parameters, by default the same).
+
+Public API in the project's frames (docs/simulation.md): ground X east, Y north; body X right, Y forward; heading
 ``psi`` = direction of body forward, CCW from ground X; ``beta = atan2(-v_right, v_fwd)``. Inside, the derivative uses
 the usual vehicle-dynamics convention (x forward, y left: ``vx = v_fwd``, ``vy = -v_right``), because the tyre
-formulas in ``reference/vehicle-model.md`` are written that way.
+formulas are written that way.
 
-Model (figures and their sources: ``reference/vehicle-model.md``):
+Model (figures: docs/simulation.md, "The vehicle model"):
 
 - tyres on "theoretical slip" with a friction circle: ``Omega = omega * wheel_radius``,
   ``s_x = (V_x - Omega) / |Omega|``, ``s_y = V_y / |Omega|`` in each wheel's frame (front rotated by ``delta``),
@@ -17,7 +22,7 @@ Model (figures and their sources: ``reference/vehicle-model.md``):
   and the wheel-speed limit. ``brake`` drives the wheel speed to 0 with ``brake_tau_s``; a released motor
   (``wheel_cmd_rad_s=None``: ESC time-out) rolls with the ground, ``coast_slip`` slower (drivetrain drag);
 - fixed-step classical RK4 on the 8 states. The model is not stiff: 200 Hz matches 1 kHz to well under a millimetre
-  over 10 s of drift (``tests/sim/test_vehicle.py``), so :data:`DEFAULT_DT_S` is 5 ms.
+  over 10 s of drift (``tests/vehicle/test_model.py``), so :data:`DEFAULT_DT_S` is 5 ms.
 
 Scalars go through :mod:`math`: numpy on scalars is about 3x slower and this runs 800 derivative calls per
 simulated second.
@@ -97,8 +102,9 @@ def ground_velocity(state: VehicleState) -> tuple[float, float]:
     return (state.v_fwd_m_s * c + state.v_right_m_s * s, state.v_fwd_m_s * s - state.v_right_m_s * c)
 
 
-class _Consts:
-    """Derived constants of one VehicleParams, cached so the hot loop reads locals, not dataclass fields."""
+class Constants:
+    """Derived constants of one VehicleParams (from :func:`constants`), so the hot loop reads attributes of one small
+    object, not dataclass fields and products of them."""
 
     __slots__ = ("b", "c", "d", "e", "eps", "h", "iz", "lf", "lock", "lr", "m", "mg", "params", "rw", "rwd", "span",
                  "wmax")
@@ -116,23 +122,28 @@ class _Consts:
 
 # A few parameter sets are live at once (the world's, the estimator's model of the car, a test's): one cached entry
 # per object, so that alternating between them does not rebuild the constants on every call.
-_cache: dict[int, _Consts] = {}
+_cache: dict[int, Constants] = {}
 _CACHE_MAX = 16
 
 
-def _consts(p: VehicleParams) -> _Consts:
+def constants(p: VehicleParams) -> Constants:
+    """The derived constants of ``p`` (cached per object: a few parameter sets are live at once). TypeError when
+    ``p`` is not a VehicleParams."""
     k = _cache.get(id(p))
     if k is None or k.params is not p:  # the entry holds p, so its id cannot be reused while cached
         if not isinstance(p, VehicleParams):
             raise TypeError(f"params must be a VehicleParams, got {type(p).__name__}")
         if len(_cache) >= _CACHE_MAX:
             _cache.clear()
-        k = _cache[id(p)] = _Consts(p)
+        k = _cache[id(p)] = Constants(p)
     return k
 
 
-def _accel(k: _Consts, vx: float, vy: float, r: float, delta: float, omega: float) -> tuple[float, float, float]:
-    """Body accelerations (dvx, dvy, dr) in the x-forward/y-left convention."""
+def accel_forward_left(k: Constants, vx: float, vy: float, r: float, delta: float, omega: float
+                       ) -> tuple[float, float, float]:
+    """Body accelerations (dvx, dvy, dr) in the x-forward/y-left convention: ``vx`` forward and ``vy`` left speed
+    m/s, yaw rate ``r`` rad/s, actual steering ``delta`` rad (positive left) and wheel speed ``omega`` rad/s, on the
+    constants ``k`` of :func:`constants`. The hot path (the RK4 step and the estimator's prediction): no checks."""
     b, c, d, e, eps = k.b, k.c, k.d, k.e, k.eps
     cd, sd = math.cos(delta), math.sin(delta)
     vyf = vy + k.lf * r
@@ -186,7 +197,8 @@ def body_accelerations(v_right_m_s: float, v_fwd_m_s: float, yaw_rate_rad_s: flo
 
     Used by the equilibrium solver (a steady drift has all three at 0).
     """
-    dvx, dvy, dr = _accel(_consts(params), v_fwd_m_s, -v_right_m_s, yaw_rate_rad_s, steering_rad, wheel_speed_rad_s)
+    dvx, dvy, dr = accel_forward_left(constants(params), v_fwd_m_s, -v_right_m_s, yaw_rate_rad_s, steering_rad,
+                                      wheel_speed_rad_s)
     return (-dvy, dvx, dr)
 
 
@@ -201,7 +213,7 @@ def step(state: VehicleState, steering_cmd_rad: float, wheel_cmd_rad_s: float | 
     """
     if not 0.0 < dt_s <= 0.05:
         raise ValueError(f"dt_s must be in (0, 0.05] s, got {dt_s!r}")
-    k = _consts(params)
+    k = constants(params)
     if not math.isfinite(steering_cmd_rad):
         raise ValueError(f"steering_cmd_rad is not finite: {steering_cmd_rad!r}")
     if wheel_cmd_rad_s is not None and not math.isfinite(wheel_cmd_rad_s):
@@ -219,7 +231,7 @@ def step(state: VehicleState, steering_cmd_rad: float, wheel_cmd_rad_s: float | 
 
     def deriv(x: float, y: float, psi: float, vx: float, vy: float, r: float, delta: float, omega: float
               ) -> tuple[float, float, float, float, float, float, float, float]:
-        ax, ay, ar = _accel(k, vx, vy, r, delta, omega)
+        ax, ay, ar = accel_forward_left(k, vx, vy, r, delta, omega)
         c, s = math.cos(psi), math.sin(psi)
         target = vx * coast if released else wcmd
         return (vx * c - vy * s, vx * s + vy * c, r, ax, ay, ar, (dcmd - delta) * inv_servo,

@@ -3,7 +3,7 @@
 A steady drift on a circle of radius ``R`` at sideslip ``beta`` has constant body velocity
 ``(v_right, v_fwd) = V (-sin beta, cos beta)`` and yaw rate ``V / R``; the unknowns are the steering angle ``delta``,
 the wheel speed ``omega`` and the speed ``V``, and the residual is the three body accelerations of
-:func:`hal.sim.vehicle.body_accelerations`. Several solution branches exist (``reference/vehicle-model.md``), so the
+:func:`hal.vehicle.model.body_accelerations`. Several solution branches exist (docs/simulation.md), so the
 solver runs damped Newton (numeric Jacobian, no scipy) from a grid of starts inside the bounds and keeps the
 solutions that converge; it prefers a stable one, then the one with the smallest steering angle.
 
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hal.sim.vehicle import VehicleParams, VehicleState, body_accelerations, wrap_angle
+from hal.vehicle.model import VehicleParams, VehicleState, body_accelerations, wrap_angle
 
 _TOL = 1e-9
 _SPEED_BOUNDS_M_S = (0.05, 20.0)
