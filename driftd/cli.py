@@ -49,7 +49,7 @@ def _parser() -> argparse.ArgumentParser:
     chk = sub.add_parser("check-config", help="validate a config file: exit 0 valid, 2 invalid (all problems listed)")
     chk.add_argument("file", type=Path)
 
-    eq = sub.add_parser("equilibrium", help="solve the steady drift of the configured vehicle model")
+    eq = sub.add_parser("equilibrium", help="solve the steady drift of the configured car ([vehicle])")
     eq.add_argument("--config", type=Path)
     eq.add_argument("--radius", type=float, metavar="M")
     eq.add_argument("--sideslip", type=float, metavar="RAD")
@@ -92,13 +92,17 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _load(path: Path | None, overrides: dict[str, Any] | None = None) -> DaemonConfig | None:
+    """The configuration, its deprecation warnings printed; None (problems printed) when it is invalid."""
     try:
-        return load(path, overrides)
+        cfg = load(path, overrides)
     except ConfigError as exc:
         print(f"driftd: {len(exc.problems)} problem(s) in the configuration:", file=sys.stderr)
         for problem in exc.problems:
             print(f"  {problem}", file=sys.stderr)
         return None
+    for warning in cfg.warnings:
+        print(f"driftd: warning: {warning}", file=sys.stderr)
+    return cfg
 
 
 def _check_config(path: Path) -> int:
@@ -119,7 +123,7 @@ def _equilibrium(args: argparse.Namespace) -> int:
     planner = getattr(cfg.component("controller"), "planner", None)
     radius = args.radius if args.radius is not None else getattr(planner, "radius_m", 1.0)
     beta = args.sideslip if args.sideslip is not None else getattr(planner, "beta_ref_rad", -1.4)
-    eq = solve_equilibrium(cfg.component("sim").vehicle, radius_m=radius, beta_rad=beta)
+    eq = solve_equilibrium(cfg.vehicle.physics(), radius_m=radius, beta_rad=beta)  # the car the daemon believes
     out = {
         "radius_m": radius, "beta_rad": beta, "delta_ff_rad": eq.delta_ff_rad, "omega_ff_rad_s": eq.omega_ff_rad_s,
         "speed_m_s": eq.speed_m_s, "yaw_rate_rad_s": eq.yaw_rate_rad_s,

@@ -11,6 +11,8 @@ Layout of a file (every table optional; defaults are the simulated car's)::
     [run]          auto_start, settle_s, status_interval_s
     [loop]         period_s, spin_s, realtime_priority, cpu, mlockall
     [queue]        horizon_s, capacity, future_tolerance_s
+    [vehicle]      the car the daemon believes: see hal.vehicle.description.VehicleDescription
+    [[anchors]]    the anchors: see hal.anchors.AnchorSpec
     [estimator]    see driftd.estimation.core.EstimatorParams
     [detector]     see driftd.estimation.anchor.DetectorParams
     [controller]   see driftd.control.controller.ControllerParams
@@ -19,10 +21,26 @@ Layout of a file (every table optional; defaults are the simulated car's)::
     [devices.<role>]  driver = "<registry name>", plus [devices.<role>.options] for the driver's Params
     [sim]          see hal.sim.world.WorldParams (used when any device is a mock)
     [[faults]]     see hal.sim.faults.FaultSpec
+
+**One description of the car and of the anchors.** ``[vehicle]`` and ``[[anchors]]`` are built first. A component's
+dataclass keeps its own fields for what it needs of them (the estimator's ``vehicle`` and levers, the detector's
+``mount``, ``rig`` and barrel size, the mock camera's ``mount`` and ``rig``, the world's ``vehicle`` and
+``anchors``), each marked ``filled_from`` the shared value it is (:data:`SHARED_KEYS`); its section is then built
+over an instance with those fields set from the shared tables. So each concern is set in one place, the components
+stay usable without a config (their defaults are the shared tables' defaults), and none of them imports another's
+parameters. Two kinds of filled field:
+
+- ``overrides``: ``[sim.vehicle]`` and ``sim.anchors`` are the *simulated* car's true parameters and the world's
+  true anchors; they default to ``[vehicle]`` / ``[[anchors]]`` and a key set there overrides field by field, so
+  the simulated car can differ from the one the daemon believes;
+- otherwise the section key has moved (``estimator.vehicle``, ``detector.mount``, ...): it is still accepted, with
+  its old meaning (it applies to that component only, over the shared value), and a one-line deprecation warning
+  naming the new key lands in :attr:`DaemonConfig.warnings` (the CLI prints them; ``docs/config.md`` lists them).
 """
 
 from __future__ import annotations
 
+import colorsys
 import dataclasses
 import importlib
 import math
@@ -36,9 +54,11 @@ from pathlib import Path
 from typing import Any
 
 from hal import registry
+from hal.anchors import AnchorSpec
 from hal.errors import RegistryError
 from hal.params import check_value, param
 from hal.sim.faults import FaultSpec
+from hal.vehicle.description import VehicleDescription
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -126,9 +146,12 @@ class DaemonConfig:
     loop: LoopParams = field(default_factory=LoopParams)
     telemetry: TelemetryParams = field(default_factory=TelemetryParams)
     commands: CommandParams = field(default_factory=CommandParams)
+    vehicle: VehicleDescription = field(default_factory=VehicleDescription)
+    anchors: tuple[AnchorSpec, ...] = (AnchorSpec(),)
     devices: dict[str, DeviceConfig] = field(default_factory=dict)
     components: dict[str, Any] = field(default_factory=dict)
     faults: tuple[FaultSpec, ...] = ()
+    warnings: tuple[str, ...] = ()  # deprecated keys that were still applied, each naming its new key
 
     def component(self, name: str) -> Any:
         """The parameters of a component section (defaults when the file did not set it)."""
@@ -145,6 +168,72 @@ class DaemonConfig:
 def _import(target: str) -> Any:
     module, _, name = target.partition(":")
     return getattr(importlib.import_module(module), name)
+
+
+# ---------------------------------------------------------------------------------------------------- shared tables
+
+# What a field's ``filled_from`` may name, and the key a file sets it by.
+SHARED_KEYS: dict[str, str] = {
+    "vehicle": "[vehicle]",
+    "vehicle.zed_lever_m": "vehicle.zed_lever_m",
+    "vehicle.d435_lever_m": "vehicle.d435_mount.right_m, fwd_m",
+    "vehicle.d435_mount": "vehicle.d435_mount",
+    "vehicle.d435_rig": "vehicle.d435_rig",
+    "anchors": "[[anchors]]",
+    "anchors.xy_m": "[[anchors]] x_m, y_m",
+    "anchors.diameter_m": "[[anchors]] diameter_m",
+    "anchors.bottom_height_m": "[[anchors]] bottom_height_m",
+    "anchors.height_m": "[[anchors]] height_m",
+}
+
+
+def shared_values(vehicle: VehicleDescription, anchors: tuple[AnchorSpec, ...]) -> dict[str, Any]:
+    """The value of every :data:`SHARED_KEYS` name for this car and these anchors. The detector knows one barrel
+    size: the first anchor's (:func:`_anchor_problems` requires them all alike)."""
+    first = anchors[0] if anchors else AnchorSpec()
+    return {
+        "vehicle": vehicle.physics(),
+        "vehicle.zed_lever_m": vehicle.zed_lever_m,
+        "vehicle.d435_lever_m": vehicle.d435_lever_m(),
+        "vehicle.d435_mount": vehicle.d435_mount,
+        "vehicle.d435_rig": vehicle.d435_rig,
+        "anchors": anchors,
+        "anchors.xy_m": tuple((a.x_m, a.y_m) for a in anchors),
+        "anchors.diameter_m": first.diameter_m,
+        "anchors.bottom_height_m": first.bottom_height_m,
+        "anchors.height_m": first.height_m,
+    }
+
+
+def filled_fields(cls: Any) -> list[Any]:
+    """The fields of dataclass ``cls`` that a shared table fills."""
+    return [f for f in dataclasses.fields(cls) if f.init and (f.metadata or {}).get("filled_from")]
+
+
+def _filled_base(cls: Any, shared: dict[str, Any], path: str, problems: list[str]) -> Any:
+    """``cls`` with its filled fields set from ``shared`` (None when it has none); a filled value outside the
+    field's own bounds is a problem naming both keys."""
+    values = {}
+    for f in filled_fields(cls):
+        source = f.metadata["filled_from"]
+        value = shared[source]
+        problem = check_value(f"{path}.{f.name} (from {SHARED_KEYS[source]})", value, f.metadata)
+        if problem:
+            problems.append(problem)
+            continue
+        values[f.name] = value
+    return cls(**values) if values else None
+
+
+def _moved_keys(cls: Any, table: dict[str, Any], path: str) -> list[str]:
+    """A deprecation warning for each key of ``table`` that a shared table now sets (``overrides`` fields are
+    meant to be set: no warning)."""
+    out = []
+    for f in filled_fields(cls):
+        if f.name in table and not f.metadata.get("overrides"):
+            new = SHARED_KEYS[f.metadata["filled_from"]]
+            out.append(f"{path}.{f.name}: deprecated, set {new} instead (still applied, to {path} only)")
+    return out
 
 
 # ---------------------------------------------------------------------------------------------------- conversion
@@ -237,9 +326,10 @@ def build(cls: Any, table: dict[str, Any], path: str, problems: list[str], base:
             continue
         tp = hints.get(name, Any)
         if dataclasses.is_dataclass(tp) and isinstance(table[name], dict):
-            # A nested table overrides the fields of the field's own default (e.g. the tuned steering gains),
-            # not of its class's bare defaults.
-            value = build(tp, table[name], f"{prefix}{name}", problems, base=_field_default(f))
+            # A nested table overrides the fields of the base's value (e.g. [sim.vehicle] over [vehicle]) or of the
+            # field's own default (e.g. the tuned steering gains), not of its class's bare defaults.
+            nested_base = getattr(base, name) if base is not None else _field_default(f)
+            value = build(tp, table[name], f"{prefix}{name}", problems, base=nested_base)
         else:
             value = _convert(table[name], tp, f"{prefix}{name}", problems)
         if value is _BAD:
@@ -364,24 +454,32 @@ def _merge(base: dict[str, Any], extra: dict[str, Any]) -> dict[str, Any]:
 
 def from_table(table: dict[str, Any], source: str = "<table>") -> DaemonConfig:
     problems: list[str] = []
-    known_top = {"car", "run", "loop", "telemetry", "commands", "devices", "faults", *COMPONENT_SECTIONS}
+    warnings: list[str] = []
+    known_top = {"car", "run", "loop", "telemetry", "commands", "devices", "faults", "vehicle", "anchors",
+                 *COMPONENT_SECTIONS}
     for key in table:
         if key not in known_top:
             problems.append(f"{key}: unknown section (known: {', '.join(sorted(known_top))})")
 
-    def section(name: str, cls: Any) -> Any:
+    def section(name: str, cls: Any, shared: dict[str, Any] | None = None) -> Any:
+        base = _filled_base(cls, shared, name, problems) if shared is not None else None
+        fallback = base if base is not None else cls()
         raw = table.get(name, {})
         if not isinstance(raw, dict):
             problems.append(f"{name}: expected a table, got {type(raw).__name__}")
-            return cls()
-        value = build(cls, raw, name, problems)
-        return cls() if value is _BAD else value
+            return fallback
+        warnings.extend(_moved_keys(cls, raw, name))
+        value = build(cls, raw, name, problems, base=base)
+        return fallback if value is _BAD else value
 
     car = section("car", CarParams)
     run = section("run", RunParams)
     loop = section("loop", LoopParams)
     telemetry = section("telemetry", TelemetryParams)
     commands = section("commands", CommandParams)
+    vehicle = section("vehicle", VehicleDescription)
+    anchors = _anchors(table, problems)
+    shared = shared_values(vehicle, anchors)
     components = {}
     for name, target in COMPONENT_SECTIONS.items():
         try:
@@ -392,7 +490,7 @@ def from_table(table: dict[str, Any], source: str = "<table>") -> DaemonConfig:
                 problems.append(f"{name}: this build has no {target}")
             components[name] = None
             continue
-        components[name] = section(name, cls)
+        components[name] = section(name, cls, shared)
 
     devices: dict[str, DeviceConfig] = {}
     raw_devices = table.get("devices", {})
@@ -404,7 +502,7 @@ def from_table(table: dict[str, Any], source: str = "<table>") -> DaemonConfig:
             problems.append(f"devices.{role}: unknown role (roles: {', '.join(ROLES)})")
     for role in ROLES:
         raw = raw_devices.get(role, {"driver": "mock"})
-        devices[role] = _device(role, raw, problems)
+        devices[role] = _device(role, raw, problems, shared, warnings)
 
     faults: tuple[FaultSpec, ...] = ()
     raw_faults = table.get("faults", [])
@@ -413,14 +511,40 @@ def from_table(table: dict[str, Any], source: str = "<table>") -> DaemonConfig:
         faults = () if value is _BAD else value
 
     cfg = DaemonConfig(source=source, car=car, run=run, loop=loop, telemetry=telemetry, commands=commands,
-                       devices=devices, components=components, faults=faults)
+                       vehicle=vehicle, anchors=anchors, devices=devices, components=components, faults=faults,
+                       warnings=tuple(f"{source}: {w}" for w in warnings))
     problems.extend(cross_checks(cfg))
     if problems:
         raise ConfigError([f"{source}: {p}" for p in problems])
     return cfg
 
 
-def _device(role: str, raw: Any, problems: list[str]) -> DeviceConfig:
+def _anchors(table: dict[str, Any], problems: list[str]) -> tuple[AnchorSpec, ...]:
+    """The ``[[anchors]]`` list (one barrel at the origin when absent)."""
+    if "anchors" not in table:
+        return (AnchorSpec(),)
+    value = _convert(table["anchors"], tuple[AnchorSpec, ...], "anchors", problems)
+    if value is _BAD:
+        return (AnchorSpec(),)
+    problems.extend(_anchor_problems(value))
+    return value
+
+
+def _anchor_problems(anchors: tuple[AnchorSpec, ...]) -> list[str]:
+    if not anchors:
+        return ["anchors: at least one [[anchors]] entry is needed (the estimator initialises from an anchor fix)"]
+    first = anchors[0]
+    shape = ("diameter_m", "bottom_height_m", "height_m")
+    out = []
+    for i, a in enumerate(anchors[1:], start=1):
+        for name in shape:
+            if getattr(a, name) != getattr(first, name):
+                out.append(f"anchors[{i}].{name}: {getattr(a, name)} differs from anchors[0]'s {getattr(first, name)}"
+                           " (the detector knows one barrel size: give every anchor the same)")
+    return out
+
+
+def _device(role: str, raw: Any, problems: list[str], shared: dict[str, Any], warnings: list[str]) -> DeviceConfig:
     path = f"devices.{role}"
     if not isinstance(raw, dict):
         problems.append(f"{path}: expected a table")
@@ -443,11 +567,14 @@ def _device(role: str, raw: Any, problems: list[str]) -> DeviceConfig:
         if options:
             problems.append(f"{path}.options: driver {driver!r} takes no options")
         return DeviceConfig(role, driver, None)
+    base = _filled_base(params_cls, shared, f"{path}.options", problems)
+    fallback = base if base is not None else params_cls()
     if not isinstance(options, dict):
         problems.append(f"{path}.options: expected a table")
-        return DeviceConfig(role, driver, params_cls())
-    value = build(params_cls, options, f"{path}.options", problems)
-    return DeviceConfig(role, driver, params_cls() if value is _BAD else value)
+        return DeviceConfig(role, driver, fallback)
+    warnings.extend(_moved_keys(params_cls, options, f"{path}.options"))
+    value = build(params_cls, options, f"{path}.options", problems, base=base)
+    return DeviceConfig(role, driver, fallback if value is _BAD else value)
 
 
 _CAR_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
@@ -477,4 +604,21 @@ def cross_checks(cfg: DaemonConfig) -> list[str]:
         problems.append("commands.key_file: required unless commands.allow_unauthenticated = true")
     if cfg.simulated and cfg.components.get("sim") is None and "hal.sim.world" in sys.modules:
         problems.append("sim: mock devices need the [sim] section's world")
+    detector = cfg.components.get("detector")
+    if detector is not None and hasattr(detector, "hue_lo"):
+        problems.extend(_colour_problems(cfg.anchors, detector))
     return problems
+
+
+def _colour_problems(anchors: tuple[AnchorSpec, ...], detector: Any) -> list[str]:
+    """Each anchor whose colour the detector's HSV thresholds (OpenCV scales: hue 0-180, the rest 0-255) refuse."""
+    out = []
+    for i, a in enumerate(anchors):
+        b, g, r = (min(max(c, 0), 255) / 255.0 for c in a.color_bgr)
+        h, s, v = colorsys.rgb_to_hsv(r, g, b)
+        hue, sat, val = round(h * 180.0), round(s * 255.0), round(v * 255.0)
+        if not (detector.hue_lo <= hue <= detector.hue_hi and sat >= detector.sat_min and val >= detector.val_min):
+            out.append(f"anchors[{i}].color_bgr: {a.color_bgr} is hue {hue}, saturation {sat}, value {val}: outside "
+                       f"the detector's hue_lo..hue_hi {detector.hue_lo}..{detector.hue_hi}, sat_min "
+                       f"{detector.sat_min}, val_min {detector.val_min} (it would never be detected)")
+    return out

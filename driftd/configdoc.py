@@ -13,6 +13,8 @@ from typing import Any
 
 from driftd import config
 from hal import registry
+from hal.anchors import AnchorSpec
+from hal.vehicle.description import VehicleDescription
 
 
 def _type_name(tp: Any) -> str:
@@ -48,7 +50,9 @@ def _default(value: Any) -> str:
 
 
 def rows(cls: Any, prefix: str, instance: Any = None) -> list[tuple[str, str, str, str, str]]:
-    """(key, type, default, bounds, doc) for every field of ``cls``, nested tables flattened with dots."""
+    """(key, type, default, bounds, doc) for every field of ``cls``, nested tables flattened with dots. A field a
+    shared table fills is no key of its own (listed under "Moved keys"), unless it overrides the shared table: then
+    one row says so."""
     out = []
     hints = typing.get_type_hints(cls)
     inst = instance if instance is not None else cls()
@@ -56,6 +60,11 @@ def rows(cls: Any, prefix: str, instance: Any = None) -> list[tuple[str, str, st
         tp = hints.get(f.name, Any)
         value = getattr(inst, f.name)
         key = f"{prefix}.{f.name}" if prefix else f.name
+        source = (f.metadata or {}).get("filled_from")
+        if source:
+            if f.metadata.get("overrides"):
+                out.append((key, _type_name(tp), config.SHARED_KEYS[source], "", f.metadata.get("doc", "")))
+            continue
         if dataclasses.is_dataclass(tp):
             out.extend(rows(tp, key, value))
             continue
@@ -70,8 +79,9 @@ def markdown() -> str:
              "A file may begin with `extends = \"FILE\"` (relative to it, or `\"builtin:sim\"` for the packaged",
              "simulation config): its tables are then merged over the base's, key by key.", ""]
 
-    def table(title: str, entries: list[tuple[str, str, str, str, str]]) -> None:
-        lines.extend([f"## {title}", "", "| key | type | default | bounds | meaning |", "|---|---|---|---|---|"])
+    def table(title: str, entries: list[tuple[str, str, str, str, str]], intro: tuple[str, ...] = ()) -> None:
+        lines.extend([f"## {title}", "", *intro, *([""] if intro else []),
+                      "| key | type | default | bounds | meaning |", "|---|---|---|---|---|"])
         for key, tp, default, bounds, doc in entries:
             lines.append(f"| `{key}` | {tp} | `{default}` | {bounds} | {doc} |")
         lines.append("")
@@ -79,12 +89,20 @@ def markdown() -> str:
     for name, cls in (("car", config.CarParams), ("run", config.RunParams), ("loop", config.LoopParams),
                       ("telemetry", config.TelemetryParams), ("commands", config.CommandParams)):
         table(f"[{name}]", rows(cls, name))
+    table("[vehicle]", rows(VehicleDescription, "vehicle"),
+          ("The car the daemon believes, one table for the estimator, the detector, the mock camera and",
+           "`driftd equilibrium`. `[sim.vehicle]` (the simulated car's true parameters) defaults to it."))
+    table("[[anchors]] (each entry)", rows(AnchorSpec, "anchors[]"),
+          ("The anchors, one list for the estimator (positions), the detector (their size, alike for all; their",
+           "colour must pass its HSV thresholds) and the simulated world (`sim.anchors` defaults to it)."))
+    moved: list[tuple[str, str, str]] = []
     for name, target in config.COMPONENT_SECTIONS.items():
         try:
             cls = config._import(target)
         except (ImportError, AttributeError):
             continue
         table(f"[{name}]", rows(cls, name))
+        moved.extend(_moved(cls, name, name))
     from hal.sim.faults import FaultSpec
 
     table("[[faults]] (each entry)", rows(FaultSpec, "faults[]"))
@@ -99,7 +117,20 @@ def markdown() -> str:
             if params is None:
                 continue
             table(f"[devices.{role}] driver = \"{driver}\": options", rows(params, f"devices.{role}.options"))
+            moved.extend(_moved(params, f"devices.{role}.options", f"the {driver!r} {role} driver"))
+    lines.extend(["## Moved keys", "",
+                  "Keys that `[vehicle]` and `[[anchors]]` replace. Each is still accepted, with its old meaning (it",
+                  "applies to that component only, over the shared value), and a one-line deprecation warning naming",
+                  "the new key (`driftd check-config` and `driftd run` print it).", "",
+                  "| old key | new key | applies to |", "|---|---|---|"])
+    lines.extend(f"| `{old}` | `{new}` | {where} |" for old, new, where in moved)
     return "\n".join(lines) + "\n"
+
+
+def _moved(cls: Any, prefix: str, where: str) -> list[tuple[str, str, str]]:
+    """(old key, new key, what it still applies to) for each moved field of ``cls``."""
+    return [(f"{prefix}.{f.name}", config.SHARED_KEYS[f.metadata["filled_from"]], where)
+            for f in config.filled_fields(cls) if not f.metadata.get("overrides")]
 
 
 def main(argv: list[str]) -> int:

@@ -48,7 +48,8 @@ def config_table(cfg: Any) -> dict[str, Any]:
             return [value(x) for x in v]
         return v
 
-    table: dict[str, Any] = {k: value(getattr(cfg, k)) for k in ("car", "run", "loop", "telemetry", "commands")}
+    table: dict[str, Any] = {k: value(getattr(cfg, k)) for k in ("car", "run", "loop", "telemetry", "commands",
+                                                                  "vehicle", "anchors")}
     for name, params in cfg.components.items():
         if params is not None:
             table[name] = value(params)

@@ -7,6 +7,10 @@ to document the file. Units belong in the field name (``period_s``, ``latency_ms
     @dataclass(frozen=True, slots=True)
     class ServoParams:
         tau_s: float = param(0.05, gt=0.0, le=1.0, doc="first-order servo time constant")
+
+A field that describes the car or the anchors names the shared table that fills it (``filled_from``, e.g.
+``"vehicle.zed_lever_m"``): ``driftd.config`` sets it from ``[vehicle]`` / ``[[anchors]]``, so each is configured
+once; the component keeps its own field (and its default, for use without a config).
 """
 
 from __future__ import annotations
@@ -26,12 +30,16 @@ def param(
     lt: float | None = None,
     choices: Iterable[Any] | None = None,
     doc: str = "",
+    filled_from: str = "",
 ) -> Any:
-    """A dataclass field with bounds. Mutable defaults are not allowed: use tuples."""
+    """A dataclass field with bounds. Mutable defaults are not allowed: use tuples. ``filled_from``: the shared
+    config value this field is set from (see the module docstring)."""
     if isinstance(default, list | dict | set):
         raise TypeError("param defaults must be immutable (use a tuple)")
     meta = {"ge": ge, "gt": gt, "le": le, "lt": lt, "doc": doc,
             "choices": tuple(choices) if choices is not None else None}
+    if filled_from:
+        meta["filled_from"] = filled_from
     return dataclasses.field(default=default, metadata=meta)
 
 

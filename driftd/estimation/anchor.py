@@ -40,14 +40,17 @@ _KERNEL = np.ones((3, 3), np.uint8)
 
 @dataclass(frozen=True, slots=True)
 class DetectorParams:
-    """The ``[detector]`` config section. Geometry defaults are the simulated car's and barrel's."""
+    """The ``[detector]`` config section. The camera and the barrel's geometry are filled from the config's
+    ``[vehicle]`` and ``[[anchors]]`` (``filled_from``); the defaults here are those tables' defaults."""
 
-    rig: D435iRig = field(default_factory=D435iRig, metadata={"doc": "colour and depth intrinsics, depth origin"})
+    rig: D435iRig = field(default_factory=D435iRig, metadata={"doc": "colour and depth intrinsics, depth origin",
+                                                              "filled_from": "vehicle.d435_rig"})
     mount: CameraMount = field(default_factory=CameraMount,
-                                metadata={"doc": "colour camera pose on the car (must match the car)"})
-    anchor_diameter_m: float = param(0.30, gt=0.0, le=5.0, doc="barrel diameter")
-    anchor_bottom_height_m: float = param(0.30, ge=0.0, le=5.0, doc="barrel bottom above the floor")
-    anchor_height_m: float = param(0.40, gt=0.0, le=5.0, doc="barrel height")
+                                metadata={"doc": "colour camera pose on the car", "filled_from": "vehicle.d435_mount"})
+    anchor_diameter_m: float = param(0.30, gt=0.0, le=5.0, doc="barrel diameter", filled_from="anchors.diameter_m")
+    anchor_bottom_height_m: float = param(0.30, ge=0.0, le=5.0, doc="barrel bottom above the floor",
+                                          filled_from="anchors.bottom_height_m")
+    anchor_height_m: float = param(0.40, gt=0.0, le=5.0, doc="barrel height", filled_from="anchors.height_m")
     hue_lo: int = param(95, ge=0, le=180, doc="HSV threshold, OpenCV hue (0-180) lower bound (blue ~ 120)")
     hue_hi: int = param(130, ge=0, le=180, doc="HSV threshold, hue upper bound")
     sat_min: int = param(100, ge=0, le=255, doc="HSV threshold, minimum saturation")

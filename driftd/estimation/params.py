@@ -1,7 +1,9 @@
 """The estimator's configurable parameters (one frozen dataclass, ``[estimator]`` in the config).
 
 Noise figures are standard deviations (``*_std_*``) or continuous-time spectral densities (``q_*``, per second);
-levers are body (right, forward) metres from the car centre; anchors are ground (east, north) metres.
+levers are body (right, forward) metres from the car centre; anchors are ground (east, north) metres. The car
+(``vehicle``, the levers) and the anchors are filled from the config's ``[vehicle]`` and ``[[anchors]]``
+(``filled_from``); the defaults here are those tables' defaults.
 """
 
 from __future__ import annotations
@@ -26,11 +28,13 @@ class EstimatorParams:
     use_heading: bool = param(True, doc="fuse the AHRS heading")
     use_gyro: bool = param(True, doc="fuse the gyro yaw rate")
     anchors_xy_m: tuple[tuple[float, float], ...] = param(
-        ((0.0, 0.0),), doc="known anchor positions, ground (east, north) m"
+        ((0.0, 0.0),), doc="known anchor positions, ground (east, north) m", filled_from="anchors.xy_m"
     )
-    zed_lever_m: tuple[float, float] = param((0.0, -0.10), doc="ZED camera on the car, body (right, forward) m")
+    zed_lever_m: tuple[float, float] = param(
+        (0.0, -0.10), doc="ZED camera on the car, body (right, forward) m", filled_from="vehicle.zed_lever_m"
+    )
     d435_lever_m: tuple[float, float] = param(
-        (0.0, 0.15), doc="D435i colour camera on the car, body (right, forward) m"
+        (0.0, 0.15), doc="D435i colour camera on the car, body (right, forward) m", filled_from="vehicle.d435_lever_m"
     )
     zed_pos_std_m: float = param(
         0.01, gt=0.0, le=1.0, doc="ZED position noise per axis (floor over its reported variance)"
@@ -59,7 +63,8 @@ class EstimatorParams:
         "q_model_* densities then replace q_accel_* and q_yaw_accel (they stand for the model's error)",
     )
     vehicle: VehicleParams = dataclasses.field(
-        default_factory=VehicleParams, metadata={"doc": "the car's model for vehicle_model (the simulator's defaults)"}
+        default_factory=VehicleParams,
+        metadata={"doc": "the car's model for vehicle_model (the nominal car)", "filled_from": "vehicle"},
     )
     q_model_accel_m2_s3: float = param(0.05, gt=0.0, doc="vehicle_model: acceleration noise (model error)")
     q_model_yaw_accel_rad2_s3: float = param(1.0, gt=0.0, doc="vehicle_model: yaw acceleration noise (model error)")

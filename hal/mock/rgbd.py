@@ -39,8 +39,9 @@ class MockRgbdParams:
     latency_ms: float = param(40.0, ge=0.0, le=1000.0, doc="delivery delay after capture (D435i processing)")
     drop_prob: float = param(0.0, ge=0.0, le=1.0, doc="probability that a frame never arrives")
     mount: CameraMount = field(default_factory=CameraMount,
-                                metadata={"doc": "colour camera pose on the car (the detector's must match)"})
-    rig: D435iRig = field(default_factory=D435iRig, metadata={"doc": "colour and depth intrinsics, depth origin"})
+                                metadata={"doc": "colour camera pose on the car", "filled_from": "vehicle.d435_mount"})
+    rig: D435iRig = field(default_factory=D435iRig, metadata={"doc": "colour and depth intrinsics, depth origin",
+                                                              "filled_from": "vehicle.d435_rig"})
     image_noise_sigma: float = param(3.0, ge=0.0, le=50.0, doc="colour noise, 8-bit levels")
     depth_subpixel_px: float = param(0.08, ge=0.0, le=2.0, doc="stereo disparity noise (sets depth noise ~ z^2)")
     depth_hole_prob: float = param(0.01, ge=0.0, le=1.0, doc="probability of a missing depth pixel on a barrel")

@@ -49,7 +49,7 @@ _EDGE_B = np.concatenate([(_K + 1) % _SIDES, (_K + 1) % _SIDES + _SIDES, _K + _S
 
 @dataclass(frozen=True, slots=True)
 class Cylinder:
-    """A vertical cylinder in the ground frame (the shape of hal.sim.world's AnchorSpec, which works as well)."""
+    """A vertical cylinder in the ground frame (the shape of hal.anchors.AnchorSpec, which works as well)."""
 
     x_m: float
     y_m: float

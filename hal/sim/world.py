@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import structlog
 
+from hal.anchors import AnchorSpec
 from hal.clock import Clock, VirtualClock
 from hal.params import param, validate
 from hal.samples import TruthSample
@@ -37,29 +38,17 @@ STARTS = ("equilibrium", "rest")
 
 
 @dataclass(frozen=True, slots=True)
-class AnchorSpec:
-    """A hanging cylinder (the paper's blue barrel), axis vertical at (x_m, y_m) in the ground frame.
-
-    It spans heights ``bottom_height_m`` to ``bottom_height_m + height_m`` above the floor (the car passes under).
-    ``color_bgr``: its colour for the renderer, BGR 0-255.
-    """
-
-    x_m: float = param(0.0, doc="axis position, ground X (east)")
-    y_m: float = param(0.0, doc="axis position, ground Y (north)")
-    bottom_height_m: float = param(0.30, ge=0.0, le=10.0, doc="height of the bottom above the floor")
-    height_m: float = param(0.40, gt=0.0, le=10.0, doc="height of the cylinder")
-    diameter_m: float = param(0.30, gt=0.0, le=10.0, doc="diameter of the cylinder")
-    color_bgr: tuple[int, int, int] = param((200, 80, 0), doc="colour, BGR 0-255 (default: blue)")
-
-
-@dataclass(frozen=True, slots=True)
 class WorldParams:
     """The world: the car, the floor, the anchors, where the car starts, the physics step and the ESC time-out."""
 
-    vehicle: VehicleParams = dataclasses.field(default_factory=VehicleParams, metadata={"doc": "the car"})
+    # Filled from [vehicle] / [[anchors]] by driftd.config (hal.params: filled_from); set here they override them.
+    vehicle: VehicleParams = dataclasses.field(default_factory=VehicleParams, metadata={
+        "doc": "the simulated car's true parameters: each key set here overrides [vehicle]'s",
+        "filled_from": "vehicle", "overrides": True})
     floor_friction_scale: float = param(1.0, gt=0.0, le=5.0, doc="multiplies the tyres' peak friction D")
-    anchors: tuple[AnchorSpec, ...] = dataclasses.field(default_factory=lambda: (AnchorSpec(),),
-                                                        metadata={"doc": "hanging anchors (default one, at 0,0)"})
+    anchors: tuple[AnchorSpec, ...] = dataclasses.field(default_factory=lambda: (AnchorSpec(),), metadata={
+        "doc": "the simulated world's true anchors (when set, instead of [[anchors]])",
+        "filled_from": "anchors", "overrides": True})
     start: str = param("equilibrium", choices=STARTS,
                        doc="equilibrium: in steady drift on the configured circle; rest: standing still")
     centre_x_m: float = param(0.0, doc="drift circle centre, ground X (equilibrium start)")

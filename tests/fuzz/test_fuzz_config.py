@@ -166,22 +166,21 @@ AUTH_OFF = "[commands]\nallow_unauthenticated = true\n"
 
 
 @pytest.mark.parametrize("value, needle", [
-    ("[nan, 0.1]", "estimator.zed_lever_m[0]: nan is not a finite number"),
-    ("[0.1]", "estimator.zed_lever_m: expected an array of 2 items, got 1"),
+    ("[nan, 0.1]", "vehicle.zed_lever_m[0]: nan is not a finite number"),
+    ("[0.1]", "vehicle.zed_lever_m: expected an array of 2 items, got 1"),
     ("[0.1, 0.2, 0.3]", "expected an array of 2 items, got 3"),
-    ("[0.1, inf]", "estimator.zed_lever_m[1]: inf is not a finite number"),
+    ("[0.1, inf]", "vehicle.zed_lever_m[1]: inf is not a finite number"),
 ])
 def test_fixed_size_arrays_are_checked_item_by_item(tmp_path, value, needle):
     with pytest.raises(ConfigError) as exc:
-        load(_file(tmp_path, f"{AUTH_OFF}[estimator]\nzed_lever_m = {value}\n"))
+        load(_file(tmp_path, f"{AUTH_OFF}[vehicle]\nzed_lever_m = {value}\n"))
     assert any(needle in p for p in exc.value.problems), exc.value.problems
 
 
 def test_component_cross_field_rules_are_config_errors_not_start_up_crashes(tmp_path):
-    p = _file(tmp_path, f"{AUTH_OFF}[controller.steering]\nout_min = 0.5\nout_max = -0.5\n"
-                        "[estimator]\nanchors_xy_m = []\n")
+    p = _file(tmp_path, f"anchors = []\n{AUTH_OFF}[controller.steering]\nout_min = 0.5\nout_max = -0.5\n")
     with pytest.raises(ConfigError) as exc:
         load(p)
     text = "\n".join(exc.value.problems)
     assert "controller.steering.out_min 0.5 must be < out_max -0.5" in text
-    assert "estimator.anchors_xy_m: at least one anchor" in text
+    assert "anchors: at least one [[anchors]] entry is needed" in text

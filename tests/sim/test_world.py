@@ -7,8 +7,9 @@ import math
 
 import pytest
 
+from hal.anchors import AnchorSpec
 from hal.clock import MonotonicClock, VirtualClock
-from hal.sim.world import AnchorSpec, SimWorld, WorldParams
+from hal.sim.world import SimWorld, WorldParams
 from hal.vehicle.model import VehicleParams, step
 
 MS = 1_000_000
