@@ -5,7 +5,7 @@
    and a virtual-time ``Daemon`` run of the shipped sim config per N: the per-measurement cost of
    ``Pipeline.fuse`` and of the radius fit inside it (counted once the window is full), and the control tick's
    compute p99 (``control.tick_compute_p99_ms``: estimate -> command; the fit is not in it, it runs at fuse time).
-2. **Anchors** 1 ... 8 (the world's ``sim.anchors`` and the estimator's ``anchors_xy_m``; one at the circle's
+2. **Anchors** 1 ... 8 (the config's ``[[anchors]]``, which the world and the estimator read; one at the circle's
    centre, the others on a 2.5 m ring around it): the same daemon run per count: ``Pipeline.detect_fixes`` per
    frame, ``Pipeline.fuse`` per anchor fix (association = one NIS per configured anchor) and per other
    measurement, the tick's compute p99, and the wall time of the whole run (rendering included).
@@ -197,8 +197,7 @@ def anchor_bench(counts: tuple[int, ...], duration_s: float = 8.0, label: bool =
     rows = []
     for n in counts:
         xy = anchor_layout(n)
-        over = {"sim": {"anchors": [{"x_m": x, "y_m": y} for x, y in xy]},
-                "estimator": {"anchors_xy_m": [list(p) for p in xy]}}
+        over = {"anchors": [{"x_m": x, "y_m": y} for x, y in xy]}  # the world's and the estimator's
         rows.append({"group": "anchors", "anchors": n, **daemon_run(duration_s, over, label=label)})
     base = rows[0]
     for r in rows:
