@@ -142,7 +142,7 @@ def daemon_run(duration_s: float, overrides: dict[str, Any], seed: int = 1, labe
         "detect_us": _pct(p.t_detect, 50), "control_us": _pct(p.t_control, 50),
         "control_cpu_p99_us": _pct(p.t_control_cpu, 99),
         "tick_compute_p99_ms": ctl.get("tick_compute_p99_ms"),
-        "anchor_fused_by_id": list(p.estimator.anchor_fused_by_id),
+        "anchor_fused_by_id": p.estimator.summary()["anchor_fused_by_id"],
     }
 
 

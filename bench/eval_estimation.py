@@ -123,22 +123,22 @@ def run_daemon(overrides: dict[str, Any], seed: int, duration_s: float) -> Run:
     q = daemon.queue.counters()
     dur = summary["sim_duration_s"]
     delivered = sum(q["accepted"].get(s, 0) for s in ("zed", "d435i"))
-    fused = sum(p.estimator.counters[s]["fused"] for s in ("zed", "anchor"))
-    seen = sum(sum(p.estimator.counters[s].values()) for s in ("zed", "anchor"))
+    fused = sum(p.estimator.counters[s]["fused"] for s in ("zed", "d435i"))
+    seen = sum(sum(p.estimator.counters[s].values()) for s in ("zed", "d435i"))
     r.counts = {
         "zed_outliers_injected": daemon.devices["pose"].counters.get("outliers", 0),
         "distractor_frames": daemon.devices["rgbd"].counters.get("distractors", 0),
         "frames": p.frames,
         "detections": p.detections,
         "zed_rejected": p.estimator.counters["zed"]["rejected"],
-        "anchor_rejected": p.estimator.counters["anchor"]["rejected"],
+        "anchor_rejected": p.estimator.counters["d435i"]["rejected"],
         "late": dict(q["late"]),
         "pos_fused_hz": fused / dur,
         "pos_delivered_hz": delivered / dur,
         "pos_seen_by_estimator": seen,
         "update_rate_hz": summary["estimator"]["update_rate_hz"],
         "resets": p.estimator.resets,
-        "zed_reframes": p.estimator.zed_reframes,
+        "zed_reframes": p.estimator.summary()["zed_reframes"],
     }
     return r
 

@@ -22,8 +22,6 @@ from driftd.estimation.estimate import Estimate
 from driftd.queue import MeasurementQueue
 from hal.samples import AnchorFix, RgbdFrame
 
-# The estimator calls the D435i's fixes "anchor", the queue "d435i" (the device): the summary speaks of devices.
-_EST_TO_SOURCE = {"anchor": "d435i"}
 # Estimator ignore reasons that mean "this sample was bad" (counted as rejected in the summary); the others
 # (not initialised yet, not modelled, disabled) say nothing about the sample.
 _BAD_DATA = frozenset({"non_finite", "tracking_lost", "bad_time", "out_of_order", "unknown_anchor"})
@@ -155,17 +153,15 @@ class Pipeline:
         counters = self.estimator.counters
         fused: dict[str, int] = {}
         rejected: dict[str, int] = {}
-        for src, c in counters.items():
-            name = _EST_TO_SOURCE.get(src, src)
+        for src, c in counters.items():  # the estimator and the queue count under the samples' SOURCE names
             if c.get("fused"):
-                fused[name] = int(c["fused"])
+                fused[src] = int(c["fused"])
             if c.get("rejected"):  # failed the NIS gate
-                rejected[name] = int(c["rejected"])
+                rejected[src] = int(c["rejected"])
         for key, n in self.estimator.ignore_reasons.items():
             src, _, reason = key.partition(".")
             if reason in _BAD_DATA:  # ignored because the sample was bad, not because of the filter's state
-                name = _EST_TO_SOURCE.get(src, src)
-                rejected[name] = rejected.get(name, 0) + int(n)
+                rejected[src] = rejected.get(src, 0) + int(n)
         q = queue.counters()
         for kind in ("duplicate", "backwards", "nonfinite", "future", "overflow"):
             for src, n in q[kind].items():

@@ -21,7 +21,7 @@ from collections import Counter
 from dataclasses import dataclass, fields
 
 from hal.params import param
-from hal.samples import ActuatorFeedback, AnchorFix, GyroSample, HeadingSample, Measurement, PoseSample
+from hal.samples import MEASUREMENT_TYPES, AnchorFix, Measurement
 
 REJECT_KINDS = ("late", "duplicate", "backwards", "nonfinite", "future", "overflow")
 
@@ -35,18 +35,10 @@ class QueueParams:
 
 
 def source_of(m: Measurement) -> str:
-    """The source name a sample is counted under."""
-    if isinstance(m, PoseSample):
-        return "zed"
-    if isinstance(m, AnchorFix):
-        return "d435i"
-    if isinstance(m, GyroSample):
-        return "gyro"
-    if isinstance(m, HeadingSample):
-        return "heading"
-    if isinstance(m, ActuatorFeedback):
-        return "wheel"
-    raise TypeError(f"not a measurement: {type(m).__name__}")
+    """The source name a sample is counted under: its type's ``SOURCE`` (hal.samples)."""
+    if not isinstance(m, MEASUREMENT_TYPES):
+        raise TypeError(f"not a measurement: {type(m).__name__}")
+    return m.SOURCE
 
 
 _CHECKED: dict[type, tuple[str, ...]] = {}  # per sample type, the fields whose floats must be finite

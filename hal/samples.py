@@ -8,11 +8,15 @@ vector is in the docstring. Frames (the paper's conventions, DESIGN.md section 1
 - ground: X east, Y north, Z up;
 - body: X right, Y forward, Z up;
 - heading ``psi``: direction of body Y in the ground XY plane, counter-clockwise from ground X, wrapped to (-pi, pi].
+
+Every measurement type names its source once, in ``SOURCE``: the name the queue, the estimator's counters and fusers,
+the run summary, the diagnostics, the injected faults and ``driftd watch`` all use for it (:data:`SOURCES`).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -28,6 +32,8 @@ class PoseSample:
     OK; such poses must not be fused.
     """
 
+    SOURCE: ClassVar[str] = "zed"
+
     t_ns: int
     t_recv_ns: int
     x_m: float
@@ -42,6 +48,8 @@ class PoseSample:
 class GyroSample:
     """Yaw rate about body Z (counter-clockwise positive), rad/s, as measured (bias included)."""
 
+    SOURCE: ClassVar[str] = "gyro"
+
     t_ns: int
     t_recv_ns: int
     yaw_rate_rad_s: float
@@ -50,6 +58,8 @@ class GyroSample:
 @dataclass(frozen=True, slots=True)
 class HeadingSample:
     """Heading psi of the body in the ground frame from the AHRS, rad, wrapped to (-pi, pi]."""
+
+    SOURCE: ClassVar[str] = "heading"
 
     t_ns: int
     t_recv_ns: int
@@ -86,6 +96,8 @@ class AnchorFix:
     ``anchor_id`` is the index of the configured anchor it was associated with (-1 when not yet associated).
     Variances come from the detector (width-based and depth-based ranges fused by their variances).
     """
+
+    SOURCE: ClassVar[str] = "d435i"
 
     t_ns: int
     t_recv_ns: int
@@ -132,6 +144,8 @@ class ActuatorCommand:
 class ActuatorFeedback:
     """What the ESC reports: measured wheel speed (rad/s, forward positive) and the last servo command (rad)."""
 
+    SOURCE: ClassVar[str] = "wheel"
+
     t_ns: int
     t_recv_ns: int
     wheel_speed_rad_s: float
@@ -159,3 +173,15 @@ class TruthSample:
 
 Measurement = PoseSample | GyroSample | HeadingSample | AnchorFix | ActuatorFeedback
 """What the estimator's measurement queue carries (frames become AnchorFixes before they are queued)."""
+
+MEASUREMENT_TYPES: tuple[type, ...] = (PoseSample, AnchorFix, GyroSample, HeadingSample, ActuatorFeedback)
+SOURCES: tuple[str, ...] = tuple(cls.SOURCE for cls in MEASUREMENT_TYPES)
+"""Every measurement source name, one per measurement type."""
+
+ROLE_SOURCES: dict[str, tuple[str, ...]] = {
+    "pose": (PoseSample.SOURCE,),
+    "rgbd": (AnchorFix.SOURCE,),  # the D435i's frames become its anchor fixes
+    "imu": (GyroSample.SOURCE, HeadingSample.SOURCE),
+    "actuator": (ActuatorFeedback.SOURCE,),
+}
+"""Per device role (``hal.roles``), the sources of the measurements its stream yields."""

@@ -31,9 +31,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
+from driftd.estimation.estimate import Estimate
 from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi, wrap
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.vehicle_input import (
@@ -77,21 +79,46 @@ class InitFix:
     vel_var_m2_s2: float
 
 
-@dataclass(frozen=True, slots=True)
-class Outputs:
-    """The model's state in the controller's terms (ground frame, car centre)."""
+Meas = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""A measurement's (y, H, R): y the wrapped innovation, H its Jacobian, R its covariance."""
 
-    x_m: float
-    y_m: float
-    vx_m_s: float
-    vy_m_s: float
-    speed_m_s: float
-    theta_rad: float
-    psi_rad: float
-    yaw_rate_rad_s: float
-    beta_rad: float
-    beta_var_rad2: float
-    pos_var_m2: float
+
+class EkfModel(Protocol):
+    """What the estimator core needs of a model (:class:`DriftModel`, :class:`~driftd.estimation.paper_model.
+    PaperModel`): ``transition``/``noise`` fill the EKF's F and Q; the measurement methods return (y, H, R) or None
+    when the measurement cannot be formed; ``outputs`` gives the state in the controller's terms as an
+    :class:`Estimate` at ``t_ns`` whose radius fields are unset (the core fills them).
+
+    ``fuses_imu``: gyro and heading are EKF measurements (else the model only reads them from SensorMemory).
+    ``takes_vehicle_input``: the prediction uses the actuator input ``u`` (set by the core; None = none).
+    """
+
+    name: str
+    n: int
+    fuses_imu: bool
+    takes_vehicle_input: bool
+    zed_lever: tuple[float, float]
+    cam_lever: tuple[float, float]
+    u: ActuatorInput | None
+
+    def transition(self, x: np.ndarray, dt: float, F: np.ndarray, reuse_jacobian: bool = False) -> np.ndarray: ...
+
+    def noise(self, x: np.ndarray, dt: float, Q: np.ndarray) -> None: ...
+
+    def initial(self, f: InitFix) -> tuple[np.ndarray, np.ndarray]: ...
+
+    def on_zed_frame(self, x: np.ndarray, P: np.ndarray) -> None: ...
+
+    def gyro(self, x: np.ndarray, rate_rad_s: float) -> Meas | None: ...
+
+    def heading(self, x: np.ndarray, heading_rad: float) -> Meas | None: ...
+
+    def zed(self, x: np.ndarray, pose: PoseSample, mem: SensorMemory) -> Meas | None: ...
+
+    def anchor(self, x: np.ndarray, fix: AnchorFix, anchor_xy: tuple[float, float], mem: SensorMemory
+               ) -> Meas | None: ...
+
+    def outputs(self, x: np.ndarray, P: np.ndarray, mem: SensorMemory, t_ns: int) -> Estimate: ...
 
 
 def anchor_range_bearing(
@@ -115,12 +142,12 @@ def anchor_range_bearing(
 
 
 class DriftModel:
-    """The default model. ``transition``/``noise`` fill the EKF's F and Q; the measurement methods return
-    (y, H, R) with y the wrapped innovation, or None when the measurement cannot be formed."""
+    """The default model (an :class:`EkfModel`)."""
 
     name = "drift"
     n = 12
     fuses_imu = True  # gyro and heading are EKF measurements
+    takes_vehicle_input = True  # with ``vehicle_model``: the tyre forces at the actuator input
 
     def __init__(self, p: EstimatorParams) -> None:
         self.p = p
@@ -301,13 +328,13 @@ class DriftModel:
         P[DA, DA] += 1e-6
 
     # -- measurements ----------------------------------------------------------------------------------------
-    def gyro(self, x: np.ndarray, rate_rad_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def gyro(self, x: np.ndarray, rate_rad_s: float) -> Meas:
         return np.array([rate_rad_s - x[W] - x[BG]]), self._H_gyro, self._R_gyro
 
-    def heading(self, x: np.ndarray, heading_rad: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def heading(self, x: np.ndarray, heading_rad: float) -> Meas:
         return np.array([wrap(heading_rad - x[PSI])]), self._H_heading, self._R_heading
 
-    def zed(self, x: np.ndarray, pose: PoseSample, mem: SensorMemory):
+    def zed(self, x: np.ndarray, pose: PoseSample, mem: SensorMemory) -> Meas | None:
         frame = mem.zed_frame
         if frame is None:
             return None
@@ -340,7 +367,8 @@ class DriftModel:
             y = np.array([pose.x_m - zx, pose.y_m - zy])
         return y, H, R
 
-    def anchor(self, x: np.ndarray, fix: AnchorFix, anchor_xy: tuple[float, float], mem: SensorMemory):
+    def anchor(self, x: np.ndarray, fix: AnchorFix, anchor_xy: tuple[float, float], mem: SensorMemory
+               ) -> Meas | None:
         psi = x[PSI]
         rng, brg, dx, dy, sx, sy = anchor_range_bearing(x[X], x[Y], psi, self.cam_lever, anchor_xy[0], anchor_xy[1])
         if rng < 1e-3:
@@ -366,7 +394,7 @@ class DriftModel:
         return np.array([fix.range_m - rng - x[BA], wrap(fix.bearing_rad - brg)]), H, R
 
     # -- outputs ---------------------------------------------------------------------------------------------
-    def outputs(self, x: np.ndarray, P: np.ndarray, mem: SensorMemory, t_ns: int) -> Outputs:
+    def outputs(self, x: np.ndarray, P: np.ndarray, mem: SensorMemory, t_ns: int) -> Estimate:
         vx, vy, psi = x[VX], x[VY], x[PSI]
         v2 = vx * vx + vy * vy
         theta = math.atan2(vy, vx)
@@ -382,7 +410,8 @@ class DriftModel:
             )
         else:
             beta_var = math.pi**2
-        return Outputs(
+        return Estimate(
+            t_ns,
             float(x[X]),
             float(x[Y]),
             float(vx),

@@ -17,7 +17,8 @@ import math
 import numpy as np
 
 from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi, wrap
-from driftd.estimation.models import InitFix, Outputs, SensorMemory
+from driftd.estimation.estimate import Estimate
+from driftd.estimation.models import InitFix, Meas, SensorMemory
 from driftd.estimation.params import EstimatorParams
 from hal.samples import AnchorFix, PoseSample
 
@@ -33,9 +34,13 @@ def held_heading(mem: SensorMemory, t_ns: int) -> float:
 
 
 class PaperModel:
+    """The paper's model (an :class:`~driftd.estimation.models.EkfModel`)."""
+
     name = "paper"
     n = 4
-    fuses_imu = False  # gyro and heading are EKF measurements
+    fuses_imu = False  # gyro and heading are held (SensorMemory), not EKF measurements
+    takes_vehicle_input = False  # the turn at the desired radius: no tyre model
+    u = None
 
     def __init__(self, p: EstimatorParams) -> None:
         self.p = p
@@ -78,10 +83,10 @@ class PaperModel:
     def on_zed_frame(self, x: np.ndarray, P: np.ndarray) -> None:
         """The paper fixes T0 once; there is no drift state to initialise."""
 
-    def gyro(self, x: np.ndarray, rate_rad_s: float):
+    def gyro(self, x: np.ndarray, rate_rad_s: float) -> Meas | None:
         return None
 
-    def heading(self, x: np.ndarray, heading_rad: float):
+    def heading(self, x: np.ndarray, heading_rad: float) -> Meas | None:
         return None
 
     def _lever_cov(self, lever: tuple[float, float], psi: float) -> np.ndarray:
@@ -89,7 +94,7 @@ class PaperModel:
         var = self.p.heading_std_rad**2
         return var * np.array([[sx * sx, sx * sy], [sx * sy, sy * sy]])
 
-    def zed(self, x: np.ndarray, pose: PoseSample, mem: SensorMemory):
+    def zed(self, x: np.ndarray, pose: PoseSample, mem: SensorMemory) -> Meas | None:
         frame = mem.zed_frame
         psi = held_heading(mem, pose.t_ns)
         if frame is None or not math.isfinite(psi):
@@ -101,7 +106,8 @@ class PaperModel:
         R[1, 1] += var
         return np.array([cx - x[X], cy - x[Y]]), self._H_pos, R
 
-    def anchor(self, x: np.ndarray, fix: AnchorFix, anchor_xy: tuple[float, float], mem: SensorMemory):
+    def anchor(self, x: np.ndarray, fix: AnchorFix, anchor_xy: tuple[float, float], mem: SensorMemory
+               ) -> Meas | None:
         psi = held_heading(mem, fix.t_ns)
         if not math.isfinite(psi):
             return None
@@ -115,10 +121,11 @@ class PaperModel:
         )
         return np.array([cx - x[X], cy - x[Y]]), self._H_pos, J @ var @ J.T
 
-    def outputs(self, x: np.ndarray, P: np.ndarray, mem: SensorMemory, t_ns: int) -> Outputs:
+    def outputs(self, x: np.ndarray, P: np.ndarray, mem: SensorMemory, t_ns: int) -> Estimate:
         th, v = float(x[TH]), float(x[V])
         psi = held_heading(mem, t_ns)
-        return Outputs(
+        return Estimate(
+            t_ns,
             float(x[X]),
             float(x[Y]),
             v * math.cos(th),

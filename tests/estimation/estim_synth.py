@@ -106,7 +106,7 @@ def generate(cfg: SynthConfig) -> SynthRun:
     inj = {
         "zed_outliers": 0,
         "anchor_outliers": 0,
-        "nonfinite": {"zed": 0, "anchor": 0, "gyro": 0, "heading": 0},
+        "nonfinite": {"zed": 0, "d435i": 0, "gyro": 0, "heading": 0},
         "tracking_lost": 0,
     }
     out: list = []
@@ -184,7 +184,7 @@ def generate(cfg: SynthConfig) -> SynthRun:
                 else:
                     zb += rng.choice([-1, 1]) * rng.uniform(0.15, 0.4)
                 inj["anchor_outliers"] += 1
-            elif nonfinite("anchor"):
+            elif nonfinite("d435i"):
                 zr = math.nan
             out.append(
                 AnchorFix(

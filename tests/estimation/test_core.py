@@ -44,7 +44,7 @@ def test_fused_meets_the_accuracy_targets(errors):
     assert med(e.pos) <= 0.03
     assert med(e.radius) <= 0.05
     assert med(e.beta) <= 0.008
-    assert core.counters["zed"]["rejected"] <= 5 and core.counters["anchor"]["rejected"] <= 5
+    assert core.counters["zed"]["rejected"] <= 5 and core.counters["d435i"]["rejected"] <= 5
 
 
 def test_fused_beats_each_source_alone(errors):
@@ -73,7 +73,7 @@ def test_outliers_are_rejected_about_as_often_as_injected():
     run = generate(SynthConfig(duration_s=20.0, seed=3, zed_outlier_frac=0.05, anchor_outlier_frac=0.05))
     core = EstimatorCore()
     e = run_core(run, core)
-    for source, key in (("zed", "zed_outliers"), ("anchor", "anchor_outliers")):
+    for source, key in (("zed", "zed_outliers"), ("d435i", "anchor_outliers")):
         injected, rejected = run.injected[key], core.counters[source]["rejected"]
         assert injected > 30
         assert 0.85 * injected <= rejected <= 1.1 * injected + 3, (source, injected, rejected)
@@ -121,9 +121,9 @@ def test_unlabelled_fixes_are_associated_to_the_right_anchor():
     run.measurements = head + tail
     core = EstimatorCore(EstimatorParams(anchors_xy_m=anchors))
     e = run_core(run, core)
-    fused = core.anchor_fused_by_id
+    fused = core.summary()["anchor_fused_by_id"]
     assert fused[1] >= 0.9 * expected[1] * (11.5 / 12.0)
-    assert core.counters["anchor"]["rejected"] <= 0.02 * sum(expected)
+    assert core.counters["d435i"]["rejected"] <= 0.02 * sum(expected)
     assert med(e.pos) <= 0.03
 
 
@@ -132,7 +132,7 @@ def test_several_anchors_initialise_from_unlabelled_fixes_given_the_start_positi
     run = generate(SynthConfig(duration_s=12.0, seed=5, anchors=anchors, report_anchor_id=False, fov_half_rad=0.8))
     blind = EstimatorCore(EstimatorParams(anchors_xy_m=anchors))
     run_core(run, blind)
-    assert not blind.initialised and blind.ignore_reasons["anchor.ambiguous_before_init"] > 100
+    assert not blind.initialised and blind.ignore_reasons["d435i.ambiguous_before_init"] > 100
     start = run.truth(run.measurements[0].t_ns)
     told = EstimatorCore(EstimatorParams(anchors_xy_m=anchors, init_position_known=True,
                                          init_position_m=(start.x + 0.3, start.y - 0.3)))

@@ -110,7 +110,7 @@ def _instrument(daemon: Daemon, out: DaemonRun) -> None:
 
     def wrap_estimator() -> None:
         est = daemon.pipeline.estimator
-        fuse, ignore = est.fuse, est._ignore
+        fuse, ignore = est.fuse, est.ignore
 
         def traced_ignore(source: str, reason: str) -> str:
             state["reason"] = reason
@@ -122,7 +122,7 @@ def _instrument(daemon: Daemon, out: DaemonRun) -> None:
                                  else res))
             return res
 
-        est._ignore, est.fuse = traced_ignore, traced_fuse
+        est.ignore, est.fuse = traced_ignore, traced_fuse
         state["wrapped"] = True
 
     def traced_push(m: Any, now_ns: int) -> str | None:

@@ -62,7 +62,7 @@ def test_zed_jump_of_half_a_metre_is_rejected_then_its_frame_reanchored(fault_ro
     run_len = est.p.zed_reframe_after_rejections
     c = r.outcomes("zed", START_S)
     # exactly one run of rejections (the jump), then the frame re-anchored on the anchor-held position and fused
-    assert c["rejected"] == run_len and est.zed_reframes == 1
+    assert c["rejected"] == run_len and est.summary()["zed_reframes"] == 1
     first_rej = r.first_outcome("zed", "rejected", after_s=START_S)
     reanchored = r.first_outcome("zed", "fused", after_s=first_rej)
     assert first_rej - START_S < HORIZON_S + 0.05 and reanchored - START_S < 0.8

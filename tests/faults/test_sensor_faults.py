@@ -129,9 +129,10 @@ def _stuck(r: DaemonRun, src: str, err: float) -> tuple[str, str]:
         if src == "zed":
             # each run of 50 rejections re-anchors the ZED frame (to the frozen pose): rejected again; after the
             # window the next runs re-anchor it to the real pose and it is fused again
-            assert est.zed_reframes >= 1
+            reframes = est.summary()["zed_reframes"]
+            assert reframes >= 1
             live = r.outcomes(src, END_S + HORIZON_S)["rejected"]
-            extra = (f"; the ZED frame, re-anchored {est.zed_reframes} times on the frozen pose, rejects {live} live "
+            extra = (f"; the ZED frame, re-anchored {reframes} times on the frozen pose, rejects {live} live "
                      f"poses after it, then re-anchors and fuses again {_after(r, src):.2f} s after")
         return (f"{stuck} of {n} stuck values rejected by the NIS gate (counted){extra}; drift held",
                 f"{t - START_S:.3f} s to the first rejection")

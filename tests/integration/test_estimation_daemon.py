@@ -32,7 +32,7 @@ def test_late_fixes_are_fused_and_every_position_measurement_counts() -> None:
     assert q["late"].get("d435i", 0) == 0
     est = d.pipeline.estimator.counters
     delivered = q["accepted"]["zed"] + q["accepted"]["d435i"]
-    fused = est["zed"]["fused"] + est["anchor"]["fused"]
+    fused = est["zed"]["fused"] + est["d435i"]["fused"]
     # what is still inside the 80 ms horizon at the end, and the ZED's frame-fixing pose, were not fusable yet
     assert fused >= 0.99 * delivered - 0.08 * 160 - 2, (fused, delivered)
     assert fused / DURATION_S >= 155.0  # ~ ZED 100 + D435i 60 Hz, minus the start-up
@@ -44,7 +44,7 @@ def test_fixes_later_than_the_horizon_are_dropped_and_counted() -> None:
                  "queue": {"horizon_s": 0.04}}, duration_s=2.0)
     late = d.queue.counters()["late"].get("d435i", 0)
     assert late >= 0.9 * d.pipeline.detections > 0
-    assert d.pipeline.estimator.counters["anchor"]["fused"] == 0  # nothing to initialise from: never drives
+    assert d.pipeline.estimator.counters["d435i"]["fused"] == 0  # nothing to initialise from: never drives
     assert s["mode_final"] != "drift"
 
 
@@ -60,7 +60,7 @@ def test_injected_outliers_are_rejected_and_the_estimate_holds() -> None:
     assert 0.9 * injected <= rejected <= injected + 3, (injected, rejected)
     assert d.devices["rgbd"].counters["distractors"] > 10
     extra = d.pipeline.detections - d.pipeline.frames  # the barrel is in view in every frame
-    anchor_rejected = d.pipeline.estimator.counters["anchor"]["rejected"]
+    anchor_rejected = d.pipeline.estimator.counters["d435i"]["rejected"]
     assert anchor_rejected >= 0.8 * extra - 2, (extra, anchor_rejected)
     assert math.isfinite(s["estimate"]["position_error_median_m"])
     assert s["estimate"]["position_error_median_m"] <= 0.01
