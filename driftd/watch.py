@@ -29,6 +29,7 @@ import msgpack
 
 from driftd.telemetry import RECONNECT_RETRY, SCHEMA
 from hal.clock import MonotonicClock
+from hal.samples import ActuatorFeedback, AnchorFix, GyroSample, HeadingSample, PoseSample
 
 NS = 1_000_000_000
 _CLOCK = MonotonicClock(spin_ns=0)  # receipt times of the watcher (staleness only)
@@ -212,21 +213,23 @@ def _f(v: float, fmt: str) -> str:
     return format(v, fmt) if isinstance(v, int | float) and math.isfinite(v) else "-"
 
 
-SOURCE_ORDER = ("zed", "gyro", "heading", "d435i", "wheel")  # driftd.queue.source_of names
+# The diag queue counters' sources (hal.samples SOURCE names), in the dashboard's column order.
+SOURCE_ORDER = (PoseSample.SOURCE, GyroSample.SOURCE, HeadingSample.SOURCE, AnchorFix.SOURCE, ActuatorFeedback.SOURCE)
+_RATE_W = tuple(max(5, len(s)) for s in SOURCE_ORDER)  # column widths: the name or the rate, whichever is wider
 
 
 def render(fleet: Fleet, now_ns: int, endpoint: str = "") -> str:
     """The dashboard as text (no terminal codes)."""
     head = (f"{'car':<10} {'mode':<9} {'circles':>7} {'beta':>7} {'e_beta':>7} {'r':>6} {'r_ref':>6} "
-            f"{'speed':>6} {'state':>6}  {'zed':>5} {'gyro':>5} {'head':>5} {'d435i':>5} {'wheel':>5} "
+            f"{'speed':>6} {'state':>6}  {' '.join(s.rjust(w) for s, w in zip(SOURCE_ORDER, _RATE_W))} "
             f"{'miss':>5} {'age':>5}  faults")
     units = (f"{'':<10} {'':<9} {'':>7} {'rad':>7} {'rad':>7} {'m':>6} {'m':>6} {'m/s':>6} {'Hz':>6}  "
-             f"{'rates from diag, Hz':>29} {'':>5} {'s':>5}")
+             f"{'rates from diag, Hz':>{sum(_RATE_W) + len(_RATE_W) - 1}} {'':>5} {'s':>5}")
     lines = [f"driftd watch  {endpoint}  cars {len(fleet.cars)}  messages {fleet.messages}  "
              f"malformed {fleet.malformed}", "", head, units]
     for r in fleet.rows():
         age_s = (now_ns - r.recv_ns) / NS
-        rates = " ".join(_f(r.rates_hz.get(s, math.nan), ".0f").rjust(5) for s in SOURCE_ORDER)
+        rates = " ".join(_f(r.rates_hz.get(s, math.nan), ".0f").rjust(w) for s, w in zip(SOURCE_ORDER, _RATE_W))
         misses = "-" if r.deadline_misses is None else str(r.deadline_misses)
         mode = r.mode if age_s < STALE_S else f"({r.mode})"
         lines.append(

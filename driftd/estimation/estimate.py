@@ -15,6 +15,9 @@ class Estimate:
     (the radius loop must not act before). ``last_fix_ns`` is the time of the newest position measurement fused
     (ZED or anchor): the supervisor's "all position sources lost" check reads it. ``valid`` is False before the
     filter is initialised or when anything in it is not finite.
+
+    A model's ``outputs`` (:class:`~driftd.estimation.models.EkfModel`) is one of these with the radius fields unset;
+    the core's output predictor fills them (``dataclasses.replace``).
     """
 
     t_ns: int

@@ -1,6 +1,7 @@
 """Injected faults: a schedule the mock drivers consult at each sample.
 
-A fault names its ``source`` (``zed``, ``d435i``, ``gyro``, ``heading``, ``actuator``, or ``*`` for all), its
+A fault names its ``source`` (a sensor's measurement source, ``SOURCE`` in hal.samples: ``zed``, ``d435i``, ``gyro``,
+``heading``; ``actuator`` for the ESC, its feedback and its link; or ``*`` for all), its
 ``kind`` and a window ``[start_s, start_s + duration_s)`` of simulated time since the run started (duration 0 or
 inf: for good). Kinds:
 
@@ -20,10 +21,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from hal.params import param
+from hal.samples import AnchorFix, GyroSample, HeadingSample, PoseSample
 
 KINDS = ("dropout", "burst", "reorder", "extra_latency", "nonfinite", "stuck", "jump", "tracking_loss",
          "outliers", "link_loss")
-SOURCES = ("zed", "d435i", "gyro", "heading", "actuator", "*")
+# The ESC is still named by its role: the mock actuator's feedback channel and link check say "actuator". When they
+# say ActuatorFeedback.SOURCE ("wheel") instead, this becomes (*hal.samples.SOURCES, "*").
+SOURCES = (PoseSample.SOURCE, AnchorFix.SOURCE, GyroSample.SOURCE, HeadingSample.SOURCE, "actuator", "*")
 
 
 @dataclass(frozen=True, slots=True)

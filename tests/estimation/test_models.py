@@ -7,8 +7,10 @@ import math
 import numpy as np
 import pytest
 
+from driftd.estimation.core import MODELS
+from driftd.estimation.estimate import Estimate
 from driftd.estimation.frames import wrap
-from driftd.estimation.models import DriftModel, SensorMemory
+from driftd.estimation.models import DriftModel, EkfModel, SensorMemory
 from driftd.estimation.paper_model import PaperModel, anchor_to_car
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.zed_frame import ZedFrame
@@ -87,3 +89,15 @@ def test_zed_frame_round_trip_and_heading():
     px, py = f0.predict_pose(math.cos(0.3), math.sin(0.3), 0.3, lever)[:2]
     assert (px, py) == pytest.approx((0.0, 1.0), abs=1e-12)
     assert wrap(f0.psi0_rad - 0.3) == pytest.approx(0.0)
+
+
+@pytest.mark.parametrize("name", sorted(MODELS))
+def test_every_model_has_the_protocol_members_and_outputs_an_estimate(name):
+    m = MODELS[name](EstimatorParams(model=name))
+    missing = [k for k in EkfModel.__annotations__ if not hasattr(m, k)]
+    missing += [k for k, v in vars(EkfModel).items() if callable(v) and not k.startswith("_") and not hasattr(m, k)]
+    assert not missing, missing
+    x = X0[: m.n]
+    o = m.outputs(x, np.eye(m.n) * 1e-4, SensorMemory(heading_rad=2.9), 123)
+    assert type(o) is Estimate and o.t_ns == 123 and o.x_m == x[0] and o.y_m == x[1]
+    assert math.isnan(o.radius_m) and not o.radius_ready  # the core's to fill

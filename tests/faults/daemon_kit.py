@@ -24,11 +24,10 @@ from driftd.pipeline import ControlStep
 from driftd.queue import REJECT_KINDS, source_of
 from driftd.runtime import Daemon
 from hal.clock import VirtualClock, run
+from hal.samples import SOURCES
 
 NS = 1_000_000_000
 DRIVING = ("entry", "drift")
-SOURCES = ("zed", "d435i", "gyro", "heading", "wheel")
-_EST_NAME = {"d435i": "anchor"}  # the estimator counts the D435i's fixes as "anchor"
 
 
 @dataclass(frozen=True, slots=True)
@@ -209,7 +208,7 @@ def unaccounted(r: DaemonRun) -> list[str]:
         accepted = q["accepted"].get(src, 0)
         if pushed[src] != accepted + refused:
             problems.append(f"{src}: {pushed[src]} pushed != {accepted} accepted + {refused} refused")
-        c = est[_EST_NAME.get(src, src)]
+        c = est[src]
         handled = c["fused"] + c["rejected"] + c["ignored"]
         if handled != fused_in_trace[src]:
             problems.append(f"{src}: estimator counted {handled} outcomes, the trace {fused_in_trace[src]}")
