@@ -24,11 +24,10 @@ from driftd.pipeline import ControlStep
 from driftd.queue import REJECT_KINDS, source_of
 from driftd.runtime import Daemon
 from hal.clock import VirtualClock, run
+from hal.samples import SOURCES
 
 NS = 1_000_000_000
 DRIVING = ("entry", "drift")
-SOURCES = ("zed", "d435i", "gyro", "heading", "wheel")
-_EST_NAME = {"d435i": "anchor"}  # the estimator counts the D435i's fixes as "anchor"
 
 
 @dataclass(frozen=True, slots=True)
@@ -110,7 +109,7 @@ def _instrument(daemon: Daemon, out: DaemonRun) -> None:
 
     def wrap_estimator() -> None:
         est = daemon.pipeline.estimator
-        fuse, ignore = est.fuse, est._ignore
+        fuse, ignore = est.fuse, est.ignore
 
         def traced_ignore(source: str, reason: str) -> str:
             state["reason"] = reason
@@ -122,7 +121,7 @@ def _instrument(daemon: Daemon, out: DaemonRun) -> None:
                                  else res))
             return res
 
-        est._ignore, est.fuse = traced_ignore, traced_fuse
+        est.ignore, est.fuse = traced_ignore, traced_fuse
         state["wrapped"] = True
 
     def traced_push(m: Any, now_ns: int) -> str | None:
@@ -209,7 +208,7 @@ def unaccounted(r: DaemonRun) -> list[str]:
         accepted = q["accepted"].get(src, 0)
         if pushed[src] != accepted + refused:
             problems.append(f"{src}: {pushed[src]} pushed != {accepted} accepted + {refused} refused")
-        c = est[_EST_NAME.get(src, src)]
+        c = est[src]
         handled = c["fused"] + c["rejected"] + c["ignored"]
         if handled != fused_in_trace[src]:
             problems.append(f"{src}: estimator counted {handled} outcomes, the trace {fused_in_trace[src]}")
