@@ -41,6 +41,8 @@ from typing import Any
 
 import numpy as np
 
+from driftd.estimation.circle import kasa_fit
+
 SCHEMA = 1
 CONTROL_KEYS = ("rate_hz", "period_error_p99_ms", "deadline_misses", "tick_compute_p50_ms", "tick_compute_p99_ms",
                 "sensor_to_command_p50_ms", "sensor_to_command_p99_ms")
@@ -133,13 +135,13 @@ class SummaryCollector:
         d = np.hypot(x - self.centre_x_m, y - self.centre_y_m)
         rad_err = np.abs(d - self.radius_m)
         beta_err = np.abs(_wrap_array(rows[:, _TB] - self.beta_ref_rad))
-        cx, cy, _ = _kasa(x, y)
+        centre = kasa_fit(np.column_stack((x, y)))
         return {
             "radius_error_median_m": _r(np.median(rad_err)),
             "radius_error_mean_m": _r(np.mean(rad_err)),
             "sideslip_error_median_rad": _r(np.median(beta_err)),
             "sideslip_error_mean_rad": _r(np.mean(beta_err)),
-            "centre_offset_m": _r(math.hypot(cx - self.centre_x_m, cy - self.centre_y_m)),
+            "centre_offset_m": _r(math.hypot(centre.x0_m - self.centre_x_m, centre.y0_m - self.centre_y_m)),
         }
 
     def estimate_block(self) -> dict[str, float | None]:
@@ -168,13 +170,6 @@ def _wrap_array(a: np.ndarray) -> np.ndarray:
     w = np.fmod(a + math.pi, 2.0 * math.pi)
     w = np.where(w <= 0.0, w + 2.0 * math.pi, w)
     return w - math.pi
-
-
-def _kasa(x: np.ndarray, y: np.ndarray) -> tuple[float, float, float]:
-    a = np.column_stack([2 * x, 2 * y, np.ones_like(x)])
-    sol, *_ = np.linalg.lstsq(a, x * x + y * y, rcond=None)
-    x0, y0, c = (float(v) for v in sol)
-    return x0, y0, math.sqrt(max(c + x0 * x0 + y0 * y0, 0.0))
 
 
 def _r(v: float, nd: int = 5) -> float:

@@ -87,8 +87,15 @@ def kasa_fit(points: np.ndarray) -> CircleFit:
     a, b = _design(points)
     if a.shape[0] < 3 or not np.isfinite(b).all():
         return _FAILED
-    p = _solve(a.T @ a, a.T @ b)
-    return _FAILED if p is None else _circle(p, 0, a.shape[0])
+    return kasa_solve(a.T @ a, a.T @ b, a.shape[0])
+
+
+def kasa_solve(ata: np.ndarray, atb: np.ndarray, n_points: int) -> CircleFit:
+    """Kasa's fit from its normal equations ``A^T A p = A^T b`` (rows ``A_t = (2 x_t, 2 y_t, 1)``,
+    ``b_t = x_t^2 + y_t^2``) over ``n_points`` points: for callers that keep the sums themselves (a sliding window
+    adds and removes one point's terms). Not ok when the points are collinear or give no positive radius."""
+    p = _solve(np.asarray(ata, dtype=float), np.asarray(atb, dtype=float))
+    return _FAILED if p is None else _circle(p, 0, n_points)
 
 
 def irls(

@@ -11,7 +11,10 @@ import math
 from collections import deque
 from dataclasses import dataclass, field
 
+import numpy as np
+
 from driftd.control.controller import ControllerParams, ControlOutput, DriftController
+from driftd.estimation.circle import kasa_solve
 from driftd.estimation.estimate import Estimate
 from hal.sim.vehicle import VehicleParams, VehicleState, beta_rad, ground_velocity, step
 
@@ -21,9 +24,8 @@ NS_PER_S = 1_000_000_000
 class SlidingKasa:
     """Kasa circle fit over the last ``n`` positions, with running sums (O(1) per sample).
 
-    Minimises sum (x^2 + y^2 - 2 a x - 2 b y - c)^2; radius^2 = c + a^2 + b^2. Coordinates are taken relative to a
-    fixed origin near the data so the sums stay well conditioned. ``fit`` returns None when the window is not full
-    or the points are (nearly) on a line."""
+    Keeps the normal-equation sums of :func:`driftd.estimation.circle.kasa_solve` and solves them there.
+    Coordinates are taken relative to a fixed origin near the data so the sums stay well conditioned."""
 
     def __init__(self, n: int, origin: tuple[float, float] = (0.0, 0.0)) -> None:
         self.n = n
@@ -45,32 +47,16 @@ class SlidingKasa:
             self._acc(*self.buf.popleft(), -1.0)
 
     def fit(self) -> tuple[float, float, float] | None:
+        """(centre x, centre y, radius) in metres, None until the window is full or when the fit fails."""
         if len(self.buf) < self.n:
             return None
         sx, sy, sxx, syy, sxy, sxz, syz, sz, n = self.s
-        # Normal equations for (A, B, C) = (2a, 2b, c):  M (A, B, C) = rhs.
-        m = ((sxx, sxy, sx), (sxy, syy, sy), (sx, sy, n))
-        rhs = (sxz, syz, sz)
-        det = _det3(m)
-        scale = (sxx + syy) ** 2 * n + 1e-300
-        if abs(det) < 1e-9 * scale:
+        # The sums in kasa_solve's terms: rows A_t = (2x, 2y, 1), b_t = z = x^2 + y^2.
+        ata = ((4 * sxx, 4 * sxy, 2 * sx), (4 * sxy, 4 * syy, 2 * sy), (2 * sx, 2 * sy, n))
+        fit = kasa_solve(np.array(ata), np.array((2 * sxz, 2 * syz, sz)), round(n))
+        if not fit.ok:
             return None
-        sol = []
-        for j in range(3):
-            mj = [list(r) for r in m]
-            for i in range(3):
-                mj[i][j] = rhs[i]
-            sol.append(_det3(mj) / det)
-        a, b, c = sol[0] / 2.0, sol[1] / 2.0, sol[2]
-        r2 = c + a * a + b * b
-        if not r2 > 0.0:
-            return None
-        return a + self.ox, b + self.oy, math.sqrt(r2)
-
-
-def _det3(m) -> float:
-    return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1]) - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
-            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
+        return fit.x0_m + self.ox, fit.y0_m + self.oy, fit.r_m
 
 
 def truth_estimate(state: VehicleState, t_ns: int, kasa: SlidingKasa) -> Estimate:

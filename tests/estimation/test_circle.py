@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from driftd.estimation.circle import DEFAULT_LAM_M2, RadiusEstimator, kasa_fit, resilient_fit
+from driftd.estimation.circle import DEFAULT_LAM_M2, RadiusEstimator, kasa_fit, kasa_solve, resilient_fit
 
 
 def arc(n=150, r=1.0, centre=(0.3, -0.2), span=2.07, noise=0.02, outlier_frac=0.1, seed=0):
@@ -31,6 +31,29 @@ def test_kasa_is_exact_on_a_clean_circle():
     assert fit.ok
     assert fit.x0_m == pytest.approx(0.3, abs=1e-9) and fit.y0_m == pytest.approx(-0.2, abs=1e-9)
     assert fit.r_m == pytest.approx(1.0, abs=1e-9)
+
+
+def test_kasa_from_running_sums_is_the_batch_fit():
+    # A sliding window keeps A^T A and A^T b itself (adding the new point's terms, removing the oldest's):
+    # the fit from those sums must be the batch fit of the points left in the window.
+    pts = arc(seed=3)
+    rows = np.c_[2.0 * pts, np.ones(len(pts))]
+    b = np.einsum("ij,ij->i", pts, pts)
+    ata, atb = rows[:100].T @ rows[:100], rows[:100].T @ b[:100]
+    for k in range(100, len(pts)):
+        ata += np.outer(rows[k], rows[k]) - np.outer(rows[k - 100], rows[k - 100])
+        atb += rows[k] * b[k] - rows[k - 100] * b[k - 100]
+    window, batch = kasa_solve(ata, atb, 100), kasa_fit(pts[-100:])
+    assert window.ok and window.inliers == 100
+    for got, want in ((window.x0_m, batch.x0_m), (window.y0_m, batch.y0_m), (window.r_m, batch.r_m)):
+        assert got == pytest.approx(want, abs=1e-9)
+
+
+def test_kasa_solve_refuses_collinear_points():
+    pts = np.c_[np.linspace(0.0, 1.0, 20), np.linspace(0.0, 2.0, 20)]
+    rows = np.c_[2.0 * pts, np.ones(20)]
+    fit = kasa_solve(rows.T @ rows, rows.T @ np.einsum("ij,ij->i", pts, pts), 20)
+    assert not fit.ok and math.isnan(fit.r_m)
 
 
 @pytest.mark.parametrize("seed", range(5))
