@@ -19,7 +19,8 @@ Time: a frame's ``t_ns`` is its arrival minus ``latency_ms`` (transmission of 19
 plus the sensor's own delay), and frames that arrive in one read are spaced back by the frame period (a USB-serial
 adapter delivers them in batches). Time stamps are forced strictly increasing per sample kind.
 
-I/O as :mod:`drivers.vesc.serial`: pyserial opens the port; ``loop.add_reader`` reads it; the loop never blocks.
+I/O through :mod:`drivers.serialport` (as ``vesc-serial``): pyserial opens the port; ``loop.add_reader`` reads it;
+the loop never blocks.
 ``open()`` waits up to ``open_timeout_ms`` for one valid frame (DeviceOpenError naming what came instead).
 A hang-up or read error, or silence for ``link_timeout_ms``, is a loss: health LOST and the stream raises
 :class:`hal.errors.DeviceLostError` (no automatic reconnect). ``close()`` ends the stream cleanly; idempotent.
@@ -29,19 +30,14 @@ from __future__ import annotations
 
 import asyncio
 import collections
-import contextlib
-import errno
 import math
-import os
-import select
 from collections.abc import AsyncIterator
 from dataclasses import dataclass
 from typing import Any
 
-import serial as pyserial
-
 from drivers.imu.rvc import RvcFrame, RvcParser
 from drivers.imu.yawrate import YawRateDifferencer, wrap_angle
+from drivers.serialport import close_port, describe_received, open_port, read_port
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError
 from hal.feed import LatestFeed
@@ -105,20 +101,8 @@ class Bno08xRvcImuSource:
             return
         p = self.params
         loop = self._loop = asyncio.get_running_loop()
-        try:
-            if "://" in p.port:
-                ser = pyserial.serial_for_url(p.port, baudrate=p.baud, timeout=0)
-            else:
-                ser = pyserial.Serial(p.port, p.baud, timeout=0, exclusive=True)
-            fd = ser.fileno()
-        except (pyserial.SerialException, OSError, ValueError) as exc:
-            raise DeviceOpenError(f"{self.where}: cannot open: {exc}") from exc
-        except AttributeError as exc:
-            raise DeviceOpenError(f"{self.where}: this port has no file descriptor to watch") from exc
-        with contextlib.suppress(pyserial.SerialException, OSError):
-            ser.reset_input_buffer()
-        os.set_blocking(fd, False)
-        self._ser, self._fd = ser, fd
+        self._ser, fd = open_port(p.port, p.baud, self.where)
+        self._fd = fd
         self._parser = RvcParser()
         self._rate.reset()
         self._rx_log.clear()
@@ -130,8 +114,7 @@ class Bno08xRvcImuSource:
         try:
             await asyncio.wait_for(asyncio.shield(self._first), p.open_timeout_ms / 1000.0)
         except asyncio.TimeoutError:
-            got = (f"got {len(self._rx_log)} bytes without a valid frame: {bytes(self._rx_log[:32]).hex(' ')}"
-                   if self._rx_log else "got nothing")
+            got = describe_received(self._rx_log)
             self._teardown()
             self._state, self._detail = HealthState.CLOSED, "open failed"
             raise DeviceOpenError(
@@ -184,8 +167,7 @@ class Bno08xRvcImuSource:
         if self._loop is not None and self._fd >= 0:
             self._loop.remove_reader(self._fd)
         if self._ser is not None:
-            with contextlib.suppress(pyserial.SerialException, OSError):
-                self._ser.close()
+            close_port(self._ser)
         self._ser, self._fd = None, -1
         if self._first is not None and not self._first.done():
             self._first.cancel()
@@ -216,25 +198,11 @@ class Bno08xRvcImuSource:
                 return
         self._arm_watchdog()
 
-    def _hung_up(self) -> bool:
-        poller = select.poll()
-        poller.register(self._fd, select.POLLIN)
-        return any(ev & (select.POLLHUP | select.POLLERR | select.POLLNVAL) for _, ev in poller.poll(0))
-
     def _on_readable(self) -> None:
         if self._fd < 0:
             return
-        try:
-            data = os.read(self._fd, 4096)
-        except BlockingIOError:
-            return
-        except OSError as exc:
-            if exc.errno != errno.EINTR:
-                self._lost(f"read failed: {exc.strerror or exc}")
-            return
+        data = read_port(self._fd, self._lost)
         if not data:
-            if self._hung_up():  # VMIN=0: b"" alone does not mean the device went away
-                self._lost("hang-up (device unplugged)")
             return
         if len(self._rx_log) < 64:
             self._rx_log.extend(data[:64])

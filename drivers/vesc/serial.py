@@ -3,23 +3,20 @@
 Each ``send`` writes SET_RPM (SET_CURRENT_BRAKE when braking, SET_CURRENT 0 at wheel speed 0) and SET_SERVO_POS
 in one non-blocking write; the motor command also resets the firmware's 1 s command time-out. GET_VALUES is polled
 at ``poll_rate_hz``; its replies become :class:`hal.samples.ActuatorFeedback`, time-stamped at the midpoint between
-the request and the reply. pyserial opens and configures the port; reads run from ``loop.add_reader`` on its file
-descriptor and writes are plain non-blocking ``os.write`` calls (a short write is finished by ``add_writer``), so the
-event loop never blocks. A hang-up (read returns nothing or EIO, as on a USB unplug), a write error or silence for
-``link_timeout_ms`` is a link loss (drivers.vesc.link).
+the request and the reply. The port is opened, read and closed by :mod:`drivers.serialport` (reads from
+``loop.add_reader`` on its file descriptor); writes are plain non-blocking ``os.write`` calls (a short write is
+finished by ``add_writer``), so the event loop never blocks. A hang-up (read returns nothing or EIO, as on a USB
+unplug), a write error or silence for ``link_timeout_ms`` is a link loss (drivers.vesc.link).
 """
 
 from __future__ import annotations
 
 import asyncio
-import contextlib
-import errno
 import os
-import select
 from dataclasses import dataclass
+from typing import Any
 
-import serial as pyserial
-
+from drivers.serialport import close_port, describe_received, open_port, read_port
 from drivers.vesc import protocol
 from drivers.vesc.link import LinkParams, VescLink, check_firmware
 from drivers.vesc.protocol import CommPacketId
@@ -46,7 +43,7 @@ class VescSerialActuator(VescLink):
     def __init__(self, params: VescSerialParams, ctx: DriverContext) -> None:
         super().__init__(params, ctx)
         self.sparams = params
-        self._ser: pyserial.Serial | None = None
+        self._ser: Any = None
         self._fd = -1
         self._parser = protocol.FrameParser()
         self._out = bytearray()
@@ -60,20 +57,7 @@ class VescSerialActuator(VescLink):
 
     # ---- transport hooks ----
     async def _connect(self) -> None:
-        port = self.sparams.port
-        try:
-            if "://" in port:
-                ser = pyserial.serial_for_url(port, baudrate=self.sparams.baud, timeout=0, write_timeout=0)
-            else:
-                ser = pyserial.Serial(port, self.sparams.baud, timeout=0, write_timeout=0, exclusive=True)
-            fd = ser.fileno()
-        except (pyserial.SerialException, OSError, ValueError) as exc:
-            raise DeviceOpenError(f"{self.where}: cannot open: {exc}") from exc
-        except AttributeError as exc:
-            raise DeviceOpenError(f"{self.where}: this port has no file descriptor to watch") from exc
-        with contextlib.suppress(pyserial.SerialException, OSError):
-            ser.reset_input_buffer()  # stale replies from before a reconnect
-        os.set_blocking(fd, False)
+        ser, fd = open_port(self.sparams.port, self.sparams.baud, self.where)
         assert self._loop is not None
         self._ser, self._fd = ser, fd
         self._parser.reset()
@@ -87,8 +71,7 @@ class VescSerialActuator(VescLink):
             try:
                 reply = await asyncio.wait_for(self._fw_future, self.params.open_timeout_ms / 1000.0)
             except asyncio.TimeoutError:
-                got = (f"got {len(self._rx_log)} bytes without a valid frame: {bytes(self._rx_log[:32]).hex(' ')}"
-                       if self._rx_log else "got nothing")
+                got = describe_received(self._rx_log)
                 raise DeviceOpenError(
                     f"{self.where}: no reply to FW_VERSION within {self.params.open_timeout_ms:g} ms ({got}); "
                     "is it a VESC, powered, and is nothing else using the port?") from None
@@ -110,8 +93,7 @@ class VescSerialActuator(VescLink):
             self._loop.remove_reader(self._fd)
             self._loop.remove_writer(self._fd)
         if self._ser is not None:
-            with contextlib.suppress(pyserial.SerialException, OSError):
-                self._ser.close()
+            close_port(self._ser)
         self._ser, self._fd = None, -1
         self._out.clear()
         if self._fw_future is not None and not self._fw_future.done():
@@ -181,20 +163,8 @@ class VescSerialActuator(VescLink):
             self._loop.remove_writer(self._fd)
 
     def _on_readable(self) -> None:
-        try:
-            data = os.read(self._fd, 4096)
-        except BlockingIOError:
-            return
-        except OSError as exc:
-            if exc.errno == errno.EINTR:
-                return
-            self._link_lost(f"read failed: {exc.strerror or exc}")
-            return
+        data = read_port(self._fd, self._link_lost)
         if not data:
-            # With VMIN=0 a tty read also returns b"" when there is simply nothing to read: only POLLHUP/POLLERR
-            # says the device went away.
-            if self._hung_up():
-                self._link_lost("hang-up (device unplugged)")
             return
         now = self.clock.now_ns()
         if len(self._rx_log) < 64:
@@ -204,11 +174,6 @@ class VescSerialActuator(VescLink):
             self._dispatch(payload, now)
         self.counters["crc_errors"] = self._parser.crc_errors
         self.counters["framing_errors"] = self._parser.length_errors + self._parser.end_errors
-
-    def _hung_up(self) -> bool:
-        poller = select.poll()
-        poller.register(self._fd, select.POLLIN)
-        return any(ev & (select.POLLHUP | select.POLLERR | select.POLLNVAL) for _, ev in poller.poll(0))
 
     def _dispatch(self, payload: bytes, now: int) -> None:
         cid = payload[0]
