@@ -8,7 +8,7 @@ measured wheel speed (truth + noise) and the last servo command at ``feedback_ra
 
 Faults (source ``actuator``): ``link_loss`` -- ``send`` raises DeviceLostError and the world receives nothing (so
 the ESC times out on its own), feedback stops, health is LOST; the scheduler's delivery faults
-(``hal.mock.pose.SampleScheduler``) apply to the feedback stream.
+(``hal.mock.delivery.SampleScheduler``) apply to the feedback stream.
 """
 
 from __future__ import annotations
@@ -21,9 +21,10 @@ from dataclasses import dataclass
 
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError
-from hal.mock.delivery import NS_PER_S, Channel, SampleScheduler
+from hal.mock.delivery import NS_PER_S, Channel
+from hal.mock.device import MockDevice
 from hal.params import param
-from hal.roles import Health, HealthState
+from hal.roles import HealthState
 from hal.samples import ActuatorCommand, ActuatorFeedback
 
 
@@ -35,55 +36,33 @@ class MockActuatorParams:
     history_len: int = param(1000, ge=1, le=1_000_000, doc="how many sent commands are kept")
 
 
-class MockActuator:
-    """The actuator role (:class:`hal.roles.Actuator`) on the simulated world."""
+class MockActuator(MockDevice):
+    """The actuator role (:class:`hal.roles.Actuator`) on the simulated world. ``close()`` sends neutral first when
+    the link still works."""
 
     Params = MockActuatorParams
     name = "mock_actuator"
+    LOST_WHEN = (("actuator", "link_loss"),)
 
     def __init__(self, params: MockActuatorParams, ctx: DriverContext) -> None:
-        self.params, self.ctx = params, ctx
-        self._rng = ctx.rng("actuator")
-        self.counters: dict[str, int] = {"sent": 0, "send_failed": 0}
-        self.last_command: ActuatorCommand | None = None
-        self.history: deque[tuple[int, ActuatorCommand]] = deque(maxlen=params.history_len)
         ch = Channel("actuator", max(1, round(NS_PER_S / params.feedback_rate_hz)),
                      round(params.feedback_latency_ms * 1e6), self._feedback, _nan_feedback,
                      drop_kinds=("dropout", "link_loss"))
-        self._sched = SampleScheduler(ctx.clock, ctx.faults, [ch], self.counters)
-        self._state = HealthState.CLOSED
+        super().__init__(params, ctx, [ch], {"sent": 0, "send_failed": 0})
+        self._rng = ctx.rng("actuator")
+        self.last_command: ActuatorCommand | None = None
+        self.history: deque[tuple[int, ActuatorCommand]] = deque(maxlen=params.history_len)
 
     def _link_lost(self, t_ns: int) -> bool:
-        faults = self.ctx.faults
-        return faults is not None and faults.active("actuator", "link_loss", t_ns) is not None
+        return self._any_active(self.LOST_WHEN, t_ns)
 
-    async def open(self) -> None:
-        if self._state is not HealthState.CLOSED:
-            return
-        if self.ctx.world is None:
-            raise DeviceOpenError(f"{self.name}: a mock needs the simulated world (DriverContext.world is None)")
-        now = self.ctx.clock.now_ns()
-        if self._link_lost(now):
+    def _on_open(self, t0_ns: int) -> None:
+        if self._link_lost(t0_ns):
             raise DeviceOpenError(f"{self.name}: no answer (injected link_loss)")
-        self._sched.closed = False
-        self._sched.start(now)
-        self._state = HealthState.OK
 
-    async def close(self) -> None:
-        """Sends neutral first when the link still works; idempotent, never raises."""
-        if self._state is HealthState.CLOSED:
-            return
-        now = self.ctx.clock.now_ns()
-        if not self._link_lost(now):
-            self._apply(now, ActuatorCommand.neutral(now))
-        self._sched.closed = True
-        self._state = HealthState.CLOSED
-
-    def health(self) -> Health:
-        state = self._state
-        if state is not HealthState.CLOSED and self._link_lost(self.ctx.clock.now_ns()):
-            state = HealthState.LOST
-        return Health(state=state, counters=dict(self.counters))
+    def _on_close(self, now_ns: int) -> None:
+        if not self._link_lost(now_ns):
+            self._apply(now_ns, ActuatorCommand.neutral(now_ns))
 
     def _apply(self, now: int, command: ActuatorCommand) -> None:
         self.ctx.world.apply_command(now, command.steering_rad, command.wheel_speed_rad_s, command.brake)
@@ -108,9 +87,7 @@ class MockActuator:
         self._apply(now, command)
 
     def feedback(self) -> AsyncIterator[ActuatorFeedback]:
-        if self._state is HealthState.CLOSED:
-            raise DeviceLostError(f"{self.name}: not open (call open() first)")
-        return self._sched.stream()
+        return self._stream()
 
     def _feedback(self, t_ns: int, t_recv_ns: int) -> ActuatorFeedback:
         truth = self.ctx.world.state_at(t_ns)

@@ -4,7 +4,7 @@ Gyro: true yaw rate + bias + white noise; the bias is ``gyro_bias_rad_s`` plus a
 (``gyro_bias_walk_rad_s_per_min``: RMS change after one minute). Heading: true psi + ``heading_offset_rad`` (the
 AHRS's own zero, e.g. magnetic north or where a game rotation vector started) + optional random-walk drift + white
 noise, wrapped. Both carry ``t_ns`` = true time and arrive ``latency_ms`` later. Fault sources ``gyro`` and
-``heading`` (each its own): the scheduler's delivery faults (``hal.mock.pose.SampleScheduler``) and ``outliers``
+``heading`` (each its own): the scheduler's delivery faults (``hal.mock.delivery.SampleScheduler``) and ``outliers``
 (with probability ``magnitude``: gyro a uniform value in +/-``gyro_outlier_rad_s``, heading a uniform angle).
 """
 
@@ -16,10 +16,9 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 
 from hal.context import DriverContext
-from hal.errors import DeviceLostError, DeviceOpenError
-from hal.mock.delivery import NS_PER_S, Channel, SampleScheduler
+from hal.mock.delivery import NS_PER_S, Channel
+from hal.mock.device import MockDevice
 from hal.params import param
-from hal.roles import Health, HealthState
 from hal.samples import GyroSample, HeadingSample, ImuSample
 from hal.sim.vehicle import wrap_angle
 
@@ -38,63 +37,37 @@ class MockImuParams:
     gyro_outlier_rad_s: float = param(10.0, ge=0.0, le=100.0, doc="range of a gyro outlier (fault 'outliers')")
 
 
-class MockImuSource:
+class MockImuSource(MockDevice):
     """The IMU role (:class:`hal.roles.ImuSource`) on the simulated world."""
 
     Params = MockImuParams
     name = "mock_imu"
+    DEGRADED_WHEN = (("gyro", "dropout"), ("heading", "dropout"))
 
     def __init__(self, params: MockImuParams, ctx: DriverContext) -> None:
-        self.params, self.ctx = params, ctx
-        self._gyro_rng = ctx.rng("gyro")
-        self._heading_rng = ctx.rng("heading")
-        self._outlier_rng = ctx.rng("imu.outliers")
-        self.counters: dict[str, int] = {"outliers": 0}
         latency_ns = round(params.latency_ms * 1e6)
-        self._channels = [
+        channels = [
             Channel("gyro", max(1, round(NS_PER_S / params.gyro_rate_hz)), latency_ns, self._gyro, _nan_gyro),
             Channel("heading", max(1, round(NS_PER_S / params.heading_rate_hz)), latency_ns, self._heading,
                     _nan_heading),
         ]
-        self._sched = SampleScheduler(ctx.clock, ctx.faults, self._channels, self.counters)
-        self._state = HealthState.CLOSED
+        super().__init__(params, ctx, channels, {"outliers": 0})
+        self._gyro_rng = ctx.rng("gyro")
+        self._heading_rng = ctx.rng("heading")
+        self._outlier_rng = ctx.rng("imu.outliers")
         self._bias = params.gyro_bias_rad_s
         self._heading_drift = 0.0
         self._bias_t_ns = self._drift_t_ns = 0
 
-    async def open(self) -> None:
-        if self._state is not HealthState.CLOSED:
-            return
-        if self.ctx.world is None:
-            raise DeviceOpenError(f"{self.name}: a mock needs the simulated world (DriverContext.world is None)")
-        t0 = self.ctx.clock.now_ns()
+    def _on_open(self, t0_ns: int) -> None:
         self._bias, self._heading_drift = self.params.gyro_bias_rad_s, 0.0
-        self._bias_t_ns = self._drift_t_ns = t0
-        self._sched.closed = False
-        self._sched.start(t0)
-        self._state = HealthState.OK
-
-    async def close(self) -> None:
-        self._sched.closed = True
-        self._state = HealthState.CLOSED
-
-    def health(self) -> Health:
-        state = self._state
-        faults = self.ctx.faults
-        if state is HealthState.OK and faults is not None:
-            now = self.ctx.clock.now_ns()
-            if any(faults.active(src, "dropout", now) for src in ("gyro", "heading")):
-                state = HealthState.DEGRADED
-        return Health(state=state, counters=dict(self.counters))
+        self._bias_t_ns = self._drift_t_ns = t0_ns
 
     def samples(self) -> AsyncIterator[ImuSample]:
-        if self._state is HealthState.CLOSED:
-            raise DeviceLostError(f"{self.name}: not open (call open() first)")
-        return self._sched.stream()
+        return self._stream()
 
     def _outlier(self, source: str, t_ns: int) -> bool:
-        faults = self.ctx.faults
-        f = None if faults is None else faults.active(source, "outliers", t_ns)
+        f = self._active(source, "outliers", t_ns)
         if f is not None and self._outlier_rng.random() < f.magnitude:
             self.counters["outliers"] += 1
             return True

@@ -20,10 +20,9 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 
 from hal.context import DriverContext
-from hal.errors import DeviceLostError, DeviceOpenError
-from hal.mock.delivery import NS_PER_S, Channel, SampleScheduler
+from hal.mock.delivery import NS_PER_S, Channel
+from hal.mock.device import MockDevice
 from hal.params import param
-from hal.roles import Health, HealthState
 from hal.samples import PoseSample
 from hal.sim.vehicle import wrap_angle
 
@@ -45,7 +44,7 @@ class MockPoseParams:
     outlier_jump_m: float = param(0.5, ge=0.0, le=10.0, doc="size of an outlier (fault 'outliers')")
 
 
-class MockPoseSource:
+class MockPoseSource(MockDevice):
     """The ZED pose role (:class:`hal.roles.PoseSource`) on the simulated world. Fault source ``zed``.
 
     Faults: the scheduler's delivery faults, plus ``jump`` (ZED X offset of ``magnitude`` m while active),
@@ -56,17 +55,15 @@ class MockPoseSource:
 
     Params = MockPoseParams
     name = "mock_zed"
+    DEGRADED_WHEN = (("zed", "tracking_loss"), ("zed", "dropout"))
 
     def __init__(self, params: MockPoseParams, ctx: DriverContext) -> None:
-        self.params, self.ctx = params, ctx
+        period_ns = max(1, round(NS_PER_S / params.rate_hz))
+        channel = Channel("zed", period_ns, round(params.latency_ms * 1e6), self._produce, _nan_pose)
+        super().__init__(params, ctx, [channel], {"outliers": 0, "tracking_lost": 0})
         self._noise = ctx.rng("zed")
         self._drift_rng = ctx.rng("zed.drift")
         self._outlier_rng = ctx.rng("zed.outliers")
-        self.counters: dict[str, int] = {"outliers": 0, "tracking_lost": 0}
-        period_ns = max(1, round(NS_PER_S / params.rate_hz))
-        self._channel = Channel("zed", period_ns, round(params.latency_ms * 1e6), self._produce, _nan_pose)
-        self._sched = SampleScheduler(ctx.clock, ctx.faults, [self._channel], self.counters)
-        self._state = HealthState.CLOSED
         self._origin = (0.0, 0.0, 0.0)
         self._drift = [0.0, 0.0, 0.0]
         self._drift_t_ns = 0
@@ -78,37 +75,14 @@ class MockPoseSource:
         r, f = self.params.lever_right_m, self.params.lever_fwd_m
         return (s.x_m + f * c + r * sn, s.y_m + f * sn - r * c, s.psi_rad)
 
-    async def open(self) -> None:
-        if self._state not in (HealthState.CLOSED,):
-            return
-        if self.ctx.world is None:
-            raise DeviceOpenError(f"{self.name}: a mock needs the simulated world (DriverContext.world is None)")
-        t0 = self.ctx.clock.now_ns()
-        self._origin = self._camera(t0)
+    def _on_open(self, t0_ns: int) -> None:
+        self._origin = self._camera(t0_ns)
         self._drift = [0.0, 0.0, 0.0]
-        self._drift_t_ns = t0
+        self._drift_t_ns = t0_ns
         self._last_good = None
-        self._sched.closed = False
-        self._sched.start(t0)
-        self._state = HealthState.OK
-
-    async def close(self) -> None:
-        self._sched.closed = True
-        self._state = HealthState.CLOSED
-
-    def health(self) -> Health:
-        state = self._state
-        faults = self.ctx.faults
-        if state is HealthState.OK and faults is not None:
-            now = self.ctx.clock.now_ns()
-            if faults.active("zed", "tracking_loss", now) or faults.active("zed", "dropout", now):
-                state = HealthState.DEGRADED
-        return Health(state=state, counters=dict(self.counters))
 
     def poses(self) -> AsyncIterator[PoseSample]:
-        if self._state is HealthState.CLOSED:
-            raise DeviceLostError(f"{self.name}: not open (call open() first)")
-        return self._sched.stream()
+        return self._stream()
 
     def _produce(self, t_ns: int, t_recv_ns: int) -> PoseSample:
         p = self.params

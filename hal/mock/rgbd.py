@@ -4,7 +4,7 @@ Frames are captured at absolute deadlines ``t0 + k * period`` (60 Hz by default,
 rendered from ``ctx.world.state_at(t)`` at capture (the world never goes back in time, so a frame cannot be rendered
 later), stamped ``t_ns`` = capture time and delivered at ``t_recv_ns`` = capture + ``latency_ms`` (the D435i's
 processing latency, which the estimator must handle). Scheduling and the delivery faults (``dropout``, ``burst``,
-``reorder``, ``extra_latency``, ``stuck``) are :class:`hal.mock.pose.SampleScheduler`'s, fault source ``d435i``;
+``reorder``, ``extra_latency``, ``stuck``) are :class:`hal.mock.delivery.SampleScheduler`'s, fault source ``d435i``;
 ``nonfinite`` does not apply to images and is ignored; ``outliers`` puts a blue distractor in view with probability
 ``magnitude`` per frame. ``drop_prob`` drops frames at random on top (a gap in ``frame_number``: the camera
 numbered it but it never arrived).
@@ -23,10 +23,10 @@ from typing import Any
 
 from hal.camera import CameraMount, D435iRig
 from hal.context import DriverContext
-from hal.errors import DeviceLostError, DeviceOpenError
-from hal.mock.delivery import Channel, SampleScheduler
+from hal.errors import DeviceOpenError
+from hal.mock.delivery import Channel
+from hal.mock.device import MockDevice
 from hal.params import param
-from hal.roles import Health, HealthState
 from hal.samples import RgbdFrame
 from hal.sim.render import BarrelRenderer, ImageBlob, RenderParams
 
@@ -48,31 +48,25 @@ class MockRgbdParams:
     plausible_distractor_frac: float = param(0.2, ge=0.0, le=1.0, doc="fraction of distractors shaped like a barrel")
 
 
-class MockRgbdSource:
+class MockRgbdSource(MockDevice):
     """The RGB-D role (:class:`hal.roles.RgbdSource`) on the simulated world. See the module docstring."""
 
     Params = MockRgbdParams
     name = "mock_d435i"
+    DEGRADED_WHEN = (("d435i", "dropout"),)
 
     def __init__(self, params: MockRgbdParams, ctx: DriverContext) -> None:
-        self.params, self.ctx = params, ctx
+        period_ns = max(1, round(NS_PER_S / params.rate_hz))
+        channel = Channel("d435i", period_ns, round(params.latency_ms * 1e6), self._produce, _same)
+        super().__init__(params, ctx, [channel], {"random_drops": 0, "distractors": 0})
         self._rng = ctx.rng("d435i")
         self._blob_rng = ctx.rng("d435i.distractors")
-        self.counters: dict[str, int] = {"random_drops": 0, "distractors": 0}
         self._renderer: BarrelRenderer | None = None
         self._frame_number = 0
-        period_ns = max(1, round(NS_PER_S / params.rate_hz))
-        self._channel = Channel("d435i", period_ns, round(params.latency_ms * 1e6), self._produce, _same)
-        self._sched = SampleScheduler(ctx.clock, ctx.faults, [self._channel], self.counters)
-        self._state = HealthState.CLOSED
         self._log = ctx.logger("mock_d435i")
 
-    async def open(self) -> None:
-        if self._state is not HealthState.CLOSED:
-            return
+    def _on_open(self, t0_ns: int) -> None:
         world = self.ctx.world
-        if world is None or not hasattr(world, "state_at"):
-            raise DeviceOpenError(f"{self.name}: a mock needs the simulated world (DriverContext.world is None)")
         if not hasattr(getattr(world, "params", None), "anchors"):
             raise DeviceOpenError(f"{self.name}: the world has no params.anchors to render")
         p = self.params
@@ -83,32 +77,16 @@ class MockRgbdSource:
                              depth_hole_prob=p.depth_hole_prob),
                 self._rng)
         self._frame_number = 0
-        self._sched.closed = False
-        self._sched.start(self.ctx.clock.now_ns())
-        self._state = HealthState.OK
         self._log.info("device_opened", rate_hz=p.rate_hz, latency_ms=p.latency_ms, anchors=len(world.params.anchors))
 
-    async def close(self) -> None:
-        if self._state is not HealthState.CLOSED:
-            self._log.info("device_closed", **self.counters)
-        self._sched.closed = True
-        self._state = HealthState.CLOSED
-
-    def health(self) -> Health:
-        state = self._state
-        faults = self.ctx.faults
-        if state is HealthState.OK and faults is not None and faults.active("d435i", "dropout",
-                                                                             self.ctx.clock.now_ns()):
-            state = HealthState.DEGRADED
-        return Health(state=state, counters=dict(self.counters))
+    def _on_close(self, now_ns: int) -> None:
+        self._log.info("device_closed", **self.counters)
 
     def frames(self) -> AsyncIterator[RgbdFrame]:
-        if self._state is HealthState.CLOSED:
-            raise DeviceLostError(f"{self.name}: not open (call open() first)")
-        return self._frames()
+        return self._frames(self._stream())
 
-    async def _frames(self) -> AsyncIterator[RgbdFrame]:
-        async for frame in self._sched.stream():
+    async def _frames(self, stream: AsyncIterator[Any]) -> AsyncIterator[RgbdFrame]:
+        async for frame in stream:
             if isinstance(frame, _Dropped):  # dropped at random at capture: the scheduler counted it as delivered
                 self.counters["samples"] -= 1
                 continue
