@@ -7,7 +7,7 @@ Frames:
 - **heading frame** of a camera: origin at the camera centre, axes (R, F, U) = horizontal right, horizontal forward
   (the optical axis projected on the floor), up. A camera pitched up by ``pitch`` has optical axis
   ``z = cos(pitch) F + sin(pitch) U`` and ``y = sin(pitch) F - cos(pitch) U`` (down in the image), ``x = R``.
-- **body** (DESIGN.md section 1): X right, Y forward, Z up; **ground**: X east, Y north, Z up, heading psi CCW.
+- **body** (docs/frames.md): X right, Y forward, Z up; **ground**: X east, Y north, Z up, heading psi CCW.
 
 The D435i has two imagers that matter here: the colour camera and the depth camera (the left IR imager, origin of
 the z16 depth). They have different intrinsics and sit ~15 mm apart, so a colour pixel and the depth pixel with

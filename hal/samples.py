@@ -3,7 +3,7 @@
 Every sample is a frozen, slotted dataclass with ``t_ns`` first: the host-monotonic time (integer nanoseconds) at
 which the sample was *true*, after the driver subtracted the device's known latency and mapped the device clock to
 host time. ``t_recv_ns`` is when the host received it. Units are part of every field name; the frame of every
-vector is in the docstring. Frames (the paper's conventions, DESIGN.md section 1):
+vector is in the docstring. Frames (the paper's conventions, docs/frames.md):
 
 - ground: X east, Y north, Z up;
 - body: X right, Y forward, Z up;

@@ -1,9 +1,9 @@
-"""The drift controller: one pure, synchronous ``tick`` per control period (paper sec. 2.2, DESIGN.md section 5).
+"""The drift controller: one pure, synchronous ``tick`` per control period (paper sec. 2.2, docs/control.md).
 
     delta = delta_ff + PID_s(beta - beta_ref)         steering, rad (positive left)
     omega = omega_ff + PID_c(r - r_ref)               wheel speed, rad/s; the radius gains are NEGATIVE:
                                                       more wheel speed at a held sideslip widens the circle
-                                                      (reference/vehicle-model.md: dR/domega ~ +0.014 m per rad/s)
+                                                      (docs/vehicle-model.md: dR/domega ~ +0.014 m per rad/s)
 
 ``r`` is the estimate's fitted trajectory radius; the radius loop holds (integral frozen, omega = omega_ff + I)
 until the estimate says ``radius_ready``. ``r_ref`` and ``phi`` come from :class:`CirclePlanner`. Clockwise circles are

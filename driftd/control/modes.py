@@ -1,6 +1,6 @@
 """Control modes, the triggers that move between them, and the one table of allowed transitions.
 
-Modes (DESIGN.md section 5):
+Modes (docs/control.md):
 
 - ``disarmed``: neutral out; the only way in after a reset.
 - ``armed``: neutral out, ready to ``start``.

@@ -15,7 +15,7 @@ clears. Reactions:
 
 Every failsafe latches (``fault`` until ``reset``): each one means a sensor, the loop or the car is outside what the
 controller was tuned for, and restarting on its own after e.g. a spin-out or a geofence breach is what surprises the
-people around the car (peers.md, pain point 8). The entry's own time-out is not a failsafe: it stops and re-arms.
+people around the car (docs/benchmarks-peers.md, pain point 8). The entry's time-out is no failsafe: it stops, re-arms.
 """
 
 from __future__ import annotations

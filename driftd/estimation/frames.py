@@ -1,4 +1,4 @@
-"""Angle wrapping and body-to-ground rotation in the paper's frames (DESIGN.md section 1).
+"""Angle wrapping and body-to-ground rotation in the paper's frames (docs/frames.md).
 
 Ground: X east, Y north. Body: X right, Y forward. Heading ``psi`` is the body-forward direction counter-clockwise
 from ground X, so a body vector (b_right, b_fwd) is ``b_fwd (cos psi, sin psi) + b_right (sin psi, -cos psi)`` in

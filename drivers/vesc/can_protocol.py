@@ -1,4 +1,4 @@
-"""VESC CAN messages: 29-bit ids and payloads (pure; reference/vesc.md, firmware comm/comm_can.c).
+"""VESC CAN messages: 29-bit ids and payloads (pure; docs/vesc.md, firmware comm/comm_can.c).
 
 - Extended id = ``controller_id | (packet_id << 8)``; 255 is the broadcast controller id.
 - Motor commands carry exactly 4 bytes (firmware 6.00+ misreads a 6-byte SET_CURRENT).

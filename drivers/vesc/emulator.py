@@ -42,7 +42,7 @@ log = structlog.get_logger("vesc_emulator")
 class ModelConfig:
     fw: FirmwareVersion = field(default_factory=lambda: FirmwareVersion(6, 2, "60", "00112233445566778899aabb"))
     controller_id: int = 1
-    tau_s: float = 0.05  # reference/vehicle-model.md: ESC pole at -20 /s
+    tau_s: float = 0.05  # docs/vehicle-model.md: ESC pole at -20 /s
     coast_tau_s: float = 1.0
     brake_tau_s: float = 0.1
     timeout_ms: float = 1000.0

@@ -1,6 +1,6 @@
 """The VESC UART packet codec: framing, command payloads, a resynchronising parser, reply decoders.
 
-Pure functions on bytes, no I/O (reference/vesc.md, firmware comm/packet.c and comm/commands.c):
+Pure functions on bytes, no I/O (docs/vesc.md, firmware comm/packet.c and comm/commands.c):
 
 - a frame is ``0x02 len8 payload crc16 0x03`` for payloads of 1..255 bytes, ``0x03 len16 payload crc16 0x03`` up to
   65535 (the firmware accepts at most :data:`MAX_PAYLOAD` = 512);
@@ -287,7 +287,7 @@ _OK, _INCOMPLETE, _BAD = 0, 1, 2
 
 @dataclass(frozen=True, slots=True)
 class VescValues:
-    """The COMM_GET_VALUES reply, in SI units (reference/vesc.md table). ``status``: bit0 timeout, bit1 kill switch."""
+    """The COMM_GET_VALUES reply, in SI units (docs/vesc.md, Protocol). ``status``: bit0 timeout, bit1 kill switch."""
 
     temp_fet_c: float
     temp_motor_c: float

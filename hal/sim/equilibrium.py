@@ -3,7 +3,7 @@
 A steady drift on a circle of radius ``R`` at sideslip ``beta`` has constant body velocity
 ``(v_right, v_fwd) = V (-sin beta, cos beta)`` and yaw rate ``V / R``; the unknowns are the steering angle ``delta``,
 the wheel speed ``omega`` and the speed ``V``, and the residual is the three body accelerations of
-:func:`hal.sim.vehicle.body_accelerations`. Several solution branches exist (``reference/vehicle-model.md``), so the
+:func:`hal.sim.vehicle.body_accelerations`. Several solution branches exist (``docs/vehicle-model.md``), so the
 solver runs damped Newton (numeric Jacobian, no scipy) from a grid of starts inside the bounds and keeps the
 solutions that converge; it prefers a stable one, then the one with the smallest steering angle.
 

@@ -1,11 +1,11 @@
 """Single-track (bicycle) model of the drifting car: Pacejka tyres on combined slip, first-order servo and ESC.
 
-Public API in the project's frames (DESIGN.md section 1): ground X east, Y north; body X right, Y forward; heading
+Public API in the project's frames (docs/frames.md): ground X east, Y north; body X right, Y forward; heading
 ``psi`` = direction of body forward, CCW from ground X; ``beta = atan2(-v_right, v_fwd)``. Inside, the derivative uses
 the usual vehicle-dynamics convention (x forward, y left: ``vx = v_fwd``, ``vy = -v_right``), because the tyre
-formulas in ``reference/vehicle-model.md`` are written that way.
+formulas in ``docs/vehicle-model.md`` are written that way.
 
-Model (figures and their sources: ``reference/vehicle-model.md``):
+Model (figures and their sources: ``docs/vehicle-model.md``):
 
 - tyres on "theoretical slip" with a friction circle: ``Omega = omega * wheel_radius``,
   ``s_x = (V_x - Omega) / |Omega|``, ``s_y = V_y / |Omega|`` in each wheel's frame (front rotated by ``delta``),

@@ -1,5 +1,5 @@
 """The controller on TRUTH: vehicle model (hal.sim.vehicle, RK4 at 200 Hz), controller at 100 Hz, radius from a
-Kasa fit over 1.5 s of true positions. Targets: DESIGN.md section 9 and issue 5."""
+Kasa fit over 1.5 s of true positions. Targets: docs/control.md (Closed loop on truth) and issue 5."""
 
 from __future__ import annotations
 

@@ -18,7 +18,7 @@ def test_version(capsys):
 
 
 def test_equilibrium_json_matches_the_reference_operating_point(capsys):
-    # reference/vehicle-model.md: r 1 m, beta -1.4 rad, 4WD, D 0.20 -> delta_ff +0.0895 rad, omega_ff 178.4 rad/s,
+    # docs/vehicle-model.md: r 1 m, beta -1.4 rad, 4WD, D 0.20 -> delta_ff +0.0895 rad, omega_ff 178.4 rad/s,
     # speed 1.382 m/s, stable; within 2 %.
     assert main(["equilibrium", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)

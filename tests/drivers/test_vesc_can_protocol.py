@@ -1,4 +1,4 @@
-"""CAN ids and payloads against the examples of reference/vesc.md; buffered replies; status frames."""
+"""CAN ids and payloads against the examples of docs/vesc.md (Protocol); buffered replies; status frames."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The UART codec against the frames of reference/vesc.md, the parser against garbage, the reply decoders."""
+"""The UART codec against the frames of docs/vesc.md (Protocol), the parser against garbage, the reply decoders."""
 
 from __future__ import annotations
 

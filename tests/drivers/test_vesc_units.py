@@ -25,7 +25,7 @@ def test_erpm_formula_and_forward_sign() -> None:
 
 def test_defaults_match_f1tenth_speed_gain() -> None:
     u = VescUnits()
-    wheel_radius_m = 0.0565  # reference/vehicle-model.md
+    wheel_radius_m = 0.0565  # docs/vehicle-model.md
     erpm_per_m_s = u.wheel_to_erpm(1.0 / wheel_radius_m)
     assert erpm_per_m_s == pytest.approx(4614, rel=0.01)
 

@@ -1,4 +1,4 @@
-"""The drift equilibrium against the reference figures (reference/vehicle-model.md), within 2 %."""
+"""The drift equilibrium against the reference figures (docs/vehicle-model.md), within 2 %."""
 
 from __future__ import annotations
 

@@ -1,6 +1,6 @@
 """A fake ``pyzed.sl`` with the part of the ZED SDK Python API the ZED driver uses, playing back a script.
 
-Names and call shapes follow the documented API (reference/sensors.md; stereolabs/zed-python-api): ``Camera``
+Names and call shapes follow the documented API (stereolabs/zed-python-api; docs/drivers.md): ``Camera``
 (``open``, ``enable_positional_tracking``, ``grab``, ``get_position``, ``disable_positional_tracking``, ``close``),
 ``InitParameters``, ``RuntimeParameters``, ``PositionalTrackingParameters``, ``Pose`` (``get_translation().get()``,
 ``get_orientation().get()`` as [x, y, z, w], ``get_euler_angles(radian=True)``, ``timestamp.get_nanoseconds()``,
