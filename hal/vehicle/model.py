@@ -5,12 +5,12 @@ The one model of the car: the simulator integrates it (:func:`step`), the estima
 steady drift of it. Its parameters (:class:`VehicleParams`) are the config's ``[vehicle]`` table (the car the daemon
 believes) and ``[sim.vehicle]`` (the simulated car's true parameters, by default the same).
 
-Public API in the project's frames (docs/simulation.md): ground X east, Y north; body X right, Y forward; heading
+Public API in the project's frames (docs/frames.md): ground X east, Y north; body X right, Y forward; heading
 ``psi`` = direction of body forward, CCW from ground X; ``beta = atan2(-v_right, v_fwd)``. Inside, the derivative uses
 the usual vehicle-dynamics convention (x forward, y left: ``vx = v_fwd``, ``vy = -v_right``), because the tyre
-formulas are written that way.
+formulas in docs/vehicle-model.md are written that way.
 
-Model (figures: docs/simulation.md, "The vehicle model"):
+Model (figures and their sources: docs/vehicle-model.md):
 
 - tyres on "theoretical slip" with a friction circle: ``Omega = omega * wheel_radius``,
   ``s_x = (V_x - Omega) / |Omega|``, ``s_y = V_y / |Omega|`` in each wheel's frame (front rotated by ``delta``),
