@@ -526,8 +526,10 @@ def _anchors(table: dict[str, Any], problems: list[str]) -> tuple[AnchorSpec, ..
     value = _convert(table["anchors"], tuple[AnchorSpec, ...], "anchors", problems)
     if value is _BAD:
         return (AnchorSpec(),)
-    problems.extend(_anchor_problems(value))
-    return value
+    found = _anchor_problems(value)
+    problems.extend(found)
+    # Invalid anchors fill the components with the defaults: each problem is reported once, not once per component.
+    return (AnchorSpec(),) if found else value
 
 
 def _anchor_problems(anchors: tuple[AnchorSpec, ...]) -> list[str]:

@@ -152,12 +152,16 @@ def test_a_shared_value_outside_a_components_bounds_names_both_keys():
 
 def test_anchors_of_two_sizes_and_a_colour_the_detector_cannot_see_are_refused():
     with pytest.raises(ConfigError) as exc:
-        cfg_of({"anchors": [{"x_m": 0.0}, {"x_m": 2.0, "height_m": 0.5, "color_bgr": [0, 0, 200]}]})
-    text = "\n".join(exc.value.problems)
-    assert "anchors[1].height_m: 0.5 differs from anchors[0]'s 0.4" in text
-    assert "anchors[1].color_bgr: (0, 0, 200) is hue 0" in text and "hue_lo..hue_hi 95..130" in text
-    with pytest.raises(ConfigError, match=r"anchors: at least one \[\[anchors\]\] entry"):
+        cfg_of({"anchors": [{"x_m": 0.0}, {"x_m": 2.0, "height_m": 0.5}]})
+    assert any("anchors[1].height_m: 0.5 differs from anchors[0]'s 0.4" in p for p in exc.value.problems)
+    with pytest.raises(ConfigError) as exc:
+        cfg_of({"anchors": [{"x_m": 0.0}, {"x_m": 2.0, "color_bgr": [0, 0, 200]}]})
+    assert any("anchors[1].color_bgr: (0, 0, 200) is hue 0" in p and "hue_lo..hue_hi 95..130" in p
+               for p in exc.value.problems), exc.value.problems
+    with pytest.raises(ConfigError) as exc:
         cfg_of({"anchors": []})
+    assert exc.value.problems == ["<table>: anchors: at least one [[anchors]] entry is needed (the estimator "
+                                  "initialises from an anchor fix)"]  # once, not again as estimator.anchors_xy_m
 
 
 def test_a_recorded_config_loads_back_to_the_same_car_and_anchors():
