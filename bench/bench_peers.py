@@ -41,6 +41,7 @@ import numpy as np
 import structlog
 
 from driftd.estimation.circle import kasa_fit, resilient_fit
+from driftd.observers import TickHook
 
 HERE = pathlib.Path(__file__).resolve().parent
 ARC_S, RATE_HZ, SPEED_M_S, R_M, NOISE_M, JUMP_M = 1.5, 100.0, 1.382, 1.0, 0.02, 0.5
@@ -184,7 +185,7 @@ def telemetry_messages() -> dict[str, Callable[[], dict[str, Any]]]:
 
     steps: list[Any] = []
     daemon = Daemon(load(None, {"telemetry": {"enabled": False}}), VirtualClock(), seed=1, duration_s=4.0)
-    daemon.hooks.append(steps.append)
+    daemon.observers.append(TickHook(steps.append))
     run(daemon.run(), daemon.clock)
     state = next((s for s in reversed(steps) if s.estimate is not None and s.estimate.valid), None)
     event = next((ev for s in steps for ev in s.output.events), None)

@@ -45,6 +45,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from driftd.config import load
+from driftd.observers import TickHook
 from driftd.runtime import Daemon
 from hal.clock import VirtualClock, run
 
@@ -89,7 +90,7 @@ def run_daemon(overrides: dict[str, Any], seed: int, duration_s: float,
     daemon = Daemon(cfg, VirtualClock(), seed=seed, duration_s=duration_s)
     res = Result({})
     if make_hook is not None:
-        daemon.hooks.append(make_hook(daemon, res))
+        daemon.observers.append(TickHook(make_hook(daemon, res)))
     res.summary = run(daemon.run(), daemon.clock)
     return res
 

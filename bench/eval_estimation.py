@@ -41,6 +41,7 @@ import numpy as np
 import driftd.runtime as runtime
 from driftd.config import load
 from driftd.estimation.core import EstimatorCore
+from driftd.observers import TickHook
 from driftd.pipeline import Pipeline
 from driftd.summary import wrap
 from hal.clock import VirtualClock, run
@@ -97,14 +98,18 @@ def run_daemon(overrides: dict[str, Any], seed: int, duration_s: float) -> Run:
         rows: list[tuple[float, ...]] = []
         settle_ns = int(cfg.run.settle_s * NS)
 
+        drift_since: list[int] = []  # the first tick in the drift mode (the summary's evaluation window)
+
         def hook(step: Any) -> None:
-            if daemon.drift_since_ns is None or step.t_ns < daemon.drift_since_ns + settle_ns:
+            if not drift_since and step.mode == "drift":
+                drift_since.append(step.t_ns)
+            if not drift_since or step.t_ns < drift_since[0] + settle_ns:
                 return
             p = daemon.pipeline
             cx, cy, _, _ = p.reference()
             tr = daemon.world.truth_at(step.t_ns)
             d_true = math.hypot(tr.x_m - cx, tr.y_m - cy)
-            row = [(step.t_ns - daemon.drift_since_ns - settle_ns) / NS]
+            row = [(step.t_ns - drift_since[0] - settle_ns) / NS]
             for est in (step.estimate, *(c.estimate(step.t_ns) for c in p.shadows.values())):
                 if est is None or not est.valid:
                     row += [math.nan] * 3
@@ -113,14 +118,14 @@ def run_daemon(overrides: dict[str, Any], seed: int, duration_s: float) -> Run:
                         abs(math.hypot(est.x_m - cx, est.y_m - cy) - d_true), abs(wrap(est.beta_rad - tr.beta_rad))]
             rows.append(tuple(row))
 
-        daemon.hooks.append(hook)
+        daemon.observers.append(TickHook(hook))
         summary = run(daemon.run(), daemon.clock)
     a = np.array(rows) if rows else np.full((0, 1 + 3 * len(ESTIMATES)), math.nan)
     r = Run(summary, a[:, 0])
     for i, est in enumerate(ESTIMATES):
         r.err[est] = {"pos": a[:, 1 + 3 * i], "rad": a[:, 2 + 3 * i], "beta": a[:, 3 + 3 * i]}
     p = daemon.pipeline
-    q = daemon.queue.counters()
+    q = daemon.pipeline.queue.counters()
     dur = summary["sim_duration_s"]
     delivered = sum(q["accepted"].get(s, 0) for s in ("zed", "d435i"))
     fused = sum(p.estimator.counters[s]["fused"] for s in ("zed", "anchor"))

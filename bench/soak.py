@@ -35,6 +35,7 @@ sys.path.insert(0, str(ROOT))
 from driftd import recschema as rs  # noqa: E402
 from driftd.commands import decode_reply, encode_request  # noqa: E402
 from driftd.config import load  # noqa: E402
+from driftd.observers import TickHook  # noqa: E402
 from driftd.runtime import Daemon  # noqa: E402
 from driftd.telemetry import RECONNECT_RETRY  # noqa: E402
 from hal.clock import MonotonicClock, perf_ns, run  # noqa: E402
@@ -157,7 +158,7 @@ class Soak:
                           "commands": {"allow_unauthenticated": False, "key_file": str(self.key_path)}})
         self.clock = MonotonicClock(spin_ns=int(cfg.loop.spin_s * NS))
         self.daemon = Daemon(cfg, self.clock, seed=args.seed, duration_s=args.minutes * 60.0, record=str(self.record))
-        self.daemon.hooks.append(self._hook)
+        self.daemon.observers.append(TickHook(self._hook))
         self.started = threading.Event()
         self.t0_s = 0.0
         self.ticks = 0

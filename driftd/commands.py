@@ -280,7 +280,7 @@ class _RateLimitedLog:
 class CommandServer:
     """The queryable ``driftd/<car>/cmd/*`` on an open zenoh session.
 
-    ``apply(verb, now_ns, args) -> CommandResult`` is ``Pipeline.command``: it is only ever called on the asyncio
+    ``apply(verb, now_ns, args) -> CommandResult`` is ``Daemon.command``: it is only ever called on the asyncio
     loop passed to :meth:`open`. ``mode()`` is read from the zenoh thread for refusal replies (a snapshot).
     ``reply_timeout_s``: how long a zenoh thread waits for the loop before replying ``no_answer``.
     """
@@ -318,14 +318,14 @@ class CommandServer:
         return cls(params, car_id, now_ns, apply, mode, key=key)
 
     @classmethod
-    def for_daemon(cls, daemon: Any) -> CommandServer:
-        """Opened on the daemon's telemetry session and running loop (call inside ``Daemon.run``)."""
+    def for_daemon(cls, daemon: Any, session: Any) -> CommandServer:
+        """Opened on ``session`` (the telemetry's) and the running loop (call inside ``Daemon.run``); commands go to
+        ``Daemon.command``, the one way into the pipeline (which tells the observers)."""
         import asyncio
 
-        pipeline = daemon.pipeline
-        server = cls.from_config(daemon.cfg.commands, daemon.cfg.car.id, daemon.clock.now_ns, pipeline.command,
-                                 pipeline.mode)
-        server.open(daemon.telemetry.session, asyncio.get_running_loop())
+        server = cls.from_config(daemon.cfg.commands, daemon.cfg.car.id, daemon.clock.now_ns, daemon.command,
+                                 daemon.pipeline.mode)
+        server.open(session, asyncio.get_running_loop())
         return server
 
     def open(self, session: Any, loop: Any) -> None:

@@ -1,7 +1,7 @@
-"""The synchronous heart of the daemon: frames -> anchor fixes, measurements -> EKF, estimate -> command.
+"""The synchronous heart of the daemon: frames -> anchor fixes, measurements -> queue -> EKF, estimate -> command.
 
 Pure of I/O and of asyncio: the runtime's tasks only move data into and out of it, so replay and tests drive it
-with data alone. One instance per run.
+with data alone, through the same calls (``push``, ``fuse_due``, ``control``, ``command``). One instance per run.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from driftd.estimation.anchor import AnchorDetector, to_anchor_fix
 from driftd.estimation.core import EstimatorCore
 from driftd.estimation.estimate import Estimate
 from driftd.queue import MeasurementQueue
-from hal.samples import AnchorFix, RgbdFrame
+from hal.samples import ActuatorCommand, AnchorFix, RgbdFrame
 
 # The estimator calls the D435i's fixes "anchor", the queue "d435i" (the device): the summary speaks of devices.
 _EST_TO_SOURCE = {"anchor": "d435i"}
@@ -34,14 +34,30 @@ FINGERPRINT_STRIDE = 97
 
 @dataclass(frozen=True, slots=True)
 class ControlStep:
-    """What one control tick produced (the runtime sends ``command`` and taps the rest to telemetry)."""
+    """One control tick: the ``estimate`` the controller was given and its ``output`` (command, mode, reason,
+    diagnostics, events). ``t_ns``, ``command``, ``mode`` and ``reason`` read through to ``output`` (views, no
+    copies); the runtime sends ``command``."""
 
-    t_ns: int
-    command: Any
-    mode: str
-    reason: str
-    estimate: Estimate | None
+    estimate: Estimate
     output: ControlOutput
+
+    @property
+    def t_ns(self) -> int:
+        """The tick's time (the control task's wake-up)."""
+        return self.output.t_ns
+
+    @property
+    def command(self) -> ActuatorCommand:
+        return self.output.command
+
+    @property
+    def mode(self) -> str:
+        """The mode after the tick, as its name."""
+        return str(self.output.mode)
+
+    @property
+    def reason(self) -> str:
+        return self.output.reason
 
 
 class Pipeline:
@@ -49,6 +65,7 @@ class Pipeline:
         self.cfg = cfg
         self.t0_ns = t0_ns
         self.log = logs.get("pipeline")
+        self.queue = MeasurementQueue(cfg.component("queue"))
         self.detector = AnchorDetector(cfg.component("detector"))
         self.estimator = EstimatorCore(cfg.component("estimator"), logs.get("estimator"))
         self.controller = DriftController(cfg.component("controller"))
@@ -101,7 +118,24 @@ class Pipeline:
         self._frozen_run = self._frozen_run + 1 if frozen else 0
         return frozen
 
+    def push(self, sample: Any, now_ns: int) -> str | None:
+        """A measurement into the queue at host time ``now_ns``: None when queued, else why it was refused."""
+        return self.queue.push(sample, now_ns)
+
+    def fuse_due(self, now_ns: int) -> list[Any]:
+        """Pop the samples due at ``now_ns`` (older than the fusion horizon) and fuse them in ``t_ns`` order;
+        returns them (empty: nothing due)."""
+        due = self.queue.pop_due(now_ns)
+        for m in due:
+            self.fuse(m)
+        return due
+
+    def next_due_ns(self) -> int | None:
+        """When the oldest queued sample comes due (None: the queue is empty)."""
+        return self.queue.next_due_ns()
+
     def fuse(self, m: Any) -> None:
+        """One due measurement into the EKF (``fuse_due``'s step; benches wrap it)."""
         self.estimator.fuse(m)
 
     # -------------------------------------------------------------------------------------------- control
@@ -119,7 +153,7 @@ class Pipeline:
                 self._faults.append(ev.reason)
         if self._auto_stage:
             self._auto(now_ns, est)
-        return ControlStep(now_ns, out.command, str(out.mode), out.reason, est, out)
+        return ControlStep(est, out)
 
     def _auto(self, now_ns: int, est: Estimate) -> None:
         """Simulation convenience: arm, then start, as soon as the supervisor accepts each (refusals retried)."""
@@ -131,6 +165,7 @@ class Pipeline:
             self._auto_stage = "start" if self._auto_stage == "arm" else ""
 
     def command(self, verb: str, now_ns: int, args: dict[str, Any] | None = None) -> CommandResult:
+        """An operator command (the runtime's ``Daemon.command`` is the only caller on a car, replay the other)."""
         self._auto_stage = ""  # an operator took over
         return self.controller.command(verb, now_ns, args)
 

@@ -2,9 +2,11 @@
 
 Contract:
 
-- The daemon's hot paths (``push``, ``fuse``, ``tick``, ``command``, ``diag``) only append a reference to a
-  bounded deque (O(1), no encoding, no I/O; samples and ControlSteps are frozen). When the deque is full the oldest
-  hand-off is dropped and counted (``dropped``); the gap shows in ``seq`` and replay refuses such a file.
+- The recorder is one of the daemon's observers (driftd/observers.py). Its hooks (``on_push``, ``on_fuse``,
+  ``on_step``, ``on_command``, ``on_diag``) see the pipeline's inputs in hand-off order; each only appends a
+  reference to a bounded deque (O(1), no encoding, no I/O; samples and ControlSteps are frozen). When the deque is
+  full the oldest hand-off is dropped and counted (``dropped``); the gap shows in ``seq`` and replay refuses such a
+  file.
 - :meth:`run` (a daemon task) encodes and writes. The control task wakes it right after a tick, so its work falls
   in the tick's slack; it works for at most ``slice_ms`` per wake and yields. It never sleeps on a timer (a timer
   would change the order of equal-time callbacks in virtual time, and so the run).
@@ -29,6 +31,7 @@ from typing import Any, BinaryIO
 
 from driftd import __version__, logs
 from driftd import recschema as rs
+from driftd.observers import Observer
 from hal.clock import perf_ns
 
 NS = 1_000_000_000
@@ -59,7 +62,7 @@ def config_table(cfg: Any) -> dict[str, Any]:
     return table
 
 
-class Recorder:
+class Recorder(Observer):
     """One recording. ``open()`` before the tasks start, ``run()`` as a task, ``close()`` at the very end."""
 
     def __init__(self, path: str | Path, *, capacity: int = 200_000, flush_s: float = 1.0, slice_ms: float = 2.0,
@@ -138,36 +141,31 @@ class Recorder:
         q.append(item)
         self._seq += 1
 
-    def push(self, sample: Any, now_ns: int) -> None:
-        """A measurement handed to MeasurementQueue.push at ``now_ns`` (accepted or not)."""
+    def on_push(self, sample: Any, now_ns: int) -> None:
+        """A measurement handed to ``Pipeline.push`` at ``now_ns`` (accepted or not)."""
         self._put((_PUSH, self._seq, now_ns, sample))
 
-    def fuse(self, now_ns: int, n: int) -> None:
-        """The estimator popped ``n`` due samples at ``now_ns`` and fuses them next."""
-        self._put((_FUSE, self._seq, now_ns, n))
+    def on_fuse(self, now_ns: int, samples: Any) -> None:
+        """``Pipeline.fuse_due(now_ns)`` popped and fused ``samples`` (replay checks their number)."""
+        self._put((_FUSE, self._seq, now_ns, len(samples)))
 
-    def tick(self, step: Any, missed: int, link_ok: bool) -> None:
-        """Pipeline.control(step.t_ns, missed=, link_ok=) returned ``step``; wakes the writer every few ticks."""
-        truth = self._truth(step.t_ns) if self._truth is not None else None
+    def on_step(self, step: Any, missed: int, link_ok: bool) -> None:
+        """Pipeline.control(t_ns, missed=, link_ok=) returned ``step``; wakes the writer every few ticks."""
+        t_ns = step.t_ns
+        truth = self._truth(t_ns) if self._truth is not None else None
         self._put((_TICK, self._seq, step, missed, link_ok, truth))
         if len(self._q) >= self.wake_every:
             self._wake.set()
 
-    def command(self, verb: str, now_ns: int, args: dict[str, Any] | None, result: Any) -> None:
+    def on_command(self, verb: str, args: dict[str, Any], result: Any, now_ns: int) -> None:
+        """``Pipeline.command(verb, now_ns, args)`` returned ``result``."""
         self._put((_CMD, self._seq, now_ns, verb, dict(args or {}), result))
 
-    def diag(self, now_ns: int, diag: dict[str, Any]) -> None:
+    def on_diag(self, now_ns: int, diag: dict[str, Any]) -> None:
         self._put((_DIAG, self._seq, now_ns, diag))
 
-    def wrap_command(self, apply: Callable[..., Any]) -> Callable[..., Any]:
-        """``apply(verb, now_ns, args)`` that also records the call and its result."""
-
-        def recorded(verb: str, now_ns: int, args: dict[str, Any] | None = None) -> Any:
-            result = apply(verb, now_ns, args)
-            self.command(verb, now_ns, args, result)
-            return result
-
-        return recorded
+    def diag_fields(self) -> dict[str, Any]:
+        return {"recorder": self.counters()}
 
     # -------------------------------------------------------------------------------------------- writer
 

@@ -5,9 +5,10 @@ diagnostics, mode events, operator-command results, the estimator's fuse counts)
 1 at the first difference (printed: seq, time, channel, field, recorded vs replayed), 2 when the file cannot be
 replayed (not a recording, dropped hand-offs, a malformed message: one line says why).
 
-How: the recorded configuration builds the Pipeline (and a MeasurementQueue) as the daemon did, with the daemon's
-t0. The inputs are applied in hand-off order (``seq``): a measurement push at its host time, an estimator wake
-(pop the due samples, fuse them), a control tick with its missed/link_ok, an operator command. The pipeline is pure,
+How: the recorded configuration builds the Pipeline (which owns its MeasurementQueue) as the daemon did, with the
+daemon's t0. The inputs are applied in hand-off order (``seq``) through the daemon's own calls: a measurement
+``push`` at its host time, an estimator wake (``fuse_due``), a control tick with its missed/link_ok (``control``),
+an operator ``command``. The pipeline is pure,
 so the same inputs give the same outputs bit for bit; JSON keeps floats exact. A file cut by a crash replays up to
 its last complete tick. :class:`Replayer` is also the report's engine (shadow estimators fed the same fusions).
 """
@@ -55,12 +56,10 @@ class Replayer:
     def __init__(self, rec: Recording, shadows: dict[str, dict[str, Any]] | None = None) -> None:
         from driftd.estimation.core import EstimatorCore
         from driftd.pipeline import Pipeline
-        from driftd.queue import MeasurementQueue
 
         self.rec = rec
         self.cfg = rec.config()
         self.pipeline = Pipeline(self.cfg, rec.t0_ns)
-        self.queue = MeasurementQueue(self.cfg.component("queue"))
         base = self.cfg.component("estimator")
         self.shadows = {n: EstimatorCore(replace(base, **over)) for n, over in (shadows or {}).items()}
         self.ticks = 0
@@ -92,20 +91,19 @@ class Replayer:
                 for m in rec.topic(topic):
                     outputs.setdefault(m["seq"], []).append((topic, m))
         last_tick_seq = max((m["seq"] for m in rec.topic(rs.ESTIMATE)), default=-1)
-        p, q = self.pipeline, self.queue
+        p = self.pipeline
         t0 = rec.t0_ns
         for seq, topic, m in self.inputs():
             if topic in rs.MEASUREMENTS:
                 t_push, sample = rs.decode_sample(topic, m)
-                q.push(sample, t_push)
+                p.push(sample, t_push)
             elif topic == rs.FUSE:
-                due = q.pop_due(_int(m, "t_ns", topic))
+                due = p.fuse_due(_int(m, "t_ns", topic))
                 if len(due) != m.get("n") and compare:
                     return Mismatch(seq, (m["t_ns"] - t0) / NS, topic, f"n: recorded {m.get('n')!r}, "
                                     f"replayed {len(due)}")
-                for s in due:
-                    p.fuse(s)
-                    for core in self.shadows.values():
+                for core in self.shadows.values():
+                    for s in due:
                         core.fuse(s)
                 self.fused += len(due)
             elif topic == rs.TICK:

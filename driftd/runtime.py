@@ -20,24 +20,22 @@ neutral; the error is then re-raised for a non-zero exit.
 from __future__ import annotations
 
 import asyncio
-import concurrent.futures
 import contextlib
-import ctypes
 import math
-import os
 import resource
 import sys
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Callable, Sequence
 from typing import Any
 
-from driftd import logs
+from driftd import logs, realtime
 from driftd.commands import CommandServer
 from driftd.config import DaemonConfig
+from driftd.control.modes import CommandResult
+from driftd.observers import Observer, Taps, bind
 from driftd.pipeline import Pipeline
-from driftd.queue import MeasurementQueue
-from driftd.sdnotify import WatchdogGate
-from driftd.summary import SummaryCollector, empty
-from driftd.telemetry import TelemetryBus, anchor_message, event_message, state_message
+from driftd.sdnotify import Notifier, SystemdTap
+from driftd.summary import SummaryCollector, SummaryTap, empty
+from driftd.telemetry import TelemetryBus, TelemetryTap
 from driftd.timing import Histogram, Ticker
 from hal import registry
 from hal.clock import Clock, perf_ns
@@ -52,7 +50,6 @@ else:  # pragma: no cover
     from taskgroup import TaskGroup
 
 NS = 1_000_000_000
-MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h>
 
 
 class StartupError(RuntimeError):
@@ -60,22 +57,27 @@ class StartupError(RuntimeError):
 
 
 class Daemon:
-    """One run of driftd. ``run()`` returns the summary dict; ``request_stop(reason)`` ends it safely."""
+    """One run of driftd. ``run()`` returns the summary dict; ``request_stop(reason)`` ends it safely.
+
+    The taps (telemetry, recorder, the simulation's summary, systemd, the CLI's status line) are observers
+    (driftd/observers.py) that ``run()`` adds to ``observers``; tests append their own before ``run()``.
+    """
 
     def __init__(self, cfg: DaemonConfig, clock: Clock, *, seed: int = 0, duration_s: float | None = None,
-                 status: Callable[[str], None] | None = None, notifier: Any = None,
-                 record: str | None = None) -> None:
+                 status: Callable[[str], None] | None = None, notifier: Notifier | None = None,
+                 record: str | None = None, observers: Sequence[Observer] = ()) -> None:
         self.cfg = cfg
-        self.record_path = record  # MCAP flight recording (driftd/recorder.py); None: off, nothing on the tick
+        self.record_path = record  # MCAP flight recording (driftd/recorder.py); None: off
         self.clock = clock
         self.seed = seed
         self.duration_s = duration_s
         self.log = logs.get("runtime")
-        self.status_sink = status
-        self.notifier = notifier
+        self.notifier = notifier if notifier is not None else Notifier(None)
+        self.observers: list[Observer] = list(observers)
+        if status is not None:
+            self.observers.append(_StatusSink(status))
         self.stop_event = asyncio.Event()
         self.stop_reason = ""
-        self.queue = MeasurementQueue(cfg.component("queue"))
         self._pushed = asyncio.Event()
         self.devices: dict[str, Any] = {}
         self.world: Any = None
@@ -86,22 +88,17 @@ class Daemon:
         # (the queue's fusion horizon is most of it: a sample is fused once older than now - horizon_s).
         self.sensor_to_command = Histogram(bin_ns=10_000, max_ns=NS)
         self._newest_fused_recv_ns = 0
-        self._detect_executor: concurrent.futures.ThreadPoolExecutor | None = None
+        self._detect_executor: Any = None  # real time only: frame detection off the loop (driftd/realtime.py)
         self.ticker: Ticker | None = None
         self.last_command: ActuatorCommand | None = None
         self.commands_sent = 0
         self.link_ok = True
         self.t_start_ns = 0
-        self.drift_since_ns: int | None = None
-        self.hooks: list[Callable[[Any], None]] = []  # called with each ControlStep (telemetry, recorder)
+        # The taps run() builds, kept for reading their figures (the calls go through _taps only).
         self.telemetry: TelemetryBus | None = None
         self.commands: CommandServer | None = None  # the cmd queryable, on the telemetry session
         self.recorder: Any = None
-        self._last_good_tick_ns: int | None = None
-        self._ready = False
-        self._watchdog: WatchdogGate | None = None
-        if notifier is not None and notifier.watchdog_interval_ns:
-            self._watchdog = WatchdogGate(notifier.watchdog_interval_ns, max_stall_ns=int(5 * cfg.loop.period_s * NS))
+        self._taps: Taps = bind(())
 
     # ------------------------------------------------------------------------------------------------ lifecycle
 
@@ -111,6 +108,16 @@ class Daemon:
             self.log.info("stop_requested", reason=reason)
             self.stop_event.set()
 
+    def command(self, verb: str, now_ns: int, args: dict[str, Any] | None = None) -> CommandResult:
+        """An operator command into the pipeline (the one way in: CommandServer calls this on the loop); the
+        observers see it with its result."""
+        assert self.pipeline is not None
+        args = dict(args or {})
+        result = self.pipeline.command(verb, now_ns, args)
+        for on_command in self._taps.on_command:
+            on_command(verb, args, result, now_ns)
+        return result
+
     async def run(self) -> dict[str, Any]:
         wall0 = perf_ns()
         ru0 = resource.getrusage(resource.RUSAGE_SELF)
@@ -118,48 +125,29 @@ class Daemon:
         async with contextlib.AsyncExitStack() as stack:
             self.pipeline = Pipeline(self.cfg, self.t_start_ns)
             self.collector.set_reference(*self.pipeline.reference())
+            taps: list[Observer] = []  # telemetry first: its publisher task starts (and is woken) before the writer's
             if self.record_path is not None:
-                self._open_recorder(stack)
+                taps.append(self._open_recorder(stack, self.record_path))
             if self.cfg.telemetry.enabled:
-                self.telemetry = TelemetryBus(self.cfg.telemetry, self.cfg.car.id)
-                try:
-                    self.telemetry.open()
-                except OSError as exc:
-                    raise StartupError(str(exc)) from exc
-                stack.callback(self.telemetry.close)
-                try:
-                    self.commands = CommandServer.for_daemon(self)
-                except OSError as exc:  # KeyFileError: missing or too open key file
-                    raise StartupError(str(exc)) from exc
-                stack.callback(self.commands.close)
+                taps.insert(0, self._open_telemetry(stack))
             await self._open_devices(stack)
-            self._realtime_setup(stack)
+            if self.world is not None:
+                taps.append(SummaryTap(self.collector, self.world.truth_at, int(self.cfg.run.settle_s * NS)))
+            taps.append(SystemdTap(self.notifier, t_start_ns=self.t_start_ns, log=self.log,
+                                   max_stall_ns=int(5 * self.cfg.loop.period_s * NS)))
+            self._taps = bind([*taps, *self.observers])
+            if not self.clock.virtual:
+                self._detect_executor = realtime.setup(self.cfg.loop, self.log)
+                stack.callback(self._detect_executor.shutdown, wait=False, cancel_futures=True)
+            for on_start in self._taps.on_start:
+                on_start(self)
             self.log.info("started", car=self.cfg.car.id, simulated=self.cfg.simulated, seed=self.seed,
                           virtual_time=self.clock.virtual)
-            tasks: list[asyncio.Task[Any]] = []
             try:
-                async with TaskGroup() as tg:
-                    spawn = tasks.append
-                    spawn(tg.create_task(self._ingest("zed", self.devices["pose"].poses()), name="ingest_pose"))
-                    spawn(tg.create_task(self._ingest_rgbd(), name="ingest_rgbd"))
-                    spawn(tg.create_task(self._ingest("imu", self.devices["imu"].samples()), name="ingest_imu"))
-                    spawn(tg.create_task(self._ingest("wheel", self.devices["actuator"].feedback()),
-                                         name="ingest_feedback"))
-                    spawn(tg.create_task(self._estimator(), name="estimator"))
-                    spawn(tg.create_task(self._control(), name="control"))
-                    spawn(tg.create_task(self._status(), name="status"))
-                    if self.telemetry is not None:
-                        spawn(tg.create_task(self.telemetry.run(), name="telemetry"))
-                    if self.recorder is not None:
-                        spawn(tg.create_task(self.recorder.run(), name="recorder"))
-                    if self.duration_s is not None:
-                        spawn(tg.create_task(self._stopper(self.duration_s), name="stopper"))
-                    await self.stop_event.wait()
-                    for t in tasks:
-                        t.cancel()
+                await self._run_tasks()
             finally:
-                if self.notifier is not None:
-                    self.notifier.stopping()
+                for on_stop in self._taps.on_stop:
+                    on_stop(self.stop_reason)
                 await self._final_command()
         summary = self.summary()
         wall_ns = perf_ns() - wall0
@@ -169,11 +157,30 @@ class Daemon:
                       commands_sent=self.commands_sent)
         return summary
 
-    def _open_recorder(self, stack: contextlib.AsyncExitStack) -> None:
+    async def _run_tasks(self) -> None:
+        """Every task in one TaskGroup until the stop event; then all are cancelled (a task's error ends it too)."""
+        tasks: list[asyncio.Task[Any]] = []
+        async with TaskGroup() as tg:
+            spawn = tasks.append
+            spawn(tg.create_task(self._ingest("zed", self.devices["pose"].poses()), name="ingest_pose"))
+            spawn(tg.create_task(self._ingest_rgbd(), name="ingest_rgbd"))
+            spawn(tg.create_task(self._ingest("imu", self.devices["imu"].samples()), name="ingest_imu"))
+            spawn(tg.create_task(self._ingest("wheel", self.devices["actuator"].feedback()), name="ingest_feedback"))
+            spawn(tg.create_task(self._estimator(), name="estimator"))
+            spawn(tg.create_task(self._control(), name="control"))
+            spawn(tg.create_task(self._status(), name="status"))
+            for run in self._taps.run:
+                spawn(tg.create_task(run(), name=getattr(run, "__qualname__", "tap")))
+            if self.duration_s is not None:
+                spawn(tg.create_task(self._stopper(self.duration_s), name="stopper"))
+            await self.stop_event.wait()
+            for t in tasks:
+                t.cancel()
+
+    def _open_recorder(self, stack: contextlib.AsyncExitStack, path: str) -> Observer:
         from driftd.recorder import Recorder
 
-        assert self.pipeline is not None
-        rec = Recorder(self.record_path)
+        rec = Recorder(path)
         truth = None
         if self.cfg.simulated:  # the world is built with the devices, later: look it up at each tick
             def truth(t_ns: int) -> Any:
@@ -181,50 +188,25 @@ class Daemon:
         try:
             rec.open(self.cfg, seed=self.seed, t0_ns=self.t_start_ns, virtual_time=self.clock.virtual, truth=truth)
         except OSError as exc:
-            raise StartupError(f"recording {self.record_path!r} not opened: {exc}") from exc
+            raise StartupError(f"recording {path!r} not opened: {exc}") from exc
         stack.callback(lambda: rec.close(self.stop_reason))
-        # Operator commands reach the pipeline through this attribute (CommandServer.for_daemon reads it next).
-        self.pipeline.command = rec.wrap_command(self.pipeline.command)  # type: ignore[method-assign]
         self.recorder = rec
+        return rec
 
-    def _realtime_setup(self, stack: contextlib.AsyncExitStack) -> None:
-        """Real time only, once the devices are open: ``loop.mlockall``, ``loop.cpu``, ``loop.realtime_priority``.
-
-        Affinity and SCHED_FIFO are per thread on Linux: they are set on the event loop's thread *after* the devices
-        and Zenoh started theirs, so those keep the default policy and every core. The frame-detection worker is
-        started here on its own executor, back at SCHED_OTHER and off ``loop.cpu``: OpenCV at the loop's priority
-        on the loop's core would delay its wake-ups by a frame's detection (~1 ms). A refusal (no CAP_SYS_NICE,
-        CAP_IPC_LOCK, a CPU not in the cpuset) is logged and the daemon runs on without it.
-        (bench/bench_realtime.py and docs/realtime.md measure each choice.)
-        """
-        if self.clock.virtual:
-            return
-        loop_cfg = self.cfg.loop
-        mlock, cpu = loop_cfg.mlockall, loop_cfg.cpu
-        prio = int(loop_cfg.realtime_priority)
-        if mlock:
-            libc = ctypes.CDLL(None, use_errno=True)
-            if libc.mlockall(MCL_CURRENT | MCL_FUTURE) == 0:
-                self.log.info("memory_locked")
-            else:
-                self.log.warning("memory_lock_refused", error=os.strerror(ctypes.get_errno()))
-        if cpu >= 0:
-            try:
-                os.sched_setaffinity(0, {cpu})
-                self.log.info("loop_cpu_set", cpu=cpu)
-            except (OSError, AttributeError) as exc:
-                self.log.warning("loop_cpu_refused", cpu=cpu, error=str(exc))
-                cpu = -1
-        if prio > 0:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
-                self.log.info("realtime_priority_set", policy="fifo", priority=prio)
-            except (OSError, AttributeError) as exc:  # no CAP_SYS_NICE / RLIMIT_RTPRIO: run on, say so
-                self.log.warning("realtime_priority_refused", priority=prio, error=str(exc))
-        others = set(range(os.cpu_count() or 1)) - {cpu} if cpu >= 0 else set()
-        self._detect_executor = concurrent.futures.ThreadPoolExecutor(
-            1, thread_name_prefix="driftd-detect", initializer=_worker_thread_setup, initargs=(others,))
-        stack.callback(self._detect_executor.shutdown, wait=False, cancel_futures=True)
+    def _open_telemetry(self, stack: contextlib.AsyncExitStack) -> Observer:
+        """The Zenoh session, its publishers and the cmd queryable (closed in reverse at the end)."""
+        self.telemetry = bus = TelemetryBus(self.cfg.telemetry, self.cfg.car.id)
+        try:
+            bus.open()
+        except OSError as exc:
+            raise StartupError(str(exc)) from exc
+        stack.callback(bus.close)
+        try:
+            self.commands = CommandServer.for_daemon(self, bus.session)
+        except OSError as exc:  # KeyFileError: missing or too open key file
+            raise StartupError(str(exc)) from exc
+        stack.callback(self.commands.close)
+        return TelemetryTap(bus, self.commands)
 
     async def _open_devices(self, stack: contextlib.AsyncExitStack) -> None:
         faults = FaultSchedule(self.cfg.faults, t0_ns=self.t_start_ns)
@@ -273,10 +255,11 @@ class Daemon:
         self.request_stop("duration")
 
     def _push(self, sample: Any) -> None:
+        assert self.pipeline is not None
         now = self.clock.now_ns()
-        self.queue.push(sample, now)
-        if self.recorder is not None:
-            self.recorder.push(sample, now)
+        self.pipeline.push(sample, now)
+        for on_push in self._taps.on_push:
+            on_push(sample, now)
         self._pushed.set()
 
     async def _ingest(self, source: str, stream: AsyncIterator[Any]) -> None:
@@ -289,6 +272,7 @@ class Daemon:
     async def _ingest_rgbd(self) -> None:
         assert self.pipeline is not None
         detect = self.pipeline.detect_fixes
+        on_frame = self._taps.on_frame
         try:
             async for frame in self.devices["rgbd"].frames():
                 if self.clock.virtual:
@@ -297,8 +281,8 @@ class Daemon:
                     fixes = await asyncio.get_running_loop().run_in_executor(self._detect_executor, detect, frame)
                 for fix in fixes:
                     self._push(fix)
-                if self.telemetry is not None:
-                    self.telemetry.tap("anchor", frame.t_ns, anchor_message(frame, fixes))
+                for tap in on_frame:
+                    tap(frame, fixes)
         except DeviceLostError as exc:
             self._source_lost("d435i", exc)
 
@@ -310,19 +294,18 @@ class Daemon:
 
     async def _estimator(self) -> None:
         assert self.pipeline is not None
-        fuse = self.pipeline.fuse
+        pipeline = self.pipeline
+        on_fuse = self._taps.on_fuse
         loop = asyncio.get_running_loop()
         while True:
             now = self.clock.now_ns()
-            ready = self.queue.pop_due(now)
-            if ready and self.recorder is not None:
-                self.recorder.fuse(now, len(ready))
-            for m in ready:
-                fuse(m)
-            if ready:  # released in t_ns order: the last is the newest observation of the car in the estimate
-                self._newest_fused_recv_ns = ready[-1].t_recv_ns
+            fused = pipeline.fuse_due(now)
+            if fused:  # released in t_ns order: the last is the newest observation of the car in the estimate
+                self._newest_fused_recv_ns = fused[-1].t_recv_ns
+                for tap in on_fuse:
+                    tap(now, fused)
             self._pushed.clear()
-            due = self.queue.next_due_ns()
+            due = pipeline.next_due_ns()
             # Wake on a new sample or when the oldest one comes due. A timer that sets the event, not
             # asyncio.wait_for: on 3.11 wait_for can swallow a cancellation that races its time-out, which left
             # this task waiting forever at shutdown (and the daemon hung after SIGTERM).
@@ -335,73 +318,54 @@ class Daemon:
 
     async def _control(self) -> None:
         assert self.pipeline is not None
-        period_ns = int(self.cfg.loop.period_s * NS)
-        self.ticker = ticker = Ticker(self.clock, period_ns)
+        control = self.pipeline.control
+        on_step, on_tick = self._taps.on_step, self._taps.on_tick
+        self.ticker = ticker = Ticker(self.clock, int(self.cfg.loop.period_s * NS))
         actuator = self.devices["actuator"]
-        settle_ns = int(self.cfg.run.settle_s * NS)
         while True:
             tick = await ticker.next()
             c0 = perf_ns()
-            link_ok = self.link_ok
+            link_ok, missed = self.link_ok, tick.missed_before
             newest_recv_ns = self._newest_fused_recv_ns  # the estimate below is built from these measurements
-            step = self.pipeline.control(tick.woke_ns, missed=tick.missed_before, link_ok=link_ok)
+            step = control(tick.woke_ns, missed=missed, link_ok=link_ok)
             self.tick_compute.add(perf_ns() - c0)
-            if self.recorder is not None:
-                self.recorder.tick(step, tick.missed_before, link_ok)
-            try:
-                await actuator.send(step.command)
-                if newest_recv_ns:
-                    self.sensor_to_command.add(self.clock.now_ns() - newest_recv_ns)
-                self.commands_sent += 1
-                self.last_command = step.command
-                if not self.link_ok:
-                    self.log.info("actuator_link_restored")
-                self.link_ok = True
-            except DeviceLostError as exc:
-                if self.link_ok:
-                    self.log.error("actuator_link_lost", error=str(exc))
-                self.link_ok = False
-            if self.world is not None:
-                if step.mode == "drift" and self.drift_since_ns is None:
-                    self.drift_since_ns = tick.woke_ns
-                if self.drift_since_ns is not None and tick.woke_ns >= self.drift_since_ns + settle_ns:
-                    self.collector.add(tick.woke_ns, self.world.truth_at(tick.woke_ns), step.estimate)
-            if not self._ready and step.estimate is not None and step.estimate.valid:
-                # systemd's READY: devices open and the first estimate exists (the car can be driven from here).
-                self._ready = True
-                self.log.info("ready", t_s=round((tick.woke_ns - self.t_start_ns) / NS, 3))
-                if self.notifier is not None:
-                    self.notifier.ready()
-            if tick.missed_before == 0:
-                self._last_good_tick_ns = tick.woke_ns
-            watchdog = self._watchdog
-            if self._ready and watchdog is not None and watchdog.update(tick.woke_ns, self._last_good_tick_ns,
-                                                                        tick.missed_before):
-                self.notifier.watchdog()
-            if self.telemetry is not None:
-                self.telemetry.tap("state", tick.woke_ns, state_message(step))
-                for ev in step.output.events:
-                    self.telemetry.tap("event", ev.t_ns, event_message(ev))
-            for hook in self.hooks:
-                hook(step)
+            for tap in on_step:  # before the send's await: the recorder keeps the pipeline's input order
+                tap(step, missed, link_ok)
+            await self._send(actuator, step.command, newest_recv_ns)
+            for tap in on_tick:
+                tap(step, missed)
+
+    async def _send(self, actuator: Any, command: ActuatorCommand, newest_recv_ns: int) -> None:
+        """One tick's command to the actuator; a lost link is logged once and reported to the next tick."""
+        try:
+            await actuator.send(command)
+            if newest_recv_ns:
+                self.sensor_to_command.add(self.clock.now_ns() - newest_recv_ns)
+            self.commands_sent += 1
+            self.last_command = command
+            if not self.link_ok:
+                self.log.info("actuator_link_restored")
+            self.link_ok = True
+        except DeviceLostError as exc:
+            if self.link_ok:
+                self.log.error("actuator_link_lost", error=str(exc))
+            self.link_ok = False
 
     async def _status(self) -> None:
         interval_ns = int(self.cfg.run.status_interval_s * NS)
+        on_diag, on_status = self._taps.on_diag, self._taps.on_status
         k = 1
         while True:
             await self.clock.sleep_until(self.t_start_ns + k * interval_ns)
             k += 1
             line = self.status_line()
-            if (k - 1) * interval_ns % NS < interval_ns and (self.telemetry is not None or self.recorder is not None):
+            if (k - 1) * interval_ns % NS < interval_ns and on_diag:  # once a second, when someone listens
                 diag = self.diag()
-                if self.telemetry is not None:
-                    self.telemetry.tap("diag", self.clock.now_ns(), diag)
-                if self.recorder is not None:
-                    self.recorder.diag(self.clock.now_ns(), diag)
-            if self.status_sink is not None:
-                self.status_sink(line)
-            if self.notifier is not None:
-                self.notifier.status(line)
+                now = self.clock.now_ns()
+                for tap in on_diag:
+                    tap(now, diag)
+            for tap in on_status:
+                tap(line)
 
     # ------------------------------------------------------------------------------------------------ reports
 
@@ -422,18 +386,20 @@ class Daemon:
         # getrusage, not os.times(): the latter took 0.05-5 ms a call here (bench_scaling), on the loop, once a second.
         ru = resource.getrusage(resource.RUSAGE_SELF)
         lat = self.ticker.lateness.summary_ms() if self.ticker else {}
-        return {
-            "queue": self.queue.counters(), "queue_depth": len(self.queue), "queue_max_depth": self.queue.max_depth,
+        queue = self.pipeline.queue
+        d = {
+            "queue": queue.counters(), "queue_depth": len(queue), "queue_max_depth": queue.max_depth,
             "estimator": self.pipeline.estimator.summary(), "mode": self.pipeline.mode(),
             "loop_period_error_p99_ms": lat.get("p99_ms"), "loop_period_error_max_ms": lat.get("max_ms"),
             "deadline_misses": self.ticker.missed if self.ticker else 0,
             "tick_compute_p99_ms": self.tick_compute.summary_ms()["p99_ms"],
             "cpu_user_s": ru.ru_utime, "cpu_system_s": ru.ru_stime, "actuator_link_ok": self.link_ok,
             "devices": {role: dev.health().state.value for role, dev in self.devices.items()},
-            "telemetry_dropped": self.telemetry.dropped if self.telemetry else 0,
-            "commands": self.commands.counters() if self.commands else None,
-            "recorder": self.recorder.counters() if self.recorder is not None else None,
+            "telemetry_dropped": 0, "commands": None, "recorder": None,
         }
+        for fields in self._taps.diag_fields:
+            d.update(fields())
+        return d
 
     def summary(self) -> dict[str, Any]:
         s = empty()
@@ -446,7 +412,7 @@ class Daemon:
             self.collector.set_reference(*ref)
             s["mode_final"] = p.mode()
             s["faults"] = p.faults()
-            s["estimator"] = p.estimator_block(now - self.t_start_ns, self.queue)
+            s["estimator"] = p.estimator_block(now - self.t_start_ns, p.queue)
         if self.world is not None:
             s["circles"] = self.collector.circles()
             s["truth"] = self.collector.truth_block()
@@ -467,18 +433,6 @@ class Daemon:
         return s
 
 
-def _worker_thread_setup(cpus: set[int]) -> None:
-    """A worker thread of a real-time daemon: the default policy (it inherits the loop thread's SCHED_FIFO), and
-    ``cpus`` (every core but the loop's) when the loop is pinned."""
-    try:
-        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        if cpus:
-            os.sched_setaffinity(0, cpus)
-    except (OSError, AttributeError):  # not permitted or not Linux: the worker runs as it was started
-        pass
-
-
 def process_block(ru0: resource.struct_rusage, ru1: resource.struct_rusage, wall_ns: int) -> dict[str, float | None]:
     """The summary's ``process`` block: CPU seconds of every thread between two getrusage readings, their share of
     the wall time (1.0 = one core busy), and the peak resident set (ru_maxrss, KiB on Linux)."""
@@ -487,6 +441,16 @@ def process_block(ru0: resource.struct_rusage, ru1: resource.struct_rusage, wall
     return {"cpu_user_s": round(user, 3), "cpu_system_s": round(system, 3),
             "cpu_share": round((user + system) / (wall_ns / NS), 4) if wall_ns > 0 else None,
             "rss_peak_mb": round(ru1.ru_maxrss / 1024.0, 1)}
+
+
+class _StatusSink(Observer):
+    """The CLI's live status line (``driftd run``'s ``status`` callable) as an observer."""
+
+    def __init__(self, sink: Callable[[str], None]) -> None:
+        self.sink = sink
+
+    def on_status(self, line: str) -> None:
+        self.sink(line)
 
 
 __all__ = ["Daemon", "DeviceOpenError", "StartupError", "process_block"]

@@ -39,8 +39,11 @@ from __future__ import annotations
 import os
 import socket
 from collections.abc import Mapping
+from typing import Any
 
 import structlog
+
+from driftd.observers import Observer
 
 log = structlog.get_logger(__name__)
 
@@ -233,6 +236,40 @@ class WatchdogGate:
         self.last_ping_ns = now_ns
         self.pings += 1
         return True
+
+
+class SystemdTap(Observer):
+    """The daemon's observer that talks to systemd: READY=1 at the first valid estimate (devices open, the car can
+    be driven; logged as ``ready`` with or without systemd), WATCHDOG=1 through a :class:`WatchdogGate` after each
+    tick, STATUS= with each status line, STOPPING=1 when the run ends. ``max_stall_ns``: see WatchdogGate."""
+
+    def __init__(self, notifier: Notifier, *, t_start_ns: int, max_stall_ns: int, log: Any) -> None:
+        self.notifier = notifier
+        self.t_start_ns = t_start_ns
+        self.log = log
+        interval_ns = notifier.watchdog_interval_ns
+        self.gate = WatchdogGate(interval_ns, max_stall_ns) if interval_ns else None
+        self.ready = False
+        self._last_good_tick_ns: int | None = None
+
+    def on_tick(self, step: Any, missed: int) -> None:
+        t_ns = step.t_ns
+        if missed == 0:
+            self._last_good_tick_ns = t_ns
+        if not self.ready:
+            if not step.estimate.valid:
+                return  # nothing to watch before READY: systemd starts the watchdog with it
+            self.ready = True
+            self.log.info("ready", t_s=round((t_ns - self.t_start_ns) / 1e9, 3))
+            self.notifier.ready()
+        if self.gate is not None and self.gate.update(t_ns, self._last_good_tick_ns, missed):
+            self.notifier.watchdog()
+
+    def on_status(self, line: str) -> None:
+        self.notifier.status(line)
+
+    def on_stop(self, reason: str) -> None:
+        self.notifier.stopping()
 
 
 def _status_line(text: str) -> str:

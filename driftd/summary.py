@@ -41,6 +41,8 @@ from typing import Any
 
 import numpy as np
 
+from driftd.observers import Observer
+
 SCHEMA = 1
 CONTROL_KEYS = ("rate_hz", "period_error_p99_ms", "deadline_misses", "tick_compute_p50_ms", "tick_compute_p99_ms",
                 "sensor_to_command_p50_ms", "sensor_to_command_p99_ms")
@@ -161,6 +163,26 @@ class SummaryCollector:
         if self._seen < 2:
             return None
         return _r(abs(self._turned_rad) / (2.0 * math.pi), 3)
+
+
+class SummaryTap(Observer):
+    """Simulation only: feeds ``collector`` with truth (``truth_at(t_ns)``, the simulated world's) and the estimate
+    at every tick of the evaluation window, which opens ``settle_ns`` after the first tick in the ``drift`` mode."""
+
+    def __init__(self, collector: SummaryCollector, truth_at: Any, settle_ns: int) -> None:
+        self.collector = collector
+        self.truth_at = truth_at
+        self.settle_ns = settle_ns
+        self.drift_since_ns: int | None = None
+
+    def on_tick(self, step: Any, missed: int) -> None:
+        t_ns = step.t_ns
+        if self.drift_since_ns is None:
+            if step.mode != "drift":
+                return
+            self.drift_since_ns = t_ns
+        if t_ns >= self.drift_since_ns + self.settle_ns:
+            self.collector.add(t_ns, self.truth_at(t_ns), step.estimate)
 
 
 def _wrap_array(a: np.ndarray) -> np.ndarray:

@@ -23,6 +23,7 @@ import msgpack
 
 from driftd import logs
 from driftd.config import TelemetryParams
+from driftd.observers import Observer
 
 SCHEMA = 1
 TOPICS = ("state", "diag", "event", "anchor")
@@ -121,6 +122,35 @@ class TelemetryBus:
             await self._wake.wait()
             self._wake.clear()
             self.flush()
+
+
+class TelemetryTap(Observer):
+    """The daemon's observer that feeds a :class:`TelemetryBus`: ``state`` and ``event`` per tick, ``anchor`` per
+    frame, ``diag`` at 1 Hz. ``commands`` (the cmd queryable on the bus's session, or None) adds its counters to
+    ``diag``."""
+
+    def __init__(self, bus: TelemetryBus, commands: Any = None) -> None:
+        self.bus = bus
+        self.commands = commands
+
+    async def run(self) -> None:
+        await self.bus.run()
+
+    def on_frame(self, frame: Any, fixes: Any) -> None:
+        self.bus.tap("anchor", frame.t_ns, anchor_message(frame, fixes))
+
+    def on_tick(self, step: Any, missed: int) -> None:
+        tap = self.bus.tap
+        tap("state", step.t_ns, state_message(step))
+        for ev in step.output.events:
+            tap("event", ev.t_ns, event_message(ev))
+
+    def on_diag(self, now_ns: int, diag: dict[str, Any]) -> None:
+        self.bus.tap("diag", now_ns, diag)
+
+    def diag_fields(self) -> dict[str, Any]:
+        return {"telemetry_dropped": self.bus.dropped,
+                "commands": self.commands.counters() if self.commands is not None else None}
 
 
 def state_message(step: Any) -> dict[str, Any]:

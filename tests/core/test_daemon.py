@@ -116,37 +116,3 @@ def test_sensor_to_command_latency_is_the_fusion_horizon_in_virtual_time():
     assert 0.0 < ctl["tick_compute_p50_ms"] <= ctl["tick_compute_p99_ms"]
     proc = summary["process"]
     assert proc["cpu_user_s"] > 0.0 and proc["cpu_share"] > 0.0 and proc["rss_peak_mb"] > 10.0
-
-
-@pytest.mark.skipif(not hasattr(os, "sched_setscheduler") or (os.cpu_count() or 1) < 2, reason="Linux, 2 cores")
-def test_realtime_setup_pins_the_loop_thread_and_sends_detection_back_to_normal_policy():
-    import asyncio
-    import contextlib
-    import threading
-    from types import SimpleNamespace
-
-    from hal.clock import MonotonicClock
-
-    cfg = load(None, NO_TELEMETRY)
-    daemon = Daemon(cfg, MonotonicClock())
-    cpu = sorted(os.sched_getaffinity(0))[-1]
-    daemon.cfg = SimpleNamespace(loop=SimpleNamespace(realtime_priority=5, cpu=cpu, mlockall=False))
-    got: dict = {}
-
-    def loop_thread() -> None:  # policy and affinity are per thread: a throwaway thread stands in for the loop's
-        stack = contextlib.AsyncExitStack()
-        daemon._realtime_setup(stack)
-        got["loop"] = (os.sched_getscheduler(0), os.sched_getaffinity(0))
-        fut = daemon._detect_executor.submit(lambda: (os.sched_getscheduler(0), os.sched_getaffinity(0)))
-        got["worker"] = fut.result(timeout=10)
-        asyncio.run(stack.aclose())
-
-    t = threading.Thread(target=loop_thread)
-    t.start()
-    t.join(timeout=20)
-    policy, cpus = got["loop"]
-    if policy != os.SCHED_FIFO:
-        pytest.skip("SCHED_FIFO not permitted here (needs CAP_SYS_NICE)")
-    assert cpus == {cpu}
-    w_policy, w_cpus = got["worker"]
-    assert w_policy == os.SCHED_OTHER and cpu not in w_cpus and w_cpus

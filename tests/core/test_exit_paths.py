@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 
 from driftd.config import load
+from driftd.observers import TickHook
 from driftd.runtime import Daemon
 from hal import registry
 from hal.clock import VirtualClock, run
@@ -48,7 +49,7 @@ def test_losing_every_position_source_stops_the_car_within_0_3_s():
     cfg = load(None, {"telemetry": {"enabled": False}, "faults": faults})
     daemon = Daemon(cfg, VirtualClock(), seed=2, duration_s=8.0)
     events = []
-    daemon.hooks.append(lambda step: events.extend(step.output.events))
+    daemon.observers.append(TickHook(lambda step: events.extend(step.output.events)))
     summary = run(daemon.run(), daemon.clock)
     assert summary["faults"][:1] == ["position_lost"]
     stop = next(e for e in events if e.reason == "position_lost")

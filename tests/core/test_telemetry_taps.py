@@ -9,7 +9,7 @@ import msgpack
 
 from driftd.config import load
 from driftd.runtime import Daemon
-from driftd.telemetry import encode
+from driftd.telemetry import TelemetryTap, encode
 from hal.clock import VirtualClock, run
 
 
@@ -29,7 +29,7 @@ def test_taps_per_tick_per_frame_and_per_second():
     cfg = load(None, {"telemetry": {"enabled": False}})
     daemon = Daemon(cfg, VirtualClock(), seed=1, duration_s=3.0)
     bus = FakeBus()
-    daemon.telemetry = bus  # type: ignore[assignment]
+    daemon.observers.append(TelemetryTap(bus))  # type: ignore[arg-type]
     run(daemon.run(), daemon.clock)
     by_topic: dict[str, list] = {}
     for topic, t_ns, body in bus.taps:

@@ -20,6 +20,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from driftd.config import load
+from driftd.observers import Observer, TickHook
 from driftd.pipeline import ControlStep
 from driftd.queue import REJECT_KINDS, source_of
 from driftd.runtime import Daemon
@@ -101,16 +102,18 @@ class DaemonRun:
         return {s.mode for s in self.steps if start_s <= self.t_s(s.t_ns) < end_s}
 
 
-def _instrument(daemon: Daemon, out: DaemonRun) -> None:
-    """Record every queue push and estimator outcome in ``out.trace`` (wrappers on the instances, no behaviour
-    change). The estimator is wrapped at the first push: the pipeline exists by then and nothing was fused yet."""
-    queue, clock, trace = daemon.queue, daemon.clock, out.trace
-    push = queue.push
-    state: dict[str, Any] = {"wrapped": False, "reason": ""}
+class _Instrument(Observer):
+    """Records every queue push and estimator outcome in ``out.trace`` (wrappers on the instances, no behaviour
+    change), installed when the pipeline exists and nothing was pushed or fused yet."""
 
-    def wrap_estimator() -> None:
-        est = daemon.pipeline.estimator
-        fuse, ignore = est.fuse, est._ignore
+    def __init__(self, out: DaemonRun) -> None:
+        self.out = out
+
+    def on_start(self, daemon: Daemon) -> None:
+        clock, trace = daemon.clock, self.out.trace
+        queue, est = daemon.pipeline.queue, daemon.pipeline.estimator
+        push, fuse, ignore = queue.push, est.fuse, est._ignore
+        state = {"reason": ""}
 
         def traced_ignore(source: str, reason: str) -> str:
             state["reason"] = reason
@@ -122,17 +125,13 @@ def _instrument(daemon: Daemon, out: DaemonRun) -> None:
                                  else res))
             return res
 
+        def traced_push(m: Any, now_ns: int) -> str | None:
+            res = push(m, now_ns)
+            trace.append(Outcome(now_ns, source_of(m), "queued" if res is None else f"queue.{res}"))
+            return res
+
         est._ignore, est.fuse = traced_ignore, traced_fuse
-        state["wrapped"] = True
-
-    def traced_push(m: Any, now_ns: int) -> str | None:
-        if not state["wrapped"]:
-            wrap_estimator()
-        res = push(m, now_ns)
-        trace.append(Outcome(now_ns, source_of(m), "queued" if res is None else f"queue.{res}"))
-        return res
-
-    queue.push = traced_push  # type: ignore[method-assign]
+        queue.push = traced_push  # type: ignore[method-assign]
 
 
 def run_daemon(duration_s: float, faults: Sequence[dict[str, Any]] = (), *, seed: int = 1,
@@ -150,8 +149,7 @@ def run_daemon(duration_s: float, faults: Sequence[dict[str, Any]] = (), *, seed
         if daemon.world is not None:
             out.truth.append(daemon.world.truth_at(step.t_ns))
 
-    daemon.hooks.append(hook)
-    _instrument(daemon, out)
+    daemon.observers += [TickHook(hook), _Instrument(out)]
     out.summary = run(daemon.run(), daemon.clock)
     return out
 
@@ -201,7 +199,7 @@ def unaccounted(r: DaemonRun) -> list[str]:
         problems.append(f"d435i: device delivered {dev['rgbd'].get('samples')} frames, detector saw {p.frames}")
     if p.detections != pushed["d435i"]:
         problems.append(f"d435i: detector found {p.detections} fixes, queue got {pushed['d435i']}")
-    q = d.queue.counters()
+    q = d.pipeline.queue.counters()
     est = p.estimator.counters
     queued_total = 0
     for src in SOURCES:
@@ -221,6 +219,6 @@ def unaccounted(r: DaemonRun) -> list[str]:
             problems.append(f"{src}: summary fused {r.summary['estimator']['fused'].get(src, 0)} != {c['fused']}")
         if r.summary and r.summary["estimator"]["late"].get(src, 0) != q["late"].get(src, 0):
             problems.append(f"{src}: summary late != queue late")
-    if queued_total != len(d.queue):
-        problems.append(f"{queued_total} samples unaccounted for, {len(d.queue)} left in the queue")
+    if queued_total != len(d.pipeline.queue):
+        problems.append(f"{queued_total} samples unaccounted for, {len(d.pipeline.queue)} left in the queue")
     return problems

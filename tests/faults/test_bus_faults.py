@@ -24,6 +24,7 @@ import zenoh
 from fault_matrix import Row
 
 from driftd.config import load
+from driftd.observers import TickHook
 from driftd.runtime import Daemon
 from driftd.telemetry import RECONNECT_RETRY
 from hal.clock import MonotonicClock, perf_ns, run
@@ -87,7 +88,7 @@ class Car:
         self.tick = threading.Condition()
         self.error: BaseException | None = None
         self.loop: Any = None
-        self.daemon.hooks.append(self._hook)
+        self.daemon.observers.append(TickHook(self._hook))
         self._thread = threading.Thread(target=self._main, name="car", daemon=True)
 
     def _hook(self, step: Any) -> None:

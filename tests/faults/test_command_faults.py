@@ -23,6 +23,7 @@ from fault_matrix import Row
 
 from driftd.commands import CommandServer, encode_request, sign
 from driftd.config import load
+from driftd.observers import TickHook
 from driftd.runtime import Daemon
 from hal.clock import VirtualClock, run
 
@@ -78,25 +79,24 @@ class Harness:
         self.action = action
         self.acted_at: int | None = None  # index of the first step after the action
         self.apply_ns: list[int] = []  # real time each executed command took on the loop
-        self.daemon.hooks.append(self._hook)
+        self.daemon.observers.append(TickHook(self._hook))
 
     def _hook(self, step: Any) -> None:
         d = self.daemon
         self.run.steps.append(step)
         if self.server is None:
-            self.server = CommandServer(self.params, d.cfg.car.id, d.clock.now_ns, self._timed_apply(d.pipeline),
+            self.server = CommandServer(self.params, d.cfg.car.id, d.clock.now_ns, self._timed_apply(d),
                                         d.pipeline.mode, key=KEY, reply_timeout_s=30.0)
             self.server._loop = asyncio.get_running_loop()
-            d.commands = self.server  # so diag and the summary report its counters
         if self.acted_at is None and step.t_ns - d.t_start_ns >= self.at_ns:
             self.acted_at = len(self.run.steps)
             self.action(self)
 
-    def _timed_apply(self, pipeline: Any) -> Any:
+    def _timed_apply(self, daemon: Daemon) -> Any:
         def apply(verb: str, now_ns: int, args: dict[str, Any]) -> Any:
             t0 = time.perf_counter_ns()
             try:
-                return pipeline.command(verb, now_ns, args)
+                return daemon.command(verb, now_ns, args)
             finally:
                 self.apply_ns.append(time.perf_counter_ns() - t0)
         return apply

@@ -24,6 +24,7 @@ from daemon_kit import DaemonRun, driven_without_fresh_estimate
 from fault_matrix import Row
 
 from driftd.config import load
+from driftd.observers import TickHook
 from driftd.pipeline import ControlStep
 from driftd.runtime import Daemon, StartupError
 from drivers.vesc.emulator import ModelConfig, PtyVescEmulator, VescModel
@@ -53,7 +54,8 @@ class RealRun:
         self.steps: list[ControlStep] = []
         self.actions: list[tuple[str, Callable[[ControlStep], bool], Callable[[ControlStep], None]]] = []
         self.marks: dict[str, int] = {}
-        self.daemon.hooks.append(self._hook)
+        self.drift_since_ns: int | None = None  # the first tick in the drift mode
+        self.daemon.observers.append(TickHook(self._hook))
         self.summary: dict[str, Any] = {}
 
     def when(self, name: str, cond: Callable[[ControlStep], bool], act: Callable[[ControlStep], None]) -> None:
@@ -64,6 +66,8 @@ class RealRun:
 
     def _hook(self, step: ControlStep) -> None:
         self.steps.append(step)
+        if self.drift_since_ns is None and step.mode == "drift":
+            self.drift_since_ns = step.t_ns
         if self.actions and self.actions[0][1](step):
             name, _, act = self.actions.pop(0)
             self.marks[name] = self.clock.now_ns()
@@ -85,7 +89,7 @@ class RealRun:
 
     def drifting_for(self, s: float) -> Callable[[ControlStep], bool]:
         def cond(step: ControlStep) -> bool:
-            since = self.daemon.drift_since_ns
+            since = self.drift_since_ns
             return step.mode == "drift" and since is not None and step.t_ns - since >= s * NS
         return cond
 

@@ -19,6 +19,7 @@ from daemon_kit import DaemonRun, driven_without_fresh_estimate
 from fault_matrix import Row
 
 from driftd.config import load
+from driftd.observers import TickHook
 from driftd.runtime import Daemon
 from hal.clock import MonotonicClock, VirtualClock, run
 from hal.samples import PoseSample
@@ -44,7 +45,7 @@ def run_with(duration_s: float, setup: Callable[[Daemon, DaemonRun], None], seed
         out.steps.append(step)
         out.truth.append(daemon.world.truth_at(step.t_ns))  # type: ignore[attr-defined]
 
-    daemon.hooks.append(record)
+    daemon.observers.append(TickHook(record))
     setup(daemon, out)
     out.summary = run(daemon.run(), daemon.clock)
     return out
@@ -64,7 +65,7 @@ def _stalls(daemon: Daemon, out: DaemonRun) -> None:
             daemon.clock.advance(ms * MS)  # type: ignore[attr-defined]
             out.stalls.append((step.t_ns, daemon.clock.now_ns()))  # type: ignore[attr-defined]
 
-    daemon.hooks.append(stall)
+    daemon.observers.append(TickHook(stall))
 
 
 # The car's threshold (car.toml keeps the default 3 = 30 ms); the shipped sim config tolerates 20 on a shared VM.
@@ -160,7 +161,7 @@ def _jumps(daemon: Daemon, out: DaemonRun) -> None:
 
 def test_a_sensor_clock_jumping_1s_either_way_is_refused_and_counted(fault_row):
     r = run_with(6.5, _jumps)
-    q = r.daemon.queue.counters()
+    q = r.daemon.pipeline.queue.counters()
     n_fwd, n_back = r.jumped["fwd"], r.jumped["back"]
     assert n_fwd >= 40 and n_back >= 40  # ZED at 100 Hz over 0.5 s windows
     # Every jumped sample refused and counted by kind; nothing else of the ZED's refused.

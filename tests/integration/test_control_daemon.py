@@ -16,6 +16,7 @@ from typing import Any
 from driftd.config import load
 from driftd.control.entry import EntryManeuver, EntryParams
 from driftd.control.planner import PlannerParams
+from driftd.observers import TickHook
 from driftd.runtime import Daemon
 from hal.clock import VirtualClock, run
 
@@ -28,7 +29,7 @@ def _daemon(overrides: dict[str, Any], duration_s: float, seed: int = 1) -> Daem
 
 
 def _run(daemon: Daemon, hook: Callable[[Any], None]) -> dict[str, Any]:
-    daemon.hooks.append(hook)
+    daemon.observers.append(TickHook(hook))
     return run(daemon.run(), daemon.clock)
 
 

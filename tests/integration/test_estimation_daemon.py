@@ -28,7 +28,7 @@ def _run(overrides: dict[str, Any], duration_s: float = DURATION_S, seed: int = 
 def test_late_fixes_are_fused_and_every_position_measurement_counts() -> None:
     s, d = _run({"devices": {"rgbd": {"driver": "mock", "options": {"latency_ms": 60.0}}}})
     assert s["faults"] == [] and s["mode_final"] == "drift"
-    q = d.queue.counters()
+    q = d.pipeline.queue.counters()
     assert q["late"].get("d435i", 0) == 0
     est = d.pipeline.estimator.counters
     delivered = q["accepted"]["zed"] + q["accepted"]["d435i"]
@@ -42,7 +42,7 @@ def test_late_fixes_are_fused_and_every_position_measurement_counts() -> None:
 def test_fixes_later_than_the_horizon_are_dropped_and_counted() -> None:
     s, d = _run({"devices": {"rgbd": {"driver": "mock", "options": {"latency_ms": 60.0}}},
                  "queue": {"horizon_s": 0.04}}, duration_s=2.0)
-    late = d.queue.counters()["late"].get("d435i", 0)
+    late = d.pipeline.queue.counters()["late"].get("d435i", 0)
     assert late >= 0.9 * d.pipeline.detections > 0
     assert d.pipeline.estimator.counters["anchor"]["fused"] == 0  # nothing to initialise from: never drives
     assert s["mode_final"] != "drift"

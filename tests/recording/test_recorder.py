@@ -8,6 +8,7 @@ import json
 from mcap.reader import make_reader
 
 from driftd import recschema as rs
+from driftd.observers import TickHook
 from driftd.recording import read_recording
 
 
@@ -80,7 +81,7 @@ def test_recording_off_leaves_the_run_unchanged(rec_short):
     cfg = load(None, {"telemetry": {"enabled": False}})
     daemon = Daemon(cfg, VirtualClock(), seed=1, duration_s=3.0)
     cmds: list = []
-    daemon.hooks.append(lambda step: cmds.append(step.command))
+    daemon.observers.append(TickHook(lambda step: cmds.append(step.command)))
     run(daemon.run(), daemon.clock)
     recorded = read_recording(rec_short).topic(rs.COMMAND)
     assert len(recorded) == len(cmds)

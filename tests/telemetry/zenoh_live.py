@@ -14,6 +14,7 @@ from typing import Any
 import zenoh
 
 from driftd.config import load
+from driftd.observers import TickHook
 from driftd.runtime import Daemon
 from hal.clock import VirtualClock, run
 
@@ -44,7 +45,7 @@ class DaemonThread:
         self.daemon = Daemon(self.cfg, self.clock, seed=seed)
         self.steps: list[Any] = []
         self.ticking = threading.Event()
-        self.daemon.hooks.append(self._hook)
+        self.daemon.observers.append(TickHook(self._hook))
         self.loop: asyncio.AbstractEventLoop | None = None
         self.summary: dict[str, Any] | None = None
         self.error: BaseException | None = None
