@@ -6,7 +6,7 @@
 Setup (the same for both): the default simulated car, seed 1, in virtual time. "off": telemetry off, no recording.
 "on": telemetry on (Zenoh on a free loopback port) and ``--record``. The figure is the control task's whole tick
 work: from the ticker's wake-up to the task's next wait (Pipeline.control, the actuator send, the summary
-collector, the telemetry taps, the recorder hand-off, the hooks), measured with perf_counter_ns in the process (the
+collector, the telemetry taps, the recorder hand-off: the observers), measured with perf_counter_ns in the process (the
 CPU time is real even when the clock is virtual). The recorder's encoding and writing run in their own task, after
 the tick: its cost shows in the wall time and, in real time, in the period error. Target: ratio on/off <= 1.2.
 """

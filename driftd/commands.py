@@ -16,7 +16,7 @@ Rules, in the order the gate applies them:
 
 Threads: zenoh calls :meth:`CommandServer._on_query` on one of its own threads. The gate runs there (under a lock:
 it is cheap, and a flood of refusals then never reaches the event loop); an accepted command is handed to the asyncio
-loop with ``call_soon_threadsafe`` where ``Pipeline.command`` runs between two control ticks (so the next tick sees
+loop with ``call_soon_threadsafe`` where ``Daemon.command`` runs between two control ticks (so the next tick sees
 the new mode); the zenoh thread waits for the result on a ``concurrent.futures.Future`` (``reply_timeout_s``) and
 sends the reply itself, so no network call ever runs on the control loop.
 """
