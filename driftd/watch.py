@@ -221,7 +221,7 @@ _RATE_W = tuple(max(5, len(s)) for s in SOURCE_ORDER)  # column widths: the name
 def render(fleet: Fleet, now_ns: int, endpoint: str = "") -> str:
     """The dashboard as text (no terminal codes)."""
     head = (f"{'car':<10} {'mode':<9} {'circles':>7} {'beta':>7} {'e_beta':>7} {'r':>6} {'r_ref':>6} "
-            f"{'speed':>6} {'state':>6}  {' '.join(s.rjust(w) for s, w in zip(SOURCE_ORDER, _RATE_W))} "
+            f"{'speed':>6} {'state':>6}  {' '.join(s.rjust(w) for s, w in zip(SOURCE_ORDER, _RATE_W, strict=True))} "
             f"{'miss':>5} {'age':>5}  faults")
     units = (f"{'':<10} {'':<9} {'':>7} {'rad':>7} {'rad':>7} {'m':>6} {'m':>6} {'m/s':>6} {'Hz':>6}  "
              f"{'rates from diag, Hz':>{sum(_RATE_W) + len(_RATE_W) - 1}} {'':>5} {'s':>5}")
@@ -229,7 +229,8 @@ def render(fleet: Fleet, now_ns: int, endpoint: str = "") -> str:
              f"malformed {fleet.malformed}", "", head, units]
     for r in fleet.rows():
         age_s = (now_ns - r.recv_ns) / NS
-        rates = " ".join(_f(r.rates_hz.get(s, math.nan), ".0f").rjust(w) for s, w in zip(SOURCE_ORDER, _RATE_W))
+        rates = " ".join(_f(r.rates_hz.get(s, math.nan), ".0f").rjust(w)
+                         for s, w in zip(SOURCE_ORDER, _RATE_W, strict=True))
         misses = "-" if r.deadline_misses is None else str(r.deadline_misses)
         mode = r.mode if age_s < STALE_S else f"({r.mode})"
         lines.append(

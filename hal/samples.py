@@ -175,8 +175,9 @@ Measurement = PoseSample | GyroSample | HeadingSample | AnchorFix | ActuatorFeed
 """What the estimator's measurement queue carries (frames become AnchorFixes before they are queued)."""
 
 MEASUREMENT_TYPES: tuple[type, ...] = (PoseSample, AnchorFix, GyroSample, HeadingSample, ActuatorFeedback)
-SOURCES: tuple[str, ...] = tuple(cls.SOURCE for cls in MEASUREMENT_TYPES)
-"""Every measurement source name, one per measurement type."""
+SOURCES: tuple[str, ...] = (PoseSample.SOURCE, AnchorFix.SOURCE, GyroSample.SOURCE, HeadingSample.SOURCE,
+                             ActuatorFeedback.SOURCE)
+"""Every measurement source name, one per measurement type (in the order of MEASUREMENT_TYPES)."""
 
 ROLE_SOURCES: dict[str, tuple[str, ...]] = {
     "pose": (PoseSample.SOURCE,),

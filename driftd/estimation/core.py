@@ -7,7 +7,8 @@ Contract:
   order). An older sample than the last fused one is ignored and counted (``out_of_order``), never fused.
 - Every sample ends as exactly one of ``fused``, ``rejected`` (failed its NIS gate) or ``ignored`` (not finite,
   ZED tracking lost, source disabled, before initialisation, ...) in :attr:`EstimatorCore.counters` under its
-  source name; the reason of every ignore is counted in :attr:`EstimatorCore.ignore_reasons` as ``source.reason``. Nothing here raises on bad data.
+  source name; the reason of every ignore is counted in :attr:`EstimatorCore.ignore_reasons` as ``source.reason``.
+  Nothing here raises on bad data.
 - :meth:`EstimatorCore.estimate` predicts the fused state (at the horizon) forward to ``now_ns`` for the controller
   without changing it (the PX4-style output predictor).
 - Initialisation: a heading no older than ``init_heading_max_age_s`` and two anchor fixes ``init_baseline_s`` apart
@@ -73,7 +74,8 @@ class EstimatorCore:
         )
         self.sideslip = ResilientSideslip(p.sideslip_h_rad_s)
         # vehicle_model: the actuator input the drift model's prediction uses (None: the kinematic turn only)
-        self.actuator = ActuatorInput(p.vehicle.servo_tau_s) if p.vehicle_model and self.model.takes_vehicle_input else None
+        with_input = p.vehicle_model and self.model.takes_vehicle_input
+        self.actuator = ActuatorInput(p.vehicle.servo_tau_s) if with_input else None
         self._F = np.eye(self.model.n)  # output predictor's own work arrays: estimate() never touches the filter
         self._Q = np.zeros((self.model.n, self.model.n))
         self._reset_state()
@@ -125,7 +127,7 @@ class EstimatorCore:
             return self.ignore(fuser.source, "bad_time")
         if self._last_seen_ns is not None and t < self._last_seen_ns:
             return self.ignore(fuser.source, "out_of_order")
-        self._last_seen_ns = t
+        self._last_seen_ns = int(t)
         return fuser.fuse(m)
 
     # -- what the fusers use ---------------------------------------------------------------------------------

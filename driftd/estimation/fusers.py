@@ -69,14 +69,17 @@ class _ImuFuser:
         if not core.model.fuses_imu:  # the paper model holds it (SensorMemory) instead
             return core.count(self.source, True)
         core.predict_to(t_ns)
-        ok = core.update(self._measurement(value), self.gate)
+        meas = self._measurement(value)
+        if meas is None:  # a model that fuses the IMU always forms it
+            return core.ignore(self.source, "no_prediction")
+        ok = core.update(meas, self.gate)
         core.after(t_ns)
         return core.count(self.source, ok)
 
     def _remember(self, t_ns: int, value: float) -> None:
         raise NotImplementedError
 
-    def _measurement(self, value: float) -> Meas:
+    def _measurement(self, value: float) -> Meas | None:
         raise NotImplementedError
 
 
@@ -92,7 +95,7 @@ class GyroFuser(_ImuFuser):
     def _remember(self, t_ns: int, value: float) -> None:
         self.core.mem.gyro_rad_s, self.core.mem.gyro_t_ns = value, t_ns
 
-    def _measurement(self, value: float) -> Meas:
+    def _measurement(self, value: float) -> Meas | None:
         return self.core.model.gyro(self.core.ekf.x, value)
 
 
@@ -108,7 +111,7 @@ class HeadingFuser(_ImuFuser):
     def _remember(self, t_ns: int, value: float) -> None:
         self.core.mem.heading_rad, self.core.mem.heading_t_ns = value, t_ns
 
-    def _measurement(self, value: float) -> Meas:
+    def _measurement(self, value: float) -> Meas | None:
         return self.core.model.heading(self.core.ekf.x, value)
 
 

@@ -16,10 +16,11 @@ import math
 
 import numpy as np
 
-from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi, wrap
 from driftd.estimation.estimate import Estimate
+from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi, wrap
 from driftd.estimation.models import InitFix, Meas, SensorMemory
 from driftd.estimation.params import EstimatorParams
+from driftd.estimation.vehicle_input import ActuatorInput
 from hal.samples import AnchorFix, PoseSample
 
 X, Y, TH, V = range(4)
@@ -40,7 +41,7 @@ class PaperModel:
     n = 4
     fuses_imu = False  # gyro and heading are held (SensorMemory), not EKF measurements
     takes_vehicle_input = False  # the turn at the desired radius: no tyre model
-    u = None
+    u: ActuatorInput | None = None
 
     def __init__(self, p: EstimatorParams) -> None:
         self.p = p
