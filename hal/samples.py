@@ -10,7 +10,8 @@ vector is in the docstring. Frames (the paper's conventions, docs/frames.md):
 - heading ``psi``: direction of body Y in the ground XY plane, counter-clockwise from ground X, wrapped to (-pi, pi].
 
 Every measurement type names its source once, in ``SOURCE``: the name the queue, the estimator's counters and fusers,
-the run summary, the diagnostics, the injected faults and ``driftd watch`` all use for it (:data:`SOURCES`).
+the run summary, the diagnostics, the injected faults (the ESC's still say ``actuator``: hal/sim/faults.py) and
+``driftd watch`` all use for it (:data:`SOURCES`); :data:`ROLE_SOURCES` gives the sources of each device role.
 """
 
 from __future__ import annotations
@@ -175,8 +176,9 @@ Measurement = PoseSample | GyroSample | HeadingSample | AnchorFix | ActuatorFeed
 """What the estimator's measurement queue carries (frames become AnchorFixes before they are queued)."""
 
 MEASUREMENT_TYPES: tuple[type, ...] = (PoseSample, AnchorFix, GyroSample, HeadingSample, ActuatorFeedback)
-SOURCES: tuple[str, ...] = tuple(cls.SOURCE for cls in MEASUREMENT_TYPES)
-"""Every measurement source name, one per measurement type."""
+SOURCES: tuple[str, ...] = (PoseSample.SOURCE, AnchorFix.SOURCE, GyroSample.SOURCE, HeadingSample.SOURCE,
+                             ActuatorFeedback.SOURCE)
+"""Every measurement source name, one per measurement type (in the order of MEASUREMENT_TYPES)."""
 
 ROLE_SOURCES: dict[str, tuple[str, ...]] = {
     "pose": (PoseSample.SOURCE,),
