@@ -43,7 +43,7 @@ from hal.clock import MonotonicClock, perf_ns, run  # noqa: E402
 NS = 1_000_000_000
 # (source, kind, magnitude): every kind of hal/sim/faults.py once per rotation.
 ROTATION = (("zed", "dropout", 0.0), ("d435i", "dropout", 0.0), ("gyro", "nonfinite", 0.0),
-            ("actuator", "link_loss", 0.0), ("zed", "tracking_loss", 0.0), ("heading", "stuck", 0.0),
+            ("wheel", "link_loss", 0.0), ("zed", "tracking_loss", 0.0), ("heading", "stuck", 0.0),
             ("zed", "jump", 0.3), ("d435i", "outliers", 0.3), ("zed", "burst", 0.0), ("d435i", "reorder", 0.0),
             ("gyro", "extra_latency", 0.05), ("zed", "outliers", 0.2))
 

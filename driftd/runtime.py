@@ -41,7 +41,7 @@ from hal import registry
 from hal.clock import Clock, perf_ns
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError, HalError
-from hal.samples import ActuatorCommand
+from hal.samples import ROLE_SOURCES, ActuatorCommand
 from hal.sim.faults import FaultSchedule
 
 if sys.version_info >= (3, 11):
@@ -162,10 +162,10 @@ class Daemon:
         tasks: list[asyncio.Task[Any]] = []
         async with TaskGroup() as tg:
             spawn = tasks.append
-            spawn(tg.create_task(self._ingest("zed", self.devices["pose"].poses()), name="ingest_pose"))
+            spawn(tg.create_task(self._ingest("pose", self.devices["pose"].poses()), name="ingest_pose"))
             spawn(tg.create_task(self._ingest_rgbd(), name="ingest_rgbd"))
             spawn(tg.create_task(self._ingest("imu", self.devices["imu"].samples()), name="ingest_imu"))
-            spawn(tg.create_task(self._ingest("wheel", self.devices["actuator"].feedback()), name="ingest_feedback"))
+            spawn(tg.create_task(self._ingest("actuator", self.devices["actuator"].feedback()), name="ingest_feedback"))
             spawn(tg.create_task(self._estimator(), name="estimator"))
             spawn(tg.create_task(self._control(), name="control"))
             spawn(tg.create_task(self._status(), name="status"))
@@ -262,12 +262,12 @@ class Daemon:
             on_push(sample, now)
         self._pushed.set()
 
-    async def _ingest(self, source: str, stream: AsyncIterator[Any]) -> None:
+    async def _ingest(self, role: str, stream: AsyncIterator[Any]) -> None:
         try:
             async for sample in stream:
                 self._push(sample)
         except DeviceLostError as exc:
-            self._source_lost(source, exc)
+            self._source_lost(role, exc)
 
     async def _ingest_rgbd(self) -> None:
         assert self.pipeline is not None
@@ -284,12 +284,12 @@ class Daemon:
                 for tap in on_frame:
                     tap(frame, fixes)
         except DeviceLostError as exc:
-            self._source_lost("d435i", exc)
+            self._source_lost("rgbd", exc)
 
-    def _source_lost(self, source: str, exc: Exception) -> None:
+    def _source_lost(self, role: str, exc: Exception) -> None:
         if self.stop_event.is_set():  # the stream ended because we are closing it
             return
-        self.log.error("source_lost", source=source, error=str(exc))
+        self.log.error("source_lost", role=role, sources=list(ROLE_SOURCES[role]), error=str(exc))
         # The position-lost failsafe and the stale-estimate check take it from here.
 
     async def _estimator(self) -> None:

@@ -42,10 +42,10 @@ class MockActuator(MockDevice):
 
     Params = MockActuatorParams
     name = "mock_actuator"
-    LOST_WHEN = (("actuator", "link_loss"),)
+    LOST_WHEN = ((ActuatorFeedback.SOURCE, "link_loss"),)
 
     def __init__(self, params: MockActuatorParams, ctx: DriverContext) -> None:
-        ch = Channel("actuator", max(1, round(NS_PER_S / params.feedback_rate_hz)),
+        ch = Channel(ActuatorFeedback.SOURCE, max(1, round(NS_PER_S / params.feedback_rate_hz)),
                      round(params.feedback_latency_ms * 1e6), self._feedback, _nan_feedback,
                      drop_kinds=("dropout", "link_loss"))
         super().__init__(params, ctx, [ch], {"sent": 0, "send_failed": 0})

@@ -21,13 +21,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from hal.params import param
-from hal.samples import AnchorFix, GyroSample, HeadingSample, PoseSample
+from hal.samples import SOURCES as SAMPLE_SOURCES
 
 KINDS = ("dropout", "burst", "reorder", "extra_latency", "nonfinite", "stuck", "jump", "tracking_loss",
          "outliers", "link_loss")
-# The ESC is still named by its role: the mock actuator's feedback channel and link check say "actuator". When they
-# say ActuatorFeedback.SOURCE ("wheel") instead, this becomes (*hal.samples.SOURCES, "*").
-SOURCES = (PoseSample.SOURCE, AnchorFix.SOURCE, GyroSample.SOURCE, HeadingSample.SOURCE, "actuator", "*")
+# A fault names the source of the samples it hits (hal.samples SOURCE: the ESC's link is "wheel"), or "*" for all.
+SOURCES = (*SAMPLE_SOURCES, "*")
 
 
 @dataclass(frozen=True, slots=True)

@@ -32,7 +32,7 @@ def test_a_task_that_raises_stops_the_daemon_with_neutral_last(boom):
 
 
 def test_actuator_link_loss_goes_to_neutral_and_the_run_ends_safe():
-    faults = {"source": "actuator", "kind": "link_loss", "start_s": 3.0, "duration_s": 1.0}
+    faults = {"source": "wheel", "kind": "link_loss", "start_s": 3.0, "duration_s": 1.0}
     cfg = load(None, {"telemetry": {"enabled": False}, "faults": [faults]})
     daemon = Daemon(cfg, VirtualClock(), seed=1, duration_s=6.0)
     summary = run(daemon.run(), daemon.clock)

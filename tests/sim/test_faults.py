@@ -129,7 +129,7 @@ def test_wildcard_source_hits_every_sensor() -> None:
 
 
 def test_link_loss_send_raises_and_the_esc_times_out() -> None:
-    r = simulate(3.0, WorldParams(), faults=[FaultSpec("actuator", "link_loss", 0.5, 0.0)])
+    r = simulate(3.0, WorldParams(), faults=[FaultSpec("wheel", "link_loss", 0.5, 0.0)])
     assert r.send_errors == 251  # every command from 0.5 s to 3.0 s (100 Hz) failed
     assert r.world.commands_applied == 49
     assert r.world.motor_released and r.world.timeouts == 1
@@ -138,7 +138,7 @@ def test_link_loss_send_raises_and_the_esc_times_out() -> None:
 
 
 def test_link_loss_window_then_recovery() -> None:
-    r = simulate(3.0, WorldParams(), faults=[FaultSpec("actuator", "link_loss", 0.5, 1.2)])
+    r = simulate(3.0, WorldParams(), faults=[FaultSpec("wheel", "link_loss", 0.5, 1.2)])
     assert r.send_errors == 120
     assert r.world.timeouts == 1  # 1.2 s without commands > the 1 s time-out...
     assert not r.world.motor_released  # ...and commands re-engaged the motor afterwards
@@ -148,7 +148,7 @@ def test_link_loss_window_then_recovery() -> None:
 def test_actuator_does_not_open_while_the_link_is_down() -> None:
     clock = VirtualClock()
     w = SimWorld(WorldParams(), clock)
-    faults = FaultSchedule([FaultSpec("actuator", "link_loss", 0.0, 0.0)], t0_ns=w.t0_ns)
+    faults = FaultSchedule([FaultSpec("wheel", "link_loss", 0.0, 0.0)], t0_ns=w.t0_ns)
     act = MockActuator(MockActuator.Params(), DriverContext(clock=clock, world=w, faults=faults))
     with pytest.raises(DeviceOpenError, match="link_loss"):
         run(act.open(), clock)

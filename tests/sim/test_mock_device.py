@@ -29,7 +29,7 @@ class _World:
 
 class _Probe(MockDevice):
     name = "probe"
-    LOST_WHEN = (("actuator", "link_loss"),)
+    LOST_WHEN = (("wheel", "link_loss"),)
     DEGRADED_WHEN = (("zed", "dropout"),)
 
     def __init__(self, ctx: DriverContext, refuse: bool = False) -> None:
@@ -79,7 +79,7 @@ def test_open_and_close_run_their_hooks_once() -> None:
 
 
 def test_health_follows_the_fault_tables_lost_before_degraded() -> None:
-    dev = _Probe(_ctx(FaultSpec("zed", "dropout", 1.0, 1.0), FaultSpec("actuator", "link_loss", 1.5, 1.0)))
+    dev = _Probe(_ctx(FaultSpec("zed", "dropout", 1.0, 1.0), FaultSpec("wheel", "link_loss", 1.5, 1.0)))
     clock = dev.ctx.clock
     run(dev.open(), clock)
     t0 = clock.now_ns()
