@@ -207,7 +207,7 @@ def shared_values(vehicle: VehicleDescription, anchors: tuple[AnchorSpec, ...]) 
 
 def filled_fields(cls: Any) -> list[Any]:
     """The fields of dataclass ``cls`` that a shared table fills."""
-    return [f for f in dataclasses.fields(cls) if f.init and (f.metadata or {}).get("filled_from")]
+    return [f for f in dataclasses.fields(cls) if f.init and f.metadata.get("filled_from")]
 
 
 def _filled_base(cls: Any, shared: dict[str, Any], path: str, problems: list[str]) -> Any:

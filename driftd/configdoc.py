@@ -60,7 +60,7 @@ def rows(cls: Any, prefix: str, instance: Any = None) -> list[tuple[str, str, st
         tp = hints.get(f.name, Any)
         value = getattr(inst, f.name)
         key = f"{prefix}.{f.name}" if prefix else f.name
-        source = (f.metadata or {}).get("filled_from")
+        source = f.metadata.get("filled_from")
         if source:
             if f.metadata.get("overrides"):
                 out.append((key, _type_name(tp), config.SHARED_KEYS[source], "", f.metadata.get("doc", "")))
