@@ -2,14 +2,19 @@
 
 Shape::
 
-    devices (AsyncExitStack, opened in order pose, rgbd, imu, actuator; closed in reverse)
+    recorder, telemetry + cmd queryable, devices (AsyncExitStack, devices opened in order pose, rgbd, imu,
+    actuator; everything closed in reverse), then the real-time setup (driftd/realtime.py, real time only)
     TaskGroup:
-      ingest_pose / ingest_rgbd (frames -> anchor fixes) / ingest_imu / ingest_feedback  -> MeasurementQueue
-      estimator   (drains the queue at the fusion horizon into the EKF core)
+      ingest_pose / ingest_rgbd (frames -> anchor fixes) / ingest_imu / ingest_feedback  -> Pipeline.push
+      estimator   (Pipeline.fuse_due at the fusion horizon: the pipeline's queue into the EKF core)
       control     (100 Hz absolute deadlines: estimate -> supervisor/controller -> actuator)
-      truth       (simulation only: truth at 120 Hz for the summary and the recorder)
-      status      (periodic status line / log summary / sd_notify)
+      status      (periodic status line, 1 Hz diag)
       stopper     (duration limit)
+      one task per observer with a ``run`` (telemetry publisher, recorder writer)
+
+The taps are observers (driftd/observers.py): telemetry, recorder, the simulation's summary, systemd and the tests'
+hooks are told of every push, fusion, frame, tick, operator command, diag, status line and the stop through
+per-hook lists; operator commands reach the pipeline through :meth:`Daemon.command` only.
 
 Every end goes through the same path: the stop event is set (SIGTERM/SIGINT, ``--duration``, a fatal task error),
 all tasks are cancelled, the actuator is sent neutral (brake when the controller had latched a fault), then the
@@ -146,9 +151,11 @@ class Daemon:
             try:
                 await self._run_tasks()
             finally:
-                for on_stop in self._taps.on_stop:
-                    on_stop(self.stop_reason)
-                await self._final_command()
+                try:
+                    for on_stop in self._taps.on_stop:  # systemd's STOPPING=1 first
+                        on_stop(self.stop_reason)
+                finally:  # an observer that raises must not cost the car its last command
+                    await self._final_command()
         summary = self.summary()
         wall_ns = perf_ns() - wall0
         summary["wall_s"] = round(wall_ns / 1e9, 3)

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from driftd.config import load
-from driftd.observers import TickHook
+from driftd.observers import Observer, TickHook
 from driftd.runtime import Daemon
 from hal import registry
 from hal.clock import VirtualClock, run
@@ -29,6 +29,28 @@ def test_a_task_that_raises_stops_the_daemon_with_neutral_last(boom):
     assert any(c.wheel_speed_rad_s > 0 for c in history)  # it was driving when the bug hit
     assert history[-1].is_safe and history[-1].steering_rad == 0.0
     assert daemon.clock.now_ns() - daemon.t_start_ns < 3 * 10**9  # it stopped at the bug, not at the duration
+
+
+class _BadObserver(Observer):
+    """A tap with a bug in each end-of-run hook it sees: a tick in the drift and the stop."""
+
+    def on_tick(self, step, missed):
+        if step.mode == "drift":
+            raise RuntimeError("observer bug at a tick")
+
+    def on_stop(self, reason):
+        raise RuntimeError("observer bug at the stop")
+
+
+def test_an_observer_that_raises_ends_the_run_with_neutral_last():
+    cfg = load(None, {"telemetry": {"enabled": False}})
+    daemon = Daemon(cfg, VirtualClock(), seed=1, duration_s=10.0, observers=[_BadObserver()])
+    with pytest.raises(BaseException) as exc:
+        run(daemon.run(), daemon.clock)
+    assert "observer bug at the stop" in repr(exc.value)  # raised from the exit path, after the final command
+    history = [cmd for _, cmd in daemon.devices["actuator"].history]
+    assert any(c.wheel_speed_rad_s > 0 for c in history)  # it was driving when the bug hit
+    assert history[-1].is_safe and history[-1] == daemon.last_command  # the tick before it was driving
 
 
 def test_actuator_link_loss_goes_to_neutral_and_the_run_ends_safe():
