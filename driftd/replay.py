@@ -131,10 +131,10 @@ class Replayer:
                 if not isinstance(args, dict):
                     raise rs.FieldError(f"{topic}: args must be an object")
                 res = p.command(str(m.get("verb")), t, args)
-                got = {"ok": bool(res.ok), "mode": str(res.mode), "reason": str(res.reason)}
-                want = {k: m.get(k) for k in got}
-                if compare and got != want:
-                    return Mismatch(seq, (t - t0) / NS, topic, _diff(want, got) or "")
+                answer: dict[str, Any] = {"ok": bool(res.ok), "mode": str(res.mode), "reason": str(res.reason)}
+                recorded_answer = {k: m.get(k) for k in answer}
+                if compare and answer != recorded_answer:
+                    return Mismatch(seq, (t - t0) / NS, topic, _diff(recorded_answer, answer) or "")
                 self.compared += 1
         return None
 
