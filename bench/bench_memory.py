@@ -29,8 +29,8 @@ import numpy as np
 from driftd.config import load
 from driftd.runtime import Daemon
 from hal.clock import MonotonicClock, run
+from hal.units import NS_PER_S
 
-NS = 1_000_000_000
 MCL_CURRENT, MCL_FUTURE = 1, 2
 
 
@@ -103,16 +103,16 @@ async def measure(daemon: Daemon, interval_s: float, samples: list[tuple[float, 
     async def sampler() -> None:
         k = 0
         while True:
-            samples.append(((clock.now_ns() - t0) / NS, vm_rss_kb()))
+            samples.append(((clock.now_ns() - t0) / NS_PER_S, vm_rss_kb()))
             k += 1
-            await clock.sleep_until(t0 + int(k * interval_s * NS))
+            await clock.sleep_until(t0 + int(k * interval_s * NS_PER_S))
 
     task = asyncio.get_running_loop().create_task(sampler())
     try:
         summary = await daemon.run()
     finally:
         task.cancel()
-    samples.append(((clock.now_ns() - t0) / NS, vm_rss_kb()))
+    samples.append(((clock.now_ns() - t0) / NS_PER_S, vm_rss_kb()))
     return summary
 
 
@@ -161,16 +161,16 @@ def main() -> None:
     if args.tolerant:
         over["controller"] = {"supervisor": {"position_lost_s": 1.0, "max_consecutive_misses": 1000}}
     cfg = load(None, over)
-    daemon = Daemon(cfg, MonotonicClock(spin_ns=int(cfg.loop.spin_s * NS)), seed=args.seed,
+    daemon = Daemon(cfg, MonotonicClock(spin_ns=int(cfg.loop.spin_s * NS_PER_S)), seed=args.seed,
                     duration_s=args.seconds)
     samples: list[tuple[float, int]] = []
     steal0, wall0 = steal_ticks(args.cpu), time.monotonic_ns()
     summary = run(measure(daemon, args.interval, samples), daemon.clock)
-    wall_s = (time.monotonic_ns() - wall0) / NS
+    wall_s = (time.monotonic_ns() - wall0) / NS_PER_S
     steal_s = (steal_ticks(args.cpu) - steal0) / os.sysconf("SC_CLK_TCK")
     proc, ctl = summary["process"], summary["control"]
     cpu_s = proc["cpu_user_s"] + proc["cpu_system_s"]
-    sim_s = meter.cpu_ns / NS
+    sim_s = meter.cpu_ns / NS_PER_S
     out = {"bench": "memory", "utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()), "seconds": args.seconds,
            "cpu": args.cpu, "fifo": args.fifo, "mlock": args.mlock, "tolerant": args.tolerant,
            **rss_figures(samples, args.warmup_s),

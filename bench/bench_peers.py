@@ -10,7 +10,7 @@ the centroid and the mean distance; plain and with a Huber loss at 2.5 cm). Data
 points in turn (so the machine's load hits them all alike); figures are medians over the trials: cost per fit,
 radius error |r - 1|, centre error; cost also as a ratio to ``resilient_fit`` in the same run.
 
-Telemetry: msgpack encoding (``driftd.telemetry.encode``) of one message of each kind (state, diag, event, anchor,
+Telemetry: msgpack encoding (``driftd.bus.telemetry.encode``) of one message of each kind (state, diag, event, anchor,
 built by the real builders from a short virtual-time daemon run) against ``json.dumps(...).encode()`` of the same
 dict, best of several rounds, and the payload sizes; also the cost of building the dict (``state_message`` runs on
 the control tick, the encoding in the publisher task).
@@ -176,9 +176,9 @@ def circle_bench(trials: int, seed: int) -> list[dict[str, Any]]:
 
 def telemetry_messages() -> dict[str, Callable[[], dict[str, Any]]]:
     """A builder call for each message kind (it returns a real body), from a 4 s virtual-time daemon run."""
+    from driftd.bus.telemetry import anchor_message, event_message, state_message
     from driftd.config import load
     from driftd.runtime import Daemon
-    from driftd.telemetry import anchor_message, event_message, state_message
     from hal.clock import VirtualClock, run
     from hal.samples import RgbdFrame
     from hal.sim.render import BarrelRenderer
@@ -202,7 +202,7 @@ def telemetry_messages() -> dict[str, Callable[[], dict[str, Any]]]:
 
 
 def telemetry_bench(rounds: int = 5, reps: int = 5000) -> list[dict[str, Any]]:
-    from driftd.telemetry import SCHEMA, encode
+    from driftd.bus.telemetry import SCHEMA, encode
 
     rows = []
     for topic, build in telemetry_messages().items():

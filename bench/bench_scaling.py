@@ -41,12 +41,12 @@ from driftd.estimation.circle import RadiusEstimator
 from driftd.pipeline import Pipeline
 from hal.clock import VirtualClock, perf_ns, run
 from hal.samples import AnchorFix
+from hal.units import NS_PER_S
 
 WINDOWS = (50, 100, 150, 300, 600, 1000)
 ANCHORS = (1, 2, 4, 8)
 CARS = (1, 2, 4, 8)
 RING_M = 1.8
-NS = 1_000_000_000
 
 
 def _pct(values: list[int], q: float) -> float:
@@ -224,8 +224,8 @@ def cars_run(n: int, seconds: float, render: bool) -> float:
             r.render_car(s.x_m, s.y_m, s.psi_rad, worlds[i].anchors)  # builds its noise pools, as open() would
             renderers.append(r)
     eq = worlds[0].equilibrium
-    cmd_ns, frame_ns = 10_000_000, round(NS / 60)
-    end = round(seconds * NS)
+    cmd_ns, frame_ns = 10_000_000, round(NS_PER_S / 60)
+    end = round(seconds * NS_PER_S)
     next_frame = frame_ns
     t0 = time.process_time()
     for k in range(1, end // cmd_ns + 1):

@@ -29,8 +29,7 @@ from hal.mock.truth import TruthRecorder
 from hal.samples import ActuatorCommand
 from hal.sim.faults import FaultSchedule
 from hal.sim.world import SimWorld, WorldParams
-
-NS = 1_000_000_000
+from hal.units import NS_PER_S
 
 
 def physics_only(seconds: float, dt_s: float) -> tuple[float, float]:
@@ -64,7 +63,7 @@ def full(seconds: float, dt_s: float, camera: bool = False) -> tuple[float, dict
             devices.append(rgbd)
         for dev in devices:
             await dev.open()
-        end = world.t0_ns + round(seconds * NS)
+        end = world.t0_ns + round(seconds * NS_PER_S)
 
         async def consume(name: str, stream) -> None:  # type: ignore[no-untyped-def]
             n = 0

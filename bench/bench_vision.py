@@ -17,7 +17,7 @@ import time
 import cv2
 import numpy as np
 
-from driftd.estimation.anchor import AnchorDetector, DetectorParams
+from driftd.perception.anchor import AnchorDetector, DetectorParams
 from hal.samples import RgbdFrame
 from hal.sim.render import BarrelRenderer, Cylinder, RenderParams
 

@@ -48,8 +48,8 @@ from driftd.config import load
 from driftd.observers import TickHook
 from driftd.runtime import Daemon
 from hal.clock import VirtualClock, run
+from hal.units import NS_PER_S
 
-NS = 1_000_000_000
 PLAIN_KASA_1S = {"radius_window_s": 1.0, "radius_lam_m2": 1e9, "radius_tukey_cut": 0.0}
 MODELS: dict[str, dict[str, Any]] = {
     "default": {},
@@ -103,7 +103,7 @@ def _merge(a: dict[str, Any], b: dict[str, Any]) -> dict[str, Any]:
 
 
 def _t(daemon: Daemon, t_ns: int) -> float:
-    return (t_ns - daemon.t_start_ns) / NS
+    return (t_ns - daemon.t_start_ns) / NS_PER_S
 
 
 # ------------------------------------------------------------------------------------------------ scenarios
@@ -199,7 +199,7 @@ GROUPS = (  # (group, substrings of "file:function"), first match wins
                                                   "<findContours>", "<add>", "<subtract>", "<boundingRect>",
                                                   "<contourArea>", "<fillPoly>", "<GaussianBlur>", "<randn>",
                                                   "<multiply>", "<remap>", "cv2")),
-    ("detection (estimation/anchor)", ("estimation/anchor",)),
+    ("detection (perception/anchor)", ("perception/anchor",)),
     ("EKF + radius + sideslip (driftd/estimation)", ("driftd/estimation",)),
     ("physics (hal/vehicle, hal/sim/world)", ("hal/vehicle", "hal/sim/world")),
     ("other sensor mocks (hal/mock)", ("hal/mock",)),

@@ -12,7 +12,7 @@ daemon fuses, in the same order: ZED-only (``use_anchor = False``: the anchor fi
 D435i-only (``use_zed = False``). The shadows do not drive anything, so all three estimates are compared with
 truth on the same trajectory. Errors are evaluated at every control tick from ``run.settle_s`` (10 s) after the
 drift began to the end of the run, as in the run summary: position error |p_est - p_true|, radius error
-|dist(p_est, centre) - dist(p_true, centre)|, sideslip error |wrap(beta_est - beta_true)|; medians.
+|dist(p_est, centre) - dist(p_true, centre)|, sideslip error |wrap_angle(beta_est - beta_true)|; medians.
 
 Scenarios:
 - ``clean``: default config, 60 s (50 s of steady drift), seeds 1-5.
@@ -43,10 +43,9 @@ from driftd.config import load
 from driftd.estimation.core import EstimatorCore
 from driftd.observers import TickHook
 from driftd.pipeline import Pipeline
-from driftd.summary import wrap
 from hal.clock import VirtualClock, run
+from hal.units import NS_PER_S, wrap_angle
 
-NS = 1_000_000_000
 SHADOWS = {"zed_only": {"use_anchor": False}, "d435i_only": {"use_zed": False}}
 ESTIMATES = ("fused", *SHADOWS)
 
@@ -96,7 +95,7 @@ def run_daemon(overrides: dict[str, Any], seed: int, duration_s: float) -> Run:
     with _shadowed():
         daemon = runtime.Daemon(cfg, VirtualClock(), seed=seed, duration_s=duration_s)
         rows: list[tuple[float, ...]] = []
-        settle_ns = int(cfg.run.settle_s * NS)
+        settle_ns = int(cfg.run.settle_s * NS_PER_S)
 
         drift_since: list[int] = []  # the first tick in the drift mode (the summary's evaluation window)
 
@@ -109,13 +108,14 @@ def run_daemon(overrides: dict[str, Any], seed: int, duration_s: float) -> Run:
             cx, cy, _, _ = p.reference()
             tr = daemon.world.truth_at(step.t_ns)
             d_true = math.hypot(tr.x_m - cx, tr.y_m - cy)
-            row = [(step.t_ns - drift_since[0] - settle_ns) / NS]
+            row = [(step.t_ns - drift_since[0] - settle_ns) / NS_PER_S]
             for est in (step.estimate, *(c.estimate(step.t_ns) for c in p.shadows.values())):
                 if est is None or not est.valid:
                     row += [math.nan] * 3
                     continue
                 row += [math.hypot(est.x_m - tr.x_m, est.y_m - tr.y_m),
-                        abs(math.hypot(est.x_m - cx, est.y_m - cy) - d_true), abs(wrap(est.beta_rad - tr.beta_rad))]
+                        abs(math.hypot(est.x_m - cx, est.y_m - cy) - d_true),
+                        abs(wrap_angle(est.beta_rad - tr.beta_rad))]
             rows.append(tuple(row))
 
         daemon.observers.append(TickHook(hook))

@@ -32,15 +32,15 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from driftd import recschema as rs  # noqa: E402
-from driftd.commands import decode_reply, encode_request  # noqa: E402
+from driftd.bus.commands import decode_reply, encode_request  # noqa: E402
+from driftd.bus.telemetry import RECONNECT_RETRY  # noqa: E402
 from driftd.config import load  # noqa: E402
 from driftd.observers import TickHook  # noqa: E402
+from driftd.recording import schema as rs  # noqa: E402
 from driftd.runtime import Daemon  # noqa: E402
-from driftd.telemetry import RECONNECT_RETRY  # noqa: E402
 from hal.clock import MonotonicClock, perf_ns, run  # noqa: E402
+from hal.units import NS_PER_S  # noqa: E402
 
-NS = 1_000_000_000
 # (source, kind, magnitude): every kind of hal/sim/faults.py once per rotation.
 ROTATION = (("zed", "dropout", 0.0), ("d435i", "dropout", 0.0), ("gyro", "nonfinite", 0.0),
             ("wheel", "link_loss", 0.0), ("zed", "tracking_loss", 0.0), ("heading", "stuck", 0.0),
@@ -156,7 +156,7 @@ class Soak:
         self.faults = schedule(args.minutes, args.period, args.fault_s, args.first)
         cfg = load(None, {"telemetry": {"listen": [self.endpoint]}, "faults": self.faults,
                           "commands": {"allow_unauthenticated": False, "key_file": str(self.key_path)}})
-        self.clock = MonotonicClock(spin_ns=int(cfg.loop.spin_s * NS))
+        self.clock = MonotonicClock(spin_ns=int(cfg.loop.spin_s * NS_PER_S))
         self.daemon = Daemon(cfg, self.clock, seed=args.seed, duration_s=args.minutes * 60.0, record=str(self.record))
         self.daemon.observers.append(TickHook(self._hook))
         self.started = threading.Event()
@@ -172,15 +172,15 @@ class Soak:
     def _hook(self, step: Any) -> None:
         self.ticks += 1
         if not self.started.is_set():
-            self.t0_s = self.daemon.t_start_ns / NS  # MonotonicClock is time.monotonic_ns
+            self.t0_s = self.daemon.t_start_ns / NS_PER_S  # MonotonicClock is time.monotonic_ns
             self.started.set()
         if step.mode != self.mode:
             self.mode, self.reason = step.mode, step.reason
-            self.mode_since_s = (step.t_ns - self.daemon.t_start_ns) / NS
-            self.modes.append((round((step.t_ns - self.daemon.t_start_ns) / NS, 3), step.mode, step.reason))
+            self.mode_since_s = (step.t_ns - self.daemon.t_start_ns) / NS_PER_S
+            self.modes.append((round((step.t_ns - self.daemon.t_start_ns) / NS_PER_S, 3), step.mode, step.reason))
         if step.t_ns >= self._next_rss_ns:
-            self.rss.append((round((step.t_ns - self.daemon.t_start_ns) / NS, 1), round(rss_mb(), 1)))
-            self._next_rss_ns = step.t_ns + 10 * NS
+            self.rss.append((round((step.t_ns - self.daemon.t_start_ns) / NS_PER_S, 1), round(rss_mb(), 1)))
+            self._next_rss_ns = step.t_ns + 10 * NS_PER_S
 
     def reference_if_outside(self) -> dict[str, float]:
         """When the car rests more than 2 radii from the centre: a circle of the same radius through the car (to its
@@ -230,7 +230,7 @@ class Soak:
         finally:
             op.done.set()
             op.join(10)
-        wall_s = (perf_ns() - wall0) / NS
+        wall_s = (perf_ns() - wall0) / NS_PER_S
         self.trips_outside = self.outcomes()
         return self.report(summary, wall_s, op)
 

@@ -21,13 +21,15 @@ from driftd.config import ConfigError, DaemonConfig, load
 # Sub-commands that live with their component, imported only when used: "name": ("module:function", help).
 TOOLS: dict[str, tuple[str, str]] = {
     "vesc-emulator": ("drivers.vesc.emulator:main", "an emulated VESC on a pty or CAN bus (bench and tests)"),
-    "calibrate": ("driftd.estimation.calibrate:main", "fit k1', k2 and the depth correspondence from detections"),
+    "calibrate": ("driftd.perception.calibrate:main", "fit k1', k2 and the depth correspondence from detections"),
     "config-doc": ("driftd.configdoc:main", "print the configuration reference (every key, default, bounds)"),
-    "cmd": ("driftd.cmdclient:main", "send a command (arm, start, estop, set_reference ...) to a car"),
-    "router": ("driftd.router:main", "a Zenoh router where cars and dashboards meet (default tcp/127.0.0.1:7448)"),
-    "watch": ("driftd.watch:main", "a live terminal dashboard of every car on the bus"),
-    "replay": ("driftd.replay:main", "replay a recording through a fresh pipeline: exit 0 same outputs, 1 differs"),
-    "report": ("driftd.report:main", "the paper-style figures (trajectory, error boxes, time series) of a recording"),
+    "cmd": ("driftd.bus.cmdclient:main", "send a command (arm, start, estop, set_reference ...) to a car"),
+    "router": ("driftd.bus.router:main", "a Zenoh router where cars and dashboards meet (default tcp/127.0.0.1:7448)"),
+    "watch": ("driftd.bus.watch:main", "a live terminal dashboard of every car on the bus"),
+    "replay": ("driftd.recording.replay:main",
+               "replay a recording through a fresh pipeline: exit 0 same outputs, 1 differs"),
+    "report": ("driftd.recording.report:main",
+               "the paper-style figures (trajectory, error boxes, time series) of a recording"),
 }
 
 

@@ -14,7 +14,7 @@ Layout of a file (every table optional; defaults are the simulated car's)::
     [vehicle]      the car the daemon believes: see hal.vehicle.description.VehicleDescription
     [[anchors]]    the anchors: see hal.anchors.AnchorSpec
     [estimator]    see driftd.estimation.core.EstimatorParams
-    [detector]     see driftd.estimation.anchor.DetectorParams
+    [detector]     see driftd.perception.anchor.DetectorParams
     [controller]   see driftd.control.controller.ControllerParams
     [telemetry]    enabled, mode, listen, connect, multicast_scouting
     [commands]     allow_unauthenticated, key_file
@@ -132,7 +132,7 @@ class DeviceConfig:
 COMPONENT_SECTIONS: dict[str, str] = {
     "queue": "driftd.queue:QueueParams",
     "estimator": "driftd.estimation.core:EstimatorParams",
-    "detector": "driftd.estimation.anchor:DetectorParams",
+    "detector": "driftd.perception.anchor:DetectorParams",
     "controller": "driftd.control.controller:ControllerParams",
     "sim": "hal.sim.world:WorldParams",
 }

@@ -10,24 +10,20 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-import numpy as np
-
 from driftd import logs
 from driftd.config import DaemonConfig
 from driftd.control.controller import ControlOutput, DriftController
 from driftd.control.modes import CommandResult, Mode
-from driftd.estimation.anchor import AnchorDetector, to_anchor_fix
 from driftd.estimation.core import EstimatorCore
 from driftd.estimation.estimate import Estimate
+from driftd.perception.anchor import AnchorDetector, to_anchor_fix
+from driftd.perception.frozen import FrozenFrameCheck
 from driftd.queue import MeasurementQueue
 from hal.samples import ActuatorCommand, AnchorFix, RgbdFrame
 
 # Estimator ignore reasons that mean "this sample was bad" (counted as rejected in the summary); the others
 # (not initialised yet, not modelled, disabled) say nothing about the sample.
 _BAD_DATA = frozenset({"non_finite", "tracking_lost", "bad_time", "out_of_order", "unknown_anchor"})
-# A frame is compared with the one before on every FINGERPRINT_STRIDE-th byte of its colour image (~9,600 bytes of a
-# 640x480 BGR frame, a few microseconds): sensor noise makes two real frames differ in nearly all of them.
-FINGERPRINT_STRIDE = 97
 
 
 @dataclass(frozen=True, slots=True)
@@ -73,48 +69,20 @@ class Pipeline:
         self.last_output: ControlOutput | None = None
         self.frames = 0
         self.detections = 0
-        self.frozen_frames = 0  # frames that repeated the previous image (no fixes taken from them)
-        self._fingerprint: np.ndarray | None = None
-        self._frame_number: int | None = None
-        self.frozen_since_ns: int | None = None  # t_recv_ns of the first frame of the latest frozen run
-        self._frozen_run = 0
+        self.frozen = FrozenFrameCheck(self.log)  # frames that repeat the previous one give no fixes
         self._faults: list[str] = []
 
     # -------------------------------------------------------------------------------------------- estimation
 
     def detect_fixes(self, frame: RgbdFrame) -> list[AnchorFix]:
-        """Every plausible anchor in the frame as an unassociated fix (the estimator associates and gates).
-
-        A frame that repeats the previous one (the same ``frame_number``, or a colour image identical to the byte on
-        a fingerprint) is a replay (a stuck camera, or a driver handing out its last buffer again), not a new view:
-        it gives no fixes and counts in ``frozen_frames``. Its fixes would say "the anchor has not moved" with a
-        fresh time stamp; in a steady circle around the anchor that is nearly what a real fix says, so the gate let
-        most of them in and the estimate walked off with them (tests/faults: up to 19 cm, then the true fixes
-        rejected for seconds). A noise-free simulated camera at rest would look frozen: the mock's noise stays on."""
+        """Every plausible anchor in the frame as an unassociated fix (the estimator associates and gates). A frame
+        that repeats the previous one gives none (driftd/perception/frozen.py says why)."""
         self.frames += 1
-        if self._frozen(frame):
-            self.frozen_frames += 1
+        if self.frozen.is_frozen(frame):
             return []
         fixes = [to_anchor_fix(d, frame) for d in self.detector.detect(frame)]
         self.detections += len(fixes)
         return fixes
-
-    def _frozen(self, frame: RgbdFrame) -> bool:
-        img = frame.color_bgr
-        if not isinstance(img, np.ndarray) or img.size == 0:
-            return False  # the detector says what is wrong with it
-        fp = img.reshape(-1)[::FINGERPRINT_STRIDE].copy()  # a copy: a driver may reuse its buffer
-        prev, self._fingerprint = self._fingerprint, fp
-        number, self._frame_number = self._frame_number, frame.frame_number
-        frozen = (number is not None and number == frame.frame_number) or (
-            prev is not None and prev.shape == fp.shape and bool(np.array_equal(prev, fp)))
-        if frozen and self._frozen_run == 0:
-            self.frozen_since_ns = frame.t_recv_ns
-            self.log.warning("d435i_frame_frozen", t_ns=frame.t_ns, frame_number=frame.frame_number)
-        elif not frozen and self._frozen_run:
-            self.log.info("d435i_frame_live_again", t_ns=frame.t_ns, frozen_frames=self._frozen_run)
-        self._frozen_run = self._frozen_run + 1 if frozen else 0
-        return frozen
 
     def push(self, sample: Any, now_ns: int) -> str | None:
         """A measurement into the queue at host time ``now_ns``: None when queued, else why it was refused."""

@@ -33,14 +33,14 @@ from collections.abc import AsyncIterator, Callable, Sequence
 from typing import Any
 
 from driftd import logs, realtime
-from driftd.commands import CommandServer
+from driftd.bus.commands import CommandServer
+from driftd.bus.telemetry import TelemetryBus, TelemetryTap
 from driftd.config import DaemonConfig
 from driftd.control.modes import CommandResult
 from driftd.observers import Observer, Taps, bind
 from driftd.pipeline import Pipeline
 from driftd.sdnotify import Notifier, SystemdTap
 from driftd.summary import SummaryCollector, SummaryTap, empty
-from driftd.telemetry import TelemetryBus, TelemetryTap
 from driftd.timing import Histogram, Ticker
 from hal import registry
 from hal.clock import Clock, perf_ns
@@ -48,13 +48,13 @@ from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError, HalError
 from hal.samples import ROLE_SOURCES, ActuatorCommand
 from hal.sim.faults import FaultSchedule
+from hal.units import NS_PER_S
 
 if sys.version_info >= (3, 11):
     from asyncio import TaskGroup
 else:  # pragma: no cover
     from taskgroup import TaskGroup
 
-NS = 1_000_000_000
 
 
 class StartupError(RuntimeError):
@@ -72,7 +72,7 @@ class Daemon:
                  status: Callable[[str], None] | None = None, notifier: Notifier | None = None,
                  record: str | None = None, observers: Sequence[Observer] = ()) -> None:
         self.cfg = cfg
-        self.record_path = record  # MCAP flight recording (driftd/recorder.py); None: off
+        self.record_path = record  # MCAP flight recording (driftd/recording/recorder.py); None: off
         self.clock = clock
         self.seed = seed
         self.duration_s = duration_s
@@ -91,7 +91,7 @@ class Daemon:
         self.tick_compute = Histogram()
         # t_recv_ns of the newest (by t_ns) measurement fused so far, and per command its age when the send returned
         # (the queue's fusion horizon is most of it: a sample is fused once older than now - horizon_s).
-        self.sensor_to_command = Histogram(bin_ns=10_000, max_ns=NS)
+        self.sensor_to_command = Histogram(bin_ns=10_000, max_ns=NS_PER_S)
         self._newest_fused_recv_ns = 0
         self._detect_executor: Any = None  # real time only: frame detection off the loop (driftd/realtime.py)
         self.ticker: Ticker | None = None
@@ -137,9 +137,9 @@ class Daemon:
                 taps.insert(0, self._open_telemetry(stack))
             await self._open_devices(stack)
             if self.world is not None:
-                taps.append(SummaryTap(self.collector, self.world.truth_at, int(self.cfg.run.settle_s * NS)))
+                taps.append(SummaryTap(self.collector, self.world.truth_at, int(self.cfg.run.settle_s * NS_PER_S)))
             taps.append(SystemdTap(self.notifier, t_start_ns=self.t_start_ns, log=self.log,
-                                   max_stall_ns=int(5 * self.cfg.loop.period_s * NS)))
+                                   max_stall_ns=int(5 * self.cfg.loop.period_s * NS_PER_S)))
             self._taps = bind([*taps, *self.observers])
             if not self.clock.virtual:
                 self._detect_executor = realtime.setup(self.cfg.loop, self.log)
@@ -185,7 +185,7 @@ class Daemon:
                 t.cancel()
 
     def _open_recorder(self, stack: contextlib.AsyncExitStack, path: str) -> Observer:
-        from driftd.recorder import Recorder
+        from driftd.recording.recorder import Recorder
 
         rec = Recorder(path)
         truth = None
@@ -258,7 +258,7 @@ class Daemon:
     # ------------------------------------------------------------------------------------------------ tasks
 
     async def _stopper(self, duration_s: float) -> None:
-        await self.clock.sleep_until(self.t_start_ns + int(duration_s * NS))
+        await self.clock.sleep_until(self.t_start_ns + int(duration_s * NS_PER_S))
         self.request_stop("duration")
 
     def _push(self, sample: Any) -> None:
@@ -316,7 +316,7 @@ class Daemon:
             # Wake on a new sample or when the oldest one comes due. A timer that sets the event, not
             # asyncio.wait_for: on 3.11 wait_for can swallow a cancellation that races its time-out, which left
             # this task waiting forever at shutdown (and the daemon hung after SIGTERM).
-            timer = None if due is None else loop.call_at(due / NS, self._pushed.set)
+            timer = None if due is None else loop.call_at(due / NS_PER_S, self._pushed.set)
             try:
                 await self._pushed.wait()
             finally:
@@ -327,7 +327,7 @@ class Daemon:
         assert self.pipeline is not None
         control = self.pipeline.control
         on_step, on_tick = self._taps.on_step, self._taps.on_tick
-        self.ticker = ticker = Ticker(self.clock, int(self.cfg.loop.period_s * NS))
+        self.ticker = ticker = Ticker(self.clock, int(self.cfg.loop.period_s * NS_PER_S))
         actuator = self.devices["actuator"]
         while True:
             tick = await ticker.next()
@@ -359,14 +359,14 @@ class Daemon:
             self.link_ok = False
 
     async def _status(self) -> None:
-        interval_ns = int(self.cfg.run.status_interval_s * NS)
+        interval_ns = int(self.cfg.run.status_interval_s * NS_PER_S)
         on_diag, on_status = self._taps.on_diag, self._taps.on_status
         k = 1
         while True:
             await self.clock.sleep_until(self.t_start_ns + k * interval_ns)
             k += 1
             line = self.status_line()
-            if (k - 1) * interval_ns % NS < interval_ns and on_diag:  # once a second, when someone listens
+            if (k - 1) * interval_ns % NS_PER_S < interval_ns and on_diag:  # once a second, when someone listens
                 diag = self.diag()
                 now = self.clock.now_ns()
                 for tap in on_diag:
@@ -379,7 +379,7 @@ class Daemon:
     def status_line(self) -> str:
         assert self.pipeline is not None
         p = self.pipeline
-        t = (self.clock.now_ns() - self.t_start_ns) / NS
+        t = (self.clock.now_ns() - self.t_start_ns) / NS_PER_S
         est = p.last_estimate
         beta = f"{est.beta_rad:+.3f}" if est is not None and est.valid else "  -   "
         r = f"{est.radius_m:.3f}" if est is not None and math.isfinite(est.radius_m) else "  -  "
@@ -411,7 +411,7 @@ class Daemon:
     def summary(self) -> dict[str, Any]:
         s = empty()
         now = self.clock.now_ns()
-        s["sim_duration_s"] = round((now - self.t_start_ns) / NS, 3)
+        s["sim_duration_s"] = round((now - self.t_start_ns) / NS_PER_S, 3)
         s["seed"] = self.seed
         p = self.pipeline
         if p is not None:
@@ -446,7 +446,7 @@ def process_block(ru0: resource.struct_rusage, ru1: resource.struct_rusage, wall
     user = ru1.ru_utime - ru0.ru_utime
     system = ru1.ru_stime - ru0.ru_stime
     return {"cpu_user_s": round(user, 3), "cpu_system_s": round(system, 3),
-            "cpu_share": round((user + system) / (wall_ns / NS), 4) if wall_ns > 0 else None,
+            "cpu_share": round((user + system) / (wall_ns / NS_PER_S), 4) if wall_ns > 0 else None,
             "rss_peak_mb": round(ru1.ru_maxrss / 1024.0, 1)}
 
 

@@ -44,10 +44,10 @@ from typing import Any
 import structlog
 
 from driftd.observers import Observer
+from hal.units import NS_PER_US
 
 log = structlog.get_logger(__name__)
 
-NS_PER_USEC = 1_000
 
 
 def _socket_address(raw: str) -> str | None:
@@ -112,7 +112,7 @@ class Notifier:
         None when there is no socket, no watchdog, or ``$WATCHDOG_PID`` names another process."""
         if not self.enabled or self.watchdog_usec is None or not self._watchdog_is_ours:
             return None
-        return self.watchdog_usec * NS_PER_USEC // 2
+        return self.watchdog_usec * NS_PER_US // 2
 
     def ready(self, status: str | None = None) -> bool:
         """READY=1 (optionally with a STATUS= line): start-up is complete; systemd starts the watchdog now."""

@@ -43,19 +43,12 @@ import numpy as np
 
 from driftd.estimation.circle import kasa_fit
 from driftd.observers import Observer
+from hal.units import wrap_angle
 
 SCHEMA = 1
 CONTROL_KEYS = ("rate_hz", "period_error_p99_ms", "deadline_misses", "tick_compute_p50_ms", "tick_compute_p99_ms",
                 "sensor_to_command_p50_ms", "sensor_to_command_p99_ms")
 PROCESS_KEYS = ("cpu_user_s", "cpu_system_s", "cpu_share", "rss_peak_mb")
-
-
-def wrap(a: float) -> float:
-    """Angle to (-pi, pi]."""
-    w = math.fmod(a + math.pi, 2.0 * math.pi)
-    if w <= 0.0:
-        w += 2.0 * math.pi
-    return w - math.pi
 
 
 # Columns of the evaluation window's table (one row per control tick).
@@ -93,7 +86,7 @@ class SummaryCollector:
     def add(self, t_ns: int, truth: Any, estimate: Any) -> None:
         angle = math.atan2(truth.y_m - self.centre_y_m, truth.x_m - self.centre_x_m)
         if self._last_angle is not None:
-            self._turned_rad += wrap(angle - self._last_angle)
+            self._turned_rad += wrap_angle(angle - self._last_angle)
         self._last_angle = angle
         self._seen += 1
         if (self._seen - 1) % self._stride:

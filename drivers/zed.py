@@ -42,8 +42,8 @@ from hal.feed import LatestFeed
 from hal.params import param
 from hal.roles import Health, HealthState
 from hal.samples import PoseSample
+from hal.units import NS_PER_S
 
-NS_PER_S = 1_000_000_000
 SDK_HINT = ("install the ZED SDK (it needs CUDA; on a Jetson the JetPack build), then its Python API with "
             "`python3 /usr/local/zed/get_python_api.py` into this interpreter; the PyPI package named pyzed is "
             "unrelated")

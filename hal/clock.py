@@ -23,9 +23,10 @@ import time
 from collections.abc import Coroutine
 from typing import Any, Protocol, TypeVar, runtime_checkable
 
+from hal.units import NS_PER_S
+
 T = TypeVar("T")
 
-NS_PER_S = 1_000_000_000
 
 
 @runtime_checkable

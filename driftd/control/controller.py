@@ -26,11 +26,12 @@ from typing import Any
 from driftd.control.entry import EntryManeuver, EntryParams
 from driftd.control.modes import MOVING, CommandResult, Mode, ModeEvent
 from driftd.control.pid import Pid, PidParams
-from driftd.control.planner import CirclePlanner, Plan, PlannerParams, Reference, wrap_angle
+from driftd.control.planner import CirclePlanner, Plan, PlannerParams, Reference
 from driftd.control.supervisor import Observation, Supervisor, SupervisorParams
 from driftd.estimation.estimate import Estimate
 from hal.params import param
 from hal.samples import ActuatorCommand
+from hal.units import wrap_angle
 
 NS_PER_S = 1_000_000_000
 

@@ -22,16 +22,9 @@ import math
 from dataclasses import dataclass, replace
 
 from hal.params import param
+from hal.units import wrap_angle
 
 DIRECTIONS = ("ccw", "cw")
-
-
-def wrap_angle(a: float) -> float:
-    """``a`` wrapped to (-pi, pi]."""
-    w = math.fmod(a + math.pi, 2.0 * math.pi)
-    if w <= 0.0:
-        w += 2.0 * math.pi
-    return w - math.pi
 
 
 @dataclass(frozen=True, slots=True)

@@ -36,7 +36,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from drivers.imu.rvc import RvcFrame, RvcParser
-from drivers.imu.yawrate import YawRateDifferencer, wrap_angle
+from drivers.imu.yawrate import YawRateDifferencer
 from drivers.serialport import close_port, describe_received, open_port, read_port
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError
@@ -44,8 +44,8 @@ from hal.feed import LatestFeed
 from hal.params import param
 from hal.roles import Health, HealthState
 from hal.samples import GyroSample, HeadingSample, ImuSample
+from hal.units import NS_PER_S, wrap_angle
 
-NS_PER_S = 1_000_000_000
 QUEUE_LEN = 256
 
 

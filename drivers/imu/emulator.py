@@ -16,7 +16,8 @@ import tty
 from collections.abc import Callable
 
 from drivers.imu.rvc import encode_frame
-from hal.clock import NS_PER_S, Clock, MonotonicClock
+from hal.clock import Clock, MonotonicClock
+from hal.units import NS_PER_S
 
 
 def wrap_deg(a: float) -> float:

@@ -16,13 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-NS_PER_S = 1_000_000_000
-
-
-def wrap_angle(a: float) -> float:
-    """Wrap to (-pi, pi]."""
-    w = math.remainder(a, 2.0 * math.pi)
-    return math.pi if w == -math.pi else w
+from hal.units import NS_PER_S, wrap_angle
 
 
 @dataclass(frozen=True, slots=True)

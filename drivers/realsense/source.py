@@ -40,9 +40,8 @@ from hal.errors import DeviceLostError, DeviceOpenError
 from hal.params import param
 from hal.roles import Health, HealthState
 from hal.samples import RgbdFrame
+from hal.units import NS_PER_MS, NS_PER_S
 
-NS_PER_S = 1_000_000_000
-NS_PER_MS = 1_000_000
 BACKENDS = ("auto", "pyrealsense2", "shim")
 
 

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import collections
 
-NS_PER_MS = 1_000_000
+from hal.units import NS_PER_MS
 
 
 class DeviceClockMap:

@@ -27,7 +27,8 @@ from drivers.vesc import can_protocol as cp
 from drivers.vesc import protocol
 from drivers.vesc.can_protocol import CanPacketId
 from drivers.vesc.emulator import VescModel
-from hal.clock import NS_PER_S, Clock, MonotonicClock
+from hal.clock import Clock, MonotonicClock
+from hal.units import NS_PER_S
 
 log = structlog.get_logger("vesc_emulator")
 

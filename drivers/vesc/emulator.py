@@ -33,7 +33,8 @@ import structlog
 
 from drivers.vesc import protocol
 from drivers.vesc.protocol import CommPacketId, FirmwareVersion, VescValues
-from hal.clock import NS_PER_S, Clock, MonotonicClock
+from hal.clock import Clock, MonotonicClock
+from hal.units import NS_PER_S
 
 log = structlog.get_logger("vesc_emulator")
 

@@ -28,12 +28,12 @@ from dataclasses import dataclass
 from typing import Any
 
 from drivers.vesc.units import VescUnits
-from hal.clock import NS_PER_S
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError, FirmwareMismatchError
 from hal.params import param
 from hal.roles import Health, HealthState
 from hal.samples import ActuatorCommand, ActuatorFeedback
+from hal.units import NS_PER_S
 
 FEEDBACK_QUEUE = 64
 

@@ -21,11 +21,12 @@ from dataclasses import dataclass
 
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError
-from hal.mock.delivery import NS_PER_S, Channel
+from hal.mock.delivery import Channel
 from hal.mock.device import MockDevice
 from hal.params import param
 from hal.roles import HealthState
 from hal.samples import ActuatorCommand, ActuatorFeedback
+from hal.units import NS_PER_S
 
 
 @dataclass(frozen=True, slots=True)

@@ -21,8 +21,8 @@ from typing import Any
 
 from hal.clock import Clock
 from hal.errors import DeviceLostError
+from hal.units import NS_PER_S
 
-NS_PER_S = 1_000_000_000
 _next_ns = operator.attrgetter("next_ns")
 
 

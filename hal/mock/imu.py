@@ -16,11 +16,11 @@ from collections.abc import AsyncIterator
 from dataclasses import dataclass
 
 from hal.context import DriverContext
-from hal.mock.delivery import NS_PER_S, Channel
+from hal.mock.delivery import Channel
 from hal.mock.device import MockDevice
 from hal.params import param
 from hal.samples import GyroSample, HeadingSample, ImuSample
-from hal.vehicle.model import wrap_angle
+from hal.units import NS_PER_S, wrap_angle
 
 
 @dataclass(frozen=True, slots=True)

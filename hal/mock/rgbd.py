@@ -29,8 +29,7 @@ from hal.mock.device import MockDevice
 from hal.params import param
 from hal.samples import RgbdFrame
 from hal.sim.render import BarrelRenderer, ImageBlob, RenderParams
-
-NS_PER_S = 1_000_000_000
+from hal.units import NS_PER_S
 
 
 @dataclass(frozen=True, slots=True)

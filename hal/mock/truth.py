@@ -15,8 +15,7 @@ from hal.context import DriverContext
 from hal.errors import DeviceOpenError
 from hal.params import param
 from hal.samples import TruthSample
-
-NS_PER_S = 1_000_000_000
+from hal.units import NS_PER_S
 
 
 @dataclass(frozen=True, slots=True)

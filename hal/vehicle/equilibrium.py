@@ -19,7 +19,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hal.vehicle.model import VehicleParams, VehicleState, body_accelerations, wrap_angle
+from hal.units import wrap_angle
+from hal.vehicle.model import VehicleParams, VehicleState, body_accelerations
 
 _TOL = 1e-9
 _SPEED_BOUNDS_M_S = (0.05, 20.0)

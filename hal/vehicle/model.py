@@ -34,6 +34,7 @@ import math
 from dataclasses import dataclass
 
 from hal.params import param
+from hal.units import wrap_angle
 
 G_M_S2 = 9.81
 DEFAULT_DT_S = 0.005
@@ -81,14 +82,6 @@ class VehicleState:
     yaw_rate_rad_s: float = 0.0
     steering_rad: float = 0.0
     wheel_speed_rad_s: float = 0.0
-
-
-def wrap_angle(a: float) -> float:
-    """``a`` wrapped to (-pi, pi]."""
-    w = math.fmod(a + math.pi, 2.0 * math.pi)
-    if w <= 0.0:
-        w += 2.0 * math.pi
-    return w - math.pi
 
 
 def beta_rad(state: VehicleState) -> float:

@@ -6,7 +6,8 @@ import math
 
 import pytest
 
-from driftd.control.planner import CirclePlanner, PlannerParams, Reference, wrap_angle
+from driftd.control.planner import CirclePlanner, PlannerParams, Reference
+from hal.units import wrap_angle
 
 
 def test_on_the_circle_phi_is_half_pi_and_r_ref_is_r0() -> None:

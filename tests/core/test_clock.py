@@ -7,7 +7,8 @@ import asyncio
 import pytest
 
 from driftd.timing import Histogram, Ticker
-from hal.clock import NS_PER_S, MonotonicClock, VirtualClock, run
+from hal.clock import MonotonicClock, VirtualClock, run
+from hal.units import NS_PER_S
 
 
 def test_virtual_time_jumps_to_the_next_timer():

@@ -11,9 +11,9 @@ import pytest
 
 from driftd.cli import main
 from driftd.config import ConfigError, from_table, load
-from driftd.estimation.anchor import DetectorParams
 from driftd.estimation.params import EstimatorParams
-from driftd.recorder import config_table
+from driftd.perception.anchor import DetectorParams
+from driftd.recording.recorder import config_table
 from hal.anchors import AnchorSpec
 from hal.camera import CameraMount
 from hal.mock.rgbd import MockRgbdParams

@@ -7,9 +7,9 @@ import math
 
 import msgpack
 
+from driftd.bus.telemetry import TelemetryTap, encode
 from driftd.config import load
 from driftd.runtime import Daemon
-from driftd.telemetry import TelemetryTap, encode
 from hal.clock import VirtualClock, run
 
 

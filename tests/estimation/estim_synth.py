@@ -15,13 +15,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hal.samples import AnchorFix, GyroSample, HeadingSample, PoseSample
+from hal.units import NS_PER_S, wrap_angle
 
-NS = 1_000_000_000
-T0_NS = NS  # the run starts at 1 s of host time
-
-
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
+T0_NS = NS_PER_S  # the run starts at 1 s of host time
 
 
 def _b2g(right: float, fwd: float, psi: float) -> tuple[float, float]:
@@ -84,7 +80,7 @@ class SynthRun:
 
     def truth(self, t_ns: int) -> Truth:
         c = self.cfg
-        t = (t_ns - T0_NS) / NS
+        t = (t_ns - T0_NS) / NS_PER_S
         w = c.speed_m_s / c.radius_m
         phi = c.phi0_rad + w * t
         theta = phi + 0.5 * math.pi
@@ -94,7 +90,7 @@ class SynthRun:
             c.centre[1] + c.radius_m * math.sin(phi),
             c.speed_m_s * math.cos(theta),
             c.speed_m_s * math.sin(theta),
-            _wrap(theta - c.beta_rad),
+            wrap_angle(theta - c.beta_rad),
             w,
             c.beta_rad,
         )
@@ -110,10 +106,10 @@ def generate(cfg: SynthConfig) -> SynthRun:
         "tracking_lost": 0,
     }
     out: list = []
-    end_ns = T0_NS + int(cfg.duration_s * NS)
+    end_ns = T0_NS + int(cfg.duration_s * NS_PER_S)
 
     def times(rate_hz: float, phase_ns: int):
-        period = round(NS / rate_hz)
+        period = round(NS_PER_S / rate_hz)
         t = T0_NS + phase_ns
         while t < end_ns:
             yield t
@@ -135,14 +131,14 @@ def generate(cfg: SynthConfig) -> SynthRun:
     drift_w = math.radians(cfg.zed_drift_deg_per_min) / 60.0
     for t in times(cfg.zed_rate_hz, 1_000_000):
         tr = run.truth(t)
-        ts = (t - T0_NS) / NS
+        ts = (t - T0_NS) / NS_PER_S
         ox, oy = o0[0] + drift_v * ts * math.cos(gamma), o0[1] + drift_v * ts * math.sin(gamma)
         a = psi0 - 0.5 * math.pi + drift_w * ts
         lx, ly = _b2g(cfg.zed_lever[0], cfg.zed_lever[1], tr.psi)
         qx, qy = tr.x + lx - ox, tr.y + ly - oy
         zx = cfg.zed_scale * (math.cos(a) * qx + math.sin(a) * qy) + rng.normal(0, cfg.zed_noise_m)
         zy = cfg.zed_scale * (-math.sin(a) * qx + math.cos(a) * qy) + rng.normal(0, cfg.zed_noise_m)
-        yaw = _wrap(tr.psi - psi0 - drift_w * ts + rng.normal(0, cfg.zed_yaw_noise_rad))
+        yaw = wrap_angle(tr.psi - psi0 - drift_w * ts + rng.normal(0, cfg.zed_yaw_noise_rad))
         ok = True
         if cfg.zed_outlier_frac > 0 and rng.random() < cfg.zed_outlier_frac:
             ang, mag = rng.uniform(0, 2 * math.pi), rng.uniform(0.3, 1.0)
@@ -161,7 +157,7 @@ def generate(cfg: SynthConfig) -> SynthRun:
         out.append(GyroSample(t, t + 2_000_000, math.inf if nonfinite("gyro") else z))
     for t in times(cfg.heading_rate_hz, 3_000_000):
         tr = run.truth(t)
-        z = _wrap(tr.psi + rng.normal(0, cfg.heading_noise_rad))
+        z = wrap_angle(tr.psi + rng.normal(0, cfg.heading_noise_rad))
         out.append(HeadingSample(t, t + 5_000_000, math.nan if nonfinite("heading") else z))
     for t in times(cfg.anchor_rate_hz, 7_000_000):
         tr = run.truth(t)
@@ -209,7 +205,7 @@ class Errors:
 def run_core(run: SynthRun, core, eval_period_ns: int = 10_000_000, skip_s: float = 3.0) -> Errors:
     """Feed every measurement in order; every ``eval_period_ns`` of sample time compare estimate(t) with truth."""
     rows = []
-    next_eval = T0_NS + int(skip_s * NS)
+    next_eval = T0_NS + int(skip_s * NS_PER_S)
     for m in run.measurements:
         while m.t_ns > next_eval:
             est = core.estimate(next_eval)
@@ -223,9 +219,9 @@ def run_core(run: SynthRun, core, eval_period_ns: int = 10_000_000, skip_s: floa
                 )
                 rows.append(
                     (
-                        (next_eval - T0_NS) / NS,
+                        (next_eval - T0_NS) / NS_PER_S,
                         math.hypot(est.x_m - tr.x, est.y_m - tr.y),
-                        abs(_wrap(est.beta_rad - tr.beta)),
+                        abs(wrap_angle(est.beta_rad - tr.beta)),
                         r_err,
                         c_err,
                     )

@@ -7,10 +7,11 @@ import math
 
 import numpy as np
 import pytest
-from estim_synth import NS, T0_NS, SynthConfig, generate, run_core
+from estim_synth import T0_NS, SynthConfig, generate, run_core
 
 from driftd.estimation.core import EstimatorCore, EstimatorParams
 from hal.samples import ActuatorFeedback, AnchorFix, GyroSample, PoseSample
+from hal.units import NS_PER_S
 
 
 @pytest.fixture(scope="module")
@@ -92,7 +93,7 @@ def test_bad_samples_are_ignored_and_counted_never_raised():
     total = sum(sum(c.values()) for c in core.counters.values())
     assert total == len(run.measurements)
     t = run.measurements[-1].t_ns
-    assert core.fuse(GyroSample(t - NS, t, 0.1)) == "ignored" and reasons["gyro.out_of_order"] == 1
+    assert core.fuse(GyroSample(t - NS_PER_S, t, 0.1)) == "ignored" and reasons["gyro.out_of_order"] == 1
     assert core.fuse(AnchorFix(t + 1, t + 1, 7, 1.0, 0.0, 1e-4, 1e-5)) == "ignored"
     assert core.fuse(AnchorFix(t + 2, t + 2, 0, -1.0, 0.0, 1e-4, 1e-5)) == "ignored"
     assert core.fuse(ActuatorFeedback(t + 3, t + 3, 100.0, 0.1)) == "ignored"
@@ -116,8 +117,8 @@ def test_unlabelled_fixes_are_associated_to_the_right_anchor():
     expected = np.bincount([m.anchor_id for m in truth_ids.measurements if isinstance(m, AnchorFix)], minlength=2)
     assert expected[1] > 50  # the second anchor is seen often enough to matter
     # several anchors and no id: the first fixes cannot initialise; give it one labelled start
-    head = [m for m in truth_ids.measurements if m.t_ns < T0_NS + NS // 2]
-    tail = [m for m in run.measurements if m.t_ns >= T0_NS + NS // 2]
+    head = [m for m in truth_ids.measurements if m.t_ns < T0_NS + NS_PER_S // 2]
+    tail = [m for m in run.measurements if m.t_ns >= T0_NS + NS_PER_S // 2]
     run.measurements = head + tail
     core = EstimatorCore(EstimatorParams(anchors_xy_m=anchors))
     e = run_core(run, core)

@@ -26,8 +26,8 @@ from driftd.queue import REJECT_KINDS, source_of
 from driftd.runtime import Daemon
 from hal.clock import VirtualClock, run
 from hal.samples import SOURCES
+from hal.units import NS_PER_S
 
-NS = 1_000_000_000
 DRIVING = ("entry", "drift")
 
 
@@ -55,7 +55,7 @@ class DaemonRun:
 
     def t_s(self, t_ns: int) -> float:
         """Seconds since the run started (the clock fault windows use)."""
-        return (t_ns - self.t0_ns) / NS
+        return (t_ns - self.t0_ns) / NS_PER_S
 
     @property
     def commands(self) -> list[tuple[int, Any]]:
@@ -76,7 +76,7 @@ class DaemonRun:
         """Seconds since the start of the first sample of ``source`` whose outcome is (or starts with, for a name
         ending in ".") one of ``outcomes``, at or after ``after_s``; None if there was none."""
         wanted = (outcomes,) if isinstance(outcomes, str) else tuple(outcomes)
-        after_ns = self.t0_ns + round(after_s * NS)
+        after_ns = self.t0_ns + round(after_s * NS_PER_S)
         for o in self.trace:
             if o.t_ns >= after_ns and o.source == source and any(
                     o.outcome == w or (w.endswith(".") and o.outcome.startswith(w)) for w in wanted):
@@ -85,7 +85,8 @@ class DaemonRun:
 
     def outcomes(self, source: str, start_s: float = 0.0, end_s: float = math.inf) -> Counter[str]:
         """Outcome counts of ``source``'s samples that happened in ``[start_s, end_s)``."""
-        lo, hi = self.t0_ns + round(start_s * NS), self.t0_ns + (round(end_s * NS) if math.isfinite(end_s) else 1 << 62)
+        lo = self.t0_ns + round(start_s * NS_PER_S)
+        hi = self.t0_ns + (round(end_s * NS_PER_S) if math.isfinite(end_s) else 1 << 62)
         return Counter(o.outcome for o in self.trace if o.source == source and lo <= o.t_ns < hi)
 
     def position_errors_m(self, start_s: float = 0.0, end_s: float = math.inf) -> list[float]:
@@ -155,7 +156,8 @@ def run_daemon(duration_s: float, faults: Sequence[dict[str, Any]] = (), *, seed
 
 def driven_without_fresh_estimate(r: DaemonRun) -> list[ControlStep]:
     sup = r.daemon.cfg.component("controller").supervisor
-    max_age_ns = int((sup.position_lost_s + sup.position_lost_debounce_s) * NS) + int(r.daemon.cfg.loop.period_s * NS)
+    max_age_ns = (int((sup.position_lost_s + sup.position_lost_debounce_s) * NS_PER_S)
+                  + int(r.daemon.cfg.loop.period_s * NS_PER_S))
     bad = []
     for s in r.steps:
         if s.mode not in DRIVING or s.command.wheel_speed_rad_s <= 0.0:

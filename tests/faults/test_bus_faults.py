@@ -23,13 +23,13 @@ import pytest
 import zenoh
 from fault_matrix import Row
 
+from driftd.bus.telemetry import RECONNECT_RETRY
 from driftd.config import load
 from driftd.observers import TickHook
 from driftd.runtime import Daemon
-from driftd.telemetry import RECONNECT_RETRY
 from hal.clock import MonotonicClock, perf_ns, run
+from hal.units import NS_PER_S
 
-NS = 1_000_000_000
 RELAXED = {"controller": {"supervisor": {"max_consecutive_misses": 100, "position_lost_s": 1.0}}}
 
 
@@ -78,7 +78,7 @@ class Car:
 
     def __init__(self, endpoint: str) -> None:
         cfg = load(None, {**RELAXED, "telemetry": {"mode": "peer", "listen": [], "connect": [endpoint]}})
-        self.clock = MonotonicClock(spin_ns=int(cfg.loop.spin_s * NS))
+        self.clock = MonotonicClock(spin_ns=int(cfg.loop.spin_s * NS_PER_S))
         self.daemon = Daemon(cfg, self.clock, seed=1)
         self.ticks = 0
         self.modes: list[tuple[int, str]] = []
@@ -221,7 +221,7 @@ def test_router_gone_and_back(fault_row):
     gaps = (f"longest tick gap {gap_before:.0f} ms before the kill, {gap_during:.0f} ms while the router was gone "
             "(a loaded shared core)")
     got_before_kill = [t for t in watcher.times if t <= t_kill]
-    assert got_before_kill and not [t for t in watcher.times if t_kill + NS // 10 < t <= t_spawn]  # it was gone
+    assert got_before_kill and not [t for t in watcher.times if t_kill + NS_PER_S // 10 < t <= t_spawn]  # it was gone
     # Control unaffected: it ticked on and kept publishing (puts went nowhere, never blocked), no failsafe fired.
     assert outage_ticks >= 100 and published >= outage_ticks
     # A put that blocked on the missing router would take its congestion time-out (~1 s); preemption on the
@@ -234,7 +234,7 @@ def test_router_gone_and_back(fault_row):
                   f"control unaffected: ticked on in drift, {published} messages put while the router was away or "
                   f"coming back (dropped by the DROP policy, {errors} put errors), longest publisher flush "
                   f"{max(during) / 1e6:.2f} ms, {gaps}; the car's peer session "
-                  "and the watcher's client session (both with driftd.telemetry.RECONNECT_RETRY) reconnect on "
+                  "and the watcher's client session (both with driftd.bus.telemetry.RECONNECT_RETRY) reconnect on "
                   "their own, state flows again",
                   f"state back {resume_ms:.0f} ms after the router logged its start "
                   f"({(t_resume - t_spawn) / 1e6:.0f} ms after its spawn, its own Python start-up included) (real)",
@@ -243,8 +243,8 @@ def test_router_gone_and_back(fault_row):
 
 def test_car_and_router_sessions_retry_a_lost_endpoint_within_a_second():
     """The fix the row above measures: zenoh's default (1 s doubling to 4 s) left 1.4-2.7 s of dark bus."""
-    from driftd.router import router_config
-    from driftd.telemetry import zenoh_config
+    from driftd.bus.router import router_config
+    from driftd.bus.telemetry import zenoh_config
 
     params = load(None, {"telemetry": {"connect": ["tcp/127.0.0.1:7448"]}}).telemetry
     for conf in (zenoh_config(params), router_config(["tcp/127.0.0.1:7448"], [])):

@@ -21,14 +21,14 @@ import msgpack
 from daemon_kit import DaemonRun, driven_without_fresh_estimate
 from fault_matrix import Row
 
-from driftd.commands import CommandServer, encode_request, sign
+from driftd.bus.commands import CommandServer, encode_request, sign
 from driftd.config import load
 from driftd.observers import TickHook
 from driftd.runtime import Daemon
 from hal.clock import VirtualClock, run
+from hal.units import NS_PER_S
 
 KEY = b"fault-matrix-command-key-32bytes"
-NS = 1_000_000_000
 PERIOD_NS = 10_000_000
 
 
@@ -75,7 +75,7 @@ class Harness:
         self.daemon = Daemon(cfg, VirtualClock(), seed=1, duration_s=duration_s)
         self.run = DaemonRun(daemon=self.daemon, summary={})
         self.server: CommandServer | None = None
-        self.at_ns = int(at_s * NS)
+        self.at_ns = int(at_s * NS_PER_S)
         self.action = action
         self.acted_at: int | None = None  # index of the first step after the action
         self.apply_ns: list[int] = []  # real time each executed command took on the loop
@@ -257,7 +257,7 @@ def test_malformed_zenoh_payloads_on_the_command_key_are_refused_counted_and_the
     ts = [s.t_ns for s in steps]
     assert all(abs(b - a - PERIOD_NS) <= 1_000 for a, b in itertools.pairwise(ts))  # asyncio's float timers: +-1 ns
     assert driven_without_fresh_estimate(r) == [] and r.ends_safe()
-    drift_s = (after[-1].t_ns - after[0].t_ns) / NS
+    drift_s = (after[-1].t_ns - after[0].t_ns) / NS_PER_S
     fault_row(Row("bus", f"{n} malformed Zenoh queries on driftd/<car>/cmd/* (not msgpack, not a map, no or "
                          "unreadable payload, wildcard and unknown verbs, bad nonce/mac, NaN argument with a valid "
                          "MAC, oversized, a reply that fails)",

@@ -31,10 +31,10 @@ from drivers.vesc.emulator import ModelConfig, PtyVescEmulator, VescModel
 from drivers.vesc.protocol import FirmwareVersion
 from hal.clock import MonotonicClock, run
 from hal.roles import HealthState
+from hal.units import NS_PER_S
 
 pytestmark = pytest.mark.hardware_emulator
 
-NS = 1_000_000_000
 ROOT = Path(__file__).resolve().parents[2]
 SIM_VESC = ROOT / "config" / "sim-vesc.toml"
 RELAXED = {"telemetry": {"enabled": False},
@@ -49,7 +49,7 @@ class RealRun:
     def __init__(self, config: Path | None, overrides: dict[str, Any] | None = None, *, limit_s: float = 10.0,
                  seed: int = 1) -> None:
         self.cfg = load(config, {**RELAXED, **(overrides or {})})
-        self.clock = MonotonicClock(spin_ns=int(self.cfg.loop.spin_s * NS))
+        self.clock = MonotonicClock(spin_ns=int(self.cfg.loop.spin_s * NS_PER_S))
         self.daemon = Daemon(self.cfg, self.clock, seed=seed, duration_s=limit_s)
         self.steps: list[ControlStep] = []
         self.actions: list[tuple[str, Callable[[ControlStep], bool], Callable[[ControlStep], None]]] = []
@@ -75,7 +75,7 @@ class RealRun:
 
     def since(self, name: str) -> float:
         """Seconds since the action ``name`` fired (inf before)."""
-        return (self.clock.now_ns() - self.marks[name]) / NS if name in self.marks else float("inf")
+        return (self.clock.now_ns() - self.marks[name]) / NS_PER_S if name in self.marks else float("inf")
 
     def run(self) -> RealRun:
         self.summary = run(self.daemon.run(), self.clock)
@@ -90,7 +90,7 @@ class RealRun:
     def drifting_for(self, s: float) -> Callable[[ControlStep], bool]:
         def cond(step: ControlStep) -> bool:
             since = self.drift_since_ns
-            return step.mode == "drift" and since is not None and step.t_ns - since >= s * NS
+            return step.mode == "drift" and since is not None and step.t_ns - since >= s * NS_PER_S
         return cond
 
     def first_event(self, reason: str) -> Any:

@@ -23,8 +23,8 @@ from driftd.observers import TickHook
 from driftd.runtime import Daemon
 from hal.clock import MonotonicClock, VirtualClock, run
 from hal.samples import PoseSample
+from hal.units import NS_PER_S
 
-NS = 1_000_000_000
 MS = 1_000_000
 SHORT_STALL_AT_S, SHORT_STALL_MS = 4.0, 20   # 1 deadline lost: under the car's max_consecutive_misses (3)
 LONG_STALL_AT_S, LONG_STALL_MS = 5.5, 50     # 4 deadlines lost in a row: the deadline_misses failsafe
@@ -127,7 +127,7 @@ def test_a_50ms_loop_stall_trips_deadline_misses_into_a_controlled_stop(stalled,
     late = r.summary["estimator"]["late"]
     assert sum(late.values()) <= 2 and set(late) <= {"d435i"}, late
     stop_done = next((s.t_ns for s in r.steps if s.t_ns > ev.t_ns and s.mode != "stopping"), None)
-    stop_s = (stop_done - ev.t_ns) / NS if stop_done else math.nan
+    stop_s = (stop_done - ev.t_ns) / NS_PER_S if stop_done else math.nan
     fault_row(Row(group="control loop",
                   fault=f"event loop blocked {LONG_STALL_MS} ms at steady drift",
                   reaction=f"{missed_long} deadlines missed in a row >= max_consecutive_misses (3): deadline_misses "
@@ -149,10 +149,10 @@ def _jumps(daemon: Daemon, out: DaemonRun) -> None:
         if isinstance(sample, PoseSample):
             t = out.t_s(daemon.clock.now_ns())
             if JUMP_FWD[0] <= t < JUMP_FWD[1]:
-                sample = dataclasses.replace(sample, t_ns=sample.t_ns + NS)
+                sample = dataclasses.replace(sample, t_ns=sample.t_ns + NS_PER_S)
                 out.jumped["fwd"] += 1  # type: ignore[attr-defined]
             elif JUMP_BACK[0] <= t < JUMP_BACK[1]:
-                sample = dataclasses.replace(sample, t_ns=sample.t_ns - NS)
+                sample = dataclasses.replace(sample, t_ns=sample.t_ns - NS_PER_S)
                 out.jumped["back"] += 1  # type: ignore[attr-defined]
         push(sample)
 

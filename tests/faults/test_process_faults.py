@@ -24,14 +24,14 @@ from pathlib import Path
 import pytest
 from fault_matrix import Row
 
-from driftd import recschema as rs
-from driftd.recording import read_recording
+from driftd.recording import schema as rs
+from driftd.recording.reader import read_recording
 from drivers.vesc.emulator import ModelConfig, PtyVescEmulator, VescModel
 from hal.clock import MonotonicClock
+from hal.units import NS_PER_S
 
 pytestmark = pytest.mark.hardware_emulator
 
-NS = 1_000_000_000
 ESC_TIMEOUT_MS = 300.0  # the emulated firmware's command time-out (the VESC's default is 1000 ms)
 
 
@@ -87,7 +87,7 @@ class Child:
                 [sys.executable, "-m", "driftd.cli", "run", "--config", str(car_config(self.tmp, self.emu.path)),
                  "--duration", "60", "--record", str(self.rec)], stdout=subprocess.DEVNULL, stderr=err)
         m = self.emu.model
-        need_ns = int(driven_s * NS)
+        need_ns = int(driven_s * NS_PER_S)
 
         size_at_first: list[int] = []
 
@@ -151,7 +151,7 @@ def test_sigterm_while_recording(tmp_path, fault_row):
     assert rec.end["dropped"] == "0"
     ticks = rec.topic(rs.TICK)
     t_last = max(t["t_ns"] for t in ticks)
-    assert 0 <= out["t_term"] - t_last <= 0.5 * NS or t_last >= out["t_term"]  # recorded up to the stop
+    assert 0 <= out["t_term"] - t_last <= 0.5 * NS_PER_S or t_last >= out["t_term"]  # recorded up to the stop
     seqs = [t["seq"] for t in ticks]
     assert seqs == sorted(seqs) and len(rec.topic(rs.COMMAND)) == len(ticks)  # every tick with its command
     fault_row(Row("process", "SIGTERM to a recording daemon while the car drives (real VESC driver, emulated ESC)",
@@ -195,7 +195,7 @@ def test_sigkill_while_recording(tmp_path, fault_row):
     rec = read_recording(child.rec)
     assert rec.damage is not None and not rec.complete  # cut: no footer
     ticks = rec.topic(rs.TICK)
-    lost_s = (out["t_kill"] - max(t["t_ns"] for t in ticks)) / NS
+    lost_s = (out["t_kill"] - max(t["t_ns"] for t in ticks)) / NS_PER_S
     assert len(ticks) >= 30 and lost_s <= 1.5, f"lost {lost_s:.2f} s before the kill"
     fault_row(Row("process", "SIGKILL of a recording daemon while the car drives",
                   f"no final command (cannot be): the ESC's own command time-out ({ESC_TIMEOUT_MS:g} ms here, "

@@ -145,13 +145,13 @@ def _stuck(r: DaemonRun, src: str, err: float) -> tuple[str, str]:
     # D435i: a replayed frame's fixes would look right in a steady circle around the anchor (constant range and
     # bearing) and the gate let them in; the pipeline refuses frozen frames (driftd/pipeline.py).
     p = r.daemon.pipeline
-    assert p.frozen_frames == n
+    assert p.frozen.frozen_frames == n
     assert r.outcomes(src, START_S + 0.15, END_S) == {}  # past the fixes in flight at the start: none at all
-    t = r.t_s(p.frozen_since_ns) - START_S
+    t = r.t_s(p.frozen.frozen_since_ns) - START_S
     assert t < 0.1  # the first replayed frame, at its delivery (one period + the D435i's 40 ms)
     after = r.outcomes(src, END_S + 0.1)
     assert after["rejected"] <= 2 and after["fused"] >= 50  # the live frames after it are fused, no rejection run
-    return (f"every replayed frame refused by the pipeline (frozen_frames {p.frozen_frames}, counted, no fixes "
+    return (f"every replayed frame refused by the pipeline (frozen_frames {p.frozen.frozen_frames}, counted, no fixes "
             f"from them); drift held on the ZED (position error <= {err * 100:.1f} cm); live fixes fused again",
             f"{t:.3f} s to the first refused frame")
 
@@ -177,7 +177,8 @@ def test_a_replayed_frame_gives_no_fixes_and_a_live_one_does() -> None:
     assert p.detect_fixes(first) == []  # the same frame again (same number)
     assert p.detect_fixes(frame(2, (first.color_bgr.copy(), first.depth_z16))) == []  # renumbered, same image
     assert len(p.detect_fixes(frame(3))) == 1  # a live frame: fixes again
-    assert p.frames == 4 and p.frozen_frames == 2 and p.detections == 2 and p.frozen_since_ns == first.t_recv_ns
+    assert p.frames == 4 and p.frozen.frozen_frames == 2 and p.detections == 2
+    assert p.frozen.frozen_since_ns == first.t_recv_ns
 
 
 REACTIONS = {"dropout": _dropout, "burst": _burst, "reorder": _reorder, "extra_latency": _extra_latency,

@@ -51,7 +51,7 @@ def write_recording(path: Path, messages: list[tuple[str, bytes]], meta: dict[st
     """A structurally valid MCAP with driftd metadata and the given raw message bodies (topic, JSON bytes)."""
     from mcap.writer import Writer
 
-    from driftd import recschema as rs
+    from driftd.recording import schema as rs
 
     with open(path, "wb") as stream:
         w = Writer(stream)
@@ -74,6 +74,6 @@ def write_recording(path: Path, messages: list[tuple[str, bytes]], meta: dict[st
 def sim_config_table() -> dict[str, Any]:
     """The shipped sim config as the recorder stores it (telemetry off)."""
     from driftd.config import load
-    from driftd.recorder import config_table
+    from driftd.recording.recorder import config_table
 
     return json.loads(json.dumps(config_table(load(None, {"telemetry": {"enabled": False}}))))

@@ -1,4 +1,4 @@
-"""Command payloads (driftd/commands.py) end to end: gate, nonce, every verb, the controller behind it, the zenoh
+"""Command payloads (driftd/bus/commands.py) end to end: gate, nonce, every verb, the controller behind it, the zenoh
 callback and the reply decoder.
 
 Beyond tests/telemetry/test_command_gate.py (random payloads never pass authentication): *correctly signed* requests
@@ -20,7 +20,7 @@ from fuzzkit import HOSTILE_NUMBERS, VALUES, fuzz
 from hypothesis import event, given
 from hypothesis import strategies as st
 
-from driftd.commands import REFERENCE_ARGS, VERBS, CommandGate, CommandServer, decode_reply, encode_request, sign
+from driftd.bus.commands import REFERENCE_ARGS, VERBS, CommandGate, CommandServer, decode_reply, encode_request, sign
 from driftd.config import CommandParams, load
 from driftd.pipeline import Pipeline
 

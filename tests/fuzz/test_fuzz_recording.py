@@ -1,4 +1,4 @@
-"""Recording files (driftd/recording.py, recschema.py, replay.py) that are valid MCAP but carry hostile content.
+"""Recording files (driftd/recording/reader.py, recschema.py, replay.py) that are valid MCAP but carry hostile content.
 
 tests/recording/test_reader_fuzz.py cuts and flips the bytes of a real recording; here the container is sound and
 the *messages* lie: bodies that are not JSON, JSON nested thousands deep, wrong types, missing fields, NaN/Infinity,
@@ -20,9 +20,9 @@ from fuzzkit import HOSTILE_NUMBERS, VALUES, fuzz, write_recording
 from hypothesis import given
 from hypothesis import strategies as st
 
-from driftd import recschema as rs
-from driftd.recording import RecordingError, read_recording
-from driftd.replay import Replayer
+from driftd.recording import schema as rs
+from driftd.recording.reader import RecordingError, read_recording
+from driftd.recording.replay import Replayer
 
 T = 1_000_000_000
 

@@ -1,4 +1,4 @@
-"""Telemetry decoding (driftd/watch.py ``Fleet.fold`` and ``render``) under hostile messages.
+"""Telemetry decoding (driftd/bus/watch.py ``Fleet.fold`` and ``render``) under hostile messages.
 
 Beyond tests/telemetry/test_watch_fleet.py (a few hand-made malformed messages): valid state/diag/event/anchor
 messages with any field replaced, dropped or added (wrong types, NaN, infinities, huge and negative numbers, nested
@@ -16,8 +16,8 @@ from fuzzkit import HOSTILE_NUMBERS, VALUES, fuzz
 from hypothesis import given
 from hypothesis import strategies as st
 
-from driftd.telemetry import SCHEMA
-from driftd.watch import STATE_NUMBERS, Fleet, render
+from driftd.bus.telemetry import SCHEMA
+from driftd.bus.watch import STATE_NUMBERS, Fleet, render
 
 T0 = 5_000_000_000
 

@@ -19,8 +19,7 @@ from driftd.control.planner import PlannerParams
 from driftd.observers import TickHook
 from driftd.runtime import Daemon
 from hal.clock import VirtualClock, run
-
-NS = 1_000_000_000
+from hal.units import NS_PER_S
 
 
 def _daemon(overrides: dict[str, Any], duration_s: float, seed: int = 1) -> Daemon:
@@ -38,7 +37,7 @@ def test_set_reference_through_the_pipeline_moves_the_circle() -> None:
     seen: dict[str, Any] = {"before": [], "after": []}
 
     def hook(step: Any) -> None:
-        t = (step.t_ns - d.t_start_ns) / NS
+        t = (step.t_ns - d.t_start_ns) / NS_PER_S
         assert d.pipeline is not None and d.world is not None
         if "ok" not in seen and t >= 5.0:
             assert step.mode == "drift"
@@ -89,7 +88,7 @@ def test_entry_from_rest_with_the_barrel_in_view_reaches_drift() -> None:
     marks: dict[str, float] = {}
 
     def hook(step: Any) -> None:
-        t = (step.t_ns - d.t_start_ns) / NS
+        t = (step.t_ns - d.t_start_ns) / NS_PER_S
         if step.estimate is not None and step.estimate.valid:
             marks.setdefault("valid", t)
         marks.setdefault(step.mode, t)

@@ -10,11 +10,10 @@ import subprocess
 import sys
 import time
 
-from driftd import recschema as rs
-from driftd.recording import read_recording
-from driftd.replay import Replayer
-
-NS = 1_000_000_000
+from driftd.recording import schema as rs
+from driftd.recording.reader import read_recording
+from driftd.recording.replay import Replayer
+from hal.units import NS_PER_S
 
 
 def _wait(proc: subprocess.Popen, done, limit_s: float) -> list[str]:
@@ -77,6 +76,6 @@ def test_kill_9_mid_run_leaves_a_readable_replayable_file(tmp_path):
     assert len(ticks) >= 90
     last_ns = max(m["t_ns"] for m in ticks)
     # The chunk closes when a hand-off lands >= 1 s after the previous flush; the writer runs every few ticks.
-    assert t_kill_ns - last_ns <= 1.2 * NS, f"lost {(t_kill_ns - last_ns) / NS:.2f} s before the kill"
+    assert t_kill_ns - last_ns <= 1.2 * NS_PER_S, f"lost {(t_kill_ns - last_ns) / NS_PER_S:.2f} s before the kill"
     # What survived replays exactly (real time: the pipeline saw these inputs in this order).
     assert Replayer(rec).run() is None

@@ -10,9 +10,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from recordings import _DIR, recording
 
-from driftd import recschema as rs
-from driftd.recording import RecordingError, read_recording
-from driftd.replay import Replayer
+from driftd.recording import schema as rs
+from driftd.recording.reader import RecordingError, read_recording
+from driftd.recording.replay import Replayer
 
 
 @functools.cache

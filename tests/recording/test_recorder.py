@@ -7,9 +7,9 @@ import json
 
 from mcap.reader import make_reader
 
-from driftd import recschema as rs
 from driftd.observers import TickHook
-from driftd.recording import read_recording
+from driftd.recording import schema as rs
+from driftd.recording.reader import read_recording
 
 
 def test_file_opens_with_the_mcap_reader_and_has_every_channel_with_a_schema(rec_short):

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import json
 
-from driftd import recschema as rs
-from driftd import replay as rp
-from driftd.recording import read_recording
+from driftd.recording import replay as rp
+from driftd.recording import schema as rs
+from driftd.recording.reader import read_recording
 
 
 def test_replay_of_a_20_s_run_is_exactly_equal(rec20, tmp_path, capsys):

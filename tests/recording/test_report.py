@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from driftd import report as rpt
+from driftd.recording import report as rpt
 
 pytest.importorskip("matplotlib")
 

@@ -7,13 +7,14 @@ from dataclasses import dataclass
 
 import pytest
 
-from hal.clock import NS_PER_S, VirtualClock, run
+from hal.clock import VirtualClock, run
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError
 from hal.mock.delivery import Channel
 from hal.mock.device import MockDevice
 from hal.roles import HealthState
 from hal.sim.faults import FaultSchedule, FaultSpec
+from hal.units import NS_PER_S
 
 
 @dataclass(frozen=True, slots=True)

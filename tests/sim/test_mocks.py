@@ -24,7 +24,8 @@ from hal.mock.pose import MockPoseSource
 from hal.mock.truth import TruthRecorder
 from hal.samples import ActuatorCommand, GyroSample, HeadingSample
 from hal.sim.world import SimWorld, WorldParams
-from hal.vehicle.model import VehicleState, wrap_angle
+from hal.units import wrap_angle
+from hal.vehicle.model import VehicleState
 
 MS = 1_000_000
 FREE = WorldParams(esc_timeout_s=60.0)  # uncommanded, the car keeps drifting on its feed-forward

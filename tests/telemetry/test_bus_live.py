@@ -16,8 +16,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from zenoh_live import DaemonThread, client_session, free_port
 
-from driftd import cmdclient
-from driftd.commands import encode_request
+from driftd.bus import cmdclient
+from driftd.bus.commands import encode_request
 
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "telemetry.md"
 KEY = b"a-test-key-of-32-bytes-exactly!!"

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from driftd.commands import CommandGate, KeyFileError, canonical, encode_request, load_key, sign
+from driftd.bus.commands import CommandGate, KeyFileError, canonical, encode_request, load_key, sign
 from driftd.config import CommandParams
 
 KEY = b"0123456789abcdef0123456789abcdef"

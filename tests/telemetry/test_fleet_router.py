@@ -13,9 +13,9 @@ from pathlib import Path
 import pytest
 from zenoh_live import client_session, free_port
 
-from driftd import cmdclient
+from driftd.bus import cmdclient
+from driftd.bus.watch import Feed, Fleet
 from driftd.config import default_config_path
-from driftd.watch import Feed, Fleet
 
 CARS = ("a", "b", "c")
 

@@ -6,9 +6,8 @@ import math
 
 import msgpack
 
-from driftd.watch import Fleet, render
-
-NS = 1_000_000_000
+from driftd.bus.watch import Fleet, render
+from hal.units import NS_PER_S
 
 
 def state(t_ns: int, **kw) -> bytes:
@@ -27,7 +26,7 @@ def diag(t_ns: int, accepted: dict, **kw) -> bytes:
 def test_rows_per_car_with_state_fields_and_state_rate():
     f = Fleet()
     for k in range(201):  # 2 s at 100 Hz
-        f.fold("driftd/a/state", state(k * NS // 100), recv_ns=k)
+        f.fold("driftd/a/state", state(k * NS_PER_S // 100), recv_ns=k)
     f.fold("driftd/b/state", state(0, mode="armed", beta_rad=float("nan")), recv_ns=0)
     a, b = f.rows()
     assert (a.car, b.car) == ("a", "b")
@@ -42,21 +41,21 @@ def test_circles_counted_from_the_position_around_the_centre_while_drifting():
     n = 400  # two full turns, 200 steps each, 10 ms apart
     for k in range(n + 1):
         a = 2 * math.pi * k / 200
-        f.fold("driftd/a/state", state(k * NS // 100, x_m=2 + math.cos(a), y_m=3 + math.sin(a),
+        f.fold("driftd/a/state", state(k * NS_PER_S // 100, x_m=2 + math.cos(a), y_m=3 + math.sin(a),
                                        centre_x_m=2.0, centre_y_m=3.0), recv_ns=k)
     assert math.isclose(f.cars["a"].circles, 2.0, rel_tol=1e-9)
     # not counted while armed, nor across a gap longer than 0.5 s
-    f.fold("driftd/a/state", state((n + 1) * NS // 100, mode="armed", x_m=2.0, y_m=4.0, centre_x_m=2.0,
+    f.fold("driftd/a/state", state((n + 1) * NS_PER_S // 100, mode="armed", x_m=2.0, y_m=4.0, centre_x_m=2.0,
                                    centre_y_m=3.0), recv_ns=0)
-    f.fold("driftd/a/state", state(10 * NS, x_m=1.0, y_m=3.0, centre_x_m=2.0, centre_y_m=3.0), recv_ns=0)
+    f.fold("driftd/a/state", state(10 * NS_PER_S, x_m=1.0, y_m=3.0, centre_x_m=2.0, centre_y_m=3.0), recv_ns=0)
     assert math.isclose(f.cars["a"].circles, 2.0, rel_tol=1e-9)
 
 
 def test_source_rates_are_counter_differences_over_the_diag_time():
     f = Fleet()
-    f.fold("driftd/a/diag", diag(10 * NS, {"zed": 1000, "gyro": 2000}), recv_ns=0)
+    f.fold("driftd/a/diag", diag(10 * NS_PER_S, {"zed": 1000, "gyro": 2000}), recv_ns=0)
     assert f.cars["a"].rates_hz == {}
-    f.fold("driftd/a/diag", diag(12 * NS, {"zed": 1200, "gyro": 2400, "d435i": 60},
+    f.fold("driftd/a/diag", diag(12 * NS_PER_S, {"zed": 1200, "gyro": 2400, "d435i": 60},
                                  commands={"refused": {"unauthenticated": 3, "replayed": 1}}), recv_ns=0)
     r = f.cars["a"]
     assert r.rates_hz == {"d435i": 30.0, "gyro": 200.0, "zed": 100.0}
@@ -102,7 +101,7 @@ def test_car_filter_and_render():
     f.fold("driftd/a/state", state(1), recv_ns=0)
     f.fold("driftd/b/state", state(1, e_beta_rad=-0.031), recv_ns=0)
     assert list(f.cars) == ["b"] and f.malformed == 0
-    text = render(f, now_ns=3 * NS, endpoint="tcp/127.0.0.1:7448")
+    text = render(f, now_ns=3 * NS_PER_S, endpoint="tcp/127.0.0.1:7448")
     assert "tcp/127.0.0.1:7448" in text and "-0.031" in text
     row = text.splitlines()[-1]
     assert row.startswith("b ") and "(drift)" in row  # 3 s without a message: shown stale

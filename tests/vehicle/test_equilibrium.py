@@ -7,8 +7,9 @@ import math
 
 import pytest
 
+from hal.units import wrap_angle
 from hal.vehicle.equilibrium import equilibrium_state, solve_equilibrium
-from hal.vehicle.model import VehicleParams, beta_rad, body_accelerations, ground_velocity, wrap_angle
+from hal.vehicle.model import VehicleParams, beta_rad, body_accelerations, ground_velocity
 
 
 def test_paper_operating_point_4wd_d020() -> None:

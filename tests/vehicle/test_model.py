@@ -7,8 +7,9 @@ import math
 
 import pytest
 
+from hal.units import wrap_angle
 from hal.vehicle.equilibrium import equilibrium_state, solve_equilibrium
-from hal.vehicle.model import VehicleParams, VehicleState, beta_rad, ground_velocity, step, wrap_angle
+from hal.vehicle.model import VehicleParams, VehicleState, beta_rad, ground_velocity, step
 
 P = VehicleParams()
 

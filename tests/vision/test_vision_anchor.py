@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from vision_kit import anchor_at, frame_of
 
-from driftd.estimation.anchor import AnchorDetector, DetectorParams, to_anchor_fix
+from driftd.perception.anchor import AnchorDetector, DetectorParams, to_anchor_fix
 from hal.samples import RgbdFrame
 from hal.sim.render import ImageBlob
 

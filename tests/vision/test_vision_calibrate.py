@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from vision_kit import anchor_at, frame_of
 
-from driftd.estimation import calibrate
-from driftd.estimation.anchor import AnchorDetector, DetectorParams
-from driftd.estimation.calibrate import depth_blob_centre, fit_calibration, record_from_detection
+from driftd.perception import calibrate
+from driftd.perception.anchor import AnchorDetector, DetectorParams
+from driftd.perception.calibrate import depth_blob_centre, fit_calibration, record_from_detection
 from hal.camera import D435iRig, color_to_depth_affine
 
 

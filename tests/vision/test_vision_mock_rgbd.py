@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from vision_kit import FakeWorld
 
-from driftd.estimation.anchor import AnchorDetector
+from driftd.perception.anchor import AnchorDetector
 from hal.clock import VirtualClock, run
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError

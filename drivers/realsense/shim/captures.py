@@ -38,8 +38,8 @@ from drivers.realsense.shim.types import (
     video_stream_profile,
 )
 from hal.camera import D435I_COLOR, D435I_DEPTH, PinholeIntrinsics
+from hal.units import NS_PER_S
 
-NS_PER_S = 1_000_000_000
 DEPTH_SCALE_M = 0.001
 
 

@@ -29,7 +29,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from driftd.estimation.anchor import Detection
+from driftd.perception.anchor import Detection
 
 REQUIRED = ("box_u_px", "box_w_px", "range_m", "bearing_rad")
 

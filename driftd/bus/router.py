@@ -16,7 +16,7 @@ import threading
 from typing import Any
 
 from driftd import logs
-from driftd.telemetry import RECONNECT_RETRY
+from driftd.bus.telemetry import RECONNECT_RETRY
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7448"
 

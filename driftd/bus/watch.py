@@ -27,11 +27,11 @@ from typing import Any
 
 import msgpack
 
-from driftd.telemetry import RECONNECT_RETRY, SCHEMA
+from driftd.bus.telemetry import RECONNECT_RETRY, SCHEMA
 from hal.clock import MonotonicClock
 from hal.samples import ActuatorFeedback, AnchorFix, GyroSample, HeadingSample, PoseSample
+from hal.units import NS_PER_S
 
-NS = 1_000_000_000
 _CLOCK = MonotonicClock(spin_ns=0)  # receipt times of the watcher (staleness only)
 STATE_NUMBERS = ("x_m", "y_m", "speed_m_s", "beta_rad", "beta_ref_rad", "e_beta_rad", "radius_m", "r_ref_m",
                  "centre_x_m", "centre_y_m")
@@ -138,9 +138,9 @@ class Fleet:
         row.state_count += 1
         if row._rate_window is None or t_ns < row._rate_window[0]:
             row._rate_window = (t_ns, row.state_count)
-        elif t_ns - row._rate_window[0] >= NS:
+        elif t_ns - row._rate_window[0] >= NS_PER_S:
             t0, n0 = row._rate_window
-            row.state_rate_hz = (row.state_count - n0) / ((t_ns - t0) / NS)
+            row.state_rate_hz = (row.state_count - n0) / ((t_ns - t0) / NS_PER_S)
             row._rate_window = (t_ns, row.state_count)
         self._circles(row, nums, t_ns, msg["mode"])
         row.t_ns = t_ns
@@ -155,7 +155,7 @@ class Fleet:
             row._angle = None
             return
         a = math.atan2(y - cy, x - cx)
-        if row._angle is not None and 0 < t_ns - row._angle_t_ns <= NS // 2:
+        if row._angle is not None and 0 < t_ns - row._angle_t_ns <= NS_PER_S // 2:
             d = (a - row._angle + math.pi) % (2 * math.pi) - math.pi
             row.circles += abs(d) / (2 * math.pi)
         row._angle, row._angle_t_ns = a, t_ns
@@ -173,7 +173,7 @@ class Fleet:
         t_ns = int(msg["t_ns"])
         if row._last_diag is not None and t_ns > row._last_diag[0]:
             t0, prev = row._last_diag
-            dt = (t_ns - t0) / NS
+            dt = (t_ns - t0) / NS_PER_S
             row.rates_hz = {src: (n - prev.get(src, 0)) / dt for src, n in sorted(accepted.items())}
         row._last_diag = (t_ns, dict(accepted))
         row.deadline_misses, row.telemetry_dropped = misses, dropped
@@ -228,7 +228,7 @@ def render(fleet: Fleet, now_ns: int, endpoint: str = "") -> str:
     lines = [f"driftd watch  {endpoint}  cars {len(fleet.cars)}  messages {fleet.messages}  "
              f"malformed {fleet.malformed}", "", head, units]
     for r in fleet.rows():
-        age_s = (now_ns - r.recv_ns) / NS
+        age_s = (now_ns - r.recv_ns) / NS_PER_S
         rates = " ".join(_f(r.rates_hz.get(s, math.nan), ".0f").rjust(w)
                          for s, w in zip(SOURCE_ORDER, _RATE_W, strict=True))
         misses = "-" if r.deadline_misses is None else str(r.deadline_misses)

@@ -24,10 +24,9 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from driftd import recschema as rs
-from driftd.recording import Recording, RecordingError, read_recording
-
-NS = 1_000_000_000
+from driftd.recording import schema as rs
+from driftd.recording.reader import Recording, RecordingError, read_recording
+from hal.units import NS_PER_S
 
 
 @dataclass(frozen=True)
@@ -100,7 +99,7 @@ class Replayer:
             elif topic == rs.FUSE:
                 due = p.fuse_due(_int(m, "t_ns", topic))
                 if len(due) != m.get("n") and compare:
-                    return Mismatch(seq, (m["t_ns"] - t0) / NS, topic, f"n: recorded {m.get('n')!r}, "
+                    return Mismatch(seq, (m["t_ns"] - t0) / NS_PER_S, topic, f"n: recorded {m.get('n')!r}, "
                                     f"replayed {len(due)}")
                 for core in self.shadows.values():
                     for s in due:
@@ -118,12 +117,12 @@ class Replayer:
                     got = [(tp, rs.normalised(b)) for tp, b in rs.step_messages(step, seq)]
                     want = outputs.get(seq, [])
                     if [tp for tp, _ in got] != [tp for tp, _ in want]:
-                        return Mismatch(seq, (t - t0) / NS, "outputs", f"channels: recorded "
+                        return Mismatch(seq, (t - t0) / NS_PER_S, "outputs", f"channels: recorded "
                                         f"{[tp for tp, _ in want]}, replayed {[tp for tp, _ in got]}")
                     for (tp, body), (_, recorded) in zip(got, want, strict=True):
                         d = _diff(recorded, body)
                         if d is not None:
-                            return Mismatch(seq, (t - t0) / NS, tp, d)
+                            return Mismatch(seq, (t - t0) / NS_PER_S, tp, d)
                         self.compared += 1
             elif topic == rs.OPERATOR:
                 t = _int(m, "t_ns", topic)
@@ -134,7 +133,7 @@ class Replayer:
                 answer: dict[str, Any] = {"ok": bool(res.ok), "mode": str(res.mode), "reason": str(res.reason)}
                 recorded_answer = {k: m.get(k) for k in answer}
                 if compare and answer != recorded_answer:
-                    return Mismatch(seq, (t - t0) / NS, topic, _diff(recorded_answer, answer) or "")
+                    return Mismatch(seq, (t - t0) / NS_PER_S, topic, _diff(recorded_answer, answer) or "")
                 self.compared += 1
         return None
 

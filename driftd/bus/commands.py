@@ -39,8 +39,8 @@ from typing import Any
 import msgpack
 
 from driftd import logs
+from driftd.bus.telemetry import SCHEMA
 from driftd.config import CommandParams
-from driftd.telemetry import SCHEMA
 
 VERBS = ("arm", "disarm", "start", "stop", "estop", "reset", "set_reference")
 REFERENCE_ARGS: dict[str, type] = {"centre_x_m": float, "centre_y_m": float, "radius_m": float,

@@ -16,7 +16,7 @@ Contract:
   the pipeline's t0) flushed before any message: a cut file still says how to replay it.
 - :meth:`close` drains what is left, writes ``driftd.end`` metadata (counters, stop reason) and the MCAP summary.
 
-Channels and fields: :mod:`driftd.recschema` and docs/recording.md.
+Channels and fields: :mod:`driftd.recording.schema` and docs/recording.md.
 """
 
 from __future__ import annotations
@@ -30,11 +30,10 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from driftd import __version__, logs
-from driftd import recschema as rs
 from driftd.observers import Observer
+from driftd.recording import schema as rs
 from hal.clock import perf_ns
-
-NS = 1_000_000_000
+from hal.units import NS_PER_S
 
 # Hand-off kinds (first element of a deque entry).
 _PUSH, _FUSE, _TICK, _CMD, _DIAG = range(5)
@@ -70,7 +69,7 @@ class Recorder(Observer):
                  wake_every: int = 32) -> None:
         self.path = Path(path)
         self.capacity = capacity
-        self.flush_ns = int(flush_s * NS)
+        self.flush_ns = int(flush_s * NS_PER_S)
         self.slice_ns = int(slice_ms * 1e6)
         self.wake_every = wake_every
         self.log = logs.get("recorder")

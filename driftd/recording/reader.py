@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from driftd import recschema as rs
+from driftd.recording import schema as rs
 
 _MAX_EXPANSION = 200  # a chunk claiming more than this x its compressed size (+1 MiB) is corrupt
 

@@ -17,7 +17,7 @@ import sys
 import time
 from typing import Any
 
-from driftd.commands import REFERENCE_ARGS, VERBS, KeyFileError, decode_reply, encode_request, load_key
+from driftd.bus.commands import REFERENCE_ARGS, VERBS, KeyFileError, decode_reply, encode_request, load_key
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"  # the simulated daemon's default listener
 _last_nonce = 0

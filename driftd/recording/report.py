@@ -7,7 +7,7 @@ Figures (PNG, in DIR):
 - ``radius_error.png``, ``sideslip_error.png``: box plots as in the paper's Figs. 9-10 (box: quartiles; band:
   median; whiskers: minimum and maximum; triangle: mean). "Truth" is the tracking error of the car itself
   (|distance to centre - r0|, |beta - beta_ref|); "ZED only", "D435i only" and "Fused" are estimation errors
-  against truth (|r_est - r_true| of the distances to the centre, |wrap(beta_est - beta_true)|). The ZED-only
+  against truth (|r_est - r_true| of the distances to the centre, |wrap_angle(beta_est - beta_true)|). The ZED-only
   (``use_anchor = false``) and D435i-only (``use_zed = false``) estimates are recomputed by replaying the recorded
   measurements through extra estimator cores fed exactly what the daemon fused (bench/eval_estimation.py's method).
 - ``timeseries.png``: sideslip beta, radius (distance to the centre), steering delta and wheel speed omega against
@@ -30,12 +30,11 @@ from typing import Any
 
 import numpy as np
 
-from driftd import recschema as rs
-from driftd.recording import RecordingError, read_recording
-from driftd.replay import Replayer
-from driftd.summary import wrap
+from driftd.recording import schema as rs
+from driftd.recording.reader import RecordingError, read_recording
+from driftd.recording.replay import Replayer
+from hal.units import NS_PER_S, wrap_angle
 
-NS = 1_000_000_000
 SHADOWS = {"zed_only": {"use_anchor": False}, "d435i_only": {"use_zed": False}}
 LABELS = {"truth": "Truth\n(tracking)", "zed_only": "ZED only", "d435i_only": "D435i only", "fused": "Fused\n(EKF)"}
 FIGURES = ("trajectory.png", "radius_error.png", "sideslip_error.png", "timeseries.png")
@@ -59,7 +58,7 @@ def collect(path: str | Path) -> dict[str, Any]:
         # seq of this tick = the recorded tick's; truth is looked up by its time (one truth message per tick).
         tr = truth_by_t.get(step.t_ns)
         t = [tr["x_m"], tr["y_m"], tr["beta_rad"]] if tr is not None else [math.nan] * 3
-        row = [(step.t_ns - rec.t0_ns) / NS, *[math.nan if v is None else v for v in t]]
+        row = [(step.t_ns - rec.t0_ns) / NS_PER_S, *[math.nan if v is None else v for v in t]]
         for est in (step.estimate, shadows["zed_only"], shadows["d435i_only"]):
             row += _xyb(est)
         row += [step.command.steering_rad, step.command.wheel_speed_rad_s]
@@ -101,12 +100,12 @@ def errors(d: dict[str, Any], sel: np.ndarray) -> dict[str, dict[str, np.ndarray
     tr = d["truth"]
     d_true = np.hypot(tr["x"][sel] - cx, tr["y"][sel] - cy)
     b_true = tr["beta"][sel]
-    out = {"truth": {"radius": np.abs(d_true - r0), "sideslip": np.abs([wrap(b - bref) for b in b_true])}}
+    out = {"truth": {"radius": np.abs(d_true - r0), "sideslip": np.abs([wrap_angle(b - bref) for b in b_true])}}
     for name in ("zed_only", "d435i_only", "fused"):
         e = d[name]
         d_est = np.hypot(e["x"][sel] - cx, e["y"][sel] - cy)
         out[name] = {"radius": np.abs(d_est - d_true),
-                     "sideslip": np.abs([wrap(b) for b in (e["beta"][sel] - b_true)])}
+                     "sideslip": np.abs([wrap_angle(b) for b in (e["beta"][sel] - b_true)])}
     for v in out.values():
         for k in v:
             v[k] = np.asarray(v[k], dtype=float)
