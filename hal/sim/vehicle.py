@@ -113,6 +113,14 @@ class _Consts:
         self.span = p.lf_m + p.lr_m
         self.rwd = p.drive == "rwd"
 
+    def with_grip(self, scale: float) -> _Consts:
+        """A copy with the peak friction ``D`` times ``scale`` (the floor under the car, for one step)."""
+        k = _Consts.__new__(_Consts)
+        for name in _Consts.__slots__:
+            setattr(k, name, getattr(self, name))
+        k.d = self.d * scale
+        return k
+
 
 # A few parameter sets are live at once (the world's, the estimator's model of the car, a test's): one cached entry
 # per object, so that alternating between them does not rebuild the constants on every call.
@@ -191,17 +199,20 @@ def body_accelerations(v_right_m_s: float, v_fwd_m_s: float, yaw_rate_rad_s: flo
 
 
 def step(state: VehicleState, steering_cmd_rad: float, wheel_cmd_rad_s: float | None, dt_s: float,
-         params: VehicleParams, brake: bool = False) -> VehicleState:
+         params: VehicleParams, brake: bool = False, grip_scale: float = 1.0) -> VehicleState:
     """Advance ``state`` by ``dt_s`` seconds with one classical RK4 step, commands held over the step.
 
     ``steering_cmd_rad`` (positive left) is clamped to the lock, ``wheel_cmd_rad_s`` to the wheel-speed limit;
     ``None`` means the motor is released (ESC time-out): the wheels roll with the ground. ``brake`` overrides the
-    wheel command. ``dt_s`` must be in (0, 0.05]: RK4 is only accurate for steps well below the 0.05 s lags.
+    wheel command. ``grip_scale`` multiplies the tyres' peak friction ``D`` over this step (the floor under the car:
+    :class:`hal.sim.imperfections.GripField`). ``dt_s`` must be in (0, 0.05]: RK4 is only accurate for steps well below the 0.05 s lags.
     Non-finite commands raise ValueError (the caller decides what a NaN command means; the car does not).
     """
     if not 0.0 < dt_s <= 0.05:
         raise ValueError(f"dt_s must be in (0, 0.05] s, got {dt_s!r}")
     k = _consts(params)
+    if grip_scale != 1.0:
+        k = k.with_grip(grip_scale)
     if not math.isfinite(steering_cmd_rad):
         raise ValueError(f"steering_cmd_rad is not finite: {steering_cmd_rad!r}")
     if wheel_cmd_rad_s is not None and not math.isfinite(wheel_cmd_rad_s):

@@ -13,6 +13,11 @@ trajectory. Time never goes backwards: asking for a time before the last committ
 command. An "equilibrium" start counts as commanded at ``t0`` (the car is in steady drift with the feed-forward
 commands held), so the controller has ``esc_timeout_s`` to take over; a "rest" start begins released.
 
+**The car is not its model** when asked (:mod:`hal.sim.imperfections`, all off by default): the commands reach the
+physics through the servo's trim and deadband and the ESC's gain error and battery sag, and the tyres' grip can vary
+around the floor (``floor_patch_*``). An "equilibrium" start then holds the *true* car's drift (the equilibrium of
+``vehicle`` on the scaled floor, the commands that give it with the actuator errors inverted).
+
 Works with :class:`hal.clock.VirtualClock` (tests, simulation) and :class:`hal.clock.MonotonicClock` (real time):
 ``t0`` is the clock's time at construction.
 """
@@ -29,7 +34,8 @@ from hal.clock import Clock, VirtualClock
 from hal.params import param, validate
 from hal.samples import TruthSample
 from hal.sim.equilibrium import Equilibrium, equilibrium_state, solve_equilibrium
-from hal.sim.vehicle import VehicleParams, VehicleState, beta_rad, ground_velocity, step
+from hal.sim.imperfections import Actuators, GripField, SimVehicleParams, as_sim_vehicle
+from hal.sim.vehicle import VehicleState, beta_rad, ground_velocity, step
 
 log = structlog.get_logger("hal.sim.world")
 
@@ -56,8 +62,15 @@ class AnchorSpec:
 class WorldParams:
     """The world: the car, the floor, the anchors, where the car starts, the physics step and the ESC time-out."""
 
-    vehicle: VehicleParams = dataclasses.field(default_factory=VehicleParams, metadata={"doc": "the car"})
+    vehicle: SimVehicleParams = dataclasses.field(default_factory=SimVehicleParams,
+                                                  metadata={"doc": "the car (its true parameters)"})
     floor_friction_scale: float = param(1.0, gt=0.0, le=5.0, doc="multiplies the tyres' peak friction D")
+    floor_patch_amplitude: float = param(0.0, ge=0.0, le=0.5,
+                                         doc="grip patches: D varies by up to +/- this fraction around the floor "
+                                             "(0: a uniform floor; 0.15: +/-15 %)")
+    floor_patch_size_m: float = param(0.75, ge=0.1, le=20.0, doc="grip patches: their typical size")
+    floor_patch_seed: int = param(0, ge=0, le=2**31 - 1, doc="grip patches: the seed of the field (same seed, "
+                                                               "same floor, whatever the run's seed)")
     anchors: tuple[AnchorSpec, ...] = dataclasses.field(default_factory=lambda: (AnchorSpec(),),
                                                         metadata={"doc": "hanging anchors (default one, at 0,0)"})
     start: str = param("equilibrium", choices=STARTS,
@@ -96,9 +109,13 @@ class SimWorld:
         self.clock: Clock = clock or VirtualClock()
         self.seed = seed
         self.anchors: tuple[AnchorSpec, ...] = params.anchors
-        self.vehicle_params = dataclasses.replace(
-            params.vehicle, tyre_d=params.vehicle.tyre_d * params.floor_friction_scale)
+        car = as_sim_vehicle(params.vehicle)
+        self.vehicle_params = dataclasses.replace(car, tyre_d=car.tyre_d * params.floor_friction_scale)
         self.t0_ns = self.clock.now_ns()
+        self._actuators = Actuators(self.vehicle_params, self.t0_ns)
+        self.grip: GripField | None = None
+        if params.floor_patch_amplitude > 0.0:
+            self.grip = GripField(params.floor_patch_amplitude, params.floor_patch_size_m, params.floor_patch_seed)
         self._dt_ns = max(1, round(params.physics_dt_s * 1e9))
         self._timeout_ns = round(params.esc_timeout_s * 1e9)
         self.equilibrium: Equilibrium | None = None
@@ -107,12 +124,13 @@ class SimWorld:
                                                  params.direction)
             state = equilibrium_state(self.equilibrium, (params.centre_x_m, params.centre_y_m), params.radius_m,
                                       params.start_phase_rad, (params.start_offset_x_m, params.start_offset_y_m))
-            self._steer_cmd = self.equilibrium.delta_ff_rad
-            self._wheel_cmd: float | None = self.equilibrium.omega_ff_rad_s
+            # The commands that hold the true car in its drift: the actuator errors inverted.
+            self._actuators.hold_steering(self.equilibrium.delta_ff_rad)
+            self._wheel_cmd: float | None = self._actuators.wheel_command_for(self.equilibrium.omega_ff_rad_s)
             self._last_cmd_ns: int | None = self.t0_ns
         else:
             state = VehicleState(x_m=params.start_x_m, y_m=params.start_y_m, psi_rad=params.start_psi_rad)
-            self._steer_cmd, self._wheel_cmd, self._last_cmd_ns = 0.0, None, None
+            self._wheel_cmd, self._last_cmd_ns = None, None
         self._brake = False
         self._holding = params.start == "equilibrium" and params.handover_max_s > 0.0
         self._t_ns = self.t0_ns
@@ -138,9 +156,16 @@ class SimWorld:
         before any command. The wheels then roll with the ground."""
         return self._wheel_cmd is None and not self._brake
 
+    def _step_to(self, t_ns: int) -> VehicleState:
+        """One physics step from the committed state to ``t_ns``: the actuators' targets, the grip under the car."""
+        s = self._state
+        grip = 1.0 if self.grip is None else self.grip.scale_at(s.x_m, s.y_m)
+        return step(s, self._actuators.steering_target_rad,
+                    self._actuators.wheel_target_rad_s(self._wheel_cmd, self._t_ns), (t_ns - self._t_ns) / 1e9,
+                    self.vehicle_params, self._brake, grip)
+
     def _commit(self, t_ns: int) -> None:
-        self._state = step(self._state, self._steer_cmd, self._wheel_cmd, (t_ns - self._t_ns) / 1e9,
-                           self.vehicle_params, self._brake)
+        self._state = self._step_to(t_ns)
         self._t_ns = t_ns
         self._peek = None
 
@@ -172,8 +197,7 @@ class SimWorld:
         peek = self._peek
         if peek is not None and peek[0] == t_ns:
             return peek[1]
-        s = step(self._state, self._steer_cmd, self._wheel_cmd, (t_ns - self._t_ns) / 1e9, self.vehicle_params,
-                 self._brake)
+        s = self._step_to(t_ns)
         self._peek = (t_ns, s)
         return s
 
@@ -208,7 +232,7 @@ class SimWorld:
             self._advance(t_ns)
             if t_ns > self._t_ns:
                 self._commit(t_ns)
-        self._steer_cmd = float(steering_rad)
+        self._actuators.command_steering(float(steering_rad))
         # Wheel speed 0 without brake is "not driven" (ActuatorCommand.neutral): the VESC drivers send SET_CURRENT 0,
         # so the motor coasts rather than holding 0 rad/s (which would brake a 4WD car hard).
         self._wheel_cmd = None if wheel_speed_rad_s == 0.0 and not brake else float(wheel_speed_rad_s)
