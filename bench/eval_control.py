@@ -83,9 +83,11 @@ class Result:
 
 
 def run_daemon(overrides: dict[str, Any], seed: int, duration_s: float,
-               make_hook: Callable[[Daemon, Result], Callable[[Any], None]] | None = None) -> Result:
-    """One daemon run on the shipped sim.toml + ``overrides`` (telemetry off), virtual time."""
-    cfg = load(None, _merge({"telemetry": {"enabled": False}}, overrides))
+               make_hook: Callable[[Daemon, Result], Callable[[Any], None]] | None = None,
+               config_path: str | None = None) -> Result:
+    """One daemon run on ``config_path`` (default: the shipped sim.toml) + ``overrides`` (telemetry off), virtual
+    time."""
+    cfg = load(config_path, _merge({"telemetry": {"enabled": False}}, overrides))
     daemon = Daemon(cfg, VirtualClock(), seed=seed, duration_s=duration_s)
     res = Result({})
     if make_hook is not None:

@@ -205,8 +205,9 @@ def step(state: VehicleState, steering_cmd_rad: float, wheel_cmd_rad_s: float | 
     ``steering_cmd_rad`` (positive left) is clamped to the lock, ``wheel_cmd_rad_s`` to the wheel-speed limit;
     ``None`` means the motor is released (ESC time-out): the wheels roll with the ground. ``brake`` overrides the
     wheel command. ``grip_scale`` multiplies the tyres' peak friction ``D`` over this step (the floor under the car:
-    :class:`hal.sim.imperfections.GripField`). ``dt_s`` must be in (0, 0.05]: RK4 is only accurate for steps well below the 0.05 s lags.
-    Non-finite commands raise ValueError (the caller decides what a NaN command means; the car does not).
+    :class:`hal.sim.imperfections.GripField`). ``dt_s`` must be in (0, 0.05]: RK4 is only accurate for steps well
+    below the 0.05 s lags. Non-finite commands raise ValueError (the caller decides what a NaN command means; the car
+    does not).
     """
     if not 0.0 < dt_s <= 0.05:
         raise ValueError(f"dt_s must be in (0, 0.05] s, got {dt_s!r}")
