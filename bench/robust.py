@@ -113,6 +113,25 @@ def draw_car(seed: int, index: int) -> Car:
                pose=pose if start == "rest" else (0.0, 0.0, 0.0))
 
 
+# One effect at a time on the nominal car, at an end of its range (``--sensitivity``): which effect costs what.
+SENSITIVITY: tuple[tuple[str, dict[str, Any]], ...] = (
+    ("mass x0.85", {"mass": 0.85}), ("mass x1.15", {"mass": 1.15}),
+    ("Iz x0.8", {"yaw_inertia": 0.8}), ("Iz x1.2", {"yaw_inertia": 1.2}),
+    ("lf x0.95", {"lf": 0.95}), ("lf x1.05", {"lf": 1.05}),
+    ("B x0.85", {"tyre_b": 0.85}), ("B x1.15", {"tyre_b": 1.15}),
+    ("C x0.85", {"tyre_c": 0.85}), ("C x1.15", {"tyre_c": 1.15}),
+    ("servo tau 0.10 s", {"servo_tau_s": 0.10}), ("ESC tau 0.10 s", {"esc_tau_s": 0.10}),
+    ("trim -0.03 rad", {"trim_rad": -0.03}), ("trim +0.03 rad", {"trim_rad": 0.03}),
+    ("ESC gain -10 %", {"esc_gain_error": -0.10}), ("ESC gain +10 %", {"esc_gain_error": 0.10}),
+    ("patches +/-15 %", {"patches": True, "patch_seed": 1}),
+)
+
+
+def sensitivity_cars(seed: int) -> list[Car]:
+    """The nominal car in the drift with one effect of :data:`SENSITIVITY` each, run seed ``seed``."""
+    return [Car(name=label, start="drift", run_seed=seed, **kw) for label, kw in SENSITIVITY]
+
+
 def nominal_cars(seed: int) -> list[Car]:
     """The nominal car (the model itself) in the drift and from the unperturbed rest pose, run seed ``seed``."""
     x, y, psi, _, _ = POSES[REST_POSE]
@@ -288,6 +307,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel runs (default: every core)")
     ap.add_argument("--only", type=int, nargs="+", metavar="I", help="run only these car indices (0-based)")
     ap.add_argument("--no-nominal", action="store_true", help="skip the nominal car's two runs")
+    ap.add_argument("--sensitivity", action="store_true",
+                    help="instead of random cars: the nominal car in the drift with one effect at a time")
     ap.add_argument("--duration", type=float, default=60.0, help="virtual seconds per run (default 60)")
     ap.add_argument("--config", metavar="FILE", help="daemon config (default: the shipped sim.toml; an overlay "
                                                      "starts with extends = \"builtin:sim\")")
@@ -295,14 +316,14 @@ def main(argv: list[str] | None = None) -> int:
                     help="config override merged over every car, e.g. controller.steering.ki=0.5 (repeatable)")
     ap.add_argument("--json", metavar="FILE", help="write the rows and statistics as JSON")
     a = ap.parse_args(argv)
-    if a.cars < 1:
-        ap.error("--cars must be >= 1")
+    if a.cars < 0:
+        ap.error("--cars must be >= 0 (0: only the nominal car)")
     indices = a.only if a.only is not None else list(range(a.cars))
     bad = [i for i in indices if not 0 <= i < a.cars]
     if bad:
         ap.error(f"--only {bad}: car indices run from 0 to {a.cars - 1}")
     extra = parse_set(a.set)
-    cars = [draw_car(a.seed, i) for i in indices]
+    cars = sensitivity_cars(a.seed) if a.sensitivity else [draw_car(a.seed, i) for i in indices]
     nominal = [] if a.no_nominal else nominal_cars(a.seed)
     w0 = time.perf_counter()
     rows = run_all(cars + nominal, a.duration, a.config, extra, a.jobs)
@@ -310,7 +331,8 @@ def main(argv: list[str] | None = None) -> int:
     car_rows, nom_rows = rows[:len(cars)], rows[len(cars):]
     stats = statistics(car_rows)
     cmd = "python bench/robust.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    print(f"## robustness: {len(cars)} of {a.cars} cars, seed {a.seed}, {a.duration:.0f} s virtual each\n")
+    what = "one effect at a time on the nominal car" if a.sensitivity else f"{len(cars)} of {a.cars} cars"
+    print(f"## robustness: {what}, seed {a.seed}, {a.duration:.0f} s virtual each\n")
     print(f"`{cmd}`: config {a.config or 'driftd/config/sim.toml'}{', --set ' + ' '.join(a.set) if a.set else ''}; "
           f"{len(rows)} runs, wall {wall_s:.0f} s with {a.jobs} jobs\n")
     print(markdown_table(car_rows + nom_rows))
