@@ -214,15 +214,26 @@ def _filled_base(cls: Any, shared: dict[str, Any], path: str, problems: list[str
     """``cls`` with its filled fields set from ``shared`` (None when it has none); a filled value outside the
     field's own bounds is a problem naming both keys."""
     values = {}
+    hints = typing.get_type_hints(cls)
     for f in filled_fields(cls):
         source = f.metadata["filled_from"]
-        value = shared[source]
+        value = _as_field_type(shared[source], hints.get(f.name))
         problem = check_value(f"{path}.{f.name} (from {SHARED_KEYS[source]})", value, f.metadata)
         if problem:
             problems.append(problem)
             continue
         values[f.name] = value
     return cls(**values) if values else None
+
+
+def _as_field_type(value: Any, tp: Any) -> Any:
+    """``value`` as the field's dataclass ``tp`` when ``tp`` extends ``value``'s class (``[sim.vehicle]`` is a
+    SimVehicleParams: the model's parameters, filled from ``[vehicle]``, plus the simulated car's imperfections at
+    their defaults)."""
+    if (isinstance(tp, type) and dataclasses.is_dataclass(tp) and dataclasses.is_dataclass(value)
+            and not isinstance(value, tp) and issubclass(tp, type(value))):
+        return tp(**{g.name: getattr(value, g.name) for g in dataclasses.fields(value) if g.init})
+    return value
 
 
 def _moved_keys(cls: Any, table: dict[str, Any], path: str) -> list[str]:

@@ -26,6 +26,11 @@ ROOT = Path(__file__).resolve().parents[2]
 AUTH_OFF = {"commands": {"allow_unauthenticated": True}}
 
 
+def as_model(p):
+    """The model's parameters of a simulated car (its imperfections dropped)."""
+    return VehicleParams(**{f.name: getattr(p, f.name) for f in dataclasses.fields(VehicleParams)})
+
+
 def cfg_of(table: dict) -> object:
     return from_table({**AUTH_OFF, **table})
 
@@ -47,7 +52,7 @@ def test_vehicle_and_anchors_reach_the_estimator_the_detector_the_camera_and_the
                   "anchors": [{"x_m": 1.0, "y_m": 2.0, "diameter_m": 0.25}, {"x_m": -1.0, "diameter_m": 0.25}]})
     est, det, world, cam = (cfg.component("estimator"), cfg.component("detector"), cfg.component("sim"),
                             cfg.devices["rgbd"].params)
-    assert est.vehicle == world.vehicle == cfg.vehicle.physics()
+    assert est.vehicle == cfg.vehicle.physics() == as_model(world.vehicle)  # the true car: the model + no imperfection
     assert (est.vehicle.tyre_d, est.vehicle.mass_kg) == (0.3, 5.0)
     assert est.zed_lever_m == (0.02, -0.12) and est.d435_lever_m == (0.01, 0.2)
     assert det.mount == cam.mount == CameraMount(right_m=0.01, fwd_m=0.2, pitch_rad=0.5)
@@ -63,7 +68,7 @@ def test_sim_vehicle_makes_a_car_that_differs_from_the_one_the_daemon_believes()
     true, believed = cfg.component("sim").vehicle, cfg.component("estimator").vehicle
     assert true.tyre_d == 0.25 and believed.tyre_d == cfg.vehicle.tyre_d == 0.20
     assert true.mass_kg == believed.mass_kg == 5.0  # field by field: the rest is still [vehicle]'s
-    assert dataclasses.replace(true, tyre_d=0.20) == believed
+    assert as_model(dataclasses.replace(true, tyre_d=0.20)) == believed
     assert cfg.warnings == ()
     world = SimWorld(cfg.component("sim"))
     nominal = solve_equilibrium(cfg.vehicle.physics())
