@@ -156,9 +156,9 @@ def read_recording(path: str | Path) -> Recording:
     if meta is None:
         raise RecordingError(f"{path}: not a driftd recording (no 'driftd' metadata record)"
                              + (f"; {damage}" if damage else ""))
-    if meta.get("format") != str(rs.SCHEMA_VERSION):
+    if meta.get("format") not in {str(v) for v in rs.READABLE_VERSIONS}:
         raise RecordingError(f"{path}: recording format {meta.get('format')!r}, this driftd reads "
-                             f"{rs.SCHEMA_VERSION}")
+                             f"{', '.join(map(str, rs.READABLE_VERSIONS))}")
     if damage is None and not footer:
         damage = "the file ends without an MCAP footer (cut short)"
     return Recording(path, meta, end, messages, damage)

@@ -148,6 +148,10 @@ def _int(m: dict[str, Any], key: str, topic: str) -> int:
 def replay(path: str | Path) -> tuple[Mismatch | None, dict[str, Any]]:
     """Replay ``path``: (first mismatch or None, a summary dict). Raises RecordingError/FieldError."""
     rec = read_recording(path)
+    if rec.meta.get("format") != str(rs.SCHEMA_VERSION):
+        raise RecordingError(f"{path}: recorded with schema {rec.meta.get('format')}, replay compares bit for bit "
+                             f"with schema {rs.SCHEMA_VERSION} only (driftd/recording/schema.py says what changed): "
+                             "record it again (driftd report still reads it)")
     r = Replayer(rec)
     mismatch = r.run()
     summary = {"file": str(path), "equal": mismatch is None, "ticks": r.ticks, "fused": r.fused,

@@ -19,7 +19,11 @@ from typing import Any
 
 from hal.samples import ActuatorCommand, ActuatorFeedback, AnchorFix, GyroSample, HeadingSample, PoseSample, TruthSample
 
-SCHEMA_VERSION = 1
+# 2: the config table holds [vehicle] and [[anchors]], and the pipeline wraps angles with hal.units.wrap_angle (the
+# controller's beta error differs from a schema-1 recording's in the last digit). Schema-1 files still read (report,
+# reader); replay, which compares bit for bit, refuses them (driftd/recording/replay.py).
+SCHEMA_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 PROFILE = "driftd"
 
 # Input channels (what replay feeds the pipeline). Measurements: the sample's own fields plus ``t_push_ns`` (host
@@ -229,6 +233,7 @@ __all__ = [
     "OUTPUTS",
     "PROFILE",
     "SCHEMAS",
+    "READABLE_VERSIONS",
     "SCHEMA_VERSION",
     "TICK",
     "TOPIC_OF",

@@ -56,3 +56,14 @@ def test_cli_exit_codes(rec20, tmp_path, capsys):
     bad.write_bytes(b"hello")
     assert rp.main([str(bad)]) == 2
     assert "not an MCAP file" in capsys.readouterr().err
+
+
+def test_a_recording_of_an_older_schema_is_refused_by_replay_in_one_line_but_still_read(rec20, monkeypatch, capsys):
+    # rec20 is written at the current schema: make the current one newer, so rec20 is "a recording made before".
+    monkeypatch.setattr(rs, "SCHEMA_VERSION", rs.SCHEMA_VERSION + 1)
+    monkeypatch.setattr(rs, "READABLE_VERSIONS", (*rs.READABLE_VERSIONS, rs.SCHEMA_VERSION))
+    assert rp.main([str(rec20)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and f"recorded with schema {rs.SCHEMA_VERSION - 1}" in err
+    assert "record it again" in err
+    assert read_recording(rec20).counts()  # the reader (and so driftd report) still takes it
