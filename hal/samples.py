@@ -10,7 +10,8 @@ vector is in the docstring. Frames (the paper's conventions, docs/frames.md):
 - heading ``psi``: direction of body Y in the ground XY plane, counter-clockwise from ground X, wrapped to (-pi, pi].
 
 Every measurement type names its source once, in ``SOURCE``: the name the queue, the estimator's counters and fusers,
-the run summary, the diagnostics, the injected faults (hal/sim/faults.py) and ``driftd watch`` all use for it (:data:`SOURCES`); :data:`ROLE_SOURCES` gives the sources of each device role.
+the run summary, the diagnostics, the injected faults (hal/sim/faults.py) and ``driftd watch`` all use for it
+(:data:`SOURCES`); :data:`ROLE_SOURCES` gives the sources of each device role.
 """
 
 from __future__ import annotations
