@@ -34,6 +34,39 @@ def held_heading(mem: SensorMemory, t_ns: int) -> float:
     return wrap(mem.heading_rad + rate * (t_ns - mem.heading_t_ns) * 1e-9)
 
 
+class HeldHeading:
+    """The paper's psi_IMU, optionally smoothed: the AHRS heading low-passed with time constant ``tau_s`` around
+    the gyro's integral (a complementary filter), then carried to the query time with the last gyro rate.
+
+    Why: the held heading enters beta = theta - psi and every position conversion (1 m x the heading error at the
+    anchor's range) raw; the AHRS's white noise (0.005 rad in the sim) is then the largest part of both errors.
+    ``tau_s = 0`` is the raw held heading (:func:`held_heading`). It sees the newest heading sample whenever it
+    is queried (every fix and output), so skipped samples only lengthen its step: exp(-dt / tau) keeps the
+    filter's time constant whatever the step."""
+
+    def __init__(self, tau_s: float) -> None:
+        self.tau_s = tau_s
+        self.reset()
+
+    def reset(self) -> None:
+        self.psi_rad = math.nan
+        self.t_ns = 0
+
+    def at(self, mem: SensorMemory, t_ns: int) -> float:
+        if self.tau_s <= 0.0 or not math.isfinite(mem.heading_rad):
+            return held_heading(mem, t_ns)
+        rate = mem.gyro_rad_s if math.isfinite(mem.gyro_rad_s) else 0.0
+        if not math.isfinite(self.psi_rad) or mem.heading_t_ns < self.t_ns:
+            self.psi_rad, self.t_ns = mem.heading_rad, mem.heading_t_ns
+        elif mem.heading_t_ns > self.t_ns:
+            dt_s = (mem.heading_t_ns - self.t_ns) * 1e-9
+            predicted = self.psi_rad + rate * dt_s
+            gain = 1.0 - math.exp(-dt_s / self.tau_s)
+            self.psi_rad = wrap(predicted + gain * wrap(mem.heading_rad - predicted))
+            self.t_ns = mem.heading_t_ns
+        return wrap(self.psi_rad + rate * (t_ns - self.t_ns) * 1e-9)
+
+
 class PaperModel:
     """The paper's model (an :class:`~driftd.estimation.models.EkfModel`)."""
 
@@ -48,21 +81,29 @@ class PaperModel:
         self.zed_lever = (float(p.zed_lever_m[0]), float(p.zed_lever_m[1]))
         self.cam_lever = (float(p.d435_lever_m[0]), float(p.d435_lever_m[1]))
         self.inv_r = (-1.0 if p.paper_clockwise else 1.0) / p.paper_radius_m
+        self.heading = HeldHeading(p.paper_heading_tau_s)
         self._H_pos = np.zeros((2, self.n))
         self._H_pos[0, X] = 1.0
         self._H_pos[1, Y] = 1.0
 
     def transition(self, x: np.ndarray, dt: float, F: np.ndarray, reuse_jacobian: bool = False) -> np.ndarray:
+        """The paper's constant turn, integrated exactly: the car moves along an arc of radius r = 1 / inv_r.
+
+        Why not Euler (p+ = p + v (cos theta, sin theta) dt): it moves the car along the velocity at the step's
+        start, half a step's turn (v / r) dt / 2 behind the arc; the filter then fits theta ahead of the truth by
+        that much, i.e. beta biased by +0.0115 rad at the D435i's 60 Hz steps (1.38 rad/s, measured)."""
         th, v = x[TH], x[V]
-        c, s = math.cos(th), math.sin(th)
+        r = 1.0 / self.inv_r
+        th1 = th + v * self.inv_r * dt
+        c0, s0, c1, s1 = math.cos(th), math.sin(th), math.cos(th1), math.sin(th1)
         out = x.copy()
-        out[X] = x[X] + v * c * dt
-        out[Y] = x[Y] + v * s * dt
-        out[TH] = wrap(th + v * self.inv_r * dt)
-        F[X, TH] = -v * s * dt
-        F[X, V] = c * dt
-        F[Y, TH] = v * c * dt
-        F[Y, V] = s * dt
+        out[X] = x[X] + r * (s1 - s0)
+        out[Y] = x[Y] - r * (c1 - c0)
+        out[TH] = wrap(th1)
+        F[X, TH] = r * (c1 - c0)
+        F[X, V] = c1 * dt
+        F[Y, TH] = r * (s1 - s0)
+        F[Y, V] = s1 * dt
         F[TH, V] = self.inv_r * dt
         return out
 
@@ -73,6 +114,7 @@ class PaperModel:
         Q[V, V] = p.q_paper_speed_m2_s3 * dt
 
     def initial(self, f: InitFix) -> tuple[np.ndarray, np.ndarray]:
+        self.heading.reset()  # a (re)start: the smoothed heading starts again at the raw one
         v = math.hypot(f.vx_m_s, f.vy_m_s)
         x = np.array([f.x_m, f.y_m, math.atan2(f.vy_m_s, f.vx_m_s), v])
         P = np.zeros((4, 4))
@@ -97,7 +139,7 @@ class PaperModel:
 
     def zed(self, x: np.ndarray, pose: PoseSample, mem: SensorMemory) -> Meas | None:
         frame = mem.zed_frame
-        psi = held_heading(mem, pose.t_ns)
+        psi = self.heading.at(mem, pose.t_ns)
         if frame is None or not math.isfinite(psi):
             return None
         cx, cy = frame.car_position(pose, psi, self.zed_lever)
@@ -109,7 +151,7 @@ class PaperModel:
 
     def anchor(self, x: np.ndarray, fix: AnchorFix, anchor_xy: tuple[float, float], mem: SensorMemory
                ) -> Meas | None:
-        psi = held_heading(mem, fix.t_ns)
+        psi = self.heading.at(mem, fix.t_ns)
         if not math.isfinite(psi):
             return None
         (cx, cy), J = anchor_to_car(fix.range_m, fix.bearing_rad, psi, self.cam_lever, anchor_xy)
@@ -124,7 +166,7 @@ class PaperModel:
 
     def outputs(self, x: np.ndarray, P: np.ndarray, mem: SensorMemory, t_ns: int) -> Estimate:
         th, v = float(x[TH]), float(x[V])
-        psi = held_heading(mem, t_ns)
+        psi = self.heading.at(mem, t_ns)
         return Estimate(
             t_ns,
             float(x[X]),

@@ -109,6 +109,12 @@ class EstimatorParams:
     beta_source: str = param("resilient", choices=("resilient", "ekf"), doc="what Estimate.beta_rad reports")
     paper_radius_m: float = param(1.0, gt=0.0, doc="paper model: desired radius r in theta' = v / r")
     paper_clockwise: bool = param(False, doc="paper model: the circle is driven clockwise (theta' = -v / r)")
+    paper_heading_tau_s: float = param(
+        0.0,
+        ge=0.0,
+        le=10.0,
+        doc="paper model: time constant of the held heading's low-pass around the gyro (0: the raw AHRS heading)",
+    )
     q_paper_pos_m2_s: float = param(1e-3, gt=0.0, doc="paper model: position random walk")
     q_paper_theta_rad2_s: float = param(0.05, gt=0.0, doc="paper model: velocity-angle random walk")
     q_paper_speed_m2_s3: float = param(0.5, gt=0.0, doc="paper model: speed random walk")
