@@ -1,0 +1,105 @@
+"""The paper's model (paper_model.py): its exact constant turn, the smoothed held heading, steady-drift sideslip,
+and the shipped settings (config/sim-paper.toml)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from estim_synth import NS, T0_NS, SynthConfig, generate
+
+from driftd.estimation.core import EstimatorCore, EstimatorParams
+from driftd.estimation.frames import wrap
+from driftd.estimation.models import SensorMemory
+from driftd.estimation.paper_model import HeldHeading, PaperModel, held_heading
+
+SIM_PAPER = Path(__file__).resolve().parents[2] / "config" / "sim-paper.toml"
+
+
+def test_the_constant_turn_stays_on_its_circle_at_any_step():
+    """theta' = v / r integrated over a 50 ms step lands on the arc: Euler would step 3.5 mm outwards and lag."""
+    m = PaperModel(EstimatorParams(model="paper", paper_radius_m=1.0))
+    v, dt = 1.382, 0.05
+    x = np.array([1.0, 0.0, math.pi / 2, v])  # on the unit circle, moving anticlockwise
+    for _ in range(20):
+        x = m.transition(x, dt, np.eye(4))
+    turned = 20 * v * dt
+    assert (x[0], x[1]) == pytest.approx((math.cos(turned), math.sin(turned)), abs=1e-12)
+    assert wrap(x[2] - (math.pi / 2 + turned)) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_clockwise_turn_stays_on_its_circle():
+    m = PaperModel(EstimatorParams(model="paper", paper_radius_m=0.8, paper_clockwise=True))
+    x = np.array([0.8, 0.0, -math.pi / 2, 1.0])
+    for _ in range(10):
+        x = m.transition(x, 0.04, np.eye(4))
+    assert math.hypot(x[0], x[1]) == pytest.approx(0.8, abs=1e-12)
+    assert wrap(x[2] - (-math.pi / 2 - 0.4 / 0.8)) == pytest.approx(0.0, abs=1e-12)
+
+
+def _heading_errors(tau_s: float, seed: int = 4) -> np.ndarray:
+    """psi error of the held heading on a car turning at 1.38 rad/s: AHRS at 100 Hz with 0.005 rad white noise,
+    gyro at 200 Hz with a 0.005 rad/s bias, queried at 60 Hz (the anchor fixes' times)."""
+    rng = np.random.default_rng(seed)
+    rate = 1.38
+    held, mem, errs = HeldHeading(tau_s), SensorMemory(), []
+    samples = [(t, "g") for t in range(0, 5 * NS, NS // 200)] + [(t, "h") for t in range(0, 5 * NS, NS // 100)]
+    samples += [(t, "q") for t in range(NS // 2, 5 * NS, NS // 60)]
+    for t, kind in sorted(samples):
+        if kind == "g":
+            mem.gyro_rad_s, mem.gyro_t_ns = rate + 0.005 + 0.01 * rng.normal(), t
+        elif kind == "h":
+            mem.heading_rad, mem.heading_t_ns = wrap(rate * t / NS + 0.005 * rng.normal()), t
+        else:
+            errs.append(wrap(held.at(mem, t) - rate * t / NS))
+    return np.array(errs)
+
+
+def test_the_smoothed_held_heading_has_a_fraction_of_the_ahrs_noise():
+    raw, smooth = _heading_errors(0.0), _heading_errors(0.1)
+    assert np.std(raw) > 0.004  # the AHRS's own noise, held as it is
+    assert np.std(smooth) < 0.4 * np.std(raw)
+    assert abs(np.mean(smooth)) < 0.002  # the gyro bias costs bias * tau = 0.0005 rad
+
+
+def test_tau_zero_is_the_raw_held_heading():
+    mem = SensorMemory(heading_rad=0.3, heading_t_ns=0, gyro_rad_s=1.0, gyro_t_ns=0)
+    assert HeldHeading(0.0).at(mem, 10_000_000) == held_heading(mem, 10_000_000) == pytest.approx(0.31)
+
+
+def _signed_beta_errors(core: EstimatorCore, cfg: SynthConfig) -> np.ndarray:
+    run = generate(cfg)
+    errs, next_eval = [], T0_NS + 3 * NS
+    for m in run.measurements:
+        while m.t_ns > next_eval:
+            est = core.estimate(next_eval)
+            if est.valid:
+                errs.append(wrap(est.beta_rad - run.truth(next_eval).beta))
+            next_eval += 10_000_000
+        core.fuse(m)
+    return np.array(errs)
+
+
+def test_steady_drift_sideslip_has_no_discretisation_bias():
+    """Anchor-only steps are 1/60 s: the old Euler step put theta (and beta) 0.0115 rad ahead of the truth."""
+    p = EstimatorParams(model="paper", use_zed=False)
+    e = _signed_beta_errors(EstimatorCore(p), SynthConfig(duration_s=12.0, seed=5))
+    assert len(e) > 800
+    assert abs(np.mean(e)) < 0.003  # Euler: +0.0104 rad
+    assert np.median(np.abs(e)) < 0.03  # the synthetic fixes are noisier than the sim's (bearing 0.005 rad)
+
+
+def test_the_shipped_settings_track_a_steady_drift():
+    from driftd.config import load
+
+    p = load(SIM_PAPER).component("estimator")
+    assert p.model == "paper" and not p.vehicle_model and p.paper_heading_tau_s > 0.0
+    cfg = SynthConfig(duration_s=12.0, seed=6)
+    shipped = _signed_beta_errors(EstimatorCore(dataclasses.replace(p, anchors_xy_m=((0.0, 0.0),))), cfg)
+    defaults = _signed_beta_errors(EstimatorCore(EstimatorParams(model="paper")), cfg)
+    # measured: 0.0135 against the library defaults' 0.019 rad (raw held heading, q_theta 0.05)
+    assert np.median(np.abs(shipped)) < 0.8 * np.median(np.abs(defaults))
+    assert abs(np.mean(shipped)) < 0.003
