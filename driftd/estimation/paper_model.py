@@ -1,11 +1,12 @@
 """The paper's 4-state model (sec. 2.3), kept as ``model = "paper"`` for comparison.
 
-State: ``x, y`` (m), ``theta`` (rad, velocity direction), ``v`` (m/s). Dynamics: x+ = x + v cos(theta) dt,
-y+ = y + v sin(theta) dt, theta+ = theta + (v / r) dt with r the *desired* radius (negative rate when clockwise),
-v+ = v; random-walk process noise. The paper's measurements are car positions: from the D435i (anchor fix
-converted with the heading) and from the ZED (pose through T0 and T). The heading itself is not a state: the last
-AHRS heading is held (and carried forward with the last gyro rate) for the conversions and for beta = theta - psi,
-whose variance is then P_theta + var(heading). The paper's third measurement, theta_IMU = atan(ydot/xdot) + psi,
+State: ``x, y`` (m), ``theta`` (rad, velocity direction), ``v`` (m/s). Dynamics: x' = v cos(theta),
+y' = v sin(theta), theta' = v / r with r the *desired* radius (negative rate when clockwise), v' = 0, integrated
+exactly over each step (an arc of radius r); random-walk process noise. The paper's measurements are car
+positions: from the D435i (anchor fix converted with the heading) and from the ZED (pose through T0 and T). The
+heading itself is not a state: the last AHRS heading is held (and carried forward with the last gyro rate; optionally low-passed around the gyro,
+``paper_heading_tau_s``, :class:`HeldHeading`) for the conversions and for beta = theta - psi, whose variance is
+then P_theta + var(heading). The paper's third measurement, theta_IMU = atan(ydot/xdot) + psi,
 is built from the filter's own velocity; fusing it would count the same information twice, so it is left out.
 Gyro and heading samples are therefore held, not fused.
 """
