@@ -4,11 +4,11 @@ State: ``x, y`` (m), ``theta`` (rad, velocity direction), ``v`` (m/s). Dynamics:
 y' = v sin(theta), theta' = v / r with r the *desired* radius (negative rate when clockwise), v' = 0, integrated
 exactly over each step (an arc of radius r); random-walk process noise. The paper's measurements are car
 positions: from the D435i (anchor fix converted with the heading) and from the ZED (pose through T0 and T). The
-heading itself is not a state: the last AHRS heading is held (and carried forward with the last gyro rate; optionally low-passed around the gyro,
-``paper_heading_tau_s``, :class:`HeldHeading`) for the conversions and for beta = theta - psi, whose variance is
-then P_theta + var(heading). The paper's third measurement, theta_IMU = atan(ydot/xdot) + psi,
-is built from the filter's own velocity; fusing it would count the same information twice, so it is left out.
-Gyro and heading samples are therefore held, not fused.
+heading itself is not a state: the last AHRS heading is held (and carried forward with the last gyro rate;
+optionally low-passed around the gyro, ``paper_heading_tau_s``, :class:`HeldHeading`) for the conversions and for
+beta = theta - psi, whose variance is then P_theta + var(heading). The paper's third measurement,
+theta_IMU = atan(ydot/xdot) + psi, is built from the filter's own velocity; fusing it would count the same
+information twice, so it is left out. Gyro and heading samples are therefore held, not fused.
 """
 
 from __future__ import annotations
@@ -27,6 +27,10 @@ from hal.samples import AnchorFix, PoseSample
 X, Y, TH, V = range(4)
 
 
+def _rate(mem: SensorMemory) -> float:
+    return mem.gyro_rad_s if math.isfinite(mem.gyro_rad_s) else 0.0
+
+
 def held_heading(mem: SensorMemory, t_ns: int) -> float:
     """The last AHRS heading carried to ``t_ns`` with the last gyro rate (the paper's psi_IMU)."""
     if not math.isfinite(mem.heading_rad):
@@ -41,9 +45,9 @@ class HeldHeading:
 
     Why: the held heading enters beta = theta - psi and every position conversion (1 m x the heading error at the
     anchor's range) raw; the AHRS's white noise (0.005 rad in the sim) is then the largest part of both errors.
-    ``tau_s = 0`` is the raw held heading (:func:`held_heading`). It sees the newest heading sample whenever it
-    is queried (every fix and output), so skipped samples only lengthen its step: exp(-dt / tau) keeps the
-    filter's time constant whatever the step."""
+    ``tau_s = 0`` is the raw held heading (:func:`held_heading`). The low-pass advances to the newest heading
+    sample at each fix (:meth:`update`, the fusion path only, so ``EstimatorCore.estimate`` changes nothing);
+    a skipped sample only lengthens its step, and exp(-dt / tau) keeps the time constant whatever the step."""
 
     def __init__(self, tau_s: float) -> None:
         self.tau_s = tau_s
@@ -53,19 +57,28 @@ class HeldHeading:
         self.psi_rad = math.nan
         self.t_ns = 0
 
+    def update(self, mem: SensorMemory) -> None:
+        """Advance the low-pass to ``mem``'s newest heading sample."""
+        if self.tau_s > 0.0 and math.isfinite(mem.heading_rad):
+            self.psi_rad, self.t_ns = self._advanced(mem)
+
     def at(self, mem: SensorMemory, t_ns: int) -> float:
+        """The heading at ``t_ns``: the low-pass taken to ``mem``'s newest sample (not stored), then carried on
+        with the last gyro rate."""
         if self.tau_s <= 0.0 or not math.isfinite(mem.heading_rad):
             return held_heading(mem, t_ns)
-        rate = mem.gyro_rad_s if math.isfinite(mem.gyro_rad_s) else 0.0
+        psi_rad, at_ns = self._advanced(mem)
+        return wrap(psi_rad + _rate(mem) * (t_ns - at_ns) * 1e-9)
+
+    def _advanced(self, mem: SensorMemory) -> tuple[float, int]:
         if not math.isfinite(self.psi_rad) or mem.heading_t_ns < self.t_ns:
-            self.psi_rad, self.t_ns = mem.heading_rad, mem.heading_t_ns
-        elif mem.heading_t_ns > self.t_ns:
-            dt_s = (mem.heading_t_ns - self.t_ns) * 1e-9
-            predicted = self.psi_rad + rate * dt_s
-            gain = 1.0 - math.exp(-dt_s / self.tau_s)
-            self.psi_rad = wrap(predicted + gain * wrap(mem.heading_rad - predicted))
-            self.t_ns = mem.heading_t_ns
-        return wrap(self.psi_rad + rate * (t_ns - self.t_ns) * 1e-9)
+            return mem.heading_rad, mem.heading_t_ns  # (re)start at the raw heading
+        if mem.heading_t_ns == self.t_ns:
+            return self.psi_rad, self.t_ns
+        dt_s = (mem.heading_t_ns - self.t_ns) * 1e-9
+        predicted = self.psi_rad + _rate(mem) * dt_s
+        gain = 1.0 - math.exp(-dt_s / self.tau_s)
+        return wrap(predicted + gain * wrap(mem.heading_rad - predicted)), mem.heading_t_ns
 
 
 class PaperModel:
@@ -140,6 +153,7 @@ class PaperModel:
 
     def zed(self, x: np.ndarray, pose: PoseSample, mem: SensorMemory) -> Meas | None:
         frame = mem.zed_frame
+        self.heading.update(mem)
         psi = self.heading.at(mem, pose.t_ns)
         if frame is None or not math.isfinite(psi):
             return None
@@ -152,6 +166,7 @@ class PaperModel:
 
     def anchor(self, x: np.ndarray, fix: AnchorFix, anchor_xy: tuple[float, float], mem: SensorMemory
                ) -> Meas | None:
+        self.heading.update(mem)
         psi = self.heading.at(mem, fix.t_ns)
         if not math.isfinite(psi):
             return None

@@ -42,7 +42,7 @@ def test_clockwise_turn_stays_on_its_circle():
 
 def _heading_errors(tau_s: float, seed: int = 4) -> np.ndarray:
     """psi error of the held heading on a car turning at 1.38 rad/s: AHRS at 100 Hz with 0.005 rad white noise,
-    gyro at 200 Hz with a 0.005 rad/s bias, queried at 60 Hz (the anchor fixes' times)."""
+    gyro at 200 Hz with a 0.005 rad/s bias, updated and queried at 60 Hz (the anchor fixes' times)."""
     rng = np.random.default_rng(seed)
     rate = 1.38
     held, mem, errs = HeldHeading(tau_s), SensorMemory(), []
@@ -53,7 +53,8 @@ def _heading_errors(tau_s: float, seed: int = 4) -> np.ndarray:
             mem.gyro_rad_s, mem.gyro_t_ns = rate + 0.005 + 0.01 * rng.normal(), t
         elif kind == "h":
             mem.heading_rad, mem.heading_t_ns = wrap(rate * t / NS + 0.005 * rng.normal()), t
-        else:
+        else:  # a fix: the model advances the low-pass, then converts with it
+            held.update(mem)
             errs.append(wrap(held.at(mem, t) - rate * t / NS))
     return np.array(errs)
 
@@ -63,6 +64,19 @@ def test_the_smoothed_held_heading_has_a_fraction_of_the_ahrs_noise():
     assert np.std(raw) > 0.004  # the AHRS's own noise, held as it is
     assert np.std(smooth) < 0.4 * np.std(raw)
     assert abs(np.mean(smooth)) < 0.002  # the gyro bias costs bias * tau = 0.0005 rad
+
+
+def test_querying_the_held_heading_changes_nothing():
+    """Only a fix advances the low-pass: the output predictor's queries (EstimatorCore.estimate) leave it alone."""
+    held, mem = HeldHeading(0.1), SensorMemory(heading_rad=0.3, heading_t_ns=0, gyro_rad_s=1.0, gyro_t_ns=0)
+    held.update(mem)
+    mem.heading_rad, mem.heading_t_ns = 0.4, 10_000_000
+    first = held.at(mem, 20_000_000)
+    assert held.psi_rad == 0.3 and held.t_ns == 0
+    assert held.at(mem, 20_000_000) == first
+    held.update(mem)
+    assert held.at(mem, 20_000_000) == first  # the same low-pass step, now stored
+    assert 0.3 + 0.02 < first < 0.4 + 0.01  # between the gyro's carry and the new sample, pulled towards it
 
 
 def test_tau_zero_is_the_raw_held_heading():
@@ -103,3 +117,19 @@ def test_the_shipped_settings_track_a_steady_drift():
     # measured: 0.0135 against the library defaults' 0.019 rad (raw held heading, q_theta 0.05)
     assert np.median(np.abs(shipped)) < 0.8 * np.median(np.abs(defaults))
     assert abs(np.mean(shipped)) < 0.003
+
+
+def test_the_shipped_settings_drive_the_daemon():
+    """8 s of the closed loop on the paper's estimator (the full figures: docs/estimation.md, seeds 1-5 x 60 s)."""
+    from driftd.config import load
+    from driftd.runtime import Daemon
+    from hal.clock import VirtualClock, run
+
+    cfg = load(SIM_PAPER, {"telemetry": {"enabled": False}, "run": {"settle_s": 3.0}})
+    daemon = Daemon(cfg, VirtualClock(), seed=2, duration_s=8.0)
+    s = run(daemon.run(), daemon.clock)
+    assert s["faults"] == [] and s["mode_final"] == "drift"
+    rejected = daemon.pipeline.estimator.counters
+    assert rejected["d435i"]["rejected"] <= 5 and rejected["zed"]["rejected"] <= 5
+    assert s["estimate"]["sideslip_error_median_rad"] <= 0.008
+    assert s["truth"]["sideslip_error_median_rad"] <= 0.0102
