@@ -9,12 +9,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from estim_synth import NS, T0_NS, SynthConfig, generate
+from estim_synth import T0_NS, SynthConfig, generate
 
 from driftd.estimation.core import EstimatorCore, EstimatorParams
 from driftd.estimation.frames import wrap
 from driftd.estimation.models import SensorMemory
 from driftd.estimation.paper_model import HeldHeading, PaperModel, held_heading
+from hal.units import NS_PER_S
 
 SIM_PAPER = Path(__file__).resolve().parents[2] / "config" / "sim-paper.toml"
 
@@ -46,16 +47,17 @@ def _heading_errors(tau_s: float, seed: int = 4) -> np.ndarray:
     rng = np.random.default_rng(seed)
     rate = 1.38
     held, mem, errs = HeldHeading(tau_s), SensorMemory(), []
-    samples = [(t, "g") for t in range(0, 5 * NS, NS // 200)] + [(t, "h") for t in range(0, 5 * NS, NS // 100)]
-    samples += [(t, "q") for t in range(NS // 2, 5 * NS, NS // 60)]
+    samples = [(t, "g") for t in range(0, 5 * NS_PER_S, NS_PER_S // 200)]
+    samples += [(t, "h") for t in range(0, 5 * NS_PER_S, NS_PER_S // 100)]
+    samples += [(t, "q") for t in range(NS_PER_S // 2, 5 * NS_PER_S, NS_PER_S // 60)]
     for t, kind in sorted(samples):
         if kind == "g":
             mem.gyro_rad_s, mem.gyro_t_ns = rate + 0.005 + 0.01 * rng.normal(), t
         elif kind == "h":
-            mem.heading_rad, mem.heading_t_ns = wrap(rate * t / NS + 0.005 * rng.normal()), t
+            mem.heading_rad, mem.heading_t_ns = wrap(rate * t / NS_PER_S + 0.005 * rng.normal()), t
         else:  # a fix: the model advances the low-pass, then converts with it
             held.update(mem)
-            errs.append(wrap(held.at(mem, t) - rate * t / NS))
+            errs.append(wrap(held.at(mem, t) - rate * t / NS_PER_S))
     return np.array(errs)
 
 
@@ -86,7 +88,7 @@ def test_tau_zero_is_the_raw_held_heading():
 
 def _signed_beta_errors(core: EstimatorCore, cfg: SynthConfig) -> np.ndarray:
     run = generate(cfg)
-    errs, next_eval = [], T0_NS + 3 * NS
+    errs, next_eval = [], T0_NS + 3 * NS_PER_S
     for m in run.measurements:
         while m.t_ns > next_eval:
             est = core.estimate(next_eval)
