@@ -30,13 +30,13 @@ import structlog
 from driftd.estimation.circle import RadiusEstimator
 from driftd.estimation.ekf import Ekf
 from driftd.estimation.estimate import Estimate
-from driftd.estimation.frames import wrap
 from driftd.estimation.fusers import finite, make_fusers
 from driftd.estimation.models import DriftModel, EkfModel, Meas, SensorMemory
 from driftd.estimation.paper_model import PaperModel
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.sideslip import ResilientSideslip
 from driftd.estimation.vehicle_input import ActuatorInput
+from hal.units import wrap_angle
 
 __all__ = ["EstimatorCore", "EstimatorParams"]
 
@@ -211,7 +211,7 @@ class EstimatorCore:
         if resilient:
             # the resilient value is at the fused time: carry it across the horizon by the model's predicted change
             # (the sideslip-rate state), not as a constant - holding it adds the whole horizon to beta's lag.
-            beta = wrap(self.sideslip.beta_rad + wrap(o.beta_rad - beta_fused))
+            beta = wrap_angle(self.sideslip.beta_rad + wrap_angle(o.beta_rad - beta_fused))
         fit = self.radius.last
         values = (o.x_m, o.y_m, o.vx_m_s, o.vy_m_s, o.psi_rad, beta, o.beta_var_rad2, o.pos_var_m2)
         return dataclasses.replace(

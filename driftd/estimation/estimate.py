@@ -10,7 +10,7 @@ from dataclasses import dataclass
 class Estimate:
     """The car's state at ``t_ns`` (predicted to "now" by the output predictor), ground frame, car centre.
 
-    ``beta_rad`` = wrap(theta - psi) with its variance. ``radius_m`` and the fitted circle centre come from the
+    ``beta_rad`` = wrap_angle(theta - psi) with its variance. ``radius_m`` and the fitted circle centre come from the
     resilient radius estimator over the trajectory memory; ``radius_ready`` is False until that memory is full
     (the radius loop must not act before). ``last_fix_ns`` is the time of the newest position measurement fused
     (ZED or anchor): the supervisor's "all position sources lost" check reads it. ``valid`` is False before the

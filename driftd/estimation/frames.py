@@ -1,4 +1,4 @@
-"""Angle wrapping and body-to-ground rotation in the paper's frames (docs/frames.md).
+"""Body-to-ground rotation in the paper's frames (docs/frames.md); the angle wrap is hal.units.wrap_angle.
 
 Ground: X east, Y north. Body: X right, Y forward. Heading ``psi`` is the body-forward direction counter-clockwise
 from ground X, so a body vector (b_right, b_fwd) is ``b_fwd (cos psi, sin psi) + b_right (sin psi, -cos psi)`` in
@@ -9,14 +9,6 @@ numpy's per-call overhead on scalars is ten times that of ``math``.
 from __future__ import annotations
 
 import math
-
-TAU = 2.0 * math.pi
-
-
-def wrap(angle_rad: float) -> float:
-    """``angle_rad`` wrapped to (-pi, pi]."""
-    a = math.remainder(angle_rad, TAU)
-    return a + TAU if a <= -math.pi else a
 
 
 def body_to_ground(b_right_m: float, b_fwd_m: float, psi_rad: float) -> tuple[float, float]:

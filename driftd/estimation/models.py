@@ -18,7 +18,7 @@ keeps beta quiet in steady drift; added to the 80 ms fusion horizon (held consta
 without lag and lets the output predictor carry beta across the horizon.
 
 Cartesian velocity keeps the model linear in v, so the filter can start at v = 0 with a large covariance, and
-beta = wrap(atan2(vy, vx) - psi) gets its variance from the Jacobian (-vy/v^2, vx/v^2, -1). Acceleration noise is
+beta = wrap_angle(atan2(vy, vx) - psi) gets its variance from the Jacobian (-vy/v^2, vx/v^2, -1). Acceleration noise is
 split along and across the velocity: the cross-track part is what lets beta move.
 
 Measurements (each with its own time stamp): gyro ``w + bg``; AHRS heading ``psi``; ZED pose (x, y[, yaw]) in
@@ -36,7 +36,7 @@ from typing import Protocol
 import numpy as np
 
 from driftd.estimation.estimate import Estimate
-from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi, wrap
+from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.vehicle_input import (
     ActuatorInput,
@@ -46,6 +46,7 @@ from driftd.estimation.vehicle_input import (
 )
 from driftd.estimation.zed_frame import ZedFrame
 from hal.samples import AnchorFix, PoseSample
+from hal.units import wrap_angle
 
 X, Y, VX, VY, PSI, W, BG, DX, DY, DA, BR, BA = range(12)
 _EYE6 = np.eye(W + 1)
@@ -203,7 +204,7 @@ class DriftModel:
         F[VY, VY] = c
         F[VY, W] = dt * (c * vx - s * vy)
         F[X, BR], F[Y, BR], F[VX, BR], F[VY, BR] = F[X, W], F[Y, W], F[VX, W], F[VY, W]
-        out[PSI] = wrap(x[PSI] + x[W] * dt)
+        out[PSI] = wrap_angle(x[PSI] + x[W] * dt)
         F[PSI, W] = dt
         return out
 
@@ -231,7 +232,7 @@ class DriftModel:
         out[Y] = x[Y] + vy * dt + h * (ay + br * vx)
         out[VX] = c * vx - s * vy + ax * dt
         out[VY] = s * vx + c * vy + ay * dt
-        out[PSI] = wrap(psi + w * dt + h * dw)
+        out[PSI] = wrap_angle(psi + w * dt + h * dw)
         out[W] = w + dw * dt
         # F rows X..W: the identity on (x, y), then the model's Jacobian on (vx, vy, psi, w) scaled by h or dt plus
         # the kinematic terms; one block write (the same float operations as entry by entry, so bit-identical)
@@ -332,7 +333,7 @@ class DriftModel:
         return np.array([rate_rad_s - x[W] - x[BG]]), self._H_gyro, self._R_gyro
 
     def heading(self, x: np.ndarray, heading_rad: float) -> Meas:
-        return np.array([wrap(heading_rad - x[PSI])]), self._H_heading, self._R_heading
+        return np.array([wrap_angle(heading_rad - x[PSI])]), self._H_heading, self._R_heading
 
     def zed(self, x: np.ndarray, pose: PoseSample, mem: SensorMemory) -> Meas | None:
         frame = mem.zed_frame
@@ -362,7 +363,7 @@ class DriftModel:
             H[2, PSI] = 1.0
             H[2, DA] = -1.0
             R[2, 2] = self.p.zed_yaw_std_rad**2
-            y = np.array([pose.x_m - zx, pose.y_m - zy, wrap(pose.yaw_rad - (psi - frame.psi0_rad - x[DA]))])
+            y = np.array([pose.x_m - zx, pose.y_m - zy, wrap_angle(pose.yaw_rad - (psi - frame.psi0_rad - x[DA]))])
         else:
             y = np.array([pose.x_m - zx, pose.y_m - zy])
         return y, H, R
@@ -391,7 +392,7 @@ class DriftModel:
         R = self._R_anchor
         R[0, 0] = max(fix.range_var_m2, self.p.anchor_range_std_min_m**2)
         R[1, 1] = max(fix.bearing_var_rad2, self.p.anchor_bearing_std_min_rad**2)
-        return np.array([fix.range_m - rng - x[BA], wrap(fix.bearing_rad - brg)]), H, R
+        return np.array([fix.range_m - rng - x[BA], wrap_angle(fix.bearing_rad - brg)]), H, R
 
     # -- outputs ---------------------------------------------------------------------------------------------
     def outputs(self, x: np.ndarray, P: np.ndarray, mem: SensorMemory, t_ns: int) -> Estimate:
@@ -420,7 +421,7 @@ class DriftModel:
             theta,
             float(psi),
             float(x[W]),
-            wrap(theta - psi),
+            wrap_angle(theta - psi),
             float(beta_var),
             0.5 * float(P[X, X] + P[Y, Y]),
         )

@@ -18,11 +18,12 @@ import math
 import numpy as np
 
 from driftd.estimation.estimate import Estimate
-from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi, wrap
+from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi
 from driftd.estimation.models import InitFix, Meas, SensorMemory
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.vehicle_input import ActuatorInput
 from hal.samples import AnchorFix, PoseSample
+from hal.units import wrap_angle
 
 X, Y, TH, V = range(4)
 
@@ -36,7 +37,7 @@ def held_heading(mem: SensorMemory, t_ns: int) -> float:
     if not math.isfinite(mem.heading_rad):
         return math.nan
     rate = mem.gyro_rad_s if math.isfinite(mem.gyro_rad_s) else 0.0
-    return wrap(mem.heading_rad + rate * (t_ns - mem.heading_t_ns) * 1e-9)
+    return wrap_angle(mem.heading_rad + rate * (t_ns - mem.heading_t_ns) * 1e-9)
 
 
 class HeldHeading:
@@ -68,7 +69,7 @@ class HeldHeading:
         if self.tau_s <= 0.0 or not math.isfinite(mem.heading_rad):
             return held_heading(mem, t_ns)
         psi_rad, at_ns = self._advanced(mem)
-        return wrap(psi_rad + _rate(mem) * (t_ns - at_ns) * 1e-9)
+        return wrap_angle(psi_rad + _rate(mem) * (t_ns - at_ns) * 1e-9)
 
     def _advanced(self, mem: SensorMemory) -> tuple[float, int]:
         if not math.isfinite(self.psi_rad) or mem.heading_t_ns < self.t_ns:
@@ -78,7 +79,7 @@ class HeldHeading:
         dt_s = (mem.heading_t_ns - self.t_ns) * 1e-9
         predicted = self.psi_rad + _rate(mem) * dt_s
         gain = 1.0 - math.exp(-dt_s / self.tau_s)
-        return wrap(predicted + gain * wrap(mem.heading_rad - predicted)), mem.heading_t_ns
+        return wrap_angle(predicted + gain * wrap_angle(mem.heading_rad - predicted)), mem.heading_t_ns
 
 
 class PaperModel:
@@ -113,7 +114,7 @@ class PaperModel:
         out = x.copy()
         out[X] = x[X] + r * (s1 - s0)
         out[Y] = x[Y] - r * (c1 - c0)
-        out[TH] = wrap(th1)
+        out[TH] = wrap_angle(th1)
         F[X, TH] = r * (c1 - c0)
         F[X, V] = c1 * dt
         F[Y, TH] = r * (s1 - s0)
@@ -193,7 +194,7 @@ class PaperModel:
             th,
             psi,
             v * self.inv_r,
-            wrap(th - psi),
+            wrap_angle(th - psi),
             float(P[TH, TH]) + self.p.heading_std_rad**2,
             0.5 * float(P[X, X] + P[Y, Y]),
         )

@@ -4,7 +4,7 @@ Given the filter's velocity (vx, vy) and heading psi at t_k, the raw velocity an
 accepted when it moved by less than ``h * dt`` from the previous *raw* angle (the paper's inequality compares the two
 raw estimates, so an isolated outlier costs two predicted steps and the estimator recovers by itself); otherwise the
 angle is predicted with the circular drift dynamic theta_k = theta_{k-1} + (v / r) dt from the last output.
-beta = wrap(theta - psi). Every angle difference is
+beta = wrap_angle(theta - psi). Every angle difference is
 wrapped, so the +-pi seam of atan2 never looks like a jump.
 
 ``h`` (rad/s) must exceed the steady velocity-direction rate v/r (1.38 rad/s at the paper's operating point):
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import math
 
-from driftd.estimation.frames import wrap
+from hal.units import wrap_angle
 
 
 class ResilientSideslip:
@@ -50,13 +50,13 @@ class ResilientSideslip:
             self.accepted += 1
         else:
             dt = max(0.0, (t_ns - self._t_ns) * 1e-9)
-            if speed >= self.min_speed_m_s and abs(wrap(theta_new - self._raw_rad)) < self.h_rad_s * dt:
+            if speed >= self.min_speed_m_s and abs(wrap_angle(theta_new - self._raw_rad)) < self.h_rad_s * dt:
                 self.theta_rad = theta_new
                 self.accepted += 1
             else:
-                self.theta_rad = wrap(self.theta_rad + turn_rate_rad_s * dt)
+                self.theta_rad = wrap_angle(self.theta_rad + turn_rate_rad_s * dt)
                 self.predicted += 1
         self._raw_rad = theta_new
         self._t_ns = t_ns
-        self.beta_rad = wrap(self.theta_rad - psi_rad)
+        self.beta_rad = wrap_angle(self.theta_rad - psi_rad)
         return self.beta_rad

@@ -20,8 +20,9 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from driftd.estimation.frames import body_to_ground, wrap
+from driftd.estimation.frames import body_to_ground
 from hal.samples import PoseSample
+from hal.units import wrap_angle
 
 
 @dataclass(frozen=True, slots=True)
@@ -35,19 +36,19 @@ class ZedFrame:
     @property
     def psi0_rad(self) -> float:
         """Car heading when the ZED frame started (camera yaw 0)."""
-        return wrap(self.a_rad + 0.5 * math.pi)
+        return wrap_angle(self.a_rad + 0.5 * math.pi)
 
     @staticmethod
     def from_pose(
         pose: PoseSample, car_x_m: float, car_y_m: float, psi_rad: float, lever_m: tuple[float, float]
     ) -> ZedFrame:
         """The frame that puts ``pose`` exactly at the car's known position and heading at ``pose.t_ns``."""
-        psi0 = wrap(psi_rad - pose.yaw_rad)
+        psi0 = wrap_angle(psi_rad - pose.yaw_rad)
         a = psi0 - 0.5 * math.pi
         lx, ly = body_to_ground(lever_m[0], lever_m[1], psi_rad)
         cam_x, cam_y = car_x_m + lx, car_y_m + ly
         c, s = math.cos(a), math.sin(a)
-        return ZedFrame(cam_x - (c * pose.x_m - s * pose.y_m), cam_y - (s * pose.x_m + c * pose.y_m), wrap(a))
+        return ZedFrame(cam_x - (c * pose.x_m - s * pose.y_m), cam_y - (s * pose.x_m + c * pose.y_m), wrap_angle(a))
 
     def camera_ground(
         self, x_zed_m: float, y_zed_m: float, dx_m: float = 0.0, dy_m: float = 0.0, dyaw_rad: float = 0.0
@@ -87,4 +88,4 @@ class ZedFrame:
         qy = car_y_m + ly - self.oy_m - dy_m
         a = self.a_rad + dyaw_rad
         c, s = math.cos(a), math.sin(a)
-        return c * qx + s * qy, -s * qx + c * qy, wrap(psi_rad - self.psi0_rad - dyaw_rad)
+        return c * qx + s * qy, -s * qx + c * qy, wrap_angle(psi_rad - self.psi0_rad - dyaw_rad)

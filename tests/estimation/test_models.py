@@ -9,12 +9,12 @@ import pytest
 
 from driftd.estimation.core import MODELS
 from driftd.estimation.estimate import Estimate
-from driftd.estimation.frames import wrap
 from driftd.estimation.models import DriftModel, EkfModel, SensorMemory
 from driftd.estimation.paper_model import PaperModel, anchor_to_car
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.zed_frame import ZedFrame
 from hal.samples import AnchorFix, PoseSample
+from hal.units import wrap_angle
 
 X0 = np.array([0.8, 0.4, -0.3, 1.3, 2.9, 1.38, 0.004, 0.02, -0.03, 0.01, 0.05, 0.002])  # sideslip rate, range bias
 POSE = PoseSample(0, 0, 0.3, -0.2, 0.0, 0.7, True)
@@ -88,7 +88,7 @@ def test_zed_frame_round_trip_and_heading():
     f0 = ZedFrame.from_pose(PoseSample(0, 0, 0.0, 0.0, 0.0, 0.0, True), 0.0, 0.0, 0.3, lever)
     px, py = f0.predict_pose(math.cos(0.3), math.sin(0.3), 0.3, lever)[:2]
     assert (px, py) == pytest.approx((0.0, 1.0), abs=1e-12)
-    assert wrap(f0.psi0_rad - 0.3) == pytest.approx(0.0)
+    assert wrap_angle(f0.psi0_rad - 0.3) == pytest.approx(0.0)
 
 
 @pytest.mark.parametrize("name", sorted(MODELS))

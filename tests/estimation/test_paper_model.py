@@ -12,10 +12,9 @@ import pytest
 from estim_synth import T0_NS, SynthConfig, generate
 
 from driftd.estimation.core import EstimatorCore, EstimatorParams
-from driftd.estimation.frames import wrap
 from driftd.estimation.models import SensorMemory
 from driftd.estimation.paper_model import HeldHeading, PaperModel, held_heading
-from hal.units import NS_PER_S
+from hal.units import NS_PER_S, wrap_angle
 
 SIM_PAPER = Path(__file__).resolve().parents[2] / "config" / "sim-paper.toml"
 
@@ -29,7 +28,7 @@ def test_the_constant_turn_stays_on_its_circle_at_any_step():
         x = m.transition(x, dt, np.eye(4))
     turned = 20 * v * dt
     assert (x[0], x[1]) == pytest.approx((math.cos(turned), math.sin(turned)), abs=1e-12)
-    assert wrap(x[2] - (math.pi / 2 + turned)) == pytest.approx(0.0, abs=1e-12)
+    assert wrap_angle(x[2] - (math.pi / 2 + turned)) == pytest.approx(0.0, abs=1e-12)
 
 
 def test_clockwise_turn_stays_on_its_circle():
@@ -38,7 +37,7 @@ def test_clockwise_turn_stays_on_its_circle():
     for _ in range(10):
         x = m.transition(x, 0.04, np.eye(4))
     assert math.hypot(x[0], x[1]) == pytest.approx(0.8, abs=1e-12)
-    assert wrap(x[2] - (-math.pi / 2 - 0.4 / 0.8)) == pytest.approx(0.0, abs=1e-12)
+    assert wrap_angle(x[2] - (-math.pi / 2 - 0.4 / 0.8)) == pytest.approx(0.0, abs=1e-12)
 
 
 def _heading_errors(tau_s: float, seed: int = 4) -> np.ndarray:
@@ -54,10 +53,10 @@ def _heading_errors(tau_s: float, seed: int = 4) -> np.ndarray:
         if kind == "g":
             mem.gyro_rad_s, mem.gyro_t_ns = rate + 0.005 + 0.01 * rng.normal(), t
         elif kind == "h":
-            mem.heading_rad, mem.heading_t_ns = wrap(rate * t / NS_PER_S + 0.005 * rng.normal()), t
+            mem.heading_rad, mem.heading_t_ns = wrap_angle(rate * t / NS_PER_S + 0.005 * rng.normal()), t
         else:  # a fix: the model advances the low-pass, then converts with it
             held.update(mem)
-            errs.append(wrap(held.at(mem, t) - rate * t / NS_PER_S))
+            errs.append(wrap_angle(held.at(mem, t) - rate * t / NS_PER_S))
     return np.array(errs)
 
 
@@ -93,7 +92,7 @@ def _signed_beta_errors(core: EstimatorCore, cfg: SynthConfig) -> np.ndarray:
         while m.t_ns > next_eval:
             est = core.estimate(next_eval)
             if est.valid:
-                errs.append(wrap(est.beta_rad - run.truth(next_eval).beta))
+                errs.append(wrap_angle(est.beta_rad - run.truth(next_eval).beta))
             next_eval += 10_000_000
         core.fuse(m)
     return np.array(errs)
