@@ -15,6 +15,7 @@ import numpy as np
 from driftd import logs
 from driftd.config import DaemonConfig
 from driftd.control.controller import ControlOutput, DriftController
+from driftd.control.feedforward import equilibrium_feedforward
 from driftd.control.modes import CommandResult, Mode
 from driftd.estimation.anchor import AnchorDetector, to_anchor_fix
 from driftd.estimation.core import EstimatorCore
@@ -51,7 +52,8 @@ class Pipeline:
         self.log = logs.get("pipeline")
         self.detector = AnchorDetector(cfg.component("detector"))
         self.estimator = EstimatorCore(cfg.component("estimator"), logs.get("estimator"))
-        self.controller = DriftController(cfg.component("controller"))
+        self.controller = DriftController(cfg.component("controller"),
+                                          equilibrium_feedforward(cfg.component("estimator").vehicle))
         self.auto_start = cfg.run.auto_start
         self._auto_stage = "arm" if self.auto_start else ""
         self.last_estimate: Estimate | None = None

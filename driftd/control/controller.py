@@ -5,6 +5,12 @@
                                                       more wheel speed at a held sideslip widens the circle
                                                       (reference/vehicle-model.md: dR/domega ~ +0.014 m per rad/s)
 
+``delta_ff, omega_ff`` are the nominal model's steady drift at the active reference (:class:`FeedForward`: solved
+when a reference is accepted, never on the tick). The car is not the model: the loops' integrals learn the
+difference (the steering one slowly, on the noisy sideslip estimate, and only near the reference:
+``integral_band``), so the drift holds its sideslip on a car with other tyres, mass or trim (docs/control.md,
+"Adaptation").
+
 ``r`` is the estimate's fitted trajectory radius; the radius loop holds (integral frozen, omega = omega_ff + I)
 until the estimate says ``radius_ready``. ``r_ref`` and ``phi`` come from :class:`CirclePlanner`. Clockwise circles are
 mirrored: the loops work on ``sign * beta`` and the steering is multiplied by ``sign``.
@@ -24,6 +30,7 @@ from dataclasses import dataclass, field, fields, replace
 from typing import Any
 
 from driftd.control.entry import EntryManeuver, EntryParams
+from driftd.control.feedforward import FeedForward, FeedForwardFn, constant_feedforward
 from driftd.control.modes import MOVING, CommandResult, Mode, ModeEvent
 from driftd.control.pid import Pid, PidParams
 from driftd.control.planner import CirclePlanner, Plan, PlannerParams, Reference, wrap_angle
@@ -45,9 +52,11 @@ _ESTIMATE_FIELDS = ("x_m", "y_m", "vx_m_s", "vy_m_s", "speed_m_s", "theta_rad", 
 
 @dataclass(frozen=True, slots=True)
 class ControllerParams:
-    delta_ff_rad: float = param(0.0895, ge=-1.0, le=1.0, doc="feed-forward steering of the drift equilibrium "
-                                "(anticlockwise sense; hal.sim.equilibrium.solve_equilibrium)")
-    omega_ff_rad_s: float = param(178.4, ge=0.0, le=2000.0, doc="feed-forward wheel speed of the drift equilibrium")
+    delta_ff_rad: float = param(0.0895, ge=-1.0, le=1.0, doc="feed-forward steering of a controller built without "
+                                "a model (anticlockwise sense); the daemon solves it from [estimator.vehicle] "
+                                "for every reference (hal.sim.equilibrium.solve_equilibrium)")
+    omega_ff_rad_s: float = param(178.4, ge=0.0, le=2000.0, doc="feed-forward wheel speed of a controller built "
+                                  "without a model; the daemon solves it like delta_ff_rad")
     nominal_period_s: float = param(0.01, gt=0.0, le=0.1, doc="control period, used for the first tick's dt")
     planner: PlannerParams = field(default_factory=PlannerParams)
     steering: PidParams = STEERING_DEFAULT
@@ -73,6 +82,8 @@ class ControlDiagnostics:
     position_age_s: float = math.nan
     steer_p: float = math.nan
     steer_i: float = math.nan
+    delta_ff_rad: float = math.nan
+    omega_ff_rad_s: float = math.nan
     steer_d: float = math.nan
     radius_p: float = math.nan
     radius_i: float = math.nan
@@ -98,11 +109,17 @@ class ControlOutput:
 
 
 class DriftController:
-    """Planner + two PID loops + entry + supervisor. Not thread-safe: call from the control task only."""
+    """Planner + feed-forward + two PID loops + entry + supervisor. Not thread-safe: call from the control task only.
 
-    def __init__(self, params: ControllerParams | None = None) -> None:
+    ``feedforward``: the nominal model's steady drift per reference (:data:`FeedForwardFn`); without one, the
+    configured ``delta_ff_rad`` / ``omega_ff_rad_s`` for every reference. Raises ValueError when it has none at the
+    configured reference."""
+
+    def __init__(self, params: ControllerParams | None = None, feedforward: FeedForwardFn | None = None) -> None:
         self.params = p = params or ControllerParams()
         self.planner = CirclePlanner(p.planner)
+        self.ff = FeedForward(feedforward or constant_feedforward(p.delta_ff_rad, p.omega_ff_rad_s),
+                              self.planner.target)
         self.steering = Pid(p.steering)
         self.radius = Pid(p.radius)
         self.supervisor = Supervisor(p.supervisor)
@@ -139,13 +156,18 @@ class DriftController:
 
     def set_reference(self, now_ns: int, ref: Reference) -> CommandResult:
         """A new circle. While entry/drift/stopping the centre, radius and sideslip move there at the planner's
-        rates; a direction change is refused then. Otherwise it applies at once."""
+        rates; a direction change is refused then. Otherwise it applies at once. The feed-forward is solved here
+        for the new radius and sideslip (refused when the model has no steady drift there) and follows the
+        active reference's move."""
         sup = self.supervisor
         if sup.mode in MOVING and ref.direction != self.planner.target.direction:
             return CommandResult(False, sup.mode, "the direction can only change while the car is not moving")
-        problem = self.planner.set_reference(ref, immediate=sup.mode not in MOVING)
-        if problem:
-            return CommandResult(False, sup.mode, problem)
+        problem = self.planner.check(ref)
+        point = self.ff.solve(ref) if problem is None else problem
+        if isinstance(point, str):
+            return CommandResult(False, sup.mode, point)
+        self.planner.set_reference(ref, immediate=sup.mode not in MOVING)
+        self.ff.retarget(self.planner.active, point)
         sup.note(now_ns, "set_reference", "cmd_set_reference",
                  f"centre ({ref.centre_x_m}, {ref.centre_y_m}) m, radius {ref.radius_m} m, beta_ref "
                  f"{ref.beta_ref_rad} rad, {ref.direction}")
@@ -247,29 +269,31 @@ class DriftController:
     def _drift(self, est: Estimate, plan: Plan, e_beta: float, dt: float, diag: dict[str, Any]) -> tuple[float, float]:
         p = self.params
         sign = plan.sign
-        delta = self.steering.update(e_beta, dt, feedforward=p.delta_ff_rad)
+        delta_ff, omega_ff = self.ff.at(self.planner.active)
+        delta = self.steering.update(e_beta, dt, feedforward=delta_ff)
         ready = est.radius_ready and math.isfinite(est.radius_m)
         if ready:
             e_r = est.radius_m - plan.r_ref_m
-            omega = self.radius.update(e_r, dt, feedforward=p.omega_ff_rad_s)
+            omega = self.radius.update(e_r, dt, feedforward=omega_ff)
             diag.update(e_r_m=e_r, radius_m=est.radius_m, radius_p=self.radius.terms.p)
         else:
             # Radius loop waits: hold the integral, no proportional action on a fit that is not there yet.
-            omega = min(max(p.omega_ff_rad_s + self.radius.integral, p.radius.out_min), p.radius.out_max)
+            omega = min(max(omega_ff + self.radius.integral, p.radius.out_min), p.radius.out_max)
         t = self.steering.terms
-        diag.update(steer_p=t.p, steer_i=t.i, steer_d=t.d, radius_i=self.radius.integral, radius_loop_active=ready)
+        diag.update(steer_p=t.p, steer_i=t.i, steer_d=t.d, radius_i=self.radius.integral, radius_loop_active=ready,
+                    delta_ff_rad=delta_ff, omega_ff_rad_s=omega_ff)
         return sign * delta, omega
 
     def _entry(self, est: Estimate, plan: Plan, e_beta: float, dt: float, now_ns: int,
                diag: dict[str, Any]) -> tuple[float, float]:
-        p = self.params
-        r = self.entry.step(now_ns, dt, est.speed_m_s, e_beta, p.delta_ff_rad, p.omega_ff_rad_s,
+        delta_ff, omega_ff = self.ff.at(self.planner.active)
+        r = self.entry.step(now_ns, dt, est.speed_m_s, e_beta, delta_ff, omega_ff,
                             est.radius_ready, est.radius_m, self.planner.active.radius_m, plan.beta_ref_rad)
-        diag["entry_phase"] = r.phase
+        diag.update(entry_phase=r.phase, delta_ff_rad=delta_ff, omega_ff_rad_s=omega_ff)
         steer, wheel = plan.sign * r.steering_rad, r.wheel_speed_rad_s
         if r.status == "done":
             self.supervisor.entry_finished(now_ns, True, r.detail)
-            self._begin_drift(est, plan, e_beta, steer, wheel)
+            self._begin_drift(est, plan, steer, wheel)
         elif r.status == "failed":
             self.supervisor.entry_finished(now_ns, False, r.detail)
             self._stop_ns = now_ns
@@ -307,17 +331,22 @@ class DriftController:
         self._mode_seen = mode
         return True
 
-    def _begin_drift(self, est: Estimate, plan: Plan, e_beta: float, steer: float, wheel: float) -> None:
-        """Bumpless hand-over from the entry: loops continue from the entry's last command and the planner starts
-        from the fitted circle, then moves to the operator's reference at its rates."""
+    def _begin_drift(self, est: Estimate, plan: Plan, steer: float, wheel: float) -> None:
+        """Bumpless hand-over from the entry: the sideslip loop continues from the entry loop's terms (its
+        derivative then decays with the drift loop's filter), the radius loop from the entry's wheel command, and
+        the planner starts from the fitted circle, then moves to the operator's reference at its rates."""
         p = self.params
-        kp_s = p.steering.kp
-        # The preset integral absorbs what the entry loop had beyond the drift loop's P (its D term, a different
-        # kp). With ki = 0 (the onboard config) nothing ever integrates it away: it would stay as a permanent
-        # steering offset (measured: -0.27 rad, the car then lost its sideslip within 2 s). Then take the small step.
-        integral = plan.sign * steer - p.delta_ff_rad - kp_s * e_beta if p.steering.ki != 0.0 else 0.0
-        self.steering.reset(integral=integral, last_output=plan.sign * steer)
-        self.radius.reset(integral=wheel - p.omega_ff_rad_s, last_output=wheel)
+        delta_ff, omega_ff = self.ff.at(self.planner.active)
+        entry = self.entry.steering_loop
+        e_beta = entry.last_error if entry.last_error is not None else 0.0
+        d_entry = entry.terms.d
+        # The integral takes only the entry's integral and the P gains' difference: the slow drift integral would
+        # carry any transient put there (the entry's D term: measured -0.27 rad) for its whole time constant.
+        integral = plan.sign * steer - delta_ff - p.steering.kp * e_beta - d_entry if p.steering.ki != 0.0 else 0.0
+        # With ki = 0 nothing would integrate the preset away: take the small step instead.
+        self.steering.reset(integral=integral, last_output=plan.sign * steer,
+                            derivative=d_entry if p.steering.ki != 0.0 else 0.0, last_error=e_beta)
+        self.radius.reset(integral=wheel - omega_ff, last_output=wheel)
         self._start_planner_from_fit(est)
         self._mode_seen = Mode.DRIFT
 

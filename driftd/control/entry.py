@@ -86,6 +86,11 @@ class EntryManeuver:
         self._steer.reset()
 
     @property
+    def steering_loop(self) -> Pid:
+        """The entry's sideslip loop (its terms and last error, for the hand-over to the drift loop)."""
+        return self._steer
+
+    @property
     def wheel_command(self) -> float:
         return self._wheel
 

@@ -7,7 +7,9 @@
         - ``"clamp"`` (conditional integration): the integral does not grow while the output is held by a limit
           (output or slew) and the error would push it further into that limit;
         - ``"backcalc"`` (back-calculation): I += dt (ki e + (u_applied - u_unlimited) / tracking_time_s).
-        The integral is also bounded to ``integral_min/max`` (in output units).
+        The integral is also bounded to ``integral_min/max`` (in output units), and it only moves while
+        ``|e| < integral_band``: an integral slow enough for a noisy measurement learns a steady offset (the car's
+        difference from the feed-forward's model), and a transient's large error is not that offset.
 
 Every update takes the elapsed time ``dt_s`` since the previous one: a skipped tick gives a longer step, not a
 wrong one. Steps longer than ``max_dt_s`` are treated as a restart of the derivative (the old error is too old to
@@ -36,6 +38,8 @@ class PidParams:
     slew_per_s: float = param(math.inf, gt=0.0, doc="largest output change per second")
     integral_min: float = param(-math.inf, doc="lower bound of the integral term, output units")
     integral_max: float = param(math.inf, doc="upper bound of the integral term, output units")
+    integral_band: float = param(math.inf, gt=0.0, doc="the integral only moves while |error| is below this "
+                                 "(error units): it learns the steady offset, not a transient")
     antiwindup: str = param("clamp", choices=ANTIWINDUP, doc="clamp: conditional integration; backcalc: tracking")
     tracking_time_s: float = param(0.5, gt=0.0, le=100.0, doc="back-calculation tracking time constant")
     max_dt_s: float = param(0.1, gt=0.0, le=10.0, doc="longer steps restart the derivative and integrate this much")
@@ -76,21 +80,29 @@ class Pid:
         self.params = params
         self.reset()
 
-    def reset(self, integral: float = 0.0, last_output: float | None = None) -> None:
-        """Forget the history; optionally preset the integral term (output units) and the last output (the slew
-        limit's starting point). Presetting both makes a hand-over from another controller bumpless."""
+    def reset(self, integral: float = 0.0, last_output: float | None = None, derivative: float = 0.0,
+              last_error: float | None = None) -> None:
+        """Forget the history; optionally preset the integral term (output units), the last output (the slew
+        limit's starting point), the derivative term (output units) with the error it was differenced from.
+        Presetting them from another controller's terms makes a hand-over from it bumpless: its derivative then
+        decays with this loop's filter instead of staying in the integral as an offset."""
         p = self.params
-        self._e_prev: float | None = None
-        self._d = 0.0
+        self._e_prev = last_error if last_error is not None and math.isfinite(last_error) else None
+        self._d = derivative if self._e_prev is not None and math.isfinite(derivative) else 0.0
         self._i = min(max(integral, p.integral_min), p.integral_max)
         self._u: float | None = None
         if last_output is not None:
             self._u = min(max(last_output, p.out_min), p.out_max)
-        self._terms = PidTerms(0.0, self._i, 0.0, self._u if self._u is not None else 0.0, False)
+        self._terms = PidTerms(0.0, self._i, self._d, self._u if self._u is not None else 0.0, False)
 
     @property
     def integral(self) -> float:
         return self._i
+
+    @property
+    def last_error(self) -> float | None:
+        """The error of the last update (None before the first, or after a reset without ``last_error``)."""
+        return self._e_prev
 
     @property
     def terms(self) -> PidTerms:
@@ -122,7 +134,7 @@ class Pid:
             self._d = (tau * self._d + p.kd * (error - e_prev)) / (tau + dt)
         self._e_prev = error
         prop = p.kp * error
-        i_new = self._i + p.ki * error * dt
+        i_new = self._i + p.ki * error * dt if abs(error) < p.integral_band else self._i
         i_new = min(max(i_new, p.integral_min), p.integral_max)
         u_raw = feedforward + prop + i_new + self._d
         u = self._limit(u_raw, dt)
