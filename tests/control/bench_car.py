@@ -7,6 +7,7 @@ from dataclasses import replace
 from typing import Any
 
 from driftd.control.controller import ControllerParams, ControlOutput, DriftController
+from driftd.control.feedforward import FeedForwardFn
 from driftd.control.modes import Mode
 from driftd.estimation.estimate import Estimate
 
@@ -36,8 +37,8 @@ def at_rest(t_ns: int, **over: Any) -> Estimate:
 class Bench:
     """A controller and a virtual clock; each ``tick`` is one control period later."""
 
-    def __init__(self, params: ControllerParams | None = None) -> None:
-        self.ctl = DriftController(params)
+    def __init__(self, params: ControllerParams | None = None, feedforward: FeedForwardFn | None = None) -> None:
+        self.ctl = DriftController(params, feedforward)
         self.now_ns = T0_NS
         self.events: list = []
 

@@ -12,6 +12,7 @@ from collections import deque
 from dataclasses import dataclass, field
 
 from driftd.control.controller import ControllerParams, ControlOutput, DriftController
+from driftd.control.feedforward import FeedForwardFn
 from driftd.estimation.estimate import Estimate
 from hal.sim.vehicle import VehicleParams, VehicleState, beta_rad, ground_velocity, step
 
@@ -95,14 +96,15 @@ class Trace:
 
 
 class ClosedLoop:
-    """Physics at ``physics_hz`` (RK4), controller at ``control_hz``, commands held between ticks."""
+    """Physics at ``physics_hz`` (RK4) of ``vehicle`` (the true car), controller at ``control_hz``, commands held
+    between ticks. ``feedforward``: the controller's model (default: the configured constants)."""
 
     def __init__(self, state: VehicleState, params: ControllerParams | None = None,
                  vehicle: VehicleParams | None = None, control_hz: int = 100, physics_hz: int = 200,
-                 window_s: float = 1.5, t0_ns: int = NS_PER_S) -> None:
+                 window_s: float = 1.5, t0_ns: int = NS_PER_S, feedforward: FeedForwardFn | None = None) -> None:
         self.state = state
         self.vehicle = vehicle or VehicleParams()
-        self.ctl = DriftController(params)
+        self.ctl = DriftController(params, feedforward)
         self.control_hz, self.substeps = control_hz, physics_hz // control_hz
         self.dt_s = 1.0 / physics_hz
         self.kasa = SlidingKasa(round(window_s * control_hz), origin=(state.x_m, state.y_m))
