@@ -38,7 +38,7 @@ class PidParams:
     slew_per_s: float = param(math.inf, gt=0.0, doc="largest output change per second")
     integral_min: float = param(-math.inf, doc="lower bound of the integral term, output units")
     integral_max: float = param(math.inf, doc="upper bound of the integral term, output units")
-    integral_band: float = param(math.inf, gt=0.0, doc="the integral only moves while |error| is below this "
+    integral_band: float = param(math.inf, gt=0.0, doc="the integral only moves while the error's magnitude is below this "
                                  "(error units): it learns the steady offset, not a transient")
     antiwindup: str = param("clamp", choices=ANTIWINDUP, doc="clamp: conditional integration; backcalc: tracking")
     tracking_time_s: float = param(0.5, gt=0.0, le=100.0, doc="back-calculation tracking time constant")
