@@ -38,8 +38,8 @@ class PidParams:
     slew_per_s: float = param(math.inf, gt=0.0, doc="largest output change per second")
     integral_min: float = param(-math.inf, doc="lower bound of the integral term, output units")
     integral_max: float = param(math.inf, doc="upper bound of the integral term, output units")
-    integral_band: float = param(math.inf, gt=0.0, doc="the integral only moves while the error's magnitude is below this "
-                                 "(error units): it learns the steady offset, not a transient")
+    integral_band: float = param(math.inf, gt=0.0, doc="the integral only moves while the error's magnitude is "
+                                 "below this (error units): it learns the steady offset, not a transient")
     antiwindup: str = param("clamp", choices=ANTIWINDUP, doc="clamp: conditional integration; backcalc: tracking")
     tracking_time_s: float = param(0.5, gt=0.0, le=100.0, doc="back-calculation tracking time constant")
     max_dt_s: float = param(0.1, gt=0.0, le=10.0, doc="longer steps restart the derivative and integrate this much")
