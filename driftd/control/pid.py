@@ -7,9 +7,9 @@
         - ``"clamp"`` (conditional integration): the integral does not grow while the output is held by a limit
           (output or slew) and the error would push it further into that limit;
         - ``"backcalc"`` (back-calculation): I += dt (ki e + (u_applied - u_unlimited) / tracking_time_s).
-        The integral is also bounded to ``integral_min/max`` (in output units), and it only moves while
-        ``|e| < integral_band``: an integral slow enough for a noisy measurement learns a steady offset (the car's
-        difference from the feed-forward's model), and a transient's large error is not that offset.
+        The integral is also bounded to ``integral_min/max`` (in output units), and with an ``integral_band`` it
+        only moves while ``|e| < integral_band``: an integral slow enough for a noisy measurement learns a steady
+        offset (the car's difference from the feed-forward's model), and a transient's large error is not that one.
 
 Every update takes the elapsed time ``dt_s`` since the previous one: a skipped tick gives a longer step, not a
 wrong one. Steps longer than ``max_dt_s`` are treated as a restart of the derivative (the old error is too old to
@@ -38,8 +38,9 @@ class PidParams:
     slew_per_s: float = param(math.inf, gt=0.0, doc="largest output change per second")
     integral_min: float = param(-math.inf, doc="lower bound of the integral term, output units")
     integral_max: float = param(math.inf, doc="upper bound of the integral term, output units")
-    integral_band: float = param(math.inf, gt=0.0, doc="the integral only moves while the error's magnitude is "
-                                 "below this (error units): it learns the steady offset, not a transient")
+    integral_band: float = param(0.0, ge=0.0, le=1e6, doc="when > 0, the integral only moves while the error's "
+                                 "magnitude is below this (error units): it learns the steady offset, not a "
+                                 "transient; 0: always")
     antiwindup: str = param("clamp", choices=ANTIWINDUP, doc="clamp: conditional integration; backcalc: tracking")
     tracking_time_s: float = param(0.5, gt=0.0, le=100.0, doc="back-calculation tracking time constant")
     max_dt_s: float = param(0.1, gt=0.0, le=10.0, doc="longer steps restart the derivative and integrate this much")
@@ -134,7 +135,8 @@ class Pid:
             self._d = (tau * self._d + p.kd * (error - e_prev)) / (tau + dt)
         self._e_prev = error
         prop = p.kp * error
-        i_new = self._i + p.ki * error * dt if abs(error) < p.integral_band else self._i
+        inside = p.integral_band == 0.0 or abs(error) < p.integral_band
+        i_new = self._i + p.ki * error * dt if inside else self._i
         i_new = min(max(i_new, p.integral_min), p.integral_max)
         u_raw = feedforward + prop + i_new + self._d
         u = self._limit(u_raw, dt)
