@@ -13,6 +13,7 @@ from typing import Any
 from driftd import logs
 from driftd.config import DaemonConfig
 from driftd.control.controller import ControlOutput, DriftController
+from driftd.control.feedforward import equilibrium_feedforward
 from driftd.control.modes import CommandResult, Mode
 from driftd.estimation.core import EstimatorCore
 from driftd.estimation.estimate import Estimate
@@ -62,7 +63,8 @@ class Pipeline:
         self.queue = MeasurementQueue(cfg.component("queue"))
         self.detector = AnchorDetector(cfg.component("detector"))
         self.estimator = EstimatorCore(cfg.component("estimator"), logs.get("estimator"))
-        self.controller = DriftController(cfg.component("controller"))
+        self.controller = DriftController(cfg.component("controller"),
+                                          equilibrium_feedforward(cfg.component("estimator").vehicle))
         self.auto_start = cfg.run.auto_start
         self._auto_stage = "arm" if self.auto_start else ""
         self.last_estimate: Estimate | None = None

@@ -24,8 +24,7 @@ from dataclasses import dataclass
 
 from driftd.control.modes import LATCHED, MOVING, CommandResult, Mode, ModeEvent, next_mode, refusal
 from hal.params import param
-
-NS_PER_S = 1_000_000_000
+from hal.units import NS_PER_S
 
 
 @dataclass(frozen=True, slots=True)

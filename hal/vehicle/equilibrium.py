@@ -146,6 +146,32 @@ def solve_equilibrium(params: VehicleParams | None = None, radius_m: float = 1.0
                        direction=direction, eigenvalues=eig, stable=stable, residual=res)
 
 
+def track_equilibrium(params: VehicleParams, near: Equilibrium, radius_m: float, beta_rad: float) -> Equilibrium:
+    """The steady drift at ``radius_m``, ``beta_rad`` on the branch of ``near`` (anticlockwise sense; ``near`` solved
+    for the same ``params``): one damped Newton run started at ``near``'s steering, wheel speed and speed, instead of
+    :func:`solve_equilibrium`'s grid of ~60 starts. For a reference that moves from a solved one (the controller's
+    ``set_reference``): ~1/60 of the CPU. Falls back to the full solve when that run fails or lands on an unstable
+    point, so it finds what :func:`solve_equilibrium` finds whenever the new point is on a stable branch near ``near``.
+    """
+    if not (math.isfinite(radius_m) and radius_m > 0.0 and math.isfinite(beta_rad)
+            and -math.pi / 2 < beta_rad < math.pi / 2):
+        return solve_equilibrium(params, radius_m, beta_rad)  # its error names the bad argument
+    lock, wmax = params.steering_lock_rad, params.wheel_speed_max_rad_s
+    lo = np.array([-lock, 0.0, _SPEED_BOUNDS_M_S[0]])
+    hi = np.array([lock, wmax, _SPEED_BOUNDS_M_S[1]])
+    u0 = (near.direction * near.delta_ff_rad, near.omega_ff_rad_s, near.speed_m_s)
+    sol = _newton(params, radius_m, beta_rad, u0, lo, hi)
+    if sol is not None:
+        u, res = sol
+        eig = _eigenvalues(params, radius_m, beta_rad, u)
+        if all(z.real < 0.0 for z in eig):
+            delta, omega, v = (float(a) for a in u)
+            return Equilibrium(delta_ff_rad=delta, omega_ff_rad_s=omega, speed_m_s=v, yaw_rate_rad_s=v / radius_m,
+                               beta_rad=beta_rad, radius_m=radius_m, direction=1, eigenvalues=eig, stable=True,
+                               residual=res)
+    return solve_equilibrium(params, radius_m, beta_rad)
+
+
 def equilibrium_state(eq: Equilibrium, centre_xy: tuple[float, float] = (0.0, 0.0), radius_m: float | None = None,
                       phase_rad: float = 0.0, offset_xy_m: tuple[float, float] = (0.0, 0.0)) -> VehicleState:
     """The car in the steady drift ``eq`` at angle ``phase_rad`` (CCW from ground X, seen from ``centre_xy``) on the

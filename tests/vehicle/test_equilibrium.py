@@ -8,7 +8,7 @@ import math
 import pytest
 
 from hal.units import wrap_angle
-from hal.vehicle.equilibrium import equilibrium_state, solve_equilibrium
+from hal.vehicle.equilibrium import equilibrium_state, solve_equilibrium, track_equilibrium
 from hal.vehicle.model import VehicleParams, beta_rad, body_accelerations, ground_velocity
 
 
@@ -69,3 +69,15 @@ def test_equilibrium_state_geometry() -> None:
 def test_bad_arguments_name_the_argument(kwargs: dict, word: str) -> None:
     with pytest.raises(ValueError, match=word):
         solve_equilibrium(**kwargs)
+
+
+def test_tracking_from_a_solved_point_finds_the_full_solve_s_equilibrium():
+    # The controller's set_reference: one Newton run from the previous point, the same answer as the 60-start search.
+    p = VehicleParams()
+    near = solve_equilibrium(p, 1.0, -1.4)
+    for radius_m, beta_ref_rad in ((0.8, -1.4), (1.2, -1.4), (1.0, -1.2), (1.5, -1.3)):
+        tracked, full = track_equilibrium(p, near, radius_m, beta_ref_rad), solve_equilibrium(p, radius_m, beta_ref_rad)
+        assert tracked.stable == full.stable and tracked.radius_m == radius_m and tracked.beta_rad == beta_ref_rad
+        assert abs(tracked.delta_ff_rad - full.delta_ff_rad) < 1e-9
+        assert abs(tracked.omega_ff_rad_s - full.omega_ff_rad_s) < 1e-6
+        assert abs(tracked.speed_m_s - full.speed_m_s) < 1e-9
