@@ -64,7 +64,7 @@ class Pipeline:
         self.detector = AnchorDetector(cfg.component("detector"))
         self.estimator = EstimatorCore(cfg.component("estimator"), logs.get("estimator"))
         self.controller = DriftController(cfg.component("controller"),
-                                          equilibrium_feedforward(cfg.component("estimator").vehicle))
+                                          equilibrium_feedforward(cfg.vehicle.physics()))
         self.auto_start = cfg.run.auto_start
         self._auto_stage = "arm" if self.auto_start else ""
         self.last_estimate: Estimate | None = None
