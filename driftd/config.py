@@ -56,7 +56,7 @@ from typing import Any
 from hal import registry
 from hal.anchors import AnchorSpec
 from hal.errors import RegistryError
-from hal.params import check_value, param
+from hal.params import check_value, param, widen
 from hal.sim.faults import FaultSpec
 from hal.vehicle.description import VehicleDescription
 
@@ -217,23 +217,15 @@ def _filled_base(cls: Any, shared: dict[str, Any], path: str, problems: list[str
     hints = typing.get_type_hints(cls)
     for f in filled_fields(cls):
         source = f.metadata["filled_from"]
-        value = _as_field_type(shared[source], hints.get(f.name))
+        value, tp = shared[source], hints.get(f.name)
+        if isinstance(tp, type) and dataclasses.is_dataclass(value) and issubclass(tp, type(value)):
+            value = widen(value, tp)  # [sim.vehicle] extends [vehicle]'s parameters with the simulated car's own
         problem = check_value(f"{path}.{f.name} (from {SHARED_KEYS[source]})", value, f.metadata)
         if problem:
             problems.append(problem)
             continue
         values[f.name] = value
     return cls(**values) if values else None
-
-
-def _as_field_type(value: Any, tp: Any) -> Any:
-    """``value`` as the field's dataclass ``tp`` when ``tp`` extends ``value``'s class (``[sim.vehicle]`` is a
-    SimVehicleParams: the model's parameters, filled from ``[vehicle]``, plus the simulated car's imperfections at
-    their defaults)."""
-    if (isinstance(tp, type) and dataclasses.is_dataclass(tp) and dataclasses.is_dataclass(value)
-            and not isinstance(value, tp) and issubclass(tp, type(value))):
-        return tp(**{g.name: getattr(value, g.name) for g in dataclasses.fields(value) if g.init})
-    return value
 
 
 def _moved_keys(cls: Any, table: dict[str, Any], path: str) -> list[str]:

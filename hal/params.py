@@ -43,6 +43,15 @@ def param(
     return dataclasses.field(default=default, metadata=meta)
 
 
+def widen(value: Any, cls: type) -> Any:
+    """``value`` (a parameter dataclass) as ``cls``: every field of ``cls`` that ``value`` has is copied, the others
+    stay at their defaults (``[sim.vehicle]``'s SimVehicleParams from ``[vehicle]``'s VehicleParams). ``value``
+    itself when it already is a ``cls``."""
+    if isinstance(value, cls):
+        return value
+    return cls(**{f.name: getattr(value, f.name) for f in dataclasses.fields(cls) if f.init and hasattr(value, f.name)})
+
+
 def check_value(name: str, value: Any, meta: Any) -> str | None:
     """The problem with ``value`` against a field's bounds, or None when it is fine."""
     if not meta:

@@ -18,14 +18,13 @@ Every effect is off at its default, and off means bit-identical to the model (``
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import random
 from dataclasses import dataclass
 
 import numpy as np
 
-from hal.params import param
+from hal.params import param, widen
 from hal.vehicle.model import VehicleParams
 
 _NS_PER_MIN = 60e9
@@ -56,11 +55,9 @@ class SimVehicleParams(VehicleParams):
 
 def as_sim_vehicle(p: VehicleParams) -> SimVehicleParams:
     """``p`` as a :class:`SimVehicleParams` (a plain VehicleParams gets the imperfections' defaults: none)."""
-    if isinstance(p, SimVehicleParams):
-        return p
     if not isinstance(p, VehicleParams):
         raise TypeError(f"vehicle must be a VehicleParams, got {type(p).__name__}")
-    return SimVehicleParams(**{f.name: getattr(p, f.name) for f in dataclasses.fields(VehicleParams)})
+    return widen(p, SimVehicleParams)
 
 
 class Actuators:
