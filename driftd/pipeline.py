@@ -15,6 +15,7 @@ from driftd.config import DaemonConfig
 from driftd.control.controller import ControlOutput, DriftController
 from driftd.control.feedforward import equilibrium_feedforward
 from driftd.control.modes import CommandResult, Mode
+from driftd.control.statefeedback import model_gains
 from driftd.estimation.core import EstimatorCore
 from driftd.estimation.estimate import Estimate
 from driftd.perception.anchor import AnchorDetector, to_anchor_fix
@@ -63,8 +64,10 @@ class Pipeline:
         self.queue = MeasurementQueue(cfg.component("queue"))
         self.detector = AnchorDetector(cfg.component("detector"))
         self.estimator = EstimatorCore(cfg.component("estimator"), logs.get("estimator"))
-        self.controller = DriftController(cfg.component("controller"),
-                                          equilibrium_feedforward(cfg.vehicle.physics()))
+        ctl = cfg.component("controller")
+        vehicle = cfg.vehicle.physics()
+        self.controller = DriftController(ctl, equilibrium_feedforward(vehicle),
+                                          model_gains(vehicle, ctl.state_feedback, ctl.nominal_period_s))
         self.auto_start = cfg.run.auto_start
         self._auto_stage = "arm" if self.auto_start else ""
         self.last_estimate: Estimate | None = None

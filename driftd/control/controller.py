@@ -34,6 +34,7 @@ from driftd.control.feedforward import FeedForward, FeedForwardFn, constant_feed
 from driftd.control.modes import MOVING, CommandResult, Mode, ModeEvent
 from driftd.control.pid import Pid, PidParams
 from driftd.control.planner import CirclePlanner, Plan, PlannerParams, Reference
+from driftd.control.statefeedback import GainsFn, StateFeedback, StateFeedbackParams
 from driftd.control.supervisor import Observation, Supervisor, SupervisorParams
 from driftd.estimation.estimate import Estimate
 from hal.params import param
@@ -45,6 +46,7 @@ STEERING_DEFAULT = PidParams(kp=2.0, ki=0.5, kd=0.4, derivative_tau_s=0.03, out_
 RADIUS_DEFAULT = PidParams(kp=-500.0, ki=-100.0, kd=0.0, derivative_tau_s=0.1, out_min=0.0, out_max=350.0,
                            slew_per_s=2000.0, integral_min=-80.0, integral_max=80.0)
 
+LAWS = ("pid", "state_feedback")
 _ESTIMATE_FIELDS = ("x_m", "y_m", "vx_m_s", "vy_m_s", "speed_m_s", "theta_rad", "psi_rad", "yaw_rate_rad_s",
                     "beta_rad")
 
@@ -57,11 +59,15 @@ class ControllerParams:
     omega_ff_rad_s: float = param(178.4, ge=0.0, le=2000.0, doc="feed-forward wheel speed of a controller built "
                                   "without a model; the daemon solves it like delta_ff_rad")
     nominal_period_s: float = param(0.01, gt=0.0, le=0.1, doc="control period, used for the first tick's dt")
+    law: str = param("pid", choices=LAWS, doc="the drift mode's law: pid (the paper's two loops, [controller.steering] "
+                     "and [controller.radius]) or state_feedback (an LQR with integrals on the nominal model, "
+                     "[controller.state_feedback]; the loops' output limits still apply)")
     planner: PlannerParams = field(default_factory=PlannerParams)
     steering: PidParams = STEERING_DEFAULT
     radius: PidParams = RADIUS_DEFAULT
     supervisor: SupervisorParams = field(default_factory=SupervisorParams)
     entry: EntryParams = field(default_factory=EntryParams)
+    state_feedback: StateFeedbackParams = field(default_factory=StateFeedbackParams)
 
 
 @dataclass(frozen=True, slots=True)
@@ -112,13 +118,23 @@ class DriftController:
 
     ``feedforward``: the nominal model's steady drift per reference (:data:`FeedForwardFn`); without one, the
     configured ``delta_ff_rad`` / ``omega_ff_rad_s`` for every reference. Raises ValueError when it has none at the
-    configured reference."""
+    configured reference. ``gains``: the state feedback's design per reference (:data:`GainsFn`), needed when
+    ``law = "state_feedback"`` (ValueError without it)."""
 
-    def __init__(self, params: ControllerParams | None = None, feedforward: FeedForwardFn | None = None) -> None:
+    def __init__(self, params: ControllerParams | None = None, feedforward: FeedForwardFn | None = None,
+                 gains: GainsFn | None = None) -> None:
         self.params = p = params or ControllerParams()
         self.planner = CirclePlanner(p.planner)
         self.ff = FeedForward(feedforward or constant_feedforward(p.delta_ff_rad, p.omega_ff_rad_s),
                               self.planner.target)
+        self._gains_fn = gains
+        self.state_feedback: StateFeedback | None = None
+        if p.law == "state_feedback":
+            if gains is None:
+                raise ValueError("controller.law = \"state_feedback\" needs the nominal model's gains: build the "
+                                 "controller with gains=model_gains(...) or set controller.law = \"pid\"")
+            target = self.planner.target
+            self.state_feedback = StateFeedback(p.state_feedback, gains(target.radius_m, target.beta_ref_rad))
         self.steering = Pid(p.steering)
         self.radius = Pid(p.radius)
         self.supervisor = Supervisor(p.supervisor)
@@ -165,12 +181,30 @@ class DriftController:
         point = self.ff.solve(ref) if problem is None else problem
         if isinstance(point, str):
             return CommandResult(False, sup.mode, point)
+        gains = self._solve_gains(ref)
+        if isinstance(gains, str):
+            return CommandResult(False, sup.mode, gains)
         self.planner.set_reference(ref, immediate=sup.mode not in MOVING)
         self.ff.retarget(self.planner.active, point)
+        if gains is not None and self.state_feedback is not None:
+            self.state_feedback.gains = gains
         sup.note(now_ns, "set_reference", "cmd_set_reference",
                  f"centre ({ref.centre_x_m}, {ref.centre_y_m}) m, radius {ref.radius_m} m, beta_ref "
                  f"{ref.beta_ref_rad} rad, {ref.direction}")
         return CommandResult(True, sup.mode)
+
+    def _solve_gains(self, ref: Reference) -> Any:
+        """The state feedback's gains at ``ref`` (None: not that law, or the same radius and sideslip), or why there
+        are none."""
+        sf = self.state_feedback
+        if sf is None or self._gains_fn is None:
+            return None
+        if abs(sf.gains.radius_m - ref.radius_m) <= 1e-12 and abs(sf.gains.beta_ref_rad - ref.beta_ref_rad) <= 1e-12:
+            return None
+        try:
+            return self._gains_fn(ref.radius_m, ref.beta_ref_rad)
+        except ValueError as exc:
+            return f"no state feedback at radius {ref.radius_m} m, beta {ref.beta_ref_rad} rad ({exc})"
 
     def command(self, verb: str, now_ns: int, args: Mapping[str, Any] | None = None) -> CommandResult:
         """Dispatch a named command (telemetry requests). Unknown verbs and bad arguments are refused."""
@@ -266,6 +300,8 @@ class DriftController:
 
     # -- per mode -------------------------------------------------------------------------------------------------
     def _drift(self, est: Estimate, plan: Plan, e_beta: float, dt: float, diag: dict[str, Any]) -> tuple[float, float]:
+        if self.state_feedback is not None:
+            return self._drift_state_feedback(self.state_feedback, est, plan, e_beta, dt, diag)
         p = self.params
         sign = plan.sign
         delta_ff, omega_ff = self.ff.at(self.planner.active)
@@ -283,11 +319,35 @@ class DriftController:
                     delta_ff_rad=delta_ff, omega_ff_rad_s=omega_ff)
         return sign * delta, omega
 
+    def _drift_state_feedback(self, sf: StateFeedback, est: Estimate, plan: Plan, e_beta: float, dt: float,
+                              diag: dict[str, Any]) -> tuple[float, float]:
+        """The PID loops plus the state feedback's damping of the motion about its running mean."""
+        p = self.params
+        sign = plan.sign
+        delta_ff, omega_ff = self.ff.at(self.planner.active)
+        d_steer, d_wheel = sf.damping(_velocity(est, sign), dt)
+        delta = self.steering.update(e_beta, dt, feedforward=delta_ff + d_steer)
+        ready = est.radius_ready and math.isfinite(est.radius_m)
+        if ready:
+            e_r = est.radius_m - plan.r_ref_m
+            omega = self.radius.update(e_r, dt, feedforward=omega_ff + d_wheel)
+            diag.update(e_r_m=e_r, radius_m=est.radius_m, radius_p=self.radius.terms.p)
+        else:
+            omega = min(max(omega_ff + d_wheel + self.radius.integral, p.radius.out_min), p.radius.out_max)
+        sf.applied(delta, omega, dt)
+        t = self.steering.terms
+        diag.update(steer_p=t.p, steer_i=t.i, steer_d=t.d, radius_i=self.radius.integral, radius_loop_active=ready,
+                    delta_ff_rad=delta_ff, omega_ff_rad_s=omega_ff)
+        return sign * delta, omega
+
     def _entry(self, est: Estimate, plan: Plan, e_beta: float, dt: float, now_ns: int,
                diag: dict[str, Any]) -> tuple[float, float]:
         delta_ff, omega_ff = self.ff.at(self.planner.active)
+        active = self.planner.active
+        to_kick_m = ((active.centre_x_m - est.x_m) * math.cos(est.psi_rad)
+                     + (active.centre_y_m - est.y_m) * math.sin(est.psi_rad))
         r = self.entry.step(now_ns, dt, est.speed_m_s, e_beta, delta_ff, omega_ff,
-                            est.radius_ready, est.radius_m, self.planner.active.radius_m, plan.beta_ref_rad)
+                            est.radius_ready, est.radius_m, active.radius_m, plan.beta_ref_rad, to_kick_m)
         diag.update(entry_phase=r.phase, delta_ff_rad=delta_ff, omega_ff_rad_s=omega_ff)
         steer, wheel = plan.sign * r.steering_rad, r.wheel_speed_rad_s
         if r.status == "done":
@@ -326,6 +386,9 @@ class DriftController:
             # start on a car that already drifts: loops from the feed-forward, planner from the fitted circle.
             self.steering.reset()
             self.radius.reset()
+            if self.state_feedback is not None:
+                delta_ff, omega_ff = self.ff.at(self.planner.active)
+                self.state_feedback.reset(delta_ff, omega_ff, _velocity(est, plan.sign))
             self._start_planner_from_fit(est)
         self._mode_seen = mode
         return True
@@ -346,6 +409,8 @@ class DriftController:
         self.steering.reset(integral=integral, last_output=plan.sign * steer,
                             derivative=d_entry if p.steering.ki != 0.0 else 0.0, last_error=e_beta)
         self.radius.reset(integral=wheel - omega_ff, last_output=wheel)
+        if self.state_feedback is not None:
+            self.state_feedback.reset(plan.sign * steer, wheel, _velocity(est, plan.sign))
         self._start_planner_from_fit(est)
         self._mode_seen = Mode.DRIFT
 
@@ -384,3 +449,9 @@ class DriftController:
         if bad:
             return False, "non-finite estimate fields: " + ", ".join(bad)
         return True, ""
+
+
+def _velocity(est: Estimate, sign: int) -> tuple[float, float, float]:
+    """(v_fwd, v_left, yaw rate) of the estimate in the anticlockwise frame (clockwise circles mirrored)."""
+    beta = sign * est.beta_rad
+    return (est.speed_m_s * math.cos(beta), est.speed_m_s * math.sin(beta), sign * est.yaw_rate_rad_s)

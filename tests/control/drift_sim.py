@@ -9,12 +9,14 @@ from __future__ import annotations
 import itertools
 import math
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from driftd.control.controller import ControllerParams, ControlOutput, DriftController
 from driftd.control.feedforward import FeedForwardFn
+from driftd.control.statefeedback import GainsFn
 from driftd.estimation.circle import kasa_solve
 from driftd.estimation.estimate import Estimate
 from hal.units import NS_PER_S
@@ -82,14 +84,17 @@ class Trace:
 
 class ClosedLoop:
     """Physics at ``physics_hz`` (RK4) of ``vehicle`` (the true car), controller at ``control_hz``, commands held
-    between ticks. ``feedforward``: the controller's model (default: the configured constants)."""
+    between ticks. ``feedforward`` / ``gains``: the controller's model (default: the configured constants, no state
+    feedback). ``grip``: the floor's grip factor at the CG's (x, y) (default: 1 everywhere)."""
 
     def __init__(self, state: VehicleState, params: ControllerParams | None = None,
                  vehicle: VehicleParams | None = None, control_hz: int = 100, physics_hz: int = 200,
-                 window_s: float = 1.5, t0_ns: int = NS_PER_S, feedforward: FeedForwardFn | None = None) -> None:
+                 window_s: float = 1.5, t0_ns: int = NS_PER_S, feedforward: FeedForwardFn | None = None,
+                 gains: GainsFn | None = None, grip: Callable[[float, float], float] | None = None) -> None:
         self.state = state
         self.vehicle = vehicle or VehicleParams()
-        self.ctl = DriftController(params, feedforward)
+        self.ctl = DriftController(params, feedforward, gains)
+        self.grip = grip
         self.control_hz, self.substeps = control_hz, physics_hz // control_hz
         self.dt_s = 1.0 / physics_hz
         self.kasa = SlidingKasa(round(window_s * control_hz), origin=(state.x_m, state.y_m))
@@ -120,8 +125,9 @@ class ClosedLoop:
                 tr.outputs.append(out)
             c = out.command
             for _ in range(self.substeps):
+                g = 1.0 if self.grip is None else self.grip(self.state.x_m, self.state.y_m)
                 self.state = step(self.state, c.steering_rad, c.wheel_speed_rad_s, self.dt_s, self.vehicle,
-                                  brake=c.brake)
+                                  brake=c.brake, grip_scale=g)
             self.now_ns += period_ns
         return self.trace
 
