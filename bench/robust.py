@@ -33,7 +33,7 @@ import os
 import random
 import sys
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 from eval_control import POSES, Result, _fmt, _merge, entry_hook, run_daemon
@@ -77,6 +77,7 @@ class Car:
     patches: bool = False
     patch_seed: int = 0
     pose: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rest start: x, y, psi
+    centre_barrel: bool = True  # rest start: a second barrel hangs at the circle's centre (--rest-barrels 2)
 
     def overrides(self) -> dict[str, Any]:
         """The config overrides that make this car (``[sim]``; a rest start also moves the planner's circle)."""
@@ -151,7 +152,8 @@ def run_car(job: tuple[Car, float, str | None, dict[str, Any]]) -> dict[str, Any
 
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
     w0 = time.perf_counter()
-    res: Result = run_daemon(_merge(car.overrides(), extra), car.run_seed, duration_s, entry_hook, config_path)
+    over = _merge(car.overrides(), centre_barrel(car, config_path))
+    res: Result = run_daemon(_merge(over, extra), car.run_seed, duration_s, entry_hook, config_path)
     s = res.summary
     truth, est = s.get("truth") or {}, s.get("estimate") or {}
     row: dict[str, Any] = asdict(car)
@@ -160,6 +162,23 @@ def run_car(job: tuple[Car, float, str | None, dict[str, Any]]) -> dict[str, Any
                t_drift_s=res.marks.get("drift"), mode_final=s["mode_final"], faults=list(s["faults"]),
                held=s["mode_final"] == "drift" and not s["faults"], wall_s=round(time.perf_counter() - w0, 1))
     return row
+
+
+def centre_barrel(car: Car, config_path: str | None) -> dict[str, Any]:
+    """A rest start's second barrel: the config's first anchor copied to the circle's centre, where the camera sees
+    it all lap (the drift's nose points ~10 deg off the centre), and the start position the estimator needs to tell
+    the two barrels apart at initialisation (``estimator.init_position_*``). Nothing for a drift start or with
+    ``centre_barrel`` off (then the only barrel, 2.5 m from the circle's centre, is out of view most of each lap)."""
+    if car.start != "rest" or not car.centre_barrel:
+        return {}
+    from dataclasses import asdict as fields_of
+
+    from driftd.config import load
+
+    first = fields_of(load(config_path).anchors[0])
+    _, _, _, cx, cy = POSES[REST_POSE]
+    return {"anchors": [first, dict(first, x_m=cx, y_m=cy)],
+            "estimator": {"init_position_known": True, "init_position_m": [car.pose[0], car.pose[1]]}}
 
 
 def run_all(cars: list[Car], duration_s: float, config_path: str | None, extra: dict[str, Any],
@@ -315,6 +334,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override merged over every car, e.g. controller.steering.ki=0.5 (repeatable)")
     ap.add_argument("--json", metavar="FILE", help="write the rows and statistics as JSON")
+    ap.add_argument("--rest-barrels", type=int, choices=(1, 2), default=2,
+                    help="rest starts: 2 (default) adds a barrel at the circle's centre; 1 keeps only the barrel "
+                         "ahead of the start, out of view most of each lap")
     a = ap.parse_args(argv)
     if a.cars < 0:
         ap.error("--cars must be >= 0 (0: only the nominal car)")
@@ -325,6 +347,8 @@ def main(argv: list[str] | None = None) -> int:
     extra = parse_set(a.set)
     cars = sensitivity_cars(a.seed) if a.sensitivity else [draw_car(a.seed, i) for i in indices]
     nominal = [] if a.no_nominal else nominal_cars(a.seed)
+    if a.rest_barrels == 1:
+        cars, nominal = ([replace(c, centre_barrel=False) for c in group] for group in (cars, nominal))
     w0 = time.perf_counter()
     rows = run_all(cars + nominal, a.duration, a.config, extra, a.jobs)
     wall_s = time.perf_counter() - w0

@@ -326,7 +326,11 @@ class DriftController:
         sign = plan.sign
         delta_ff, omega_ff = self.ff.at(self.planner.active)
         d_steer, d_wheel = sf.damping(_velocity(est, sign), dt)
-        delta = self.steering.update(e_beta, dt, feedforward=delta_ff + d_steer)
+        # The radius loop's integral moves the wheel speed, which moves the sideslip's steady steering: follow it
+        # with the model's slope at once instead of leaving it to the slow steering integral (the two integrals
+        # otherwise swing against each other for tens of seconds after an entry: +/-0.02 rad of sideslip).
+        decouple = sf.gains.steer_per_wheel * self.radius.integral
+        delta = self.steering.update(e_beta, dt, feedforward=delta_ff + d_steer + decouple)
         ready = est.radius_ready and math.isfinite(est.radius_m)
         if ready:
             e_r = est.radius_m - plan.r_ref_m
@@ -422,8 +426,18 @@ class DriftController:
         fitted = replace(target, radius_m=min(max(est.radius_m, pp.radius_min_m), pp.radius_max_m))
         if math.isfinite(est.circle_x0_m) and math.isfinite(est.circle_y0_m):
             fitted = replace(fitted, centre_x_m=est.circle_x0_m, centre_y_m=est.circle_y0_m)
+        target_point = self.ff.target
         self.planner.set_reference(fitted, immediate=True)
-        self.planner.set_reference(target)
+        # The feed-forward starts at the fitted circle's steady drift too and follows the planner from there: held at
+        # the target's, it left the loops' integrals to carry the difference (an entry's 1.5 m circle: 0.014 rad of
+        # steering, 30 rad/s) and to unwind it while the radius moved in, a slow sideslip wander of +/-0.02 rad.
+        fitted_point = self.ff.solve(fitted)
+        if not isinstance(fitted_point, str):
+            self.ff.retarget(fitted, fitted_point)
+            self.planner.set_reference(target)
+            self.ff.retarget(self.planner.active, target_point)
+        else:
+            self.planner.set_reference(target)
 
     # -- checks ---------------------------------------------------------------------------------------------------
     def _freshness(self, est: Estimate | None, now_ns: int) -> tuple[bool, str, float]:

@@ -1,25 +1,26 @@
-"""State feedback for the drift: an LQR with integral action, designed on the nominal model per reference.
+"""State feedback for the drift: an LQR designed on the nominal model per reference, damping the PID loops.
 
 The two PID loops of :mod:`driftd.control.controller` see one error each (sideslip -> steering, radius -> wheel
 speed). In the drift the car's sideslip answers the wheel speed as strongly as the steering, and the nominal
 drift's own oscillation (eigenvalues -0.23 +/- 1.40j at r 1 m, beta -1.4: docs/vehicle-model.md) is barely damped, so
 a floor whose grip changes under the car every half metre (``sim.floor_patch_*``) rocks the sideslip at 0.5-1 Hz by
-+/-0.2 rad on the PID loops (docs/control.md, "State feedback"). This law uses both commands on every measured state:
++/-0.2 rad on the PID loops alone (docs/control.md, "State feedback"). With ``controller.law = "state_feedback"``
+both commands also act on every measured state::
 
     x  = (v_fwd, v_left, yaw rate, steering, wheel speed)          anticlockwise frame; the last two are the
                                                                     commands through the nominal servo/ESC lags
-    u  = u_ff + I - K_x (x - lowpass(x, washout_s))                 u = (steering rad, wheel speed rad/s)
-    I += -K_z (beta - beta_ref, r - r_ref) dt                       bounded; held while the radius fit is not ready
+    du = -s * K_x (x - mean(x))                                      mean: first-order, time constant washout_s
 
-``K = [K_x K_z]`` is the discrete LQR gain of the nominal model linearised at the reference's steady drift,
-augmented with the integrals of the sideslip and radius errors (:func:`design`). The state part acts on the state's
-*deviation from its own recent mean* (a washout), not from the nominal equilibrium: on a car that is not the model
-the steady state is elsewhere (grip x1.3: 14 % faster), and feeding back that steady offset would load the
-integrals with it; the integrals alone find the car's own steady commands, so beta and r settle at the reference.
-The integral is kept in command units, so a new reference's gains do not step the command.
+added to the PID loops' feed-forward (steering, wheel speed). ``K = [K_x K_z]`` is the discrete LQR gain of the
+nominal model linearised at the reference's steady drift, augmented with the integrals of the sideslip and radius
+errors (:func:`design`; the weights are Bryson scales); ``s`` the per-command ``*_gain_scale`` (below 1: the estimate
+is not the noise-free state the design assumes). The feedback acts on the state's *deviation from its own recent
+mean* (a washout), not from the nominal equilibrium: on a car that is not the model the steady state is elsewhere
+(grip x1.3: 14 % faster), and feeding that offset back would fight the PID loops' integrals, which find the car's
+own steady commands. So the steady state is the PID loops' and the state feedback only damps the motion about it.
 
-:func:`design` uses numpy (on the command path, with the feed-forward's solve); :class:`StateFeedback`'s ``update``
-is floats only (the tick).
+:func:`design` uses numpy (on the command path, with the feed-forward's solve); :class:`StateFeedback` is floats
+only (the tick).
 """
 
 from __future__ import annotations
@@ -34,8 +35,8 @@ from hal.params import param
 
 @dataclass(frozen=True, slots=True)
 class StateFeedbackParams:
-    """The LQR's weights as Bryson scales (the size of each error that costs as much as each command's scale),
-    the washout and the integral bounds. Used when ``controller.law = "state_feedback"``."""
+    """The LQR's weights as Bryson scales (the size of each error that costs as much as each command's scale), the
+    washout and the gain scales. Used when ``controller.law = "state_feedback"``."""
 
     beta_scale_rad: float = param(0.003, gt=0.0, le=1.0, doc="sideslip error weighed like one steering_scale_rad")
     radius_scale_m: float = param(0.02, gt=0.0, le=10.0, doc="radius error (from speed / yaw rate) of the same cost")
@@ -47,18 +48,21 @@ class StateFeedbackParams:
     wheel_scale_rad_s: float = param(30.0, gt=0.0, le=1000.0, doc="wheel-speed command scale")
     washout_s: float = param(1.0, gt=0.0, le=60.0, doc="time constant of the state's running mean that the state "
                              "feedback acts against (it damps the motion, the integrals find the steady commands)")
-    filter_s: float = param(0.0, ge=0.0, le=1.0, doc="low-pass of the measured velocity before the feedback")
-    steering_gain_scale: float = param(1.0, ge=0.0, le=10.0, doc="factor on the designed steering gains")
-    wheel_gain_scale: float = param(1.0, ge=0.0, le=10.0, doc="factor on the designed wheel-speed gains")
+    steering_gain_scale: float = param(0.25, ge=0.0, le=10.0, doc="factor on the designed steering gains (the "
+                                       "design assumes a noise-free state: 0.6 limit-cycled a rest-start car, 0.4 "
+                                       "cost the nominal car 0.002 rad; docs/control.md)")
+    wheel_gain_scale: float = param(0.25, ge=0.0, le=10.0, doc="factor on the designed wheel-speed gains")
 
 
 @dataclass(frozen=True, slots=True)
 class Gains:
     """``k[i][j]``: command i (steering, wheel speed) per state j (v_fwd, v_left, yaw rate, steering, wheel speed,
-    beta integral, radius integral), anticlockwise frame; ``servo_tau_s`` / ``esc_tau_s``: the lags the state model
-    of the commands uses."""
+    beta integral, radius integral), anticlockwise frame; ``steer_per_wheel``: the steady drift's steering change per
+    wheel-speed change at the same sideslip (rad per rad/s, from the model's equilibria at two radii);
+    ``servo_tau_s`` / ``esc_tau_s``: the lags the state model of the commands uses."""
 
     k: tuple[tuple[float, ...], tuple[float, ...]]
+    steer_per_wheel: float
     servo_tau_s: float
     esc_tau_s: float
     radius_m: float
@@ -69,7 +73,7 @@ GainsFn = Callable[[float, float], Gains]
 """``(radius_m, beta_ref_rad) -> Gains``; raises ValueError when the model has no steady drift there."""
 
 
-def design(vehicle: Any, eq: Any, params: StateFeedbackParams, dt_s: float) -> Gains:
+def design(vehicle: Any, eq: Any, params: StateFeedbackParams, dt_s: float, steer_per_wheel: float = 0.0) -> Gains:
     """The discrete LQR gain of ``vehicle`` (hal.vehicle.model.VehicleParams) linearised at the steady drift ``eq``
     (hal.vehicle.equilibrium.Equilibrium, anticlockwise), sampled at ``dt_s``, with the two error integrals."""
     import numpy as np
@@ -106,8 +110,8 @@ def design(vehicle: Any, eq: Any, params: StateFeedbackParams, dt_s: float) -> G
     if not np.all(np.isfinite(gain)) or max(abs(np.linalg.eigvals(aa - ba @ gain))) >= 1.0:
         raise ValueError(f"no stabilising state feedback at radius {eq.radius_m} m, beta {b0} rad")
     rows = tuple(tuple(float(v) for v in row) for row in gain)
-    return Gains(k=(rows[0], rows[1]), servo_tau_s=taus[0], esc_tau_s=taus[1], radius_m=eq.radius_m,
-                 beta_ref_rad=b0)
+    return Gains(k=(rows[0], rows[1]), steer_per_wheel=steer_per_wheel, servo_tau_s=taus[0], esc_tau_s=taus[1],
+                 radius_m=eq.radius_m, beta_ref_rad=b0)
 
 
 def model_gains(vehicle: Any, params: StateFeedbackParams, dt_s: float) -> GainsFn:
@@ -121,7 +125,9 @@ def model_gains(vehicle: Any, params: StateFeedbackParams, dt_s: float) -> Gains
         eq = (track_equilibrium(vehicle, last[0], radius_m, beta_ref_rad) if last
               else solve_equilibrium(vehicle, radius_m, beta_ref_rad))
         last[:] = [eq]
-        return design(vehicle, eq, params, dt_s)
+        wider = track_equilibrium(vehicle, eq, radius_m * 1.05, beta_ref_rad)
+        slope = (wider.delta_ff_rad - eq.delta_ff_rad) / (wider.omega_ff_rad_s - eq.omega_ff_rad_s)
+        return design(vehicle, eq, params, dt_s, slope)
 
     return gains
 
@@ -190,9 +196,7 @@ class StateFeedback:
         measured (v_fwd, v_left, yaw rate)."""
         g, p = self.gains, self.params
         x = self._x
-        a = min(dt_s / p.filter_s, 1.0) if p.filter_s > 0.0 else 1.0
-        for i in range(3):
-            x[i] += (velocity[i] - x[i]) * a
+        x[0], x[1], x[2] = velocity
         x[3], x[4] = self._cmd
         blend = min(dt_s / p.washout_s, 1.0)
         mean = self._mean

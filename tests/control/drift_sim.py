@@ -16,7 +16,7 @@ import numpy as np
 
 from driftd.control.controller import ControllerParams, ControlOutput, DriftController
 from driftd.control.feedforward import FeedForwardFn
-from driftd.control.statefeedback import GainsFn
+from driftd.control.statefeedback import GainsFn, model_gains
 from driftd.estimation.circle import kasa_solve
 from driftd.estimation.estimate import Estimate
 from hal.units import NS_PER_S
@@ -85,7 +85,8 @@ class Trace:
 class ClosedLoop:
     """Physics at ``physics_hz`` (RK4) of ``vehicle`` (the true car), controller at ``control_hz``, commands held
     between ticks. ``feedforward`` / ``gains``: the controller's model (default: the configured constants, no state
-    feedback). ``grip``: the floor's grip factor at the CG's (x, y) (default: 1 everywhere)."""
+    feedback under the pid law, the nominal model's gains under state_feedback). ``grip``: the floor's grip factor at
+    the CG's (x, y) (default: 1 everywhere)."""
 
     def __init__(self, state: VehicleState, params: ControllerParams | None = None,
                  vehicle: VehicleParams | None = None, control_hz: int = 100, physics_hz: int = 200,
@@ -93,6 +94,8 @@ class ClosedLoop:
                  gains: GainsFn | None = None, grip: Callable[[float, float], float] | None = None) -> None:
         self.state = state
         self.vehicle = vehicle or VehicleParams()
+        if gains is None and params is not None and params.law == "state_feedback":
+            gains = model_gains(VehicleParams(), params.state_feedback, params.nominal_period_s)
         self.ctl = DriftController(params, feedforward, gains)
         self.grip = grip
         self.control_hz, self.substeps = control_hz, physics_hz // control_hz

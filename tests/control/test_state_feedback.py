@@ -71,8 +71,9 @@ def test_the_damping_is_zero_in_a_steady_state_and_opposes_a_deviation(eq) -> No
         sf.applied(eq.delta_ff_rad, eq.omega_ff_rad_s, 0.01)
     faster_yaw = (v[0], v[1], v[2] + 0.1)
     d_steer, d_wheel = sf.damping(faster_yaw, 0.01)
-    assert d_steer == pytest.approx(-gains.k[0][2] * 0.1 * (1.0 - 0.01 / PARAMS.washout_s))
-    assert d_wheel == pytest.approx(-gains.k[1][2] * 0.1 * (1.0 - 0.01 / PARAMS.washout_s))
+    fresh = 0.1 * (1.0 - 0.01 / PARAMS.washout_s)  # the mean has moved one tick's share towards the new state
+    assert d_steer == pytest.approx(-PARAMS.steering_gain_scale * gains.k[0][2] * fresh)
+    assert d_wheel == pytest.approx(-PARAMS.wheel_gain_scale * gains.k[1][2] * fresh)
     for _ in range(round(10 * PARAMS.washout_s / 0.01)):  # held: the washout's mean follows, the damping fades
         d_steer, d_wheel = sf.damping(faster_yaw, 0.01)
     assert abs(d_steer) < 1e-4 * abs(gains.k[0][2]) and abs(d_wheel) < 1e-4 * abs(gains.k[1][2])
