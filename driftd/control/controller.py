@@ -11,6 +11,10 @@ difference (the steering one slowly, on the noisy sideslip estimate, and only ne
 ``integral_band``), so the drift holds its sideslip on a car with other tyres, mass or trim (docs/control.md,
 "Adaptation").
 
+With ``law = "state_feedback"`` the loops' feed-forward also carries the LQR damping of
+:mod:`driftd.control.statefeedback` (both commands on the state's deviation from its running mean) and the
+steering follows the radius loop's integral by the model's slope (docs/control.md, "State feedback").
+
 ``r`` is the estimate's fitted trajectory radius; the radius loop holds (integral frozen, omega = omega_ff + I)
 until the estimate says ``radius_ready``. ``r_ref`` and ``phi`` come from :class:`CirclePlanner`. Clockwise circles are
 mirrored: the loops work on ``sign * beta`` and the steering is multiplied by ``sign``.
@@ -347,11 +351,8 @@ class DriftController:
     def _entry(self, est: Estimate, plan: Plan, e_beta: float, dt: float, now_ns: int,
                diag: dict[str, Any]) -> tuple[float, float]:
         delta_ff, omega_ff = self.ff.at(self.planner.active)
-        active = self.planner.active
-        to_kick_m = ((active.centre_x_m - est.x_m) * math.cos(est.psi_rad)
-                     + (active.centre_y_m - est.y_m) * math.sin(est.psi_rad))
         r = self.entry.step(now_ns, dt, est.speed_m_s, e_beta, delta_ff, omega_ff,
-                            est.radius_ready, est.radius_m, active.radius_m, plan.beta_ref_rad, to_kick_m)
+                            est.radius_ready, est.radius_m, self.planner.active.radius_m, plan.beta_ref_rad)
         diag.update(entry_phase=r.phase, delta_ff_rad=delta_ff, omega_ff_rad_s=omega_ff)
         steer, wheel = plan.sign * r.steering_rad, r.wheel_speed_rad_s
         if r.status == "done":

@@ -5,11 +5,7 @@ The car starts at rest, about ``r0`` from the centre, heading along the tangent 
 
 1. ``roll``: wheel speed ramps up with the steering centred until the car rolls at ``roll_speed_m_s`` (on the
    tangent). A short roll keeps the slide close to the start: the longer the roll, the further the car travels
-   before it turns (figures in docs/control.md). With ``roll_to_circle`` the roll also lasts until the car is
-   within ``kick_lead_m`` of its *kick point*, where its heading line passes closest to the circle's centre: a
-   car that starts further back (where its camera sees the anchor, say) rolls up to the circle, stops there
-   (``halt``: wheel speed 0 until it is slower than ``halt_speed_m_s``) and kicks from rest, as from a start on
-   the circle, so it drifts around the circle's centre instead of around a circle next to its start.
+   before it turns (figures in docs/control.md).
 2. ``kick``: the wheel-speed command steps to ``kick_wheel_rad_s`` (the wheels spin at several times the ground
    speed: the friction circle is used up longitudinally, the tyres lose their lateral grip) while the steering
    follows the sideslip loop, which starts at full lock into the turn because the sideslip error is large.
@@ -38,13 +34,6 @@ class EntryParams:
     roll_speed_m_s: float = param(0.0, ge=0.0, le=5.0, doc="speed reached on the tangent before the kick")
     roll_wheel_rad_s: float = param(20.0, ge=0.0, le=1000.0, doc="wheel-speed command while rolling")
     roll_timeout_s: float = param(2.0, gt=0.0, le=30.0, doc="kick anyway after rolling this long")
-    roll_to_circle: bool = param(False, doc="roll on until the car is kick_lead_m from its kick point (where its "
-                                 "heading line passes closest to the circle's centre), stop, then kick from rest; "
-                                 "false: kick where the car starts (it starts on the circle)")
-    kick_lead_m: float = param(1.0, ge=0.0, le=20.0, doc="with roll_to_circle: the stop begins this far (along the "
-                               "heading) before the kick point (the car coasts on while it stops)")
-    halt_speed_m_s: float = param(0.1, gt=0.0, le=5.0, doc="with roll_to_circle: the kick starts when the stopping "
-                                  "car is slower than this")
     kick_wheel_rad_s: float = param(178.4, gt=0.0, le=1000.0, doc="wheel-speed command of the kick")
     wheel_slew_rad_s2: float = param(2000.0, gt=0.0, le=1e5, doc="wheel-speed command slew during the entry")
     catch_beta_rad: float = param(0.3, gt=0.0, le=3.0, doc="kick ends when |beta error| is below this")
@@ -107,10 +96,9 @@ class EntryManeuver:
 
     def step(self, now_ns: int, dt_s: float, speed_m_s: float, e_beta_rad: float, delta_ff_rad: float,
              omega_ff_rad_s: float, radius_ready: bool, radius_m: float, r0_m: float,
-             beta_ref_rad: float = -1.4, to_kick_point_m: float = 0.0) -> EntryStep:
+             beta_ref_rad: float = -1.4) -> EntryStep:
         """Advance by ``dt_s``. ``e_beta_rad`` = beta - beta_ref in the anticlockwise frame (large and positive at
-        rest); below ``beta_min_speed_m_s`` it is replaced by ``-beta_ref_rad`` (beta 0, see :meth:`trusted_e_beta`).
-        ``to_kick_point_m``: distance along the heading to the kick point (negative: passed; see ``roll_to_circle``)."""
+        rest); below ``beta_min_speed_m_s`` it is replaced by ``-beta_ref_rad`` (beta 0, see :meth:`trusted_e_beta`)."""
         p = self.params
         e_beta_rad = self.trusted_e_beta(e_beta_rad, speed_m_s, beta_ref_rad)
         t_s = (now_ns - self._t0_ns) / 1e9
@@ -120,16 +108,9 @@ class EntryManeuver:
         if self.phase == "roll":
             steer = 0.0
             target = p.roll_wheel_rad_s
-            there = not (p.roll_to_circle and to_kick_point_m > p.kick_lead_m)  # NaN (no position): do not wait
-            if (now_ns - self._phase_ns) / 1e9 > p.roll_timeout_s:
+            if speed_m_s >= p.roll_speed_m_s or (now_ns - self._phase_ns) / 1e9 > p.roll_timeout_s:
                 self._enter("kick", now_ns)
-            elif speed_m_s >= p.roll_speed_m_s and there:
-                self._enter("halt" if p.roll_to_circle else "kick", now_ns)
-        if self.phase == "halt":
-            steer, target = 0.0, 0.0
-            if not speed_m_s >= p.halt_speed_m_s:
-                self._enter("kick", now_ns)
-        if self.phase not in ("roll", "halt"):
+        if self.phase != "roll":
             steer = self._steer.update(e_beta_rad, dt_s, feedforward=delta_ff_rad)
             if self.phase == "kick":
                 target = p.kick_wheel_rad_s

@@ -1,7 +1,7 @@
 """The drift's state feedback (driftd/control/statefeedback.py, ``controller.law = "state_feedback"``): the LQR design
 on the nominal model, the washout that keeps it out of the steady state, the damping of a floor whose grip varies,
-gains solved per reference and never on the tick; and the entry's kick point (driftd/control/entry.py
-``kick_lead_m``). Physics on truth (drift_sim)."""
+gains solved per reference and never on the tick, the steering following the radius integral, the feed-forward
+starting at the fitted circle. Physics on truth (drift_sim) or synthetic estimates (bench_car)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,6 @@ from drift_sim import ClosedLoop, engage, prefill_circle
 
 from driftd.config import load
 from driftd.control.controller import ControllerParams, DriftController
-from driftd.control.entry import EntryManeuver, EntryParams
 from driftd.control.feedforward import equilibrium_feedforward
 from driftd.control.modes import Mode
 from driftd.control.statefeedback import StateFeedback, StateFeedbackParams, design, model_gains
@@ -138,30 +137,64 @@ def test_the_gains_are_designed_on_set_reference_and_not_on_the_tick(eq) -> None
     assert len(calls) == 2
 
 
-# -- the entry's kick point -----------------------------------------------------------------------------------------
+# -- the radius integral's coupling and the feed-forward at the drift's start ---------------------------------------
 
-def _entry(**kw) -> EntryManeuver:
-    e = EntryManeuver(EntryParams(**kw), 0.46, 100.0, 350.0)
-    e.start(0)
-    return e
+def _zero_gains(steer_per_wheel: float):
+    from driftd.control.statefeedback import Gains
 
+    def gains(radius_m: float, beta_ref_rad: float) -> Gains:
+        return Gains(k=((0.0,) * 7, (0.0,) * 7), steer_per_wheel=steer_per_wheel, servo_tau_s=0.05, esc_tau_s=0.05,
+                     radius_m=radius_m, beta_ref_rad=beta_ref_rad)
 
-def test_the_entry_rolls_to_its_kick_point_stops_and_kicks_from_rest() -> None:
-    e = _entry(roll_to_circle=True, kick_lead_m=0.5, roll_timeout_s=10.0, halt_speed_m_s=0.05)
-    args = dict(e_beta_rad=1.4, delta_ff_rad=0.09, omega_ff_rad_s=178.0, radius_ready=False, radius_m=math.nan,
-                r0_m=1.0)
-    s = e.step(10_000_000, 0.01, speed_m_s=0.4, to_kick_point_m=2.0, **args)
-    assert s.phase == "roll" and s.steering_rad == 0.0 and s.wheel_speed_rad_s > 0.0
-    s = e.step(20_000_000, 0.01, speed_m_s=0.4, to_kick_point_m=0.4, **args)
-    assert s.phase == "halt" and s.steering_rad == 0.0
-    s = e.step(30_000_000, 0.01, speed_m_s=0.3, to_kick_point_m=0.1, **args)
-    assert s.phase == "halt" and s.wheel_speed_rad_s == 0.0
-    s = e.step(40_000_000, 0.01, speed_m_s=0.01, to_kick_point_m=0.0, **args)
-    assert s.phase == "kick" and s.steering_rad > 0.0 and s.wheel_speed_rad_s > 0.0
+    return gains
 
 
-def test_without_roll_to_circle_the_entry_kicks_where_it_starts() -> None:
-    e = _entry()
-    s = e.step(10_000_000, 0.01, speed_m_s=0.0, e_beta_rad=1.4, delta_ff_rad=0.09, omega_ff_rad_s=178.0,
-               radius_ready=False, radius_m=math.nan, r0_m=1.0, to_kick_point_m=5.0)
-    assert s.phase == "kick"
+def test_the_steering_follows_the_radius_integral_by_the_models_slope() -> None:
+    from bench_car import Bench, drifting
+
+    def steering_with(slope: float) -> tuple[float, float]:
+        b = Bench()
+        b.ctl = DriftController(replace(ControllerParams(), law="state_feedback"), gains=_zero_gains(slope))
+        b.tick()
+        assert b.cmd("arm").ok and b.cmd("start").ok
+        b.tick()
+        assert b.mode == Mode.DRIFT
+        b.ctl.radius.reset(integral=40.0, last_output=ControllerParams().omega_ff_rad_s + 40.0)
+        out = b.ctl.tick(drifting(b.now_ns + 10_000_000), b.now_ns + 10_000_000)
+        return out.command.steering_rad, out.diagnostics.delta_ff_rad
+
+    plain, ff = steering_with(0.0)
+    coupled, _ = steering_with(-0.0005)
+    assert plain == pytest.approx(ff, abs=1e-9)  # no error anywhere: the feed-forward alone
+    assert coupled - plain == pytest.approx(-0.0005 * 40.0, abs=1e-9)
+
+
+def test_the_model_slope_is_the_steady_drifts_steering_per_wheel_speed() -> None:
+    g = model_gains(NOMINAL, PARAMS, 0.01)(1.0, -1.4)
+    a = solve_equilibrium(NOMINAL, radius_m=1.0, beta_rad=-1.4)
+    b = solve_equilibrium(NOMINAL, radius_m=1.05, beta_rad=-1.4)
+    assert g.steer_per_wheel == pytest.approx((b.delta_ff_rad - a.delta_ff_rad) / (b.omega_ff_rad_s - a.omega_ff_rad_s),
+                                              rel=1e-6)
+    assert g.steer_per_wheel < 0.0  # a wider circle: more wheel speed, less steering (docs/control.md)
+
+
+def test_the_feedforward_starts_at_the_fitted_circle_and_follows_the_planner_in() -> None:
+    from bench_car import Bench, drifting
+
+    calls: list[tuple[float, float]] = []
+
+    def model(radius_m: float, beta_ref_rad: float) -> tuple[float, float]:
+        calls.append((radius_m, beta_ref_rad))
+        return 0.1 * radius_m, 100.0 * radius_m
+
+    b = Bench(ControllerParams(), feedforward=model)
+    wide = {"radius_m": 1.5, "x_m": 1.5}
+    b.tick(drifting(b.now_ns + 10_000_000, **wide))
+    assert b.cmd("arm").ok and b.cmd("start").ok
+    out = b.tick(drifting(b.now_ns + 10_000_000, **wide))
+    assert b.mode == Mode.DRIFT and calls[-1] == (1.5, -1.4)
+    assert out.diagnostics.delta_ff_rad == pytest.approx(0.15) and out.diagnostics.omega_ff_rad_s == pytest.approx(150)
+    for _ in range(1200):  # the planner takes the radius back to 1 m at 0.05 m/s
+        out = b.tick(drifting(b.now_ns + 10_000_000, **wide))
+    assert out.diagnostics.delta_ff_rad == pytest.approx(0.1) and out.diagnostics.omega_ff_rad_s == pytest.approx(100)
+    assert len(calls) == 2  # the reference's and the fitted circle's: none on the ticks
