@@ -5,9 +5,11 @@ r 0.8 m -> 0.099 rad, 164 rad/s; r 1.0 m -> 0.090 rad, 178 rad/s; r 1 m at beta 
 constant feed-forward leaves a new reference's difference to the loops, whose integrals (slow: they learn the car's
 steady difference from the model on a noisy sideslip estimate) take many seconds over it. So the feed-forward is
 solved from the nominal model (a :data:`FeedForwardFn`, injected where the controller is built) when a reference is
-accepted, and only then: the first solve (at start-up) is tens of milliseconds of Newton iterations
-(hal.vehicle.equilibrium), each later one starts at the previous point (``track_equilibrium``: one Newton run,
-0.5-2.5 ms for a move of 0.2 m or 0.2 rad; a far jump falls back to the full solve). While the planner moves the active
+accepted and when the drift begins, never on any other tick. The first solve (at start-up) is tens of milliseconds
+of Newton iterations (hal.vehicle.equilibrium), each later one starts at the previous point (``track_equilibrium``:
+one Newton run, 0.5-2.5 ms for a move of 0.2 m or 0.2 rad; a far jump falls back to the full solve). When the drift
+begins the planner starts from the fitted circle (an entry's is ~1.5 m), and so does the feed-forward
+(driftd.control.controller ``_start_planner_from_fit``). While the planner moves the active
 reference towards the new one, the feed-forward moves on the straight line from where it was to the solved point, by
 the active reference's progress: it follows the planner without a step.
 
