@@ -157,7 +157,7 @@ def _run(args: argparse.Namespace) -> int:
 
     def status(line: str) -> None:
         if tty:
-            print("\r" + line, end="", file=sys.stderr, flush=True)
+            logs.write_line("\r" + line, end="")
 
     from driftd.sdnotify import Notifier
 
@@ -174,15 +174,14 @@ def _run(args: argparse.Namespace) -> int:
     try:
         summary = run_on(main_task(), clock)
     except StartupError as exc:
-        print(f"driftd: start-up failed: {exc}", file=sys.stderr)
+        logs.write_line(f"driftd: start-up failed: {exc}")
         return 1
     except Exception as exc:
-        print(f"\ndriftd: stopped on an internal error (neutral was sent): {type(exc).__name__}: {exc}",
-              file=sys.stderr)
+        logs.write_line(f"\ndriftd: stopped on an internal error (neutral was sent): {type(exc).__name__}: {exc}")
         raise SystemExit(3) from exc
     if tty:
-        print(file=sys.stderr)
-    print(format_table(summary))
+        logs.write_line("")
+    logs.write_line(format_table(summary), sys.stdout)  # lost with its reader: --summary FILE keeps it
     if args.summary:
         args.summary.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     return 0

@@ -2,10 +2,18 @@
 
 One bound logger per component (``structlog.get_logger(name).bind(component=name)``), snake_case event names,
 key/value context, no per-tick logs: periodic summaries instead.
+
+A log write never raises (issue 19 item 1: ``driftd run 2>&1 | tee`` with tee gone made every log call raise
+BrokenPipeError, the stop handler's included). :func:`write_line` is the one guarded write, used by the loggers and
+the CLI's own output: a failed write (EPIPE, EAGAIN, ENOSPC, a closed stream) is counted in :data:`LOST` (diag's
+``log_lines_lost``); a line for another stream falls back to stderr; a stream whose reader is gone (EPIPE) gets
+/dev/null on its descriptor, so later writes and the interpreter's exit flush go nowhere quietly.
 """
 
 from __future__ import annotations
 
+import collections
+import errno
 import logging
 import os
 import sys
@@ -14,6 +22,9 @@ from typing import Any, TextIO
 import structlog
 
 LEVELS = ("debug", "info", "warning", "error", "critical")
+
+LOST: collections.Counter[str] = collections.Counter()
+"""Lines that could not be written, per errno name (``EPIPE``, ``EAGAIN``, ``ENOSPC`` ...; ``closed``)."""
 
 
 def want_json(stream: TextIO, environ: dict[str, str] | None = None) -> bool:
@@ -44,6 +55,53 @@ def configure(level: str = "info", stream: TextIO | None = None, json: bool | No
     )
     logging.basicConfig(level=getattr(logging, level.upper()), stream=stream,
                         format="%(levelname)s %(name)s %(message)s")
+    logging.raiseExceptions = False  # a library's log line that cannot be written is dropped, not a traceback
+
+
+def write_line(text: str, stream: TextIO | None = None, end: str = "\n") -> bool:
+    """Write ``text + end`` to ``stream`` (default: the current sys.stderr) and flush; never raises.
+
+    False when the line was lost (counted in LOST); a line for a stream other than stderr is tried on stderr then."""
+    target = stream if stream is not None else sys.stderr
+    if _write(text, target, end):
+        return True
+    return target is not sys.stderr and sys.stderr is not None and _write(text, sys.stderr, end)
+
+
+def lines_lost() -> int:
+    return sum(LOST.values())
+
+
+def _write(text: str, stream: TextIO | None, end: str) -> bool:
+    if stream is None:
+        LOST["closed"] += 1
+        return False
+    try:
+        stream.write(text + end)
+        stream.flush()
+        return True
+    except (OSError, ValueError) as exc:  # ValueError: write to a closed file
+        code = getattr(exc, "errno", None)
+        LOST[errno.errorcode.get(code, "closed") if code else "closed"] += 1
+        if code == errno.EPIPE:
+            _to_devnull(stream)
+        return False
+
+
+def _to_devnull(stream: TextIO) -> None:
+    """Point the stream's descriptor at /dev/null: its reader is gone for good, and the bytes still buffered would
+    otherwise fail again at every flush (and at exit, with a traceback and exit status 120)."""
+    try:
+        fd = stream.fileno()
+        null = os.open(os.devnull, os.O_WRONLY)
+    except (OSError, ValueError):
+        return
+    try:
+        os.dup2(null, fd)
+    except OSError:
+        pass
+    finally:
+        os.close(null)
 
 
 class _StreamLogger:
@@ -53,7 +111,7 @@ class _StreamLogger:
         self._stream = stream
 
     def msg(self, message: str) -> None:
-        print(message, file=self._stream or sys.stderr, flush=True)
+        write_line(message, self._stream)
 
     log = debug = info = warning = warn = error = critical = exception = fatal = msg
 

@@ -108,10 +108,13 @@ class Daemon:
     # ------------------------------------------------------------------------------------------------ lifecycle
 
     def request_stop(self, reason: str) -> None:
-        if not self.stop_event.is_set():
-            self.stop_reason = reason
-            self.log.info("stop_requested", reason=reason)
-            self.stop_event.set()
+        """End the run safely (a signal handler, the duration, a fatal error). The event is set before anything is
+        logged: nothing the log does may keep the car from stopping (logs never raise either, driftd/logs.py)."""
+        if self.stop_event.is_set():
+            return
+        self.stop_reason = reason
+        self.stop_event.set()
+        self.log.info("stop_requested", reason=reason)
 
     def command(self, verb: str, now_ns: int, args: dict[str, Any] | None = None) -> CommandResult:
         """An operator command into the pipeline (the one way in: CommandServer calls this on the loop); the
@@ -402,7 +405,7 @@ class Daemon:
             "tick_compute_p99_ms": self.tick_compute.summary_ms()["p99_ms"],
             "cpu_user_s": ru.ru_utime, "cpu_system_s": ru.ru_stime, "actuator_link_ok": self.link_ok,
             "devices": {role: dev.health().state.value for role, dev in self.devices.items()},
-            "telemetry_dropped": 0, "commands": None, "recorder": None,
+            "telemetry_dropped": 0, "commands": None, "recorder": None, "log_lines_lost": logs.lines_lost(),
         }
         for fields in self._taps.diag_fields:
             d.update(fields())

@@ -68,13 +68,17 @@ vehicle_model = false
 
 
 class Child:
-    """A recording daemon on the emulator; ``drive()`` returns once the ESC has been driven for ``driven_s``."""
+    """A recording daemon on the emulator; ``drive()`` returns once the ESC has been driven for ``driven_s``.
 
-    def __init__(self, tmp: Path, timeout_ms: float = 1000.0) -> None:
+    ``log_reader_gone``: the daemon's stdout and stderr are one pipe whose reader is closed at once (``driftd run
+    2>&1 | tee`` with tee gone): every log line and the summary then fail with EPIPE."""
+
+    def __init__(self, tmp: Path, timeout_ms: float = 1000.0, *, log_reader_gone: bool = False) -> None:
         self.emu = PtyVescEmulator(VescModel(ModelConfig(timeout_ms=timeout_ms)), link_path=str(tmp / "vesc"))
         self.rec = tmp / "run.mcap"
         self.log = tmp / "daemon.log"
         self.tmp = tmp
+        self.log_reader_gone = log_reader_gone
         self.proc: subprocess.Popen | None = None
         self.clock = MonotonicClock()
 
@@ -82,10 +86,16 @@ class Child:
         """Start the emulator and the daemon; return while the ESC is driven, ``driven_s`` after its first SET_RPM
         and once the recorder has flushed a chunk written after it."""
         self.emu.start()
-        with self.log.open("w") as err:
-            self.proc = subprocess.Popen(
-                [sys.executable, "-m", "driftd.cli", "run", "--config", str(car_config(self.tmp, self.emu.path)),
-                 "--duration", "60", "--record", str(self.rec)], stdout=subprocess.DEVNULL, stderr=err)
+        argv = [sys.executable, "-m", "driftd.cli", "run", "--config", str(car_config(self.tmp, self.emu.path)),
+                "--duration", "60", "--record", str(self.rec)]
+        if self.log_reader_gone:
+            self.log.write_text("(the log went to a pipe whose reader was closed)")
+            self.proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+            assert self.proc.stdout is not None
+            self.proc.stdout.close()
+        else:
+            with self.log.open("w") as err:
+                self.proc = subprocess.Popen(argv, stdout=subprocess.DEVNULL, stderr=err)
         m = self.emu.model
         need_ns = int(driven_s * NS_PER_S)
 
@@ -202,3 +212,39 @@ def test_sigkill_while_recording(tmp_path, fault_row):
                   "VESC default 1000 ms) releases the motor; the cut recording reads to its last flushed chunk",
                   f"motor released {release_ms:.0f} ms after the kill (real); recording ends {lost_s:.2f} s "
                   "before the kill", False, True))
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_stop_signal_with_the_log_reader_gone(tmp_path, fault_row, sig):
+    """Issue 19 item 1: every log line fails (EPIPE) once the pipe's reader is gone; the stop still stops."""
+    child = Child(tmp_path, log_reader_gone=True)
+    out: dict = {}
+
+    async def main() -> None:
+        try:
+            await child.drive(0.5)
+            assert child.proc is not None
+            out["t_sig"] = child.clock.now_ns()
+            child.proc.send_signal(sig)
+            await until(lambda: child.proc.poll() is not None, 10.0, f"the daemon to exit after {sig.name}")
+            out["t_exit"], out["rc"] = child.clock.now_ns(), child.proc.returncode
+        finally:
+            child.close()
+
+    run_async(main())
+    m = child.emu.model
+    assert out["rc"] == 0
+    assert m.mode == "current" and m.target == 0.0, "the ESC's last motor command was not neutral"
+    neutral_ms = (m._stamps["SET_CURRENT"][-1] - out["t_sig"]) / 1e6
+    exit_ms = (out["t_exit"] - out["t_sig"]) / 1e6
+    assert 0 < neutral_ms <= 1000.0 and exit_ms <= 1000.0, (neutral_ms, exit_ms)
+    rec = read_recording(child.rec)
+    assert rec.complete and rec.end is not None and rec.end["reason"] == sig.name
+    lost = [d["diag"]["log_lines_lost"] for d in rec.topic(rs.DIAG)]
+    assert lost and lost[-1] > 0, "the lost log lines were not counted in diag"
+    fault_row(Row("process", f"{sig.name} to a driving daemon whose log reader is gone (`driftd run 2>&1 | tee`, "
+                  "tee exited; real VESC driver, emulated ESC)",
+                  "the stop is set before anything logs and a failed log write never raises: exit 0, neutral is the "
+                  f"ESC's last command, the recording is complete; diag counted {lost[-1]} lost log lines",
+                  f"{neutral_ms:.0f} ms from {sig.name} to neutral at the ESC, exit after {exit_ms:.0f} ms (real)",
+                  True, True))
