@@ -1,22 +1,28 @@
 """The ``driftd`` command line.
 
-Exit codes: 0 success (also after SIGTERM/SIGINT), 1 start-up failed (one line on stderr says why), 2 invalid
+Exit codes: 0 success, also after a stop signal (driftd/signals.py: SIGTERM, SIGINT, SIGHUP, SIGQUIT, SIGUSR1/2,
+SIGALRM ... all mean "stop safely"; a second one during the shutdown is ignored; one during the start-up stops the
+daemon as soon as it runs, or before anything was opened), 1 start-up failed (one line on stderr says why), 2 invalid
 configuration or usage (every problem listed), 3 the daemon stopped on an internal error (after sending neutral).
+
+Only the standard library is imported at the top: ``driftd run`` catches the stop signals before its slow imports
+(structlog, numpy: ~0.3 s), so only the interpreter's own start (~30 ms, nothing open yet) is left to the signals'
+default action.
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
 import importlib
-import json
-import signal
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from driftd import __version__, logs
-from driftd.config import ConfigError, DaemonConfig, load
+from driftd.signals import StopSignals
+
+if TYPE_CHECKING:
+    from driftd.config import DaemonConfig
 
 # Sub-commands that live with their component, imported only when used: "name": ("module:function", help).
 TOOLS: dict[str, tuple[str, str]] = {
@@ -64,7 +70,23 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line (``argv`` None: this process is ``driftd``, the console script or ``python -m driftd.cli``).
+
+    ``driftd run`` catches the stop signals first (driftd/signals.py). When it is done, this process ignores them
+    until it exits (the interpreter's finalisation would otherwise restore their default action, and a second
+    Ctrl-C 4 ms after the first turned exit 0 into death by SIGINT); a caller that passed ``argv`` gets its own
+    handlers back."""
+    process = argv is None
     argv = sys.argv[1:] if argv is None else argv
+    stops = StopSignals().install() if _command_of(argv) in (None, "run") else None
+    try:
+        return _main(argv, stops)
+    finally:
+        if stops is not None:
+            stops.ignore() if process else stops.restore()
+
+
+def _main(argv: list[str], stops: StopSignals | None) -> int:
     if argv and argv[0] in TOOLS:
         # Straight to the tool: argparse's REMAINDER would take a leading option (``watch --car a``) as the
         # top-level parser's own and refuse it.
@@ -88,13 +110,26 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in (None, "run"):
         if args.command is None:
             args = parser.parse_args(["run"])
-        return _run(args)
+        return _run(args, stops or StopSignals().install())
     parser.error(f"unknown command {args.command}")
     return 2
 
 
+def _command_of(argv: list[str]) -> str | None:
+    """The sub-command ``argv`` names (its first word that is not an option or ``--log-level``'s value)."""
+    words = iter(argv)
+    for word in words:
+        if word == "--log-level":
+            next(words, None)
+        elif not word.startswith("-"):
+            return word
+    return None
+
+
 def _load(path: Path | None, overrides: dict[str, Any] | None = None) -> DaemonConfig | None:
     """The configuration, its deprecation warnings printed; None (problems printed) when it is invalid."""
+    from driftd.config import ConfigError, load
+
     try:
         cfg = load(path, overrides)
     except ConfigError as exc:
@@ -133,6 +168,8 @@ def _equilibrium(args: argparse.Namespace) -> int:
         "stable": eq.stable, "residual": eq.residual,
     }
     if args.json:
+        import json
+
         print(json.dumps(out, indent=2))
     else:
         for k, v in out.items():
@@ -140,7 +177,12 @@ def _equilibrium(args: argparse.Namespace) -> int:
     return 0 if eq.residual < 1e-6 else 1
 
 
-def _run(args: argparse.Namespace) -> int:
+def _run(args: argparse.Namespace, stops: StopSignals) -> int:
+    if _stopped_in_start_up(stops):
+        return 0
+    import asyncio
+    import json
+
     from driftd.runtime import Daemon, StartupError
     from driftd.summary import format_table
     from hal.clock import MonotonicClock, VirtualClock
@@ -161,15 +203,18 @@ def _run(args: argparse.Namespace) -> int:
 
     from driftd.sdnotify import Notifier
 
+    if _stopped_in_start_up(stops):
+        return 0
     notifier = Notifier.from_env()
     daemon = Daemon(cfg, clock, seed=args.seed, duration_s=args.duration, status=status, notifier=notifier,
                     record=None if args.record is None else str(args.record))
 
     async def main_task() -> dict[str, Any]:
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, daemon.request_stop, sig.name)
-        return await daemon.run()
+        stops.attach(asyncio.get_running_loop(), daemon.request_stop)
+        try:
+            return await daemon.run()
+        finally:
+            stops.detach()
 
     try:
         summary = run_on(main_task(), clock)
@@ -185,6 +230,14 @@ def _run(args: argparse.Namespace) -> int:
     if args.summary:
         args.summary.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     return 0
+
+
+def _stopped_in_start_up(stops: StopSignals) -> bool:
+    """A stop signal came before the daemon was built: nothing is open, so there is nothing to make safe."""
+    if stops.first is None:
+        return False
+    logs.write_line(f"driftd: stopped by {stops.first} during the start-up (nothing was opened)")
+    return True
 
 
 if __name__ == "__main__":  # pragma: no cover

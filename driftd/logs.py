@@ -19,8 +19,6 @@ import os
 import sys
 from typing import Any, TextIO
 
-import structlog
-
 LEVELS = ("debug", "info", "warning", "error", "critical")
 
 LOST: collections.Counter[str] = collections.Counter()
@@ -35,7 +33,12 @@ def want_json(stream: TextIO, environ: dict[str, str] | None = None) -> bool:
 
 
 def configure(level: str = "info", stream: TextIO | None = None, json: bool | None = None) -> None:
-    """Configure structlog (and the stdlib root logger, for libraries) once per process. Logs go to stderr."""
+    """Configure structlog (and the stdlib root logger, for libraries) once per process. Logs go to stderr.
+
+    structlog is imported here and in :func:`get`, not at the top: ``driftd run`` imports this module before it
+    catches the stop signals (driftd/signals.py) and must get there fast."""
+    import structlog
+
     if level not in LEVELS:
         raise ValueError(f"--log-level: {level!r} is not one of {', '.join(LEVELS)}")
     stream = stream or sys.stderr
@@ -122,4 +125,6 @@ def _factory(stream: TextIO | None) -> Any:
 
 
 def get(component: str) -> Any:
+    import structlog
+
     return structlog.get_logger(component).bind(component=component)

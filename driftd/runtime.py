@@ -16,7 +16,8 @@ The taps are observers (driftd/observers.py): telemetry, recorder, the simulatio
 hooks are told of every push, fusion, frame, tick, operator command, diag, status line and the stop through
 per-hook lists; operator commands reach the pipeline through :meth:`Daemon.command` only.
 
-Every end goes through the same path: the stop event is set (SIGTERM/SIGINT, ``--duration``, a fatal task error),
+Every end goes through the same path: the stop event is set (a stop signal: SIGTERM, SIGINT, SIGHUP ... see
+driftd/signals.py; ``--duration``; a fatal task error),
 all tasks are cancelled, the actuator is sent neutral (brake when the controller had latched a fault), then the
 devices close in reverse order. A task that raises takes the others down with it, and the exit path still sends
 neutral; the error is then re-raised for a non-zero exit.

@@ -248,3 +248,101 @@ def test_stop_signal_with_the_log_reader_gone(tmp_path, fault_row, sig):
                   f"ESC's last command, the recording is complete; diag counted {lost[-1]} lost log lines",
                   f"{neutral_ms:.0f} ms from {sig.name} to neutral at the ESC, exit after {exit_ms:.0f} ms (real)",
                   True, True))
+
+
+def stop_and_wait(child: Child, *sigs: signal.Signals) -> dict:
+    """Drive, send ``sigs`` back to back (the later ones land in the shutdown the first began), wait for the exit."""
+    out: dict = {}
+
+    async def main() -> None:
+        try:
+            await child.drive(0.5)
+            assert child.proc is not None
+            out["t_sig"] = child.clock.now_ns()
+            for sig in sigs:
+                child.proc.send_signal(sig)
+            await until(lambda: child.proc.poll() is not None, 10.0, f"the daemon to exit after {sigs[0].name}")
+            out["t_exit"], out["rc"] = child.clock.now_ns(), child.proc.returncode
+        finally:
+            child.close()
+
+    run_async(main())
+    m = child.emu.model
+    assert m.mode == "current" and m.target == 0.0, "the ESC's last motor command was not neutral"
+    out["neutral_ms"] = (m._stamps["SET_CURRENT"][-1] - out["t_sig"]) / 1e6
+    out["exit_ms"] = (out["t_exit"] - out["t_sig"]) / 1e6
+    return out
+
+
+@pytest.mark.parametrize("sig", [signal.SIGHUP, signal.SIGQUIT, signal.SIGUSR1, signal.SIGUSR2, signal.SIGALRM],
+                         ids=lambda s: s.name)
+def test_every_terminating_signal_ends_with_the_final_command(tmp_path, fault_row, sig):
+    """Issue 19 item 2: HUP (an SSH terminal closed), QUIT, USR1/2, ALRM killed the daemon with the ESC at SET_RPM."""
+    child = Child(tmp_path)
+    out = stop_and_wait(child, sig)
+    assert out["rc"] == 0, child.log.read_text()[-2000:]
+    assert 0 < out["neutral_ms"] <= 1000.0
+    rec = read_recording(child.rec)
+    assert rec.complete and rec.end is not None and rec.end["reason"] == sig.name
+    fault_row(Row("process", f"{sig.name} to a driving daemon (real VESC driver, emulated ESC)",
+                  f"the same stop as SIGTERM (driftd/signals.py; {sig.name} means stop): exit 0, neutral is the ESC's "
+                  f"last command, the recording is complete with end reason {sig.name}",
+                  f"{out['neutral_ms']:.0f} ms from {sig.name} to neutral at the ESC, exit after "
+                  f"{out['exit_ms']:.0f} ms (real)", True, True))
+
+
+def test_a_second_signal_during_the_shutdown_is_ignored(tmp_path, fault_row):
+    child = Child(tmp_path)
+    out = stop_and_wait(child, signal.SIGINT, signal.SIGTERM, signal.SIGINT)
+    log = child.log.read_text()
+    assert out["rc"] == 0 and "Traceback" not in log, log[-2000:]
+    assert 0 < out["neutral_ms"] <= 1000.0
+    rec = read_recording(child.rec)
+    assert rec.complete and rec.end is not None and rec.end["reason"] == "SIGINT"
+    fault_row(Row("process", "SIGINT, SIGTERM, SIGINT back to back to a driving daemon (real VESC driver, emulated ESC)",
+                  "the first starts the stop, the others are ignored (the shutdown is never interrupted): exit 0, no "
+                  "traceback, neutral is the ESC's last command, the recording complete with end reason SIGINT",
+                  f"{out['neutral_ms']:.0f} ms to neutral at the ESC, exit after {out['exit_ms']:.0f} ms (real)",
+                  True, True))
+
+
+def catches(pid: int, sig: signal.Signals) -> bool:
+    """The process has a handler for ``sig`` (its SigCgt mask in /proc)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return bool(int(line.split()[1], 16) >> (sig - 1) & 1)
+    return False
+
+
+def test_signals_during_the_start_up_stop_it_cleanly(tmp_path, fault_row):
+    """Signals in the first ~0.35 s (imports, config): recorded, and the run ends before anything is opened."""
+    clock = MonotonicClock()
+    t0 = clock.now_ns()
+    proc = subprocess.Popen([sys.executable, "-m", "driftd.cli", "run", "--no-telemetry", "--duration", "60"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    out: dict = {}
+
+    async def main() -> None:
+        try:
+            await until(lambda: proc.poll() is None and catches(proc.pid, signal.SIGHUP), 10.0, "the stop handlers")
+            out["t_sig"] = clock.now_ns()
+            proc.send_signal(signal.SIGINT)
+            proc.send_signal(signal.SIGINT)
+            await until(lambda: proc.poll() is not None, 10.0, "the daemon to exit")
+            out["t_exit"] = clock.now_ns()
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+            out["stdout"], out["stderr"] = (b.decode() for b in proc.communicate(timeout=10))
+
+    run_async(main())
+    sig_ms = (out["t_sig"] - t0) / 1e6
+    assert proc.returncode == 0 and "Traceback" not in out["stderr"], out["stderr"][-2000:]
+    assert "stopped by SIGINT during the start-up" in out["stderr"]
+    assert sig_ms < 350.0, "the handlers came too late to test a start-up signal"
+    fault_row(Row("process", "SIGINT twice during the start-up (imports and config, before any device opened)",
+                  "recorded by driftd/signals.py's handlers (installed before the slow imports): one line on stderr, "
+                  "exit 0, no traceback, nothing opened (before the handlers, ~0.1 s of interpreter start, a signal "
+                  "has its default action: nothing is open then)",
+                  f"signals {sig_ms:.0f} ms after the spawn, exit after {(out['t_exit'] - out['t_sig']) / 1e6:.0f} ms "
+                  "(real)", True, True))
