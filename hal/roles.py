@@ -69,7 +69,9 @@ class Actuator(Device, Protocol):
     """Steering servo + ESC.
 
     ``send`` must be called at the control rate: the ESC releases the motor when commands stop (the VESC after its
-    ``timeout_msec``). It raises :class:`hal.errors.DeviceLostError` when the link is gone. ``feedback`` yields the
+    ``timeout_msec``). It raises :class:`hal.errors.DeviceLostError` when the link is gone. A real driver sends
+    neutral instead of a driving command older than its ``command_max_age_ms`` (``ActuatorCommand.too_old``; the VESC
+    drivers; the simulation's actuator sends at once in virtual time, so it never sees one). ``feedback`` yields the
     measured wheel speed. ``close`` sends neutral (or brake) first when the link still works.
     """
 

@@ -117,9 +117,12 @@ class AnchorFix:
 class ActuatorCommand:
     """What the controller asks of the steering servo and the ESC.
 
-    ``steering_rad``: front-wheel angle, positive steers left (counter-clockwise). ``wheel_speed_rad_s``: wheel
-    angular speed, positive drives forward. ``brake``: when True the ESC brakes (wheel speed ignored).
-    ``neutral`` is the safe command: steering centred, wheels not driven, no brake.
+    ``t_ns``: when the command was made (the control tick's host time), not when it is sent: a driver refuses a
+    driving command older than its ``command_max_age_ms`` (:meth:`too_old`), so a stall between the tick and the
+    write (SIGSTOP, swapping) cannot deliver it late. ``steering_rad``: front-wheel angle, positive steers left
+    (counter-clockwise). ``wheel_speed_rad_s``: wheel angular speed, positive drives forward. ``brake``: when True
+    the ESC brakes (wheel speed ignored). ``neutral`` is the safe command: steering centred, wheels not driven, no
+    brake.
     """
 
     t_ns: int
@@ -139,6 +142,11 @@ class ActuatorCommand:
     def is_safe(self) -> bool:
         """True for neutral or brake: nothing drives the wheels."""
         return self.brake or self.wheel_speed_rad_s == 0.0
+
+    def too_old(self, now_ns: int, max_age_ns: int) -> bool:
+        """True for a driving command made more than ``max_age_ns`` before ``now_ns`` (a safe one is never too old:
+        sending it late does no harm)."""
+        return not self.is_safe and now_ns - self.t_ns > max_age_ns
 
 
 @dataclass(frozen=True, slots=True)

@@ -11,7 +11,9 @@ Contract of a :class:`VescLink` (hal.roles.Actuator):
   firmware again) with exponential back-off between ``reconnect_min_s`` and ``reconnect_max_s``. The VESC itself
   releases the motor after its own ``timeout_msec`` when commands stop.
 - ``send`` never blocks: it converts the command (:func:`motor_command`) and hands two small writes to the
-  transport without waiting.
+  transport without waiting. A driving command older than ``command_max_age_ms`` (since its ``t_ns``: the process
+  stalled between the control tick and the send) goes out as neutral, counted ``stale_commands``: after a
+  SIGSTOP/SIGCONT it would have re-engaged an ESC that had already released.
 - ``feedback()`` yields :class:`hal.samples.ActuatorFeedback` across reconnects (it simply waits while the link is
   down) and ends when the driver is closed: samples still queued then are dropped, and a ``feedback()`` asked for
   after ``close()`` ends at once.
@@ -52,6 +54,9 @@ class LinkParams:
     reconnect_min_s: float = param(0.05, gt=0.0, le=60.0, doc="first reconnect delay after a loss")
     reconnect_max_s: float = param(2.0, gt=0.0, le=600.0, doc="longest reconnect delay (doubling back-off)")
     firmware_majors: tuple[int, ...] = param((5, 6), doc="accepted firmware major versions")
+    command_max_age_ms: float = param(30.0, gt=0.0, le=1000.0,
+                                      doc="a driving command older than this when sent (a stalled process) is "
+                                          "replaced by neutral")
 
 
 def backoff_delays(min_s: float, max_s: float) -> Iterator[float]:
@@ -129,6 +134,13 @@ class VescLink:
                                   wheel_speed_rad_s=command.wheel_speed_rad_s, sent="neutral")
             self.counters["nonfinite_commands"] += 1
             command = ActuatorCommand.neutral(command.t_ns)
+        now_ns = self.clock.now_ns()
+        if command.too_old(now_ns, int(p.command_max_age_ms * 1e6)):
+            if self.counters["stale_commands"] == 0:
+                self._log.warning("vesc_stale_command", where=self.where, age_ms=(now_ns - command.t_ns) / 1e6,
+                                  max_age_ms=p.command_max_age_ms, sent="neutral")
+            self.counters["stale_commands"] += 1
+            command = ActuatorCommand.neutral(now_ns)
         kind, value = motor_command(command, p.units, p.brake_current_a)
         if kind == "rpm" and abs(value) >= p.units.erpm_limit:
             self.counters["erpm_clamped"] += 1

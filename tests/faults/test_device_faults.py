@@ -14,6 +14,7 @@ moment of injection: a spurious link loss while the loop starts up (before the c
 from __future__ import annotations
 
 import random
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -24,13 +25,14 @@ from daemon_kit import DaemonRun, driven_without_fresh_estimate
 from fault_matrix import Row
 
 from driftd.config import load
-from driftd.observers import TickHook
+from driftd.observers import Observer, TickHook
 from driftd.pipeline import ControlStep
 from driftd.runtime import Daemon, StartupError
 from drivers.vesc.emulator import ModelConfig, PtyVescEmulator, VescModel
 from drivers.vesc.protocol import FirmwareVersion
 from hal.clock import MonotonicClock, run
 from hal.roles import HealthState
+from hal.samples import ActuatorCommand
 from hal.units import NS_PER_S
 
 pytestmark = pytest.mark.hardware_emulator
@@ -194,6 +196,58 @@ def test_vesc_serial_no_replies(fault_row):
                   f"silence for link_timeout_ms ({timeout_ms:g} ms) -> link lost; fault, neutral, latched; reconnects "
                   "when it answers again",
                   f"{detect_ms:.0f} ms to detect, {react_ms:.0f} ms to neutral (real)", True, True))
+
+
+class StallBeforeSend(Observer):
+    """Once ``armed`` says so, freezes the process for ``stall_s`` between a driving tick's command and its send
+    (``on_step`` runs just before the send: what a SIGSTOP/SIGCONT there does). The stall is the fault itself."""
+
+    def __init__(self, stall_s: float, armed: Callable[[Any], bool]) -> None:
+        self.stall_s, self.armed = stall_s, armed
+        self.command: ActuatorCommand | None = None
+
+    def on_step(self, step: Any, missed: int, link_ok: bool) -> None:
+        if self.command is None and not step.command.is_safe and self.armed(step):
+            self.command = step.command
+            time.sleep(self.stall_s)  # the whole process stops: no loop, no reader, no writer
+
+
+def test_vesc_serial_stale_command_after_a_stall_is_not_sent(fault_row):
+    """Issue 19 item 6: a command that waited out a stall must not re-engage an ESC that released meanwhile."""
+    r = RealRun(SIM_VESC)
+    stall = StallBeforeSend(0.1, r.drifting_for(0.5))
+    r.daemon.observers.append(stall)
+    seen: dict[str, int] = {}
+
+    def read_past_the_stall(step: ControlStep) -> bool:
+        """The emulator has read a drive command sent after the stall: count the neutrals it read since."""
+        cmd, stamps = stall.command, r.actuator.model._stamps
+        if cmd is None or not any(t >= cmd.t_ns for t in stamps["SET_RPM"]):
+            return False
+        seen["neutrals"] = sum(t >= cmd.t_ns for t in stamps["SET_CURRENT"])
+        return True
+    r.stop_when("done", read_past_the_stall)
+    r.run()
+    drv = r.actuator
+    cmd = stall.command
+    assert cmd is not None and not cmd.is_safe
+    # on the wire: the stalled tick's command arrived as SET_CURRENT 0 (the one neutral since), not as a late SET_RPM
+    assert seen["neutrals"] == 1
+    c = drv.health().counters
+    assert c["stale_commands"] == 1, c
+    max_age_ms = drv.params.command_max_age_ms
+    assert r.daemon.last_command is not None and r.daemon.last_command.is_safe
+    fault_row(Row("actuator", "the process stalls 100 ms between a driving tick's command and its send (as "
+                  "SIGSTOP/SIGCONT there), VESC serial",
+                  f"the command is older than command_max_age_ms ({max_age_ms:g} ms) when sent: the driver writes "
+                  "neutral instead (stale_commands 1), never the late SET_RPM",
+                  "0 ms: refused at the send (real)", True, True))
+
+
+def test_a_command_too_old_is_only_a_driving_one():
+    drive = ActuatorCommand(t_ns=1_000, steering_rad=0.1, wheel_speed_rad_s=50.0)
+    assert not drive.too_old(1_000 + 30_000_000, 30_000_000) and drive.too_old(1_001 + 30_000_000, 30_000_000)
+    assert not ActuatorCommand.neutral(0).too_old(10**12, 1) and not ActuatorCommand.braking(0).too_old(10**12, 1)
 
 
 def test_vesc_serial_corrupted_bytes(fault_row):
