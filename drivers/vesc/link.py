@@ -8,8 +8,10 @@ Contract of a :class:`VescLink` (hal.roles.Actuator):
 - The link is **lost** on a hang-up or read/write error on the transport, or when nothing arrived from the VESC for
   ``link_timeout_ms`` while polling. Health turns LOST at that moment, ``send`` raises
   :class:`hal.errors.DeviceLostError`, and the supervisor reconnects in the background (open again, check the
-  firmware again) with exponential back-off between ``reconnect_min_s`` and ``reconnect_max_s``. The VESC itself
-  releases the motor after its own ``timeout_msec`` when commands stop.
+  firmware again) with exponential back-off between ``reconnect_min_s`` and ``reconnect_max_s``. The link is up
+  again (health OK, ``send`` works) only once the firmware answered FW_VERSION (and PONG on CAN): an attempt on a
+  port that opens but stays silent never looks like a restored link. The VESC itself releases the motor after its
+  own ``timeout_msec`` when commands stop.
 - ``send`` never blocks: it converts the command (:func:`motor_command`) and hands two small writes to the
   transport without waiting. A driving command older than ``command_max_age_ms`` (since its ``t_ns``: the process
   stalled between the control tick and the send) goes out as neutral, counted ``stale_commands``: after a
@@ -125,7 +127,9 @@ class VescLink:
     async def send(self, command: ActuatorCommand) -> None:
         if self._state == HealthState.CLOSED:
             raise DeviceLostError(f"{self.where}: send() on a closed VESC driver")
-        if not self._connected:
+        if not self._connected or self._state is HealthState.LOST:
+            # LOST until _up(), also while a reconnect waits for the firmware's answer: the transport is open then
+            # (``_connected`` is provisional), but a send that worked would tell the daemon the link is back.
             raise DeviceLostError(f"{self.where}: link lost ({self._detail}); reconnecting")
         p = self.params
         if not (math.isfinite(command.steering_rad) and math.isfinite(command.wheel_speed_rad_s)):

@@ -250,6 +250,61 @@ def test_a_command_too_old_is_only_a_driving_one():
     assert not ActuatorCommand.neutral(0).too_old(10**12, 1) and not ActuatorCommand.braking(0).too_old(10**12, 1)
 
 
+class LinkWatch(Observer):
+    """Every tick's ``link_ok`` (what the pipeline was told) and every diag's ``actuator_link_ok``, with times."""
+
+    def __init__(self) -> None:
+        self.ticks: list[tuple[int, bool]] = []
+        self.diags: list[tuple[int, bool]] = []
+
+    def on_step(self, step: Any, missed: int, link_ok: bool) -> None:
+        self.ticks.append((step.t_ns, link_ok))
+
+    def on_diag(self, now_ns: int, diag: dict[str, Any]) -> None:
+        self.diags.append((now_ns, diag["actuator_link_ok"]))
+
+
+def test_vesc_serial_silent_peer_never_looks_restored(fault_row):
+    """Issue 19 item 10: each reconnect attempt on a port that opens but never answers marked the link up until its
+    FW_VERSION wait timed out (6 false actuator_link_restored in 5 s, diag.actuator_link_ok true meanwhile)."""
+    r = RealRun(SIM_VESC, limit_s=15.0)
+    watch = LinkWatch()
+    r.daemon.observers.append(watch)
+    seen: dict[str, Any] = {}
+
+    def mute(step: ControlStep) -> None:
+        seen["before"] = dict(r.actuator.health().counters)
+        r.actuator.model.mute = True
+
+    def unmute(step: ControlStep) -> None:
+        seen["during"] = dict(r.actuator.health().counters)
+        r.actuator.model.mute = False
+
+    r.when("mute", r.drifting_for(0.5), mute)
+    r.when("unmute", lambda s: r.since("mute") >= 3.0, unmute)
+    r.stop_when("done", lambda s: watch.ticks[-1][1] and watch.ticks[-1][0] >= r.marks["unmute"])  # up again
+    r.run()
+    before, during = seen["before"], seen["during"]
+    attempts = during.get("reconnect_failures", 0) - before.get("reconnect_failures", 0)
+    assert attempts >= 3, during  # the back-off tried the silent port again and again
+    assert during.get("reconnects", 0) == before.get("reconnects", 0)  # none of them counted as a reconnect
+    lost_ns = r.first_event("actuator_link_lost").t_ns
+    t_mute, t_unmute = r.marks["mute"], r.marks["unmute"]
+    muted_ticks = [ok for t, ok in watch.ticks if lost_ns <= t < t_unmute]
+    muted_diags = [ok for t, ok in watch.diags if lost_ns <= t < t_unmute]
+    assert muted_ticks and not any(muted_ticks), "a tick was told the link is up while the VESC was silent"
+    assert muted_diags and not any(muted_diags), "diag said actuator_link_ok while the VESC was silent"
+    back = next(t for t, ok in watch.ticks if t >= t_unmute and ok)
+    assert r.daemon.last_command is not None and r.daemon.last_command.is_safe
+    fault_row(Row("actuator", f"VESC (serial) silent for 3 s while drifting: {attempts} reconnect attempts open the "
+                  "port and get no FW_VERSION reply",
+                  "link lost, fault, neutral; no attempt marks the link up (send refused until the firmware "
+                  f"answers): {len(muted_ticks)} ticks and {len(muted_diags)} diags with link_ok false, no false "
+                  "actuator_link_restored; up again once it answers",
+                  f"link lost {ms(t_mute, lost_ns):.0f} ms after the silence began, up {ms(t_unmute, back):.0f} ms "
+                  "after it ended (real)", True, True))
+
+
 def test_vesc_serial_corrupted_bytes(fault_row):
     rng = random.Random(7)
     # 500 ms link time-out (sim-vesc.toml: 200): 80 ms of bad replies plus a stall of this loaded machine's loop
@@ -380,7 +435,11 @@ def test_vesc_can_missing_status(can_sim, fault_row):
            lambda s: setattr(r.actuator.emulator, "broadcast", True))
     r.when("pong_off", lambda s: r.actuator.health().state == HealthState.OK and r.since("status_on") >= 0.2,
            lambda s: setattr(r.actuator.model, "mute", True))
-    r.stop_when("done", lambda s: r.since("pong_off") >= 0.6)
+    # Then it answers again: while it is silent no send reaches it (the link is down, not faked up by a reconnect
+    # attempt: issue 19 item 10), so the latched neutral is delivered once the link is back.
+    r.when("pong_on", lambda s: r.since("pong_off") >= 0.6, lambda s: setattr(r.actuator.model, "mute", False))
+    r.stop_when("done", lambda s: r.since("pong_on") < float("inf") and r.daemon.link_ok
+                and r.actuator.health().state == HealthState.OK)
     r.run()
     drv = r.actuator
     c = drv.health().counters
@@ -396,7 +455,8 @@ def test_vesc_can_missing_status(can_sim, fault_row):
     assert_latched_safe(r, ev.t_ns)
     fault_row(Row("actuator", "CAN: STATUS broadcasts stop (PONG still answered), later every VESC frame stops",
                   f"STATUS missing {status_s:g} s -> actuator health DEGRADED (no wheel feedback), drift held; "
-                  "STATUS back -> OK; all frames gone -> link lost -> fault, neutral, latched",
+                  "STATUS back -> OK; all frames gone -> link lost -> fault, neutral, latched (delivered once the "
+                  "VESC answers again)",
                   f"{degraded_ms:.0f} ms to DEGRADED, {react_ms:.0f} ms to neutral (real)", True, True))
 
 
