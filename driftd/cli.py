@@ -3,7 +3,9 @@
 Exit codes: 0 success, also after a stop signal (driftd/signals.py: SIGTERM, SIGINT, SIGHUP, SIGQUIT, SIGUSR1/2,
 SIGALRM ... all mean "stop safely"; a second one during the shutdown is ignored; one during the start-up stops the
 daemon as soon as it runs, or before anything was opened), 1 start-up failed (one line on stderr says why), 2 invalid
-configuration or usage (every problem listed), 3 the daemon stopped on an internal error (after sending neutral).
+configuration or usage (every problem listed), 3 the daemon stopped on an internal error (after sending neutral), 4
+the run ended normally but its ``--record`` recording failed (disk full, I/O error: the summary's
+``recording.failed`` says why; the file is cut there and ``driftd replay`` says so).
 
 Only the standard library is imported at the top: ``driftd run`` catches the stop signals before its slow imports
 (structlog, numpy: ~0.3 s), so only the interpreter's own start (~30 ms, nothing open yet) is left to the signals'
@@ -33,7 +35,7 @@ TOOLS: dict[str, tuple[str, str]] = {
     "router": ("driftd.bus.router:main", "a Zenoh router where cars and dashboards meet (default tcp/127.0.0.1:7448)"),
     "watch": ("driftd.bus.watch:main", "a live terminal dashboard of every car on the bus"),
     "replay": ("driftd.recording.replay:main",
-               "replay a recording through a fresh pipeline: exit 0 same outputs, 1 differs"),
+               "replay a recording through a fresh pipeline: exit 0 same outputs, 1 differs, 3 cut file"),
     "report": ("driftd.recording.report:main",
                "the paper-style figures (trajectory, error boxes, time series) of a recording"),
 }
@@ -229,7 +231,18 @@ def _run(args: argparse.Namespace, stops: StopSignals) -> int:
     logs.write_line(format_table(summary), sys.stdout)  # lost with its reader: --summary FILE keeps it
     if args.summary:
         args.summary.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    return 0
+    return _recording_status(summary)
+
+
+def _recording_status(summary: dict[str, Any]) -> int:
+    """0, or 4 (said in one line) when the run's recording failed: a silent exit 0 hid a cut flight recording."""
+    failed = (summary.get("recording") or {}).get("failed")
+    if not failed:
+        return 0
+    rec = summary["recording"]
+    logs.write_line(f"driftd: the recording {rec['path']} failed ({failed}): it is cut after {rec['messages']} "
+                    f"messages, {rec['dropped']} hand-offs dropped (exit 4)")
+    return 4
 
 
 def _stopped_in_start_up(stops: StopSignals) -> bool:

@@ -424,6 +424,8 @@ class Daemon:
             s["mode_final"] = p.mode()
             s["faults"] = p.faults()
             s["estimator"] = p.estimator_block(now - self.t_start_ns, p.queue)
+        if self.recorder is not None:
+            s["recording"] = self.recorder.summary_block()
         if self.world is not None:
             s["circles"] = self.collector.circles()
             s["truth"] = self.collector.truth_block()

@@ -17,6 +17,8 @@ Keys::
     mode_final              the controller mode when the run ended
     faults                  the failsafe reasons that fired, in order
     process                 cpu_user_s, cpu_system_s, cpu_share, rss_peak_mb (wall-clock figures, like wall_s)
+    recording               null without --record, else path, messages, dropped, failed (null, or why the
+                            recording stopped early: "ENOSPC: No space left on device"; driftd run then exits 4)
 
 Control figures: ``period_error`` is each tick's wake-up minus its deadline; ``tick_compute`` is estimate ->
 command (the pipeline's control step, wall clock); ``sensor_to_command`` is, per command sent, the time from the
@@ -205,6 +207,7 @@ def empty() -> dict[str, Any]:
         "mode_final": None,
         "faults": [],
         "process": dict.fromkeys(PROCESS_KEYS),
+        "recording": None,
     }
 
 

@@ -15,6 +15,10 @@ Contract:
   a ``driftd`` metadata record (format version, the effective configuration as a TOML-shaped table in JSON, seed,
   the pipeline's t0) flushed before any message: a cut file still says how to replay it.
 - :meth:`close` drains what is left, writes ``driftd.end`` metadata (counters, stop reason) and the MCAP summary.
+- A write error (ENOSPC, EIO, the file gone) stops the recording, never the car: ``failure`` says why (once in the
+  log as ``recording_failed``), every hand-off from then on counts as ``dropped`` (diag's ``recorder``, the run
+  summary's ``recording`` block, and ``driftd run`` exits 4). The file ends at its last flushed chunk, without a
+  footer: the reader calls it cut and replay says so.
 
 Channels and fields: :mod:`driftd.recording.schema` and docs/recording.md.
 """
@@ -23,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import errno
 import json
 from collections import deque
 from collections.abc import Callable
@@ -84,6 +89,7 @@ class Recorder(Observer):
         self.dropped = 0
         self.written = 0
         self.flushes = 0
+        self.failure: str | None = None  # why the recording stopped early (None: it did not)
 
     # -------------------------------------------------------------------------------------------- lifecycle
 
@@ -124,22 +130,27 @@ class Recorder(Observer):
                 "messages": str(self.written)})
             self._writer.finish()
         except (OSError, ValueError) as exc:
+            self.failure = self.failure or _why(exc)
             self.log.error("recording_close_failed", path=str(self.path), error=str(exc))
         finally:
             self._writer = None
             if self._stream is not None:
                 self._stream.close()
                 self._stream = None
-        self.log.info("recording_closed", path=str(self.path), messages=self.written, dropped=self.dropped)
+        self.log.info("recording_closed", path=str(self.path), messages=self.written, dropped=self.dropped,
+                      failed=self.failure)
 
     # -------------------------------------------------------------------------------------------- hand-offs
 
     def _put(self, item: tuple[Any, ...]) -> None:
+        self._seq += 1
+        if self.failure is not None:  # nothing will write it
+            self.dropped += 1
+            return
         q = self._q
         if len(q) == self.capacity:
             self.dropped += 1
         q.append(item)
-        self._seq += 1
 
     def on_push(self, sample: Any, now_ns: int) -> None:
         """A measurement handed to ``Pipeline.push`` at ``now_ns`` (accepted or not)."""
@@ -191,7 +202,10 @@ class Recorder(Observer):
                 if t_end is not None and n % 16 == 0 and perf_ns() > t_end:
                     return not q
         except OSError as exc:  # disk full, file gone: the car drives on, the recording stops (and says so)
-            self.log.error("recording_failed", path=str(self.path), error=str(exc), messages=self.written)
+            self.failure = _why(exc)
+            self.dropped += len(q) + 1  # the hand-off whose write failed and every one still queued
+            self.log.error("recording_failed", path=str(self.path), error=self.failure, messages=self.written,
+                           dropped=self.dropped)
             self._writer = None
             q.clear()
         return True
@@ -239,9 +253,21 @@ class Recorder(Observer):
             self._last_flush_ns = t
             self.flushes += 1
 
-    def counters(self) -> dict[str, int]:
+    def counters(self) -> dict[str, Any]:
         return {"handoffs": self._seq, "queued": len(self._q), "dropped": self.dropped, "messages": self.written,
-                "flushes": self.flushes}
+                "flushes": self.flushes, "failed": self.failure}
+
+    def summary_block(self) -> dict[str, Any]:
+        """The run summary's ``recording`` block."""
+        return {"path": str(self.path), "messages": self.written, "dropped": self.dropped, "failed": self.failure}
+
+
+def _why(exc: OSError | ValueError) -> str:
+    """A write error in one line, errno name first: ``ENOSPC: No space left on device``."""
+    code = getattr(exc, "errno", None)
+    name = errno.errorcode.get(code, "") if code else ""
+    text = getattr(exc, "strerror", None) or str(exc) or type(exc).__name__
+    return f"{name}: {text}" if name else text
 
 
 __all__ = ["Recorder", "config_table"]

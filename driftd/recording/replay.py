@@ -3,7 +3,8 @@
 ``driftd replay FILE [--summary OUT.json]``: exit 0 when every recorded output (estimate, command, control
 diagnostics, mode events, operator-command results, the estimator's fuse counts) equals the recomputed one exactly,
 1 at the first difference (printed: seq, time, channel, field, recorded vs replayed), 2 when the file cannot be
-replayed (not a recording, dropped hand-offs, a malformed message: one line says why).
+replayed (not a recording, dropped hand-offs, a malformed message: one line says why), 3 when the file is cut (a
+kill, a full disk) and equal up to its last complete tick (printed: where it is cut, and why).
 
 How: the recorded configuration builds the Pipeline (which owns its MeasurementQueue) as the daemon did, with the
 daemon's t0. The inputs are applied in hand-off order (``seq``) through the daemon's own calls: a measurement
@@ -156,8 +157,21 @@ def replay(path: str | Path) -> tuple[Mismatch | None, dict[str, Any]]:
     mismatch = r.run()
     summary = {"file": str(path), "equal": mismatch is None, "ticks": r.ticks, "fused": r.fused,
                "outputs_compared": r.compared, "complete": rec.complete, "damage": rec.damage,
+               "cut": None if rec.complete else cut_at(rec),
                "mismatch": None if mismatch is None else str(mismatch), "messages": rec.counts()}
     return mismatch, summary
+
+
+def cut_at(rec: Recording) -> str:
+    """Where an incomplete recording ends, in words: the time and seq of its last complete tick, and why."""
+    ticks = rec.topic(rs.ESTIMATE)  # a tick is complete once its outputs are in the file
+    why = rec.damage or "no driftd.end record"
+    if not ticks:
+        return f"cut before its first complete tick: {why}"
+    last = max(ticks, key=lambda m: m["seq"])
+    tick_ns = last.get("tick_ns")
+    t_s = (tick_ns - rec.t0_ns) / NS_PER_S if isinstance(tick_ns, int) else math.nan
+    return f"cut at t = {t_s:.2f} s (seq {last['seq']}, the last complete tick of {len(ticks)}): {why}"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -175,13 +189,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.summary:
         args.summary.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    if summary["damage"]:
-        print(f"note: {summary['damage']}; replayed up to the last complete tick", file=sys.stderr)
     if mismatch is not None:
+        if summary["cut"]:
+            print(f"note: {summary['cut']}", file=sys.stderr)
         print(str(mismatch))
         return 1
-    print(f"{args.file}: replay equal ({summary['ticks']} ticks, {summary['fused']} samples fused, "
-          f"{summary['outputs_compared']} outputs compared)")
+    figures = (f"{summary['ticks']} ticks, {summary['fused']} samples fused, {summary['outputs_compared']} outputs "
+               "compared")
+    if summary["cut"]:  # equal, but only as far as the file goes: never "replay equal" for a cut file
+        print(f"{args.file}: {summary['cut']}; equal up to there ({figures})")
+        return 3
+    print(f"{args.file}: replay equal ({figures})")
     return 0
 
 

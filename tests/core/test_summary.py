@@ -40,7 +40,7 @@ def test_empty_summary_has_every_key_null():
     s = empty()
     assert s["schema"] == 1
     assert set(s) == {"schema", "sim_duration_s", "wall_s", "seed", "circles", "truth", "estimate", "control",
-                      "estimator", "mode_final", "faults", "process"}
+                      "estimator", "mode_final", "faults", "process", "recording"}
     assert all(v is None for v in s["truth"].values())
     assert "truth.radius_error_median_m" in format_table(s)
 
