@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -148,9 +149,35 @@ def _check_config(path: Path) -> int:
     cfg = _load(path)
     if cfg is None:
         return 2
+    problems, warnings = _start_up_problems(cfg)
+    for warning in warnings:
+        logs.write_line(f"driftd: warning: {warning}")
+    if problems:
+        logs.write_line(f"driftd: {len(problems)} problem(s) in the configuration:")
+        for problem in problems:
+            logs.write_line(f"  {problem}")
+        return 2
     print(f"{path}: valid (car {cfg.car.id}, devices: "
           + ", ".join(f"{r}={d.driver}" for r, d in cfg.devices.items()) + ")")
     return 0
+
+
+def _start_up_problems(cfg: DaemonConfig) -> tuple[list[str], list[str]]:
+    """(problems, warnings): what ``driftd run`` refuses at start-up that the file alone does not show, so that a
+    config check-config calls valid starts. The command key file (when telemetry is on) is loaded as the daemon
+    loads it; a key file that is not on this machine is only a warning (a car's config is checked on a laptop too)."""
+    key_file = cfg.commands.key_file
+    if not cfg.telemetry.enabled or not key_file:
+        return [], []
+    if not os.path.lexists(key_file):
+        return [], [f"commands.key_file {key_file}: not on this machine (the daemon needs it where it runs)"]
+    from driftd.bus.commands import KeyFileError, load_key
+
+    try:
+        load_key(key_file)
+    except KeyFileError as exc:
+        return [str(exc)], []
+    return [], []
 
 
 def _equilibrium(args: argparse.Namespace) -> int:

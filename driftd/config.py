@@ -53,10 +53,11 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
+from driftd.files import read_regular
 from hal import registry
 from hal.anchors import AnchorSpec
 from hal.errors import RegistryError
-from hal.params import check_value, param, widen
+from hal.params import check_value, clip, excerpt, param, widen
 from hal.sim.faults import FaultSpec
 from hal.vehicle.description import VehicleDescription
 
@@ -274,7 +275,7 @@ def _convert(value: Any, tp: Any, path: str, problems: list[str]) -> Any:
         return value
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
-            problems.append(f"{path}: expected a number, got {value!r:.80}")
+            problems.append(f"{path}: expected a number, got {excerpt(value)}")
             return _BAD
         try:
             number = float(value)
@@ -282,22 +283,22 @@ def _convert(value: Any, tp: Any, path: str, problems: list[str]) -> Any:
             number = math.inf
         if not math.isfinite(number) and path.endswith("]"):
             # Scalars are checked against their bounds (which refuse non-finite values); array items have none.
-            problems.append(f"{path}: {value!r} is not a finite number")
+            problems.append(f"{path}: {excerpt(value)} is not a finite number")
             return _BAD
         return number
     if tp is int:
         if isinstance(value, bool) or not isinstance(value, int):
-            problems.append(f"{path}: expected an integer, got {value!r:.80}")
+            problems.append(f"{path}: expected an integer, got {excerpt(value)}")
             return _BAD
         return value
     if tp is bool:
         if not isinstance(value, bool):
-            problems.append(f"{path}: expected true or false, got {value!r:.80}")
+            problems.append(f"{path}: expected true or false, got {excerpt(value)}")
             return _BAD
         return value
     if tp is str:
         if not isinstance(value, str):
-            problems.append(f"{path}: expected a string, got {value!r:.80}")
+            problems.append(f"{path}: expected a string, got {excerpt(value)}")
             return _BAD
         return value
     return value
@@ -321,7 +322,7 @@ def build(cls: Any, table: dict[str, Any], path: str, problems: list[str], base:
     prefix = f"{path}." if path else ""
     for key in table:
         if key not in known:
-            problems.append(f"{prefix}{key}: unknown key (known: {', '.join(sorted(known))})")
+            problems.append(f"{prefix}{clip(str(key))}: unknown key (known: {', '.join(sorted(known))})")
     kwargs: dict[str, Any] = {}
     ok = True
     for name, f in known.items():
@@ -387,12 +388,12 @@ def _resolve_extends(table: dict[str, Any], path: Path, seen: tuple[Path, ...]) 
     if base_name is None:
         return table
     if not isinstance(base_name, str):
-        raise ConfigError([f"{path}: extends: expected a file name, got {base_name!r}"])
+        raise ConfigError([f"{path}: extends: expected a file name, got {excerpt(base_name)}"])
     base = default_config_path() if base_name == "builtin:sim" else (path.parent / base_name)
     where = f"{path}: extends: "
     resolved = _resolved(base, where)
     if resolved in seen:
-        raise ConfigError([f"{where}{base_name!r} includes itself"])
+        raise ConfigError([f"{where}{excerpt(base_name)} includes itself"])
     if len(seen) >= MAX_EXTENDS:
         raise ConfigError([f"{where}more than {MAX_EXTENDS} files deep"])
     base_table = _read_toml(base, where, base)
@@ -401,6 +402,8 @@ def _resolve_extends(table: dict[str, Any], path: Path, seen: tuple[Path, ...]) 
 
 
 MAX_EXTENDS = 16
+PATH_EXCERPT_CHARS = 256  # a file name in an error is cut here (a value at 60 characters: hal.params.excerpt)
+MAX_CONFIG_BYTES = 1 << 20  # a config file (or one it extends) larger than this is refused: no config needs 20 kB
 MAX_DEPTH = 32  # tables and arrays nested deeper than this are refused (no config needs more than ~5)
 
 
@@ -408,14 +411,14 @@ def _resolved(path: Path, where: str) -> Path:
     try:
         return path.resolve()
     except (OSError, ValueError, RuntimeError) as exc:  # NUL byte, symlink loop, name too long
-        raise ConfigError([f"{where}bad file name {str(path)!r:.200}: {exc}"]) from exc
+        raise ConfigError([f"{where}bad file name {excerpt(str(path), PATH_EXCERPT_CHARS)}: {clip(str(exc))}"]) from exc
 
 
 def _read_toml(path: Path, where: str, name: Path | None = None) -> dict[str, Any]:
     """The TOML table of ``path``; a ConfigError starting with ``where`` for anything unreadable."""
-    label = f"{name} " if name is not None else ""
+    label = f"{clip(str(name), PATH_EXCERPT_CHARS)} " if name is not None else ""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_regular(path, MAX_CONFIG_BYTES).decode("utf-8")
     except OSError as exc:
         raise ConfigError([f"{where}cannot read {label}: {exc.strerror or exc}".replace(" : ", ": ")]) from exc
     except UnicodeDecodeError as exc:
@@ -462,7 +465,7 @@ def from_table(table: dict[str, Any], source: str = "<table>") -> DaemonConfig:
                  *COMPONENT_SECTIONS}
     for key in table:
         if key not in known_top:
-            problems.append(f"{key}: unknown section (known: {', '.join(sorted(known_top))})")
+            problems.append(f"{clip(str(key))}: unknown section (known: {', '.join(sorted(known_top))})")
 
     def section(name: str, cls: Any, shared: dict[str, Any] | None = None) -> Any:
         base = _filled_base(cls, shared, name, problems) if shared is not None else None
@@ -502,7 +505,7 @@ def from_table(table: dict[str, Any], source: str = "<table>") -> DaemonConfig:
         raw_devices = {}
     for role in raw_devices:
         if role not in ROLES:
-            problems.append(f"devices.{role}: unknown role (roles: {', '.join(ROLES)})")
+            problems.append(f"devices.{clip(str(role))}: unknown role (roles: {', '.join(ROLES)})")
     for role in ROLES:
         raw = raw_devices.get(role, {"driver": "mock"})
         devices[role] = _device(role, raw, problems, shared, warnings)
@@ -556,10 +559,10 @@ def _device(role: str, raw: Any, problems: list[str], shared: dict[str, Any], wa
         return DeviceConfig(role, "mock", None)
     extra = set(raw) - {"driver", "options"}
     for key in sorted(extra):
-        problems.append(f"{path}.{key}: unknown key (known: driver, options)")
+        problems.append(f"{path}.{clip(str(key))}: unknown key (known: driver, options)")
     driver = raw.get("driver", "mock")
     if not isinstance(driver, str):
-        problems.append(f"{path}.driver: expected a string, got {driver!r}")
+        problems.append(f"{path}.driver: expected a string, got {excerpt(driver)}")
         return DeviceConfig(role, "mock", None)
     try:
         cls = registry.resolve(role, driver)
@@ -570,7 +573,7 @@ def _device(role: str, raw: Any, problems: list[str], shared: dict[str, Any], wa
     options = raw.get("options", {})
     if params_cls is None:
         if options:
-            problems.append(f"{path}.options: driver {driver!r} takes no options")
+            problems.append(f"{path}.options: driver {excerpt(driver)} takes no options")
         return DeviceConfig(role, driver, None)
     base = _filled_base(params_cls, shared, f"{path}.options", problems)
     fallback = base if base is not None else params_cls()
@@ -582,6 +585,7 @@ def _device(role: str, raw: Any, problems: list[str], shared: dict[str, Any], wa
     return DeviceConfig(role, driver, fallback if value is _BAD else value)
 
 
+PATH_MAX = 4096  # Linux's limit on a path name
 _CAR_ID = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 
 
@@ -589,7 +593,8 @@ def cross_checks(cfg: DaemonConfig) -> list[str]:
     """Checks between fields and sections."""
     problems = []
     if not _CAR_ID.match(cfg.car.id):
-        problems.append(f"car.id: {cfg.car.id!r} must be 1-64 letters, digits, '-' or '_' (it is a Zenoh key chunk)")
+        problems.append(f"car.id: {excerpt(cfg.car.id)} must be 1-64 letters, digits, '-' or '_' (it is a Zenoh key "
+                        "chunk)")
     if cfg.loop.spin_s >= cfg.loop.period_s:
         problems.append(f"loop.spin_s: {cfg.loop.spin_s} must be shorter than loop.period_s ({cfg.loop.period_s})")
     queue = cfg.components.get("queue")
@@ -603,16 +608,33 @@ def cross_checks(cfg: DaemonConfig) -> list[str]:
         problems.append("telemetry: enabled but neither listen nor connect has an endpoint")
     for key in ("listen", "connect"):
         for i, ep in enumerate(getattr(cfg.telemetry, key)):
-            if not re.match(r"^(tcp|udp|tls|quic|unixsock-stream)/.+", ep):
-                problems.append(f"telemetry.{key}[{i}]: {ep!r} is not a zenoh endpoint like 'tcp/127.0.0.1:7447'")
+            problem = _endpoint_problem(ep)
+            if problem:
+                problems.append(f"telemetry.{key}[{i}]: {excerpt(ep)} {problem}")
     if not cfg.commands.allow_unauthenticated and not cfg.commands.key_file:
         problems.append("commands.key_file: required unless commands.allow_unauthenticated = true")
+    if len(cfg.commands.key_file) > PATH_MAX:
+        problems.append(f"commands.key_file: {excerpt(cfg.commands.key_file)} is longer than {PATH_MAX} characters")
     if cfg.simulated and cfg.components.get("sim") is None and "hal.sim.world" in sys.modules:
         problems.append("sim: mock devices need the [sim] section's world")
     detector = cfg.components.get("detector")
     if detector is not None and hasattr(detector, "hue_lo"):
         problems.extend(_colour_problems(cfg.anchors, detector))
     return problems
+
+
+def _endpoint_problem(ep: str) -> str:
+    """What is wrong with a zenoh endpoint (``tcp/127.0.0.1:7447``, ``unixsock-stream/PATH``), or "": the port is
+    checked here too, so check-config refuses what the session would refuse at start-up."""
+    m = re.match(r"^(tcp|udp|tls|quic|unixsock-stream)/([^?#]+)", ep)
+    if not m:
+        return "is not a zenoh endpoint like 'tcp/127.0.0.1:7447'"
+    if m.group(1) == "unixsock-stream":
+        return ""
+    host, sep, port = m.group(2).rpartition(":")
+    if not sep or not host or not re.fullmatch(r"[0-9]{1,5}", port) or not 1 <= int(port) <= 65535:
+        return "needs HOST:PORT with a port of 1-65535, like 'tcp/127.0.0.1:7447'"
+    return ""
 
 
 def _colour_problems(anchors: tuple[AnchorSpec, ...], detector: Any) -> list[str]:

@@ -52,23 +52,38 @@ def widen(value: Any, cls: type) -> Any:
     return cls(**{f.name: getattr(value, f.name) for f in dataclasses.fields(cls) if f.init and hasattr(value, f.name)})
 
 
+EXCERPT_CHARS = 60
+
+
+def clip(text: str, limit: int = EXCERPT_CHARS) -> str:
+    """``text`` cut to ``limit`` characters + "..." : an error message never echoes a huge value whole."""
+    return text if len(text) <= limit else text[:limit] + "..."
+
+
+def excerpt(value: Any, limit: int = EXCERPT_CHARS) -> str:
+    """``repr(value)``, clipped (a long string is cut before its repr is built)."""
+    if isinstance(value, str | bytes) and len(value) > limit:
+        return clip(repr(value[:limit]), limit)
+    return clip(repr(value), limit)
+
+
 def check_value(name: str, value: Any, meta: Any) -> str | None:
     """The problem with ``value`` against a field's bounds, or None when it is fine."""
     if not meta:
         return None
     choices = meta.get("choices")
     if choices is not None and value not in choices:
-        return f"{name}: {value!r} is not one of {', '.join(map(repr, choices))}"
+        return f"{name}: {excerpt(value)} is not one of {', '.join(map(repr, choices))}"
     if isinstance(value, bool) or not isinstance(value, int | float):
         return None
     if isinstance(value, float) and not math.isfinite(value):
-        return f"{name}: {value!r} is not a finite number"
+        return f"{name}: {excerpt(value)} is not a finite number"
     bounds = (("ge", "<", lambda v, b: v >= b), ("gt", "<=", lambda v, b: v > b),
               ("le", ">", lambda v, b: v <= b), ("lt", ">=", lambda v, b: v < b))
     for key, word, ok in bounds:
         bound = meta.get(key)
         if bound is not None and not ok(value, bound):
-            return f"{name}: {value!r} is {word} {bound} (must be {_rule(key)} {bound})"
+            return f"{name}: {excerpt(value)} is {word} {bound} (must be {_rule(key)} {bound})"
     return None
 
 

@@ -10,6 +10,7 @@ import importlib
 from typing import Any
 
 from hal.errors import RegistryError
+from hal.params import excerpt
 
 DRIVERS: dict[str, dict[str, str]] = {
     "pose": {
@@ -44,7 +45,7 @@ def names(role: str) -> list[str]:
 def resolve(role: str, name: str) -> type[Any]:
     """Import and return the class registered as ``name`` for ``role``."""
     if name not in names(role):
-        raise RegistryError(f"no {role} driver named {name!r}; registered: {', '.join(names(role))}")
+        raise RegistryError(f"no {role} driver named {excerpt(name)}; registered: {', '.join(names(role))}")
     target = DRIVERS[role][name]
     module_name, _, class_name = target.partition(":")
     try:

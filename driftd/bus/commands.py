@@ -41,6 +41,7 @@ import msgpack
 from driftd import logs
 from driftd.bus.telemetry import SCHEMA
 from driftd.config import CommandParams
+from driftd.files import read_regular
 
 VERBS = ("arm", "disarm", "start", "stop", "estop", "reset", "set_reference")
 REFERENCE_ARGS: dict[str, type] = {"centre_x_m": float, "centre_y_m": float, "radius_m": float,
@@ -75,7 +76,7 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
         raise KeyFileError(f"commands.key_file {p}: mode {mode:04o} lets group/others access the key; "
                            f"run 'chmod 600 {p}'")
     try:
-        key = p.read_bytes().strip()
+        key = read_regular(p, 1 << 16).strip()  # bounded, regular files only (driftd/files.py): a key is ~64 bytes
     except OSError as exc:
         raise KeyFileError(f"commands.key_file {p}: cannot read: {exc.strerror or exc}") from exc
     if len(key) < KEY_MIN_BYTES:

@@ -8,6 +8,10 @@ number of control ticks before the refusal: 0.
 
 from __future__ import annotations
 
+import os
+import socket
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -92,3 +96,93 @@ def test_the_shipped_configs_still_pass(capsys):
     root = Path(__file__).resolve().parents[2]
     for p in sorted((root / "config").glob("*.toml")):
         assert main(["check-config", str(p)]) == 0, capsys.readouterr().err
+
+
+# ------------------------------------------------------------------------------------------------ unbounded inputs
+# Issue 19 item 8. In a subprocess with a time-out: before the fix a FIFO hung the read for ever and /dev/zero read
+# until MemoryError.
+
+def _driftd(*args: str, timeout_s: float = 60.0) -> tuple[int, str, float]:
+    t0 = time.perf_counter()
+    p = subprocess.run([sys.executable, "-m", "driftd.cli", *args], capture_output=True, text=True, timeout=timeout_s)
+    return p.returncode, p.stderr, (time.perf_counter() - t0) * 1e3
+
+
+def _problem_lines(err: str) -> list[str]:
+    return [line for line in err.splitlines() if line.startswith("  ")]
+
+
+UNBOUNDED = [
+    # (id, fault, how to make the base file in tmp (None: /dev/zero), what the one line must say)
+    ("extends_dev_zero", "extends = \"/dev/zero\"", None, "a character device, not a regular file"),
+    ("extends_fifo", "extends a FIFO (no writer)", "fifo", "a FIFO, not a regular file"),
+    ("extends_directory", "extends a directory", "dir", "a directory, not a regular file"),
+    ("extends_huge", "extends a 2 MB file", "huge", "larger than 1048576 bytes"),
+]
+
+
+@pytest.mark.parametrize("case", UNBOUNDED, ids=[c[0] for c in UNBOUNDED])
+def test_an_unbounded_input_is_refused_in_one_line(tmp_path, fault_row, case):
+    _, fault, kind, needle = case
+    base = "/dev/zero"
+    if kind == "fifo":
+        base = str(tmp_path / "base.toml")
+        os.mkfifo(base)
+    elif kind == "dir":
+        base = str(tmp_path / "base.d")
+        os.mkdir(base)
+    elif kind == "huge":
+        base = str(tmp_path / "base.toml")
+        Path(base).write_text("# " + "x" * (2 << 20) + "\n")
+    path = tmp_path / "car.toml"
+    path.write_text(f'extends = "{base}"\n' + AUTH_OFF)
+    rc, err, check_ms = _driftd("check-config", str(path))
+    assert rc == 2 and _problem_lines(err) == [f"  {path}: extends: cannot read {base}: {needle}"], err
+    rc, err, _ = _driftd("run", "--config", str(path), "--virtual-time", "--duration", "1", "--no-telemetry")
+    assert rc == 2 and needle in err and "Traceback" not in err, err
+    fault_row(Row("config", f"unbounded input: {fault}",
+                  f"check-config and run exit 2 in one line ('{needle}'): regular files of at most 1 MiB only, "
+                  "opened non-blocking (driftd/files.py)", f"0 ticks (check-config {check_ms:.0f} ms real)",
+                  True, True))
+
+
+def test_a_huge_value_is_quoted_as_a_short_excerpt(tmp_path, fault_row):
+    path = tmp_path / "car.toml"
+    path.write_text(AUTH_OFF + '[car]\nid = "' + "x" * 500_000 + '"\n')
+    rc, err, check_ms = _driftd("check-config", str(path))
+    lines = _problem_lines(err)
+    assert rc == 2 and len(lines) == 1 and "car.id: '" + "x" * 59 + "..." in lines[0], err[:500]
+    assert len(err) < 500, f"{len(err)} characters of error"
+    fault_row(Row("config", "a 500 kB car.id",
+                  f"check-config exits 2; the error quotes 60 characters + '...' ({len(err)} characters on stderr)",
+                  f"0 ticks (check-config {check_ms:.0f} ms real)", True, True))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+START_UP = [
+    # (id, fault, config text after AUTH-less [commands], what both must name)
+    ("endpoint_port", "telemetry.listen = tcp/127.0.0.1:99999", '[telemetry]\nlisten = ["tcp/127.0.0.1:99999"]\n',
+     "telemetry.listen[0]: 'tcp/127.0.0.1:99999' needs HOST:PORT with a port of 1-65535"),
+    ("key_file_device", "commands.key_file = /dev/zero", '[commands]\nallow_unauthenticated = false\n'
+     'key_file = "/dev/zero"\n[telemetry]\nlisten = ["tcp/127.0.0.1:PORT"]\n',
+     "commands.key_file /dev/zero: not a regular file"),
+]
+
+
+@pytest.mark.parametrize("case", START_UP, ids=[c[0] for c in START_UP])
+def test_check_config_refuses_what_start_up_refuses(tmp_path, fault_row, case):
+    _, fault, text, needle = case
+    path = tmp_path / "car.toml"
+    path.write_text('extends = "builtin:sim"\n' + text.replace("PORT", str(_free_port())))
+    rc_check, err, check_ms = _driftd("check-config", str(path))
+    assert rc_check == 2 and needle in err, err
+    rc_run, err, _ = _driftd("run", "--config", str(path), "--virtual-time", "--duration", "1")  # telemetry on
+    assert rc_run in (1, 2) and needle in err and "Traceback" not in err, err
+    fault_row(Row("config", f"check-config vs start-up: {fault}",
+                  f"check-config exits 2 naming it (it said valid before, then run refused); run refuses it too "
+                  f"(exit {rc_run}) with the same line", f"0 ticks (check-config {check_ms:.0f} ms real)", True, True))
