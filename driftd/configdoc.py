@@ -80,7 +80,7 @@ def markdown() -> str:
              "simulation config): its tables are then merged over the base's, key by key. A config file and every",
              "file it extends must be a regular file of at most 1 MiB (a FIFO, a device or a directory is refused).",
              "`driftd check-config` also checks what start-up checks: endpoint ports (1-65535) and, with telemetry",
-             "on, the command key file (a regular file, mode 0600, at least 16 bytes).", ""]
+             "on, the command key file (a regular file, no group/other access, at least 16 bytes).", ""]
 
     def table(title: str, entries: list[tuple[str, str, str, str, str]], intro: tuple[str, ...] = ()) -> None:
         lines.extend([f"## {title}", "", *intro, *([""] if intro else []),
