@@ -21,6 +21,7 @@ was doing, so it must not log or raise.
 
 from __future__ import annotations
 
+import contextlib
 import signal
 from typing import TYPE_CHECKING, Any
 
@@ -79,10 +80,8 @@ class StopSignals:
             self.first = name
         target = self._target
         if target is not None:
-            try:
+            with contextlib.suppress(RuntimeError):  # the loop closed meanwhile: the run is over, nothing to stop
                 target[0].call_soon_threadsafe(target[1], name)
-            except RuntimeError:  # the loop closed meanwhile: the run is over, nothing left to stop
-                pass
 
 
 __all__ = ["STOP_SIGNAL_NAMES", "StopSignals", "stop_signals"]

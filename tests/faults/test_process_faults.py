@@ -299,7 +299,8 @@ def test_a_second_signal_during_the_shutdown_is_ignored(tmp_path, fault_row):
     assert 0 < out["neutral_ms"] <= 1000.0
     rec = read_recording(child.rec)
     assert rec.complete and rec.end is not None and rec.end["reason"] == "SIGINT"
-    fault_row(Row("process", "SIGINT, SIGTERM, SIGINT back to back to a driving daemon (real VESC driver, emulated ESC)",
+    fault_row(Row("process", "SIGINT, SIGTERM, SIGINT back to back to a driving daemon (real VESC driver, "
+                  "emulated ESC)",
                   "the first starts the stop, the others are ignored (the shutdown is never interrupted): exit 0, no "
                   "traceback, neutral is the ESC's last command, the recording complete with end reason SIGINT",
                   f"{out['neutral_ms']:.0f} ms to neutral at the ESC, exit after {out['exit_ms']:.0f} ms (real)",

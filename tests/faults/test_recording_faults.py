@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import builtins
 import errno
+import itertools
 import json
 import os
 from typing import Any
@@ -79,7 +80,7 @@ def test_disk_full_while_recording_is_reported_everywhere(tmp_path, full_disk, f
     failed = [d for d in diags.recorder if d["failed"]]
     assert failed and failed[0]["failed"] == "ENOSPC: No space left on device"
     assert len(failed) >= 3 and all(b["dropped"] > a["dropped"] and b["messages"] == a["messages"]
-                                    for a, b in zip(failed, failed[1:]))
+                                    for a, b in itertools.pairwise(failed))
     assert all(d["dropped"] == 0 for d in diags.recorder if not d["failed"])
     rec = summary["recording"]
     assert rec["failed"] == "ENOSPC: No space left on device" and rec["dropped"] >= failed[-1]["dropped"]
