@@ -1,22 +1,31 @@
 """The ``driftd`` command line.
 
-Exit codes: 0 success (also after SIGTERM/SIGINT), 1 start-up failed (one line on stderr says why), 2 invalid
-configuration or usage (every problem listed), 3 the daemon stopped on an internal error (after sending neutral).
+Exit codes: 0 success, also after a stop signal (driftd/signals.py: SIGTERM, SIGINT, SIGHUP, SIGQUIT, SIGUSR1/2,
+SIGALRM ... all mean "stop safely"; a second one during the shutdown is ignored; one during the start-up stops the
+daemon as soon as it runs, or before anything was opened), 1 start-up failed (one line on stderr says why), 2 invalid
+configuration or usage (every problem listed), 3 the daemon stopped on an internal error (after sending neutral), 4
+the run ended normally but its ``--record`` recording failed (disk full, I/O error: the summary's
+``recording.failed`` says why; the file is cut there and ``driftd replay`` says so).
+
+Only the standard library is imported at the top: ``driftd run`` catches the stop signals before its slow imports
+(structlog, numpy: ~0.3 s), so only the interpreter's own start (~30 ms, nothing open yet) is left to the signals'
+default action.
 """
 
 from __future__ import annotations
 
 import argparse
-import asyncio
 import importlib
-import json
-import signal
+import os
 import sys
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from driftd import __version__, logs
-from driftd.config import ConfigError, DaemonConfig, load
+from driftd.signals import StopSignals
+
+if TYPE_CHECKING:
+    from driftd.config import DaemonConfig
 
 # Sub-commands that live with their component, imported only when used: "name": ("module:function", help).
 TOOLS: dict[str, tuple[str, str]] = {
@@ -27,7 +36,7 @@ TOOLS: dict[str, tuple[str, str]] = {
     "router": ("driftd.bus.router:main", "a Zenoh router where cars and dashboards meet (default tcp/127.0.0.1:7448)"),
     "watch": ("driftd.bus.watch:main", "a live terminal dashboard of every car on the bus"),
     "replay": ("driftd.recording.replay:main",
-               "replay a recording through a fresh pipeline: exit 0 same outputs, 1 differs"),
+               "replay a recording through a fresh pipeline: exit 0 same outputs, 1 differs, 3 cut file"),
     "report": ("driftd.recording.report:main",
                "the paper-style figures (trajectory, error boxes, time series) of a recording"),
 }
@@ -64,7 +73,23 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line (``argv`` None: this process is ``driftd``, the console script or ``python -m driftd.cli``).
+
+    ``driftd run`` catches the stop signals first (driftd/signals.py). When it is done, this process ignores them
+    until it exits (the interpreter's finalisation would otherwise restore their default action, and a second
+    Ctrl-C 4 ms after the first turned exit 0 into death by SIGINT); a caller that passed ``argv`` gets its own
+    handlers back."""
+    process = argv is None
     argv = sys.argv[1:] if argv is None else argv
+    stops = StopSignals().install() if _command_of(argv) in (None, "run") else None
+    try:
+        return _main(argv, stops)
+    finally:
+        if stops is not None:
+            stops.ignore() if process else stops.restore()
+
+
+def _main(argv: list[str], stops: StopSignals | None) -> int:
     if argv and argv[0] in TOOLS:
         # Straight to the tool: argparse's REMAINDER would take a leading option (``watch --car a``) as the
         # top-level parser's own and refuse it.
@@ -88,13 +113,26 @@ def main(argv: list[str] | None = None) -> int:
     if args.command in (None, "run"):
         if args.command is None:
             args = parser.parse_args(["run"])
-        return _run(args)
+        return _run(args, stops or StopSignals().install())
     parser.error(f"unknown command {args.command}")
     return 2
 
 
+def _command_of(argv: list[str]) -> str | None:
+    """The sub-command ``argv`` names (its first word that is not an option or ``--log-level``'s value)."""
+    words = iter(argv)
+    for word in words:
+        if word == "--log-level":
+            next(words, None)
+        elif not word.startswith("-"):
+            return word
+    return None
+
+
 def _load(path: Path | None, overrides: dict[str, Any] | None = None) -> DaemonConfig | None:
     """The configuration, its deprecation warnings printed; None (problems printed) when it is invalid."""
+    from driftd.config import ConfigError, load
+
     try:
         cfg = load(path, overrides)
     except ConfigError as exc:
@@ -111,9 +149,35 @@ def _check_config(path: Path) -> int:
     cfg = _load(path)
     if cfg is None:
         return 2
+    problems, warnings = _start_up_problems(cfg)
+    for warning in warnings:
+        logs.write_line(f"driftd: warning: {warning}")
+    if problems:
+        logs.write_line(f"driftd: {len(problems)} problem(s) in the configuration:")
+        for problem in problems:
+            logs.write_line(f"  {problem}")
+        return 2
     print(f"{path}: valid (car {cfg.car.id}, devices: "
           + ", ".join(f"{r}={d.driver}" for r, d in cfg.devices.items()) + ")")
     return 0
+
+
+def _start_up_problems(cfg: DaemonConfig) -> tuple[list[str], list[str]]:
+    """(problems, warnings): what ``driftd run`` refuses at start-up that the file alone does not show, so that a
+    config check-config calls valid starts. The command key file (when telemetry is on) is loaded as the daemon
+    loads it; a key file that is not on this machine is only a warning (a car's config is checked on a laptop too)."""
+    key_file = cfg.commands.key_file
+    if not cfg.telemetry.enabled or not key_file:
+        return [], []
+    if not os.path.lexists(key_file):
+        return [], [f"commands.key_file {key_file}: not on this machine (the daemon needs it where it runs)"]
+    from driftd.bus.commands import KeyFileError, load_key
+
+    try:
+        load_key(key_file)
+    except KeyFileError as exc:
+        return [str(exc)], []
+    return [], []
 
 
 def _equilibrium(args: argparse.Namespace) -> int:
@@ -133,6 +197,8 @@ def _equilibrium(args: argparse.Namespace) -> int:
         "stable": eq.stable, "residual": eq.residual,
     }
     if args.json:
+        import json
+
         print(json.dumps(out, indent=2))
     else:
         for k, v in out.items():
@@ -140,7 +206,12 @@ def _equilibrium(args: argparse.Namespace) -> int:
     return 0 if eq.residual < 1e-6 else 1
 
 
-def _run(args: argparse.Namespace) -> int:
+def _run(args: argparse.Namespace, stops: StopSignals) -> int:
+    if _stopped_in_start_up(stops):
+        return 0
+    import asyncio
+    import json
+
     from driftd.runtime import Daemon, StartupError
     from driftd.summary import format_table
     from hal.clock import MonotonicClock, VirtualClock
@@ -157,35 +228,56 @@ def _run(args: argparse.Namespace) -> int:
 
     def status(line: str) -> None:
         if tty:
-            print("\r" + line, end="", file=sys.stderr, flush=True)
+            logs.write_line("\r" + line, end="")
 
     from driftd.sdnotify import Notifier
 
+    if _stopped_in_start_up(stops):
+        return 0
     notifier = Notifier.from_env()
     daemon = Daemon(cfg, clock, seed=args.seed, duration_s=args.duration, status=status, notifier=notifier,
                     record=None if args.record is None else str(args.record))
 
     async def main_task() -> dict[str, Any]:
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, daemon.request_stop, sig.name)
-        return await daemon.run()
+        stops.attach(asyncio.get_running_loop(), daemon.request_stop)
+        try:
+            return await daemon.run()
+        finally:
+            stops.detach()
 
     try:
         summary = run_on(main_task(), clock)
     except StartupError as exc:
-        print(f"driftd: start-up failed: {exc}", file=sys.stderr)
+        logs.write_line(f"driftd: start-up failed: {exc}")
         return 1
     except Exception as exc:
-        print(f"\ndriftd: stopped on an internal error (neutral was sent): {type(exc).__name__}: {exc}",
-              file=sys.stderr)
+        logs.write_line(f"\ndriftd: stopped on an internal error (neutral was sent): {type(exc).__name__}: {exc}")
         raise SystemExit(3) from exc
     if tty:
-        print(file=sys.stderr)
-    print(format_table(summary))
+        logs.write_line("")
+    logs.write_line(format_table(summary), sys.stdout)  # lost with its reader: --summary FILE keeps it
     if args.summary:
         args.summary.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n", encoding="utf-8")
-    return 0
+    return _recording_status(summary)
+
+
+def _recording_status(summary: dict[str, Any]) -> int:
+    """0, or 4 (said in one line) when the run's recording failed: a silent exit 0 hid a cut flight recording."""
+    failed = (summary.get("recording") or {}).get("failed")
+    if not failed:
+        return 0
+    rec = summary["recording"]
+    logs.write_line(f"driftd: the recording {rec['path']} failed ({failed}): it is cut after {rec['messages']} "
+                    f"messages, {rec['dropped']} hand-offs dropped (exit 4)")
+    return 4
+
+
+def _stopped_in_start_up(stops: StopSignals) -> bool:
+    """A stop signal came before the daemon was built: nothing is open, so there is nothing to make safe."""
+    if stops.first is None:
+        return False
+    logs.write_line(f"driftd: stopped by {stops.first} during the start-up (nothing was opened)")
+    return True
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -16,7 +16,8 @@ The taps are observers (driftd/observers.py): telemetry, recorder, the simulatio
 hooks are told of every push, fusion, frame, tick, operator command, diag, status line and the stop through
 per-hook lists; operator commands reach the pipeline through :meth:`Daemon.command` only.
 
-Every end goes through the same path: the stop event is set (SIGTERM/SIGINT, ``--duration``, a fatal task error),
+Every end goes through the same path: the stop event is set (a stop signal: SIGTERM, SIGINT, SIGHUP ... see
+driftd/signals.py; ``--duration``; a fatal task error),
 all tasks are cancelled, the actuator is sent neutral (brake when the controller had latched a fault), then the
 devices close in reverse order. A task that raises takes the others down with it, and the exit path still sends
 neutral; the error is then re-raised for a non-zero exit.
@@ -108,10 +109,13 @@ class Daemon:
     # ------------------------------------------------------------------------------------------------ lifecycle
 
     def request_stop(self, reason: str) -> None:
-        if not self.stop_event.is_set():
-            self.stop_reason = reason
-            self.log.info("stop_requested", reason=reason)
-            self.stop_event.set()
+        """End the run safely (a signal handler, the duration, a fatal error). The event is set before anything is
+        logged: nothing the log does may keep the car from stopping (logs never raise either, driftd/logs.py)."""
+        if self.stop_event.is_set():
+            return
+        self.stop_reason = reason
+        self.stop_event.set()
+        self.log.info("stop_requested", reason=reason)
 
     def command(self, verb: str, now_ns: int, args: dict[str, Any] | None = None) -> CommandResult:
         """An operator command into the pipeline (the one way in: CommandServer calls this on the loop); the
@@ -402,7 +406,7 @@ class Daemon:
             "tick_compute_p99_ms": self.tick_compute.summary_ms()["p99_ms"],
             "cpu_user_s": ru.ru_utime, "cpu_system_s": ru.ru_stime, "actuator_link_ok": self.link_ok,
             "devices": {role: dev.health().state.value for role, dev in self.devices.items()},
-            "telemetry_dropped": 0, "commands": None, "recorder": None,
+            "telemetry_dropped": 0, "commands": None, "recorder": None, "log_lines_lost": logs.lines_lost(),
         }
         for fields in self._taps.diag_fields:
             d.update(fields())
@@ -420,6 +424,8 @@ class Daemon:
             s["mode_final"] = p.mode()
             s["faults"] = p.faults()
             s["estimator"] = p.estimator_block(now - self.t_start_ns, p.queue)
+        if self.recorder is not None:
+            s["recording"] = self.recorder.summary_block()
         if self.world is not None:
             s["circles"] = self.collector.circles()
             s["truth"] = self.collector.truth_block()

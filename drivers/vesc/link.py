@@ -8,10 +8,14 @@ Contract of a :class:`VescLink` (hal.roles.Actuator):
 - The link is **lost** on a hang-up or read/write error on the transport, or when nothing arrived from the VESC for
   ``link_timeout_ms`` while polling. Health turns LOST at that moment, ``send`` raises
   :class:`hal.errors.DeviceLostError`, and the supervisor reconnects in the background (open again, check the
-  firmware again) with exponential back-off between ``reconnect_min_s`` and ``reconnect_max_s``. The VESC itself
-  releases the motor after its own ``timeout_msec`` when commands stop.
+  firmware again) with exponential back-off between ``reconnect_min_s`` and ``reconnect_max_s``. The link is up
+  again (health OK, ``send`` works) only once the firmware answered FW_VERSION (and PONG on CAN): an attempt on a
+  port that opens but stays silent never looks like a restored link. The VESC itself releases the motor after its
+  own ``timeout_msec`` when commands stop.
 - ``send`` never blocks: it converts the command (:func:`motor_command`) and hands two small writes to the
-  transport without waiting.
+  transport without waiting. A driving command older than ``command_max_age_ms`` (since its ``t_ns``: the process
+  stalled between the control tick and the send) goes out as neutral, counted ``stale_commands``: after a
+  SIGSTOP/SIGCONT it would have re-engaged an ESC that had already released.
 - ``feedback()`` yields :class:`hal.samples.ActuatorFeedback` across reconnects (it simply waits while the link is
   down) and ends when the driver is closed: samples still queued then are dropped, and a ``feedback()`` asked for
   after ``close()`` ends at once.
@@ -52,6 +56,9 @@ class LinkParams:
     reconnect_min_s: float = param(0.05, gt=0.0, le=60.0, doc="first reconnect delay after a loss")
     reconnect_max_s: float = param(2.0, gt=0.0, le=600.0, doc="longest reconnect delay (doubling back-off)")
     firmware_majors: tuple[int, ...] = param((5, 6), doc="accepted firmware major versions")
+    command_max_age_ms: float = param(30.0, gt=0.0, le=1000.0,
+                                      doc="a driving command older than this when sent (a stalled process) is "
+                                          "replaced by neutral")
 
 
 def backoff_delays(min_s: float, max_s: float) -> Iterator[float]:
@@ -120,7 +127,9 @@ class VescLink:
     async def send(self, command: ActuatorCommand) -> None:
         if self._state == HealthState.CLOSED:
             raise DeviceLostError(f"{self.where}: send() on a closed VESC driver")
-        if not self._connected:
+        if not self._connected or self._state is HealthState.LOST:
+            # LOST until _up(), also while a reconnect waits for the firmware's answer: the transport is open then
+            # (``_connected`` is provisional), but a send that worked would tell the daemon the link is back.
             raise DeviceLostError(f"{self.where}: link lost ({self._detail}); reconnecting")
         p = self.params
         if not (math.isfinite(command.steering_rad) and math.isfinite(command.wheel_speed_rad_s)):
@@ -129,6 +138,13 @@ class VescLink:
                                   wheel_speed_rad_s=command.wheel_speed_rad_s, sent="neutral")
             self.counters["nonfinite_commands"] += 1
             command = ActuatorCommand.neutral(command.t_ns)
+        now_ns = self.clock.now_ns()
+        if command.too_old(now_ns, int(p.command_max_age_ms * 1e6)):
+            if self.counters["stale_commands"] == 0:
+                self._log.warning("vesc_stale_command", where=self.where, age_ms=(now_ns - command.t_ns) / 1e6,
+                                  max_age_ms=p.command_max_age_ms, sent="neutral")
+            self.counters["stale_commands"] += 1
+            command = ActuatorCommand.neutral(now_ns)
         kind, value = motor_command(command, p.units, p.brake_current_a)
         if kind == "rpm" and abs(value) >= p.units.erpm_limit:
             self.counters["erpm_clamped"] += 1

@@ -14,6 +14,7 @@ moment of injection: a spurious link loss while the loop starts up (before the c
 from __future__ import annotations
 
 import random
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -24,13 +25,14 @@ from daemon_kit import DaemonRun, driven_without_fresh_estimate
 from fault_matrix import Row
 
 from driftd.config import load
-from driftd.observers import TickHook
+from driftd.observers import Observer, TickHook
 from driftd.pipeline import ControlStep
 from driftd.runtime import Daemon, StartupError
 from drivers.vesc.emulator import ModelConfig, PtyVescEmulator, VescModel
 from drivers.vesc.protocol import FirmwareVersion
 from hal.clock import MonotonicClock, run
 from hal.roles import HealthState
+from hal.samples import ActuatorCommand
 from hal.units import NS_PER_S
 
 pytestmark = pytest.mark.hardware_emulator
@@ -196,6 +198,113 @@ def test_vesc_serial_no_replies(fault_row):
                   f"{detect_ms:.0f} ms to detect, {react_ms:.0f} ms to neutral (real)", True, True))
 
 
+class StallBeforeSend(Observer):
+    """Once ``armed`` says so, freezes the process for ``stall_s`` between a driving tick's command and its send
+    (``on_step`` runs just before the send: what a SIGSTOP/SIGCONT there does). The stall is the fault itself."""
+
+    def __init__(self, stall_s: float, armed: Callable[[Any], bool]) -> None:
+        self.stall_s, self.armed = stall_s, armed
+        self.command: ActuatorCommand | None = None
+
+    def on_step(self, step: Any, missed: int, link_ok: bool) -> None:
+        if self.command is None and not step.command.is_safe and self.armed(step):
+            self.command = step.command
+            time.sleep(self.stall_s)  # the whole process stops: no loop, no reader, no writer
+
+
+def test_vesc_serial_stale_command_after_a_stall_is_not_sent(fault_row):
+    """Issue 19 item 6: a command that waited out a stall must not re-engage an ESC that released meanwhile."""
+    r = RealRun(SIM_VESC)
+    stall = StallBeforeSend(0.1, r.drifting_for(0.5))
+    r.daemon.observers.append(stall)
+    seen: dict[str, int] = {}
+
+    def read_past_the_stall(step: ControlStep) -> bool:
+        """The emulator has read a drive command sent after the stall: count the neutrals it read since."""
+        cmd, stamps = stall.command, r.actuator.model._stamps
+        if cmd is None or not any(t >= cmd.t_ns for t in stamps["SET_RPM"]):
+            return False
+        seen["neutrals"] = sum(t >= cmd.t_ns for t in stamps["SET_CURRENT"])
+        return True
+    r.stop_when("done", read_past_the_stall)
+    r.run()
+    drv = r.actuator
+    cmd = stall.command
+    assert cmd is not None and not cmd.is_safe
+    # on the wire: the stalled tick's command arrived as SET_CURRENT 0 (the one neutral since), not as a late SET_RPM
+    assert seen["neutrals"] == 1
+    c = drv.health().counters
+    assert c["stale_commands"] == 1, c
+    max_age_ms = drv.params.command_max_age_ms
+    assert r.daemon.last_command is not None and r.daemon.last_command.is_safe
+    fault_row(Row("actuator", "the process stalls 100 ms between a driving tick's command and its send (as "
+                  "SIGSTOP/SIGCONT there), VESC serial",
+                  f"the command is older than command_max_age_ms ({max_age_ms:g} ms) when sent: the driver writes "
+                  "neutral instead (stale_commands 1), never the late SET_RPM",
+                  "0 ms: refused at the send (real)", True, True))
+
+
+def test_a_command_too_old_is_only_a_driving_one():
+    drive = ActuatorCommand(t_ns=1_000, steering_rad=0.1, wheel_speed_rad_s=50.0)
+    assert not drive.too_old(1_000 + 30_000_000, 30_000_000) and drive.too_old(1_001 + 30_000_000, 30_000_000)
+    assert not ActuatorCommand.neutral(0).too_old(10**12, 1) and not ActuatorCommand.braking(0).too_old(10**12, 1)
+
+
+class LinkWatch(Observer):
+    """Every tick's ``link_ok`` (what the pipeline was told) and every diag's ``actuator_link_ok``, with times."""
+
+    def __init__(self) -> None:
+        self.ticks: list[tuple[int, bool]] = []
+        self.diags: list[tuple[int, bool]] = []
+
+    def on_step(self, step: Any, missed: int, link_ok: bool) -> None:
+        self.ticks.append((step.t_ns, link_ok))
+
+    def on_diag(self, now_ns: int, diag: dict[str, Any]) -> None:
+        self.diags.append((now_ns, diag["actuator_link_ok"]))
+
+
+def test_vesc_serial_silent_peer_never_looks_restored(fault_row):
+    """Issue 19 item 10: each reconnect attempt on a port that opens but never answers marked the link up until its
+    FW_VERSION wait timed out (6 false actuator_link_restored in 5 s, diag.actuator_link_ok true meanwhile)."""
+    r = RealRun(SIM_VESC, limit_s=15.0)
+    watch = LinkWatch()
+    r.daemon.observers.append(watch)
+    seen: dict[str, Any] = {}
+
+    def mute(step: ControlStep) -> None:
+        seen["before"] = dict(r.actuator.health().counters)
+        r.actuator.model.mute = True
+
+    def unmute(step: ControlStep) -> None:
+        seen["during"] = dict(r.actuator.health().counters)
+        r.actuator.model.mute = False
+
+    r.when("mute", r.drifting_for(0.5), mute)
+    r.when("unmute", lambda s: r.since("mute") >= 3.0, unmute)
+    r.stop_when("done", lambda s: watch.ticks[-1][1] and watch.ticks[-1][0] >= r.marks["unmute"])  # up again
+    r.run()
+    before, during = seen["before"], seen["during"]
+    attempts = during.get("reconnect_failures", 0) - before.get("reconnect_failures", 0)
+    assert attempts >= 3, during  # the back-off tried the silent port again and again
+    assert during.get("reconnects", 0) == before.get("reconnects", 0)  # none of them counted as a reconnect
+    lost_ns = r.first_event("actuator_link_lost").t_ns
+    t_mute, t_unmute = r.marks["mute"], r.marks["unmute"]
+    muted_ticks = [ok for t, ok in watch.ticks if lost_ns <= t < t_unmute]
+    muted_diags = [ok for t, ok in watch.diags if lost_ns <= t < t_unmute]
+    assert muted_ticks and not any(muted_ticks), "a tick was told the link is up while the VESC was silent"
+    assert muted_diags and not any(muted_diags), "diag said actuator_link_ok while the VESC was silent"
+    back = next(t for t, ok in watch.ticks if t >= t_unmute and ok)
+    assert r.daemon.last_command is not None and r.daemon.last_command.is_safe
+    fault_row(Row("actuator", f"VESC (serial) silent for 3 s while drifting: {attempts} reconnect attempts open the "
+                  "port and get no FW_VERSION reply",
+                  "link lost, fault, neutral; no attempt marks the link up (send refused until the firmware "
+                  f"answers): {len(muted_ticks)} ticks and {len(muted_diags)} diags with link_ok false, no false "
+                  "actuator_link_restored; up again once it answers",
+                  f"link lost {ms(t_mute, lost_ns):.0f} ms after the silence began, up {ms(t_unmute, back):.0f} ms "
+                  "after it ended (real)", True, True))
+
+
 def test_vesc_serial_corrupted_bytes(fault_row):
     rng = random.Random(7)
     # 500 ms link time-out (sim-vesc.toml: 200): 80 ms of bad replies plus a stall of this loaded machine's loop
@@ -326,7 +435,11 @@ def test_vesc_can_missing_status(can_sim, fault_row):
            lambda s: setattr(r.actuator.emulator, "broadcast", True))
     r.when("pong_off", lambda s: r.actuator.health().state == HealthState.OK and r.since("status_on") >= 0.2,
            lambda s: setattr(r.actuator.model, "mute", True))
-    r.stop_when("done", lambda s: r.since("pong_off") >= 0.6)
+    # Then it answers again: while it is silent no send reaches it (the link is down, not faked up by a reconnect
+    # attempt: issue 19 item 10), so the latched neutral is delivered once the link is back.
+    r.when("pong_on", lambda s: r.since("pong_off") >= 0.6, lambda s: setattr(r.actuator.model, "mute", False))
+    r.stop_when("done", lambda s: r.since("pong_on") < float("inf") and r.daemon.link_ok
+                and r.actuator.health().state == HealthState.OK)
     r.run()
     drv = r.actuator
     c = drv.health().counters
@@ -342,7 +455,8 @@ def test_vesc_can_missing_status(can_sim, fault_row):
     assert_latched_safe(r, ev.t_ns)
     fault_row(Row("actuator", "CAN: STATUS broadcasts stop (PONG still answered), later every VESC frame stops",
                   f"STATUS missing {status_s:g} s -> actuator health DEGRADED (no wheel feedback), drift held; "
-                  "STATUS back -> OK; all frames gone -> link lost -> fault, neutral, latched",
+                  "STATUS back -> OK; all frames gone -> link lost -> fault, neutral, latched (delivered once the "
+                  "VESC answers again)",
                   f"{degraded_ms:.0f} ms to DEGRADED, {react_ms:.0f} ms to neutral (real)", True, True))
 
 
