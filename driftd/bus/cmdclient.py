@@ -1,7 +1,10 @@
 """``driftd cmd VERB``: send one command to a car and print its reply.
 
 Exit codes: 0 the car accepted it, 1 it refused it (the reply says why), 2 no reply (no daemon, time-out, no
-session) or a bad key file / argument. The reply is printed as one JSON line on stdout.
+session) or a bad key file / argument. The reply is printed as one JSON line on stdout. A wildcard car id
+(``--car '*'``) reaches every car: each reply is one line (its ``car`` says whose), the exit code is 0 when every car
+that answered accepted it; a wildcard command is sent unsigned (a signature names one car), so only ``estop`` (and
+unsigned simulations) can use one.
 
 The nonce is the wall clock in ns (``time.time_ns``), bumped past the last one this process used: strictly
 increasing across invocations as long as the host's clock does not step back by more than the gap between two
@@ -59,15 +62,36 @@ def client_config(connect: str) -> Any:
     return conf
 
 
+def is_wildcard(car: str) -> bool:
+    """A car id that is a zenoh wildcard (``*``, ``**``, ``a$*``): the query reaches every matching car."""
+    return any(c in car for c in "*$")
+
+
 def send(session: Any, car: str, verb: str, payload: bytes, timeout_s: float) -> dict[str, Any] | None:
     """The first decodable reply to one query, or None when none came within ``timeout_s``."""
-    for reply in session.get(f"driftd/{car}/cmd/{verb}", payload=payload, timeout=timeout_s):
-        if reply.ok is not None:
-            try:
-                return decode_reply(reply.ok.payload.to_bytes())
-            except ValueError:
-                continue
-    return None
+    replies = send_all(session, car, verb, payload, timeout_s, first_only=True)
+    return replies[0] if replies else None
+
+
+def send_all(session: Any, car: str, verb: str, payload: bytes, timeout_s: float, *,
+             first_only: bool = False) -> list[dict[str, Any]]:
+    """Every decodable reply to one query (each car answers on ``driftd/<its id>/cmd/<verb>``), in arrival order,
+    until every queryable has answered or ``timeout_s``. Target ALL and no consolidation: with a wildcard car id
+    each car's reply counts."""
+    import zenoh
+
+    out: list[dict[str, Any]] = []
+    for reply in session.get(f"driftd/{car}/cmd/{verb}", payload=payload, timeout=timeout_s,
+                             target=zenoh.QueryTarget.ALL, consolidation=zenoh.ConsolidationMode.NONE):
+        if reply.ok is None:
+            continue
+        try:
+            out.append(decode_reply(reply.ok.payload.to_bytes()))
+        except ValueError:
+            continue
+        if first_only:
+            break
+    return out
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -90,7 +114,12 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, KeyFileError) as exc:
         print(f"driftd cmd: {exc}", file=sys.stderr)
         return 2
-    payload = encode_request(args.car, args.verb, cmd_args, nonce=next_nonce(), key=key)
+    wildcard = is_wildcard(args.car)
+    if wildcard and key is not None and args.verb != "estop":
+        print(f"driftd cmd: --car {args.car!r} is a wildcard but a signature names one car: only estop (which "
+              "needs none) can go to several cars; give one car id", file=sys.stderr)
+        return 2
+    payload = encode_request(args.car, args.verb, cmd_args, nonce=next_nonce(), key=None if wildcard else key)
     import zenoh
 
     try:
@@ -99,15 +128,16 @@ def main(argv: list[str] | None = None) -> int:
         print(f"driftd cmd: no zenoh session to {args.connect}: {exc}", file=sys.stderr)
         return 2
     try:
-        reply = send(session, args.car, args.verb, payload, args.timeout)
+        replies = send_all(session, args.car, args.verb, payload, args.timeout, first_only=not wildcard)
     finally:
         session.close()
-    if reply is None:
+    if not replies:
         print(f"driftd cmd: no reply from car {args.car!r} via {args.connect} within {args.timeout} s",
               file=sys.stderr)
         return 2
-    print(json.dumps(reply, sort_keys=True))
-    return 0 if reply.get("ok") is True else 1
+    for reply in replies:
+        print(json.dumps(reply, sort_keys=True))
+    return 0 if all(reply.get("ok") is True for reply in replies) else 1
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -29,6 +29,7 @@ import hashlib
 import hmac
 import math
 import os
+import re
 import stat
 import threading
 from collections.abc import Callable, Mapping
@@ -49,6 +50,7 @@ FIELDS = frozenset({"verb", "args", "nonce", "t_ns", "mac"})
 DOMAIN = "driftd-cmd-v1"  # first element of the canonical form: a MAC for anything else never verifies here
 NONCE_MAX = 2**64 - 1
 KEY_MIN_BYTES = 16
+_PLAIN_VERB = re.compile(r"[A-Za-z0-9_-]{1,64}")  # a key chunk with no wildcard or separator: safe to reply on
 REFUSALS = ("oversized", "malformed", "unknown_verb", "unauthenticated", "replayed", "no_answer", "internal")
 
 
@@ -414,14 +416,21 @@ class CommandServer:
             verb = key.rsplit("/", 1)[-1]
             payload = query.payload.to_bytes() if query.payload is not None else b""
             reply = self.handle(verb, payload)
-            reply_key = key if "*" not in key and "$" not in key else f"driftd/{self.car_id}/cmd/unknown"
-            query.reply(reply_key, msgpack.packb(reply, use_bin_type=True))
+            query.reply(self.reply_key(verb), msgpack.packb(reply, use_bin_type=True))
         except Exception as exc:
             self.gate.count("internal")
             self.log.error("command_reply_failed", error=f"{type(exc).__name__}: {exc}")
         finally:
             with contextlib.suppress(Exception):  # already finalised
                 query.drop()
+
+    def reply_key(self, verb: str) -> str:
+        """Where the reply goes: ``driftd/<this car>/cmd/<verb>``, a concrete key that intersects every query this
+        queryable matched (``driftd/*/cmd/estop`` included: zenoh drops a reply whose key does not intersect the
+        query's, which is how a wildcard query went unanswered); ``.../cmd/unknown`` when the verb chunk is not a
+        plain word (a wildcard verb, already refused as ``unknown_verb``)."""
+        plain = _PLAIN_VERB.fullmatch(verb) is not None
+        return f"driftd/{self.car_id}/cmd/{verb if plain else 'unknown'}"
 
     def _reply(self, verb: str, body: dict[str, Any]) -> dict[str, Any]:
         return {"schema": SCHEMA, "car": self.car_id, "verb": verb[:64], **body}
