@@ -117,6 +117,8 @@ class CommandParams:
     allow_unauthenticated: bool = param(False, doc="accept commands without HMAC (loopback simulation only)")
     key_file: str = param("", doc="HMAC-SHA256 key file (mode 0600); required unless allow_unauthenticated")
     max_payload_bytes: int = param(4096, ge=64, le=1_000_000, doc="larger command payloads are refused")
+    max_pending: int = param(16, ge=1, le=10_000, doc="accepted commands (e-stops aside) waiting for the control "
+                             "loop; more are refused 'overloaded' (an e-stop is always taken and goes first)")
 
 
 @dataclass(frozen=True)

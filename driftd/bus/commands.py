@@ -14,16 +14,16 @@ Rules, in the order the gate applies them:
    than the last accepted one (``replayed``): a verified nonce is consumed even when the controller then refuses
    the command.
 
-Threads: zenoh calls :meth:`CommandServer._on_query` on one of its own threads. The gate runs there (under a lock:
-it is cheap, and a flood of refusals then never reaches the event loop); an accepted command is handed to the asyncio
-loop with ``call_soon_threadsafe`` where ``Daemon.command`` runs between two control ticks (so the next tick sees
-the new mode); the zenoh thread waits for the result on a ``concurrent.futures.Future`` (``reply_timeout_s``) and
-sends the reply itself, so no network call ever runs on the control loop.
+Threads: zenoh calls :meth:`CommandServer._on_query` on one of its own threads and it never waits there. The gate
+runs there (under a lock: it is cheap, and a flood of refusals then never reaches the event loop) and a refusal is
+answered at once; an accepted command joins a bounded inbox that the asyncio loop drains between two control ticks
+(``Daemon.command``: the next tick sees the new mode), e-stops first and coalesced; one replier thread sends the
+replies of executed commands, so no network call ever runs on the control loop (and no zenoh thread is held by
+it: behind 2000 e-stops a real one used to wait 260 ms for the 2000 round trips to the loop before it).
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
 import hashlib
 import hmac
@@ -31,7 +31,9 @@ import math
 import os
 import re
 import stat
+import queue
 import threading
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +44,8 @@ import msgpack
 from driftd import logs
 from driftd.bus.telemetry import SCHEMA
 from driftd.config import CommandParams
+from hal.clock import MonotonicClock
+from hal.units import NS_PER_S
 
 VERBS = ("arm", "disarm", "start", "stop", "estop", "reset", "set_reference")
 REFERENCE_ARGS: dict[str, type] = {"centre_x_m": float, "centre_y_m": float, "radius_m": float,
@@ -51,7 +55,9 @@ DOMAIN = "driftd-cmd-v1"  # first element of the canonical form: a MAC for anyth
 NONCE_MAX = 2**64 - 1
 KEY_MIN_BYTES = 16
 _PLAIN_VERB = re.compile(r"[A-Za-z0-9_-]{1,64}")  # a key chunk with no wildcard or separator: safe to reply on
-REFUSALS = ("oversized", "malformed", "unknown_verb", "unauthenticated", "replayed", "no_answer", "internal")
+REFUSALS = ("oversized", "malformed", "unknown_verb", "unauthenticated", "replayed", "overloaded", "superseded",
+            "no_answer", "internal")
+_WATCH = MonotonicClock(spin_ns=0)  # real time for the reply deadlines (the loop's clock may be virtual)
 
 
 class KeyFileError(OSError):
@@ -279,12 +285,34 @@ class _RateLimitedLog:
                          suppressed=suppressed)
 
 
+@dataclass(slots=True, eq=False)
+class _Request:
+    """An accepted command on its way to the loop: the zenoh query it answers, the gate's decision, and the
+    watcher's monotonic time by which it must be answered (``no_answer`` after). ``answered`` is set, under the
+    server's lock, by whoever replies first (the replier thread or the close)."""
+
+    query: Any
+    decision: Decision
+    deadline_ns: int
+    answered: bool = False
+
+
 class CommandServer:
     """The queryable ``driftd/<car>/cmd/*`` on an open zenoh session.
 
     ``apply(verb, now_ns, args) -> CommandResult`` is ``Daemon.command``: it is only ever called on the asyncio
     loop passed to :meth:`open`. ``mode()`` is read from the zenoh thread for refusal replies (a snapshot).
-    ``reply_timeout_s``: how long a zenoh thread waits for the loop before replying ``no_answer``.
+    ``reply_timeout_s``: real time within which the loop must have executed an accepted command (``no_answer``
+    after).
+
+    No zenoh thread ever waits for the loop: the gate runs on the zenoh thread and a refusal is answered there
+    (counted, rate-limited log, one reply); an accepted command joins a FIFO inbox (at most
+    ``commands.max_pending`` commands other than e-stops: past that ``overloaded``) and the thread returns. The loop
+    drains the inbox one command per callback (so the control tick interleaves), except that an e-stop in the
+    inbox is executed at once, ahead of everything: one ``apply("estop")`` for every e-stop waiting, and every
+    command that arrived before the last of them is answered ``superseded`` without being executed (it would
+    otherwise run after the e-stop, a ``reset`` undoing it). Replies to executed commands are sent by one replier
+    thread, never on the loop.
     """
 
     def __init__(self, params: CommandParams, car_id: str, now_ns: Callable[[], int],
@@ -301,11 +329,18 @@ class CommandServer:
         self._refusal_log = _RateLimitedLog(self.log, now_ns)
         self._loop: Any = None
         self._queryable: Any = None
-        self._pending: set[concurrent.futures.Future[dict[str, Any]]] = set()
         self._lock = threading.Lock()
+        self._inbox: deque[_Request] = deque()  # accepted, not yet taken by the loop, arrival order
+        self._inbox_commands = 0  # of which not e-stops (bounded by max_pending)
+        self._inbox_estops = 0
+        self._drain_scheduled = False
+        self._waiting: deque[_Request] = deque()  # accepted, maybe not yet answered, arrival (= deadline) order
+        self._outbox: queue.SimpleQueue[tuple[list[_Request], dict[str, Any]] | None] = queue.SimpleQueue()
+        self._replier: threading.Thread | None = None
         self._closing = False
         self.executed_ok = 0
         self.executed_refused = 0
+        self.estop_applies = 0  # apply("estop") calls: one per batch of e-stops waiting together
 
     @classmethod
     def from_config(cls, params: CommandParams, car_id: str, now_ns: Callable[[], int],
@@ -331,7 +366,7 @@ class CommandServer:
         return server
 
     def open(self, session: Any, loop: Any) -> None:
-        self._loop = loop
+        self.attach(loop)
         try:
             self._queryable = session.declare_queryable(self.key_expr, self._on_query)
         except Exception as exc:  # zenoh's ZError
@@ -339,14 +374,23 @@ class CommandServer:
         self.log.info("commands_open", key_expr=self.key_expr, authenticated=self.gate.key is not None,
                       allow_unauthenticated=self.gate.params.allow_unauthenticated)
 
+    def attach(self, loop: Any) -> None:
+        """Serve commands onto ``loop`` (without a zenoh session: the tests feed :meth:`_on_query` themselves)."""
+        self._loop = loop
+        if self._replier is None:
+            self._replier = threading.Thread(target=self._replier_main, name="driftd-cmd-reply", daemon=True)
+            self._replier.start()
+
     def close(self) -> None:
-        """Answers every command still waiting for the loop, then undeclares the queryable."""
+        """Answers every command still waiting (``daemon stopping``), sends the replies due, then undeclares the
+        queryable."""
         with self._lock:
             self._closing = True
-            pending, self._pending = self._pending, set()
-        for fut in pending:
-            if not fut.done():
-                fut.set_result({"ok": False, "mode": self._safe_mode(), "reason": "daemon stopping", "t_ns": None})
+            left = [r for r in self._waiting if not r.answered]
+        self._outbox.put((left, {"ok": False, "mode": self._safe_mode(), "reason": "daemon stopping", "t_ns": None}))
+        self._outbox.put(None)
+        if self._replier is not None:
+            self._replier.join(5.0)
         if self._queryable is not None:
             try:
                 self._queryable.undeclare()
@@ -360,69 +404,171 @@ class CommandServer:
         c["executed_ok"], c["executed_refused"] = self.executed_ok, self.executed_refused
         return c
 
-    # ------------------------------------------------------------------------------------------------ threads
-
-    def handle(self, verb: str, payload: bytes) -> dict[str, Any]:
-        """One request to its reply map (any thread but the loop's: it may wait ``reply_timeout_s`` for it)."""
-        d = self.gate.check(verb, payload)
-        if not d.accepted:
-            self._refusal_log.refused(d)
-            return self._reply(d.verb, {"ok": False, "mode": self._safe_mode(), "reason": f"{d.refusal}: {d.reason}",
-                                        "t_ns": None})
-        fut: concurrent.futures.Future[dict[str, Any]] = concurrent.futures.Future()
-        with self._lock:
-            closing = self._closing
-            if not closing:
-                self._pending.add(fut)
-        try:
-            if closing:
-                raise RuntimeError("closing")
-            self._loop.call_soon_threadsafe(self._run_on_loop, fut, d)
-            result = fut.result(timeout=self.reply_timeout_s)
-        except (RuntimeError, concurrent.futures.TimeoutError) as exc:
-            self.gate.count("no_answer")
-            self.log.warning("command_no_answer", verb=d.verb, error=type(exc).__name__)
-            result = {"ok": False, "mode": self._safe_mode(), "t_ns": None,
-                      "reason": f"no_answer: the control loop did not answer within {self.reply_timeout_s} s"}
-        finally:
-            with self._lock:
-                self._pending.discard(fut)
-        return self._reply(d.verb, result)
-
-    def _run_on_loop(self, fut: concurrent.futures.Future[dict[str, Any]], d: Decision) -> None:
-        if fut.done():  # timed out or closing: too late to act (the reply already said so)
-            return
-        now = self._now_ns()
-        try:
-            res = self._apply(d.verb, now, d.args)
-            out = {"ok": bool(res.ok), "mode": str(res.mode), "reason": res.reason, "t_ns": now}
-        except Exception as exc:
-            self.gate.count("internal")
-            self.log.error("command_failed", verb=d.verb, error=f"{type(exc).__name__}: {exc}")
-            out = {"ok": False, "mode": self._safe_mode(), "reason": f"internal: {type(exc).__name__}", "t_ns": now}
-        if out["ok"]:
-            self.executed_ok += 1
-        else:
-            self.executed_refused += 1
-        self.log.info("command", verb=d.verb, ok=out["ok"], mode=out["mode"], reason=out["reason"],
-                      authenticated=d.authenticated)
-        if not fut.done():
-            fut.set_result(out)
+    # ------------------------------------------------------------------------------------------- zenoh threads
 
     def _on_query(self, query: Any) -> None:
-        """Zenoh thread. Never raises: a failure is counted and logged."""
+        """Zenoh thread. Never raises and never waits for the loop: a failure is counted and logged."""
         try:
             key = str(query.key_expr)
             verb = key.rsplit("/", 1)[-1]
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            reply = self.handle(verb, payload)
-            query.reply(self.reply_key(verb), msgpack.packb(reply, use_bin_type=True))
+            d = self.gate.check(verb, payload)
+            if d.accepted:
+                refusal = self._enqueue(query, d)
+                if not refusal:
+                    return  # answered by the replier once the loop has executed it
+                d = _refuse(d.verb, *refusal)
+                self.gate.count(d.refusal)
+            self._refusal_log.refused(d)
+            self._send(query, d.verb, {"ok": False, "mode": self._safe_mode(),
+                                       "reason": f"{d.refusal}: {d.reason}", "t_ns": None})
         except Exception as exc:
             self.gate.count("internal")
             self.log.error("command_reply_failed", error=f"{type(exc).__name__}: {exc}")
+            with contextlib.suppress(Exception):  # already finalised
+                query.drop()
+
+    def _enqueue(self, query: Any, d: Decision) -> tuple[str, str] | None:
+        """Into the inbox, the loop woken once per drain: None, or the (refusal, reason) that kept it out."""
+        estop = d.verb == "estop"
+        with self._lock:
+            if self._closing or self._loop is None:
+                return ("no_answer", "daemon stopping")
+            if not estop and self._inbox_commands >= self.gate.params.max_pending:
+                return ("overloaded", f"{self._inbox_commands} commands already wait for the control loop "
+                                      f"(commands.max_pending); an estop is always taken")
+            req = _Request(query, d, _WATCH.now_ns() + int(self.reply_timeout_s * NS_PER_S))
+            while self._waiting and self._waiting[0].answered:
+                self._waiting.popleft()
+            first = not self._waiting  # the replier may be waiting without a deadline: wake it
+            self._inbox.append(req)
+            self._waiting.append(req)
+            if estop:
+                self._inbox_estops += 1
+            else:
+                self._inbox_commands += 1
+            wake, self._drain_scheduled = not self._drain_scheduled, True
+        if wake:
+            try:
+                self._loop.call_soon_threadsafe(self._drain)
+            except RuntimeError:  # the loop is closed: the close answers it
+                pass
+        if first:
+            self._outbox.put(([], {}))  # wakes the replier to watch this deadline
+        return None
+
+    def _send(self, query: Any, verb: str, body: dict[str, Any]) -> None:
+        try:
+            query.reply(self.reply_key(verb), msgpack.packb(self._reply(verb, body), use_bin_type=True))
         finally:
             with contextlib.suppress(Exception):  # already finalised
                 query.drop()
+
+    def _replier_main(self) -> None:
+        """Sends the replies the loop hands over, and ``no_answer`` to a request past its deadline."""
+        while True:
+            timeout_s = self._next_deadline_s()
+            try:
+                item = self._outbox.get(timeout=timeout_s)
+            except queue.Empty:
+                self._expire()
+                continue
+            if item is None:
+                return
+            requests, body = item
+            for req in self._claim(requests):
+                try:
+                    self._send(req.query, req.decision.verb, body)
+                except Exception as exc:
+                    self.gate.count("internal")
+                    self.log.error("command_reply_failed", error=f"{type(exc).__name__}: {exc}")
+
+    def _claim(self, requests: list[_Request]) -> list[_Request]:
+        """The requests nobody answered yet, now marked answered (the first replier wins)."""
+        with self._lock:
+            mine = [r for r in requests if not r.answered]
+            for r in mine:
+                r.answered = True
+            while self._waiting and self._waiting[0].answered:
+                self._waiting.popleft()
+        return mine
+
+    def _next_deadline_s(self) -> float | None:
+        with self._lock:
+            while self._waiting and self._waiting[0].answered:
+                self._waiting.popleft()
+            if not self._waiting:
+                return None
+            return max(0.0, (self._waiting[0].deadline_ns - _WATCH.now_ns()) / NS_PER_S)
+
+    def _expire(self) -> None:
+        now = _WATCH.now_ns()
+        with self._lock:
+            late = [r for r in self._waiting if not r.answered and r.deadline_ns <= now]
+        for req in self._claim(late):
+            self.gate.count("no_answer")
+            self.log.warning("command_no_answer", verb=req.decision.verb)
+            self._send_safely(req, {"ok": False, "mode": self._safe_mode(), "t_ns": None,
+                                    "reason": f"no_answer: the control loop did not answer within "
+                                              f"{self.reply_timeout_s} s"})
+
+    def _send_safely(self, req: _Request, body: dict[str, Any]) -> None:
+        try:
+            self._send(req.query, req.decision.verb, body)
+        except Exception as exc:
+            self.gate.count("internal")
+            self.log.error("command_reply_failed", error=f"{type(exc).__name__}: {exc}")
+
+    # ------------------------------------------------------------------------------------------------- the loop
+
+    def _drain(self) -> None:
+        """Loop. Every e-stop waiting (and everything before the last of them), or else one command; called again
+        while the inbox is not empty, so a tick that falls due runs in between."""
+        with self._lock:
+            if self._inbox_estops:
+                last = max(i for i, r in enumerate(self._inbox) if r.decision.verb == "estop")
+                batch = [self._inbox.popleft() for _ in range(last + 1)]
+                self._inbox_estops, self._inbox_commands = 0, len(self._inbox)  # only commands after it remain
+            else:
+                batch = [self._inbox.popleft()] if self._inbox else []
+                self._inbox_commands -= len(batch)
+            again = self._drain_scheduled = bool(self._inbox)
+        if batch and batch[-1].decision.verb == "estop":
+            self._estops(batch)
+        elif batch and not batch[0].answered:  # past its deadline: too late to act (the reply already said so)
+            self._execute(batch[0].decision.verb, batch[0].decision.args, batch)
+        if again:
+            self._loop.call_soon(self._drain)
+
+    def _estops(self, batch: list[_Request]) -> None:
+        estops = [r for r in batch if r.decision.verb == "estop"]
+        superseded = [r for r in batch if r.decision.verb != "estop"]
+        self.estop_applies += 1
+        self._execute("estop", {}, estops)
+        if superseded:
+            for r in superseded:
+                self.gate.count("superseded")
+            self._outbox.put((superseded, {"ok": False, "mode": self._safe_mode(), "t_ns": None,
+                                           "reason": "superseded: an estop arrived before it was executed"}))
+
+    def _execute(self, verb: str, args: dict[str, Any], requests: list[_Request]) -> None:
+        """Loop: one ``apply`` for ``requests`` (one command, or e-stops that waited together); their replies go
+        to the replier thread."""
+        now = self._now_ns()
+        try:
+            res = self._apply(verb, now, args)
+            out = {"ok": bool(res.ok), "mode": str(res.mode), "reason": res.reason, "t_ns": now}
+        except Exception as exc:
+            self.gate.count("internal")
+            self.log.error("command_failed", verb=verb, error=f"{type(exc).__name__}: {exc}")
+            out = {"ok": False, "mode": self._safe_mode(), "reason": f"internal: {type(exc).__name__}", "t_ns": now}
+        if out["ok"]:
+            self.executed_ok += len(requests)
+        else:
+            self.executed_refused += len(requests)
+        self.log.info("command", verb=verb, ok=out["ok"], mode=out["mode"], reason=out["reason"],
+                      authenticated=any(r.decision.authenticated for r in requests), requests=len(requests))
+        self._outbox.put((requests, out))
 
     def reply_key(self, verb: str) -> str:
         """Where the reply goes: ``driftd/<this car>/cmd/<verb>``, a concrete key that intersects every query this

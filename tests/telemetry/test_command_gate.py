@@ -147,3 +147,70 @@ def test_key_file_permissions_and_presence(tmp_path):
     with pytest.raises(KeyFileError, match="not a regular file"):
         os.chmod(tmp_path, 0o700)
         load_key(tmp_path)
+
+
+# ------------------------------------------------------------------------------------------------ the server's inbox
+
+class _Query:
+    def __init__(self, verb: str, payload: bytes) -> None:
+        import threading
+
+        self.key_expr, self.payload = f"driftd/a/cmd/{verb}", _Bytes(payload)
+        self.replies: list[dict] = []
+        self.replied = threading.Event()
+
+    def reply(self, key: str, data: bytes) -> None:
+        self.replies.append(msgpack.unpackb(data, raw=False))
+        self.replied.set()
+
+    def drop(self) -> None:
+        pass
+
+
+class _Bytes:
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+def _idle_server(max_pending: int = 2, timeout_s: float = 30.0):
+    """A server on a loop that never runs: nothing accepted is ever executed."""
+    import asyncio
+
+    from driftd.bus.commands import CommandServer
+
+    server = CommandServer(CommandParams(allow_unauthenticated=True, max_pending=max_pending), "a", lambda: 0,
+                           lambda *a: None, lambda: "disarmed", reply_timeout_s=timeout_s)
+    loop = asyncio.new_event_loop()
+    server.attach(loop)
+    return server, loop
+
+
+def test_accepted_commands_past_max_pending_are_overloaded_and_estops_always_taken():
+    server, loop = _idle_server(max_pending=2)
+    try:
+        qs = [_Query("arm", msgpack.packb({"verb": "arm"})) for _ in range(4)] + [_Query("estop", b"")]
+        for q in qs:
+            server._on_query(q)  # returns at once: the loop is not even running
+        assert [len(q.replies) for q in qs] == [0, 0, 1, 1, 0]
+        assert qs[2].replies[0]["reason"].startswith("overloaded")
+        assert server.counters()["refused"]["overloaded"] == 2
+        server.close()
+        assert all(q.replies[-1]["reason"] == "daemon stopping" for q in (qs[0], qs[1], qs[4]))
+    finally:
+        loop.close()
+
+
+def test_a_command_the_loop_never_executes_is_answered_no_answer():
+    server, loop = _idle_server(timeout_s=0.05)
+    try:
+        q = _Query("disarm", msgpack.packb({"verb": "disarm"}))
+        server._on_query(q)
+        assert q.replied.wait(10)  # the replier's deadline, real time
+        assert q.replies[0]["reason"].startswith("no_answer") and server.counters()["refused"]["no_answer"] == 1
+        server.close()
+        assert len(q.replies) == 1  # answered once
+    finally:
+        loop.close()
