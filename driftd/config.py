@@ -110,6 +110,13 @@ class TelemetryParams:
     connect: tuple[str, ...] = param((), doc="zenoh endpoints to connect to (a router)")
     multicast_scouting: bool = param(False, doc="zenoh multicast scouting (off: explicit endpoints only)")
     queue_max: int = param(1024, ge=8, le=100_000, doc="bounded hand-off to the publisher; the oldest is dropped")
+    accept_pending: int = param(256, ge=8, le=10_000, doc="zenoh transport/unicast/accept_pending: connections "
+                                "still in their handshake; past it a new one is closed at once (zenoh's 100 let 110 "
+                                "idle TCP connections lock every new session out)")
+    accept_timeout_s: float = param(2.0, ge=0.1, le=60.0, doc="zenoh transport/unicast/accept_timeout: a connection "
+                                    "that has not finished its handshake by then is closed (zenoh's default: 10 s)")
+    max_sessions: int = param(64, ge=1, le=10_000, doc="zenoh transport/unicast/max_sessions: established sessions "
+                              "(zenoh's default 1000 would let sessions exhaust the car's file descriptors)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -117,6 +124,9 @@ class CommandParams:
     allow_unauthenticated: bool = param(False, doc="accept commands without HMAC (loopback simulation only)")
     key_file: str = param("", doc="HMAC-SHA256 key file (mode 0600); required unless allow_unauthenticated")
     max_payload_bytes: int = param(4096, ge=64, le=1_000_000, doc="larger command payloads are refused")
+    listen: tuple[str, ...] = param((), doc="endpoints of a second zenoh session that serves only commands (its own "
+                                    "accept limits: a flood on telemetry.listen cannot lock the operator out); "
+                                    "none by default")
     max_pending: int = param(16, ge=1, le=10_000, doc="accepted commands (e-stops aside) waiting for the control "
                              "loop; more are refused 'overloaded' (an e-stop is always taken and goes first)")
 

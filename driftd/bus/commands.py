@@ -328,7 +328,8 @@ class CommandServer:
         self.log = logs.get("commands")
         self._refusal_log = _RateLimitedLog(self.log, now_ns)
         self._loop: Any = None
-        self._queryable: Any = None
+        self._queryables: list[Any] = []  # on the telemetry session, and on the operator session if any
+        self._operator_session: Any = None
         self._lock = threading.Lock()
         self._inbox: deque[_Request] = deque()  # accepted, not yet taken by the loop, arrival order
         self._inbox_commands = 0  # of which not e-stops (bounded by max_pending)
@@ -363,12 +364,38 @@ class CommandServer:
         server = cls.from_config(daemon.cfg.commands, daemon.cfg.car.id, daemon.clock.now_ns, daemon.command,
                                  daemon.pipeline.mode)
         server.open(session, asyncio.get_running_loop())
+        if daemon.cfg.commands.listen:
+            try:
+                server.open_operator_session(daemon.cfg.telemetry, daemon.cfg.commands.listen)
+            except OSError:
+                server.close()
+                raise
         return server
+
+    def open_operator_session(self, telemetry: Any, listen: tuple[str, ...]) -> None:
+        """A second zenoh session (peer, ``listen`` only, nothing published) with the same queryable: zenoh counts
+        pending connections per session runtime, so idle connections flooding ``telemetry.listen`` do not reach
+        this one's ``accept_pending`` (give it an interface or port only operators can reach)."""
+        import resource
+
+        import zenoh
+
+        from driftd.bus.telemetry import fd_budget_problem, zenoh_config
+
+        problem = fd_budget_problem(telemetry, 2, resource.getrlimit(resource.RLIMIT_NOFILE)[0])
+        if problem:
+            raise OSError(f"{problem} (commands.listen opens a second session)")
+        try:
+            self._operator_session = zenoh.open(zenoh_config(telemetry, mode="peer", listen=listen, connect=()))
+            self._queryables.append(self._operator_session.declare_queryable(self.key_expr, self._on_query))
+        except Exception as exc:  # zenoh's ZError
+            raise OSError(f"commands.listen {list(listen)}: operator session not opened: {exc}") from exc
+        self.log.info("commands_operator_listen", listen=list(listen))
 
     def open(self, session: Any, loop: Any) -> None:
         self.attach(loop)
         try:
-            self._queryable = session.declare_queryable(self.key_expr, self._on_query)
+            self._queryables.append(session.declare_queryable(self.key_expr, self._on_query))
         except Exception as exc:  # zenoh's ZError
             raise OSError(f"zenoh queryable {self.key_expr} not declared: {exc}") from exc
         self.log.info("commands_open", key_expr=self.key_expr, authenticated=self.gate.key is not None,
@@ -391,12 +418,16 @@ class CommandServer:
         self._outbox.put(None)
         if self._replier is not None:
             self._replier.join(5.0)
-        if self._queryable is not None:
+        queryables, self._queryables = self._queryables, []
+        for q in queryables:
             try:
-                self._queryable.undeclare()
+                q.undeclare()
             except Exception as exc:
                 self.log.warning("commands_undeclare_failed", error=str(exc))
-            self._queryable = None
+        session, self._operator_session = self._operator_session, None
+        if session is not None:
+            with contextlib.suppress(Exception):
+                session.close()
 
     def counters(self) -> dict[str, Any]:
         """For ``diag``: received, accepted by verb, refused by kind, executed ok/refused, the last nonce."""

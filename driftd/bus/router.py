@@ -16,9 +16,12 @@ import threading
 from typing import Any
 
 from driftd import logs
-from driftd.bus.telemetry import RECONNECT_RETRY
+from driftd.bus.telemetry import RECONNECT_RETRY, insert_accept_limits
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7448"
+# As the car's (docs/telemetry.md, "Network"): zenoh's 100 pending / 10 s let ~100 idle TCP connections lock every
+# new session out; more sessions than a car's (cars, dashboards, recorders), within a 1024-descriptor limit.
+ACCEPT_PENDING, ACCEPT_TIMEOUT_S, MAX_SESSIONS = 256, 2.0, 512
 
 
 def router_config(listen: list[str], connect: list[str]) -> Any:
@@ -30,6 +33,7 @@ def router_config(listen: list[str], connect: list[str]) -> Any:
     conf.insert_json5("connect/endpoints", json.dumps(connect))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("connect/retry", RECONNECT_RETRY)  # a peer router that restarts is found again within ~1 s
+    insert_accept_limits(conf, ACCEPT_PENDING, ACCEPT_TIMEOUT_S, MAX_SESSIONS)
     return conf
 
 

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import resource
 from collections import deque
 from typing import Any
 
@@ -46,7 +47,33 @@ def zenoh_config(params: TelemetryParams, mode: str | None = None, listen: tuple
     conf.insert_json5("connect/endpoints", json.dumps(list(params.connect if connect is None else connect)))
     conf.insert_json5("scouting/multicast/enabled", json.dumps(params.multicast_scouting))
     conf.insert_json5("connect/retry", RECONNECT_RETRY)
+    insert_accept_limits(conf, params.accept_pending, params.accept_timeout_s, params.max_sessions)
     return conf
+
+
+def insert_accept_limits(conf: Any, accept_pending: int, accept_timeout_s: float, max_sessions: int) -> None:
+    """zenoh's ``transport/unicast`` limits on incoming connections (key names: zenoh's DEFAULT_CONFIG.json5, checked
+    against eclipse-zenoh 1.10). Zenoh counts the connections still in their handshake per session runtime (every
+    listener of it together) and closes a new one at once past ``accept_pending``; an idle TCP connection holds its
+    slot until ``accept_timeout``."""
+    conf.insert_json5("transport/unicast/accept_pending", json.dumps(accept_pending))
+    conf.insert_json5("transport/unicast/accept_timeout", json.dumps(round(accept_timeout_s * 1000)))
+    conf.insert_json5("transport/unicast/max_sessions", json.dumps(max_sessions))
+
+
+FD_MARGIN = 128
+"""File descriptors the daemon keeps for itself (devices, recorder, logs, zenoh's own) beyond its sessions' limits."""
+
+
+def fd_budget_problem(params: TelemetryParams, sessions: int, soft_limit: int) -> str:
+    """Why ``sessions`` zenoh sessions with these limits could exhaust the process's file descriptors (each pending
+    connection and each session link holds one), or "" when they fit under ``soft_limit`` (RLIMIT_NOFILE)."""
+    need = sessions * (params.accept_pending + params.max_sessions) + FD_MARGIN
+    if need <= soft_limit:
+        return ""
+    return (f"telemetry.accept_pending {params.accept_pending} + telemetry.max_sessions {params.max_sessions} per "
+            f"zenoh session x {sessions} + {FD_MARGIN} = {need} file descriptors, over this process's limit "
+            f"{soft_limit}: lower them or raise the limit (systemd LimitNOFILE=, ulimit -n)")
 
 
 def encode(topic: str, t_ns: int, body: dict[str, Any]) -> bytes:
@@ -73,6 +100,9 @@ class TelemetryBus:
         """Synchronous on purpose: it runs before any task, so virtual time cannot run ahead while it waits."""
         import zenoh
 
+        problem = fd_budget_problem(self.params, 1, resource.getrlimit(resource.RLIMIT_NOFILE)[0])
+        if problem:
+            raise OSError(problem)
         try:
             self.session = zenoh.open(zenoh_config(self.params))
         except Exception as exc:  # zenoh raises its own ZError

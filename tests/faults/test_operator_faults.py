@@ -6,8 +6,11 @@ Daemons on virtual time in threads (tests/telemetry/zenoh_live.py's DaemonThread
 
 from __future__ import annotations
 
+import contextlib
 import json
+import socket
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -38,6 +41,19 @@ def car(car_id: str, router: str) -> DaemonThread:
 
 def first_estop_tick(d: DaemonThread) -> object:
     return next(s for s in d.steps if s.mode == "estop")
+
+
+def idle_connections(endpoint: str, n: int) -> list[socket.socket]:
+    """``n`` TCP connections to a zenoh listener that never send a byte (each holds a pending-handshake slot)."""
+    host, port = endpoint.removeprefix("tcp/").rsplit(":", 1)
+    return [socket.create_connection((host, int(port)), timeout=5) for _ in range(n)]
+
+
+def timed_estop(endpoint: str, timeout_s: float = 1.0) -> tuple[int, float]:
+    """``driftd cmd estop`` against ``endpoint``: its exit code and the real time it took (session open included)."""
+    t0 = time.monotonic()
+    rc = cmdclient.main(["estop", "--connect", endpoint, "--timeout", str(timeout_s)])
+    return rc, time.monotonic() - t0
 
 
 def test_estop_to_a_wildcard_car_is_answered_by_every_car(fault_row, capsys):
@@ -92,3 +108,58 @@ def test_a_signed_command_to_a_wildcard_car_is_refused_by_the_client(tmp_path, c
     key.chmod(0o600)
     assert cmdclient.main(["arm", "--car", "*", "--key", str(key), "--connect", "tcp/127.0.0.1:1"]) == 2
     assert "wildcard" in capsys.readouterr().err
+
+
+def test_idle_tcp_connections_do_not_lock_the_operator_out(fault_row, capsys):
+    bus, operator = (f"tcp/127.0.0.1:{free_port()}" for _ in range(2))
+    d = DaemonThread({"telemetry": {"listen": [bus]}, "commands": {"listen": [operator]}}).start()
+    accept_pending = d.cfg.telemetry.accept_pending
+    socks: list[socket.socket] = []
+    try:
+        socks += idle_connections(bus, 200)
+        rc_bus, took_bus_s = timed_estop(bus)  # 200 < accept_pending: the car's own port still takes a session
+        socks += idle_connections(bus, accept_pending + 100 - len(socks))
+        rc_op, took_op_s = timed_estop(operator)  # past accept_pending on the bus port: the operator's session
+        rc_bus_full, _ = timed_estop(bus, 0.5)  # informational: zenoh closes the connection at once
+        d.ticking.clear()
+        assert d.ticking.wait(10)
+    finally:
+        for sock in socks:
+            with contextlib.suppress(OSError):
+                sock.close()
+        d.stop()
+    assert d.error is None, d.error
+    assert rc_bus == 0 and took_bus_s <= 1.0, (rc_bus, took_bus_s, capsys.readouterr().err)
+    assert rc_op == 0 and took_op_s <= 1.0, (rc_op, took_op_s, capsys.readouterr().err)
+    assert d.steps[-1].mode == "estop" and d.steps[-1].command.brake
+    fault_row(Row("bus", "200 idle TCP connections (connect, send nothing) to the car's zenoh port, then "
+                         f"{accept_pending + 100} (zenoh's defaults, 100 pending for 10 s, locked every new session "
+                         "out from ~100)",
+                  f"telemetry.accept_pending {accept_pending}, accept_timeout 2 s: `driftd cmd estop` on the car's "
+                  f"port still gets in with 200 idle; past accept_pending it is closed at once (exit {rc_bus_full}) "
+                  "but commands.listen, a second zenoh session with its own pending count, still takes the e-stop",
+                  f"e-stop answered {took_bus_s:.2f} s (200 idle, car's port) and {took_op_s:.2f} s "
+                  f"({accept_pending + 100} idle, operator port), session open included (real)", True, True))
+
+
+def test_every_long_lived_session_sets_zenohs_accept_limits():
+    from driftd.bus.router import router_config
+    from driftd.bus.telemetry import zenoh_config
+    from driftd.config import load
+
+    params = load(None, {"telemetry": {"accept_pending": 300, "accept_timeout_s": 1.5, "max_sessions": 40}}).telemetry
+    car = json.loads(zenoh_config(params).get_json("transport/unicast"))
+    assert (car["accept_pending"], car["accept_timeout"], car["max_sessions"]) == (300, 1500, 40)
+    router = json.loads(router_config(["tcp/127.0.0.1:7448"], []).get_json("transport/unicast"))
+    assert router["accept_pending"] > 200 and router["accept_timeout"] <= 2000 and router["max_sessions"] < 1000
+
+
+def test_limits_that_could_exhaust_the_file_descriptors_are_refused():
+    from driftd.bus.telemetry import fd_budget_problem
+    from driftd.config import load
+
+    params = load(None, {"telemetry": {"accept_pending": 900, "max_sessions": 64}}).telemetry
+    assert fd_budget_problem(params, 1, 4096) == ""
+    problem = fd_budget_problem(params, 1, 1024)
+    assert "1092 file descriptors" in problem and "LimitNOFILE" in problem
+    assert fd_budget_problem(load(None, {}).telemetry, 2, 1024) == ""  # the defaults fit twice in 1024
