@@ -5,6 +5,10 @@ Two layers:
 - :class:`Fleet` (pure): ``fold(key, payload, recv_ns)`` folds one decoded ``state`` / ``diag`` / ``event`` message
   into the per-car :class:`CarRow`. Anything malformed (not msgpack, not a map, a wrong schema, a field of the wrong
   type or infinite, a key outside ``driftd/<car>/<topic>``) is counted in ``malformed`` and otherwise ignored.
+- The table is bounded (:data:`MAX_CARS`: a new car evicts the one heard from least recently; cars silent for
+  :data:`EVICT_S` go too) and nothing from the bus reaches the terminal raw: :func:`render` escapes every
+  non-printable character of a car id, mode or reason (:func:`printable`) and shows a value outside its
+  :data:`PLAUSIBLE` range as ``?``.
 - :func:`render` (pure) turns a fleet into text; :func:`main` subscribes (``driftd/<car>/state|diag|event``,
   callbacks append to a bounded deque), folds and redraws several times per second until Ctrl-C.
 
@@ -37,6 +41,16 @@ STATE_NUMBERS = ("x_m", "y_m", "speed_m_s", "beta_rad", "beta_ref_rad", "e_beta_
                  "centre_x_m", "centre_y_m")
 STALE_S = 2.0
 MAX_FAULTS = 4
+MAX_CARS = 64  # rows kept; a new car past it evicts the one heard from least recently (spoofed ids churn, real
+EVICT_S = 30.0  # cars publishing at 100 Hz stay); a car silent this long is dropped from the table
+# What the table shows, each within a range no car sends outside of: anything else is "?" (a spoofed or broken
+# counter showed as -1.8e28 Hz). Keyed by CarRow field; rates_hz entries use "rate_hz".
+PLAUSIBLE: dict[str, tuple[float, float]] = {
+    "beta_rad": (-2 * math.pi, 2 * math.pi), "e_beta_rad": (-4 * math.pi, 4 * math.pi), "radius_m": (0.0, 1e3),
+    "r_ref_m": (0.0, 1e3), "speed_m_s": (0.0, 1e3), "state_rate_hz": (0.0, 1e5), "rate_hz": (0.0, 1e5),
+    "circles": (0.0, 1e7), "deadline_misses": (0, 1e12)}
+MODE_CHARS, CAR_CHARS, REASON_CHARS = 9, 24, 40
+MAX_TEXT = 200  # characters of a mode or reason kept per row
 
 
 @dataclass
@@ -72,11 +86,22 @@ class CarRow:
 class Fleet:
     """Per-car rows from decoded telemetry; ``car_filter`` is a car id or ``*``."""
 
-    def __init__(self, car_filter: str = "*") -> None:
+    def __init__(self, car_filter: str = "*", max_cars: int = MAX_CARS, evict_after_s: float = EVICT_S) -> None:
         self.car_filter = car_filter
         self.cars: dict[str, CarRow] = {}
         self.messages = 0
         self.malformed = 0
+        self.evicted = 0
+        self.max_cars = max_cars
+        self.evict_after_ns = int(evict_after_s * NS_PER_S)
+
+    def expire(self, now_ns: int) -> int:
+        """Drops the cars silent for ``evict_after_s`` (counted in ``evicted``); how many went."""
+        silent = [c for c, r in self.cars.items() if now_ns - r.recv_ns > self.evict_after_ns]
+        for c in silent:
+            del self.cars[c]
+        self.evicted += len(silent)
+        return len(silent)
 
     def fold(self, key: str, payload: bytes, recv_ns: int) -> bool:
         """Fold one message; False (and counted in ``malformed``) when it was ignored as malformed."""
@@ -114,8 +139,12 @@ class Fleet:
         return self._event(car, msg, recv_ns)
 
     def _row(self, car: str) -> CarRow:
+        """The car's row; a new car in a full table evicts the one heard from least recently."""
         row = self.cars.get(car)
         if row is None:
+            if len(self.cars) >= self.max_cars:
+                del self.cars[min(self.cars, key=lambda c: self.cars[c].recv_ns)]
+                self.evicted += 1
             row = self.cars[car] = CarRow(car)
         return row
 
@@ -132,7 +161,8 @@ class Fleet:
             return False
         row = self._row(car)
         t_ns = int(msg["t_ns"])
-        row.mode, row.reason, row.recv_ns = msg["mode"], msg.get("reason", ""), recv_ns
+        # Cut at a bound here (memory), escaped at render (the terminal).
+        row.mode, row.reason, row.recv_ns = msg["mode"][:MAX_TEXT], msg.get("reason", "")[:MAX_TEXT], recv_ns
         for k in ("beta_rad", "beta_ref_rad", "e_beta_rad", "radius_m", "r_ref_m", "speed_m_s"):
             setattr(row, k, nums[k])
         row.state_count += 1
@@ -181,7 +211,7 @@ class Fleet:
         if isinstance(cmds, dict) and isinstance(cmds.get("refused"), dict):
             row.commands_refused = sum(v for v in cmds["refused"].values() if _int(v))
         if isinstance(msg.get("mode"), str) and row.state_count == 0:
-            row.mode = msg["mode"]
+            row.mode = msg["mode"][:MAX_TEXT]
         return True
 
     def _event(self, car: str, msg: dict[str, Any], recv_ns: int) -> bool:
@@ -191,7 +221,7 @@ class Fleet:
         row = self._row(car)
         row.recv_ns = recv_ns
         if to in ("fault", "estop"):
-            self._fault(row, reason or to)
+            self._fault(row, (reason or to)[:MAX_TEXT])
         return True
 
     @staticmethod
@@ -209,8 +239,28 @@ def _num(v: Any) -> bool:
     return isinstance(v, int | float) and not isinstance(v, bool)
 
 
-def _f(v: float, fmt: str) -> str:
-    return format(v, fmt) if isinstance(v, int | float) and math.isfinite(v) else "-"
+def _f(v: float, fmt: str, field: str = "") -> str:
+    """``v`` formatted; "-" when not known (NaN, None), "?" when outside ``PLAUSIBLE[field]`` (never a 300-digit
+    number or a negative rate on the screen)."""
+    if not isinstance(v, int | float) or isinstance(v, bool) or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    lo, hi = PLAUSIBLE.get(field, (-math.inf, math.inf))
+    if not (math.isfinite(v) and lo <= v <= hi):
+        return "?"
+    return format(v, fmt)
+
+
+def printable(text: str, max_chars: int) -> str:
+    """``text`` safe to print on a terminal: every character that is not printable (controls such as ESC and CR,
+    format characters such as bidi overrides, line separators) becomes a visible ``\\xNN``/``\\uNNNN`` escape,
+    and the result is cut to ``max_chars`` ("~" marks the cut). A spoofed mode must not clear the screen."""
+    out = "".join(ch if ch.isprintable() else _escape(ch) for ch in str(text)[:max_chars * 2])
+    return out if len(out) <= max_chars else out[:max_chars - 1] + "~"
+
+
+def _escape(ch: str) -> str:
+    o = ord(ch)
+    return f"\\x{o:02x}" if o < 0x100 else f"\\u{o:04x}" if o < 0x10000 else f"\\U{o:08x}"
 
 
 # The diag queue counters' sources (hal.samples SOURCE names), in the dashboard's column order.
@@ -225,19 +275,22 @@ def render(fleet: Fleet, now_ns: int, endpoint: str = "") -> str:
             f"{'miss':>5} {'age':>5}  faults")
     units = (f"{'':<10} {'':<9} {'':>7} {'rad':>7} {'rad':>7} {'m':>6} {'m':>6} {'m/s':>6} {'Hz':>6}  "
              f"{'rates from diag, Hz':>{sum(_RATE_W) + len(_RATE_W) - 1}} {'':>5} {'s':>5}")
-    lines = [f"driftd watch  {endpoint}  cars {len(fleet.cars)}  messages {fleet.messages}  "
-             f"malformed {fleet.malformed}", "", head, units]
+    lines = [f"driftd watch  {printable(endpoint, 200)}  cars {len(fleet.cars)}  messages {fleet.messages}  "
+             f"malformed {fleet.malformed}  evicted {fleet.evicted}", "", head, units]
     for r in fleet.rows():
         age_s = (now_ns - r.recv_ns) / NS_PER_S
-        rates = " ".join(_f(r.rates_hz.get(s, math.nan), ".0f").rjust(w)
+        rates = " ".join(_f(r.rates_hz.get(s, math.nan), ".0f", "rate_hz").rjust(w)
                          for s, w in zip(SOURCE_ORDER, _RATE_W, strict=True))
-        misses = "-" if r.deadline_misses is None else str(r.deadline_misses)
-        mode = r.mode if age_s < STALE_S else f"({r.mode})"
+        misses = _f(math.nan if r.deadline_misses is None else r.deadline_misses, "d", "deadline_misses")
+        mode = printable(r.mode, MODE_CHARS)
+        mode = mode if age_s < STALE_S else f"({mode})"
+        faults = ",".join(printable(f, REASON_CHARS) for f in r.faults) or "-"
         lines.append(
-            f"{r.car:<10} {mode:<9} {r.circles:7.1f} {_f(r.beta_rad, '+.3f'):>7} {_f(r.e_beta_rad, '+.3f'):>7} "
-            f"{_f(r.radius_m, '.3f'):>6} {_f(r.r_ref_m, '.3f'):>6} {_f(r.speed_m_s, '.2f'):>6} "
-            f"{_f(r.state_rate_hz, '.0f'):>6}  {rates} {misses:>5} "
-            f"{age_s:5.1f}  {','.join(r.faults) or '-'}")
+            f"{printable(r.car, CAR_CHARS):<10} {mode:<9} {_f(r.circles, '7.1f', 'circles'):>7} "
+            f"{_f(r.beta_rad, '+.3f', 'beta_rad'):>7} {_f(r.e_beta_rad, '+.3f', 'e_beta_rad'):>7} "
+            f"{_f(r.radius_m, '.3f', 'radius_m'):>6} {_f(r.r_ref_m, '.3f', 'r_ref_m'):>6} "
+            f"{_f(r.speed_m_s, '.2f', 'speed_m_s'):>6} {_f(r.state_rate_hz, '.0f', 'state_rate_hz'):>6}  {rates} "
+            f"{misses:>5} {age_s:5.1f}  {faults}")
     if not fleet.cars:
         lines.append("(no car seen yet)")
     return "\n".join(lines)
@@ -316,6 +369,7 @@ def main(argv: list[str] | None = None) -> int:
         tty = sys.stdout.isatty()
         while not stop.wait(period):
             feed.drain(fleet)
+            fleet.expire(_CLOCK.now_ns())
             frame = render(fleet, _CLOCK.now_ns(), " ".join(connect))
             sys.stdout.write(("\x1b[H\x1b[2J" if tty else "") + frame + "\n")
             sys.stdout.flush()

@@ -18,7 +18,7 @@ import zenoh
 from fault_matrix import Row
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "telemetry"))
-from zenoh_live import DaemonThread, free_port  # noqa: E402  (the live-bus helpers, shared with tests/telemetry)
+from zenoh_live import DaemonThread, client_session, free_port  # noqa: E402  (the live-bus helpers, shared with tests/telemetry)
 
 from driftd.bus import cmdclient  # noqa: E402
 
@@ -163,3 +163,64 @@ def test_limits_that_could_exhaust_the_file_descriptors_are_refused():
     problem = fd_budget_problem(params, 1, 1024)
     assert "1092 file descriptors" in problem and "LimitNOFILE" in problem
     assert fd_budget_problem(load(None, {}).telemetry, 2, 1024) == ""  # the defaults fit twice in 1024
+
+
+def fold_until(feed: object, fleet: object, done: object, timeout_s: float = 30.0) -> bool:
+    end = time.monotonic() + timeout_s  # a time-out only: the wait itself is on the feed's event
+    while not done():
+        if not feed.arrived.wait(max(end - time.monotonic(), 0)):
+            return False
+        feed.arrived.clear()
+        feed.drain(fleet)
+    return True
+
+
+N_SPOOFED = 3000
+EVIL_MODE, EVIL_REASON = "\x1b[2J\x1b[H", "\x1b]0;owned\x07\u202eesrever"
+
+
+def test_watch_shows_spoofed_telemetry_as_text_in_a_bounded_table(fault_row):
+    import msgpack
+
+    from driftd.bus.watch import MAX_CARS, Feed, Fleet, render
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = router_session(endpoint)
+    d = car("real", endpoint).start()
+    watcher = client_session(endpoint)
+    spoofer = client_session(endpoint)
+    try:
+        fleet = Fleet()
+        feed = Feed(watcher)
+        assert fold_until(feed, fleet, lambda: "real" in fleet.cars and fleet.cars["real"].state_count > 0)
+        evil = {"schema": 1, "t_ns": 1, "mode": EVIL_MODE, "reason": EVIL_REASON, "x_m": 0.0, "y_m": 0.0,
+                "speed_m_s": -1.8e28, "beta_rad": 1e300, "beta_ref_rad": 0.0, "e_beta_rad": 0.0, "radius_m": 0.0,
+                "r_ref_m": 0.0, "centre_x_m": 0.0, "centre_y_m": 0.0}
+        ids = [f"\x1b[31mcar{k}" if k % 2 else f"c{k}\r" for k in range(N_SPOOFED)]
+        for car_id in ids:
+            spoofer.put(f"driftd/{car_id}/state", msgpack.packb({**evil, "topic": "state"}))
+        for t_s, count in ((1, 0), (2, -(2**63))):  # a counter that jumps back: -9.2e18 Hz
+            spoofer.put("driftd/c0\r/diag", msgpack.packb({"schema": 1, "topic": "diag", "t_ns": t_s * 10**9,
+                                                            "queue": {"accepted": {"zed": count}}}))
+        seen0 = fleet.cars["real"].state_count
+        assert fold_until(feed, fleet, lambda: fleet.messages >= N_SPOOFED and "real" in fleet.cars
+                          and fleet.cars["real"].state_count > seen0 + 50)
+        frame = render(fleet, max(r.recv_ns for r in fleet.rows()), endpoint)
+    finally:
+        spoofer.close()
+        watcher.close()
+        d.stop()
+        router.close()
+    controls = [ch for ch in frame if not ch.isprintable() and ch != "\n"]
+    assert controls == []
+    assert len(fleet.cars) <= MAX_CARS and "real" in fleet.cars and fleet.evicted >= N_SPOOFED - MAX_CARS
+    real_row = next(line for line in frame.splitlines() if line.startswith("real "))
+    assert "?" not in real_row.split("  ")[0]
+    assert "e+" not in frame and "-18000" not in frame
+    assert "\\x1b[2J" in frame  # the spoofed mode is shown, escaped
+    fault_row(Row("bus", f"{N_SPOOFED} spoofed car ids on driftd/*/state (ESC and CR in the ids, a screen-clearing "
+                         "mode, an OSC/bidi reason, speed -1.8e28, beta 1e300) and a diag counter that jumps back "
+                         "2^63, next to a real car (`driftd watch` used to print them raw and keep every row)",
+                  f"every non-printable character shown as an escape, values outside their range as '?'; the table "
+                  f"holds at most {MAX_CARS} cars (the least recently heard evicted: {fleet.evicted} were), the "
+                  "real car (100 Hz) stays in it", "- (on each redraw)", True, True))

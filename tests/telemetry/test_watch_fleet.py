@@ -106,3 +106,33 @@ def test_car_filter_and_render():
     row = text.splitlines()[-1]
     assert row.startswith("b ") and "(drift)" in row  # 3 s without a message: shown stale
     assert "(no car seen yet)" in render(Fleet(), 0)
+
+
+def test_printable_escapes_terminal_controls_and_cuts():
+    from driftd.bus.watch import printable
+
+    assert printable("drift", 9) == "drift"
+    assert printable("\x1b[2J\x1b[Hpwned", 40) == "\\x1b[2J\\x1b[Hpwned"
+    assert printable("a\rb\nc\u202ed\u2028", 40) == "a\\x0db\\x0ac\\u202ed\\u2028"
+    assert printable("x" * 50, 10) == "x" * 9 + "~"
+
+
+def test_values_outside_their_plausible_range_show_as_invalid():
+    f = Fleet()
+    f.fold("driftd/a/diag", diag(10 * NS_PER_S, {"zed": 10**18}), recv_ns=0)
+    f.fold("driftd/a/diag", diag(11 * NS_PER_S, {"zed": 0}, deadline_misses=-5), recv_ns=0)  # a counter "reset"
+    f.fold("driftd/a/state", state(11 * NS_PER_S, beta_rad=1e300, speed_m_s=-3.0, radius_m=0.9), recv_ns=0)
+    row = render(f, 0).splitlines()[-1]
+    assert "-1000000000000000000" not in row and "e+" not in row and "1e300" not in row
+    cells = row.split()
+    assert cells[:2] == ["a", "drift"] and "0.900" in cells  # the plausible radius is shown
+    assert cells.count("?") >= 4  # beta, speed, the zed rate, the misses
+
+
+def test_the_car_table_is_bounded_and_silent_cars_are_evicted():
+    f = Fleet(max_cars=8, evict_after_s=30.0)
+    for k in range(100):
+        f.fold("driftd/real/state", state(k * NS_PER_S // 100), recv_ns=k * 10)
+        f.fold(f"driftd/spoof{k}/state", state(0), recv_ns=k * 10 + 1)
+    assert len(f.cars) == 8 and "real" in f.cars and f.evicted == 100 - 7
+    assert f.expire(now_ns=31 * NS_PER_S) == 8 and not f.cars and f.evicted == 101
