@@ -127,6 +127,9 @@ class CommandParams:
     listen: tuple[str, ...] = param((), doc="endpoints of a second zenoh session that serves only commands (its own "
                                     "accept limits: a flood on telemetry.listen cannot lock the operator out); "
                                     "none by default")
+    max_age_s: float = param(30.0, ge=0.0, le=86_400.0, doc="a signed command whose t_ns (the sender's wall clock) "
+                             "is further than this from the car's, or before the daemon started, is refused "
+                             "'stale'; 0 turns the check off (then a captured command replays after a restart)")
     max_pending: int = param(16, ge=1, le=10_000, doc="accepted commands (e-stops aside) waiting for the control "
                              "loop; more are refused 'overloaded' (an e-stop is always taken and goes first)")
 
@@ -619,12 +622,19 @@ def cross_checks(cfg: DaemonConfig) -> list[str]:
                 problems.append(f"telemetry.{key}[{i}]: {ep!r} is not a zenoh endpoint like 'tcp/127.0.0.1:7447'")
     if not cfg.commands.allow_unauthenticated and not cfg.commands.key_file:
         problems.append("commands.key_file: required unless commands.allow_unauthenticated = true")
+    problems.extend(_exposure_problems(cfg))
     if cfg.simulated and cfg.components.get("sim") is None and "hal.sim.world" in sys.modules:
         problems.append("sim: mock devices need the [sim] section's world")
     detector = cfg.components.get("detector")
     if detector is not None and hasattr(detector, "hue_lo"):
         problems.extend(_colour_problems(cfg.anchors, detector))
     return problems
+
+
+def _exposure_problems(cfg: DaemonConfig) -> list[str]:
+    from driftd.bus.exposure import exposure_problems  # the bus's own rule (imported here: it is not config's)
+
+    return exposure_problems(cfg.telemetry, cfg.commands)
 
 
 def _colour_problems(anchors: tuple[AnchorSpec, ...], detector: Any) -> list[str]:

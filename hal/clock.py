@@ -170,3 +170,9 @@ def _cancel_all(loop: asyncio.AbstractEventLoop) -> None:
 def perf_ns() -> int:
     """A high-resolution wall-clock counter for *measuring compute time* only (never for scheduling)."""
     return time.perf_counter_ns()
+
+
+def wall_ns() -> int:
+    """UTC wall-clock ns since the epoch, *only* for comparing with another host's clock (a signed command's
+    freshness, docs/telemetry.md); never for scheduling or durations (it steps)."""
+    return time.time_ns()

@@ -44,7 +44,7 @@ import msgpack
 from driftd import logs
 from driftd.bus.telemetry import SCHEMA
 from driftd.config import CommandParams
-from hal.clock import MonotonicClock
+from hal.clock import MonotonicClock, wall_ns
 from hal.units import NS_PER_S
 
 VERBS = ("arm", "disarm", "start", "stop", "estop", "reset", "set_reference")
@@ -55,8 +55,8 @@ DOMAIN = "driftd-cmd-v1"  # first element of the canonical form: a MAC for anyth
 NONCE_MAX = 2**64 - 1
 KEY_MIN_BYTES = 16
 _PLAIN_VERB = re.compile(r"[A-Za-z0-9_-]{1,64}")  # a key chunk with no wildcard or separator: safe to reply on
-REFUSALS = ("oversized", "malformed", "unknown_verb", "unauthenticated", "replayed", "overloaded", "superseded",
-            "no_answer", "internal")
+REFUSALS = ("oversized", "malformed", "unknown_verb", "unauthenticated", "stale", "replayed", "overloaded",
+            "superseded", "no_answer", "internal")
 _WATCH = MonotonicClock(spin_ns=0)  # real time for the reply deadlines (the loop's clock may be virtual)
 
 
@@ -105,8 +105,11 @@ def sign(key: bytes, car: str, verb: str, args: Mapping[str, Any], nonce: int, t
 
 def encode_request(car: str, verb: str, args: Mapping[str, Any] | None = None, *, nonce: int,
                    key: bytes | None = None, t_ns: int | None = None) -> bytes:
-    """A request payload (the client side); unsigned when ``key`` is None."""
+    """A request payload (the client side); unsigned when ``key`` is None. A signed request carries ``t_ns``, the
+    sender's wall clock now unless given (the car refuses one outside ``commands.max_age_s``)."""
     args = dict(args or {})
+    if key is not None and t_ns is None:
+        t_ns = wall_ns()
     msg: dict[str, Any] = {"verb": verb, "args": args, "nonce": nonce}
     if t_ns is not None:
         msg["t_ns"] = t_ns
@@ -143,12 +146,15 @@ class CommandGate:
     """Pure and synchronous: ``check(verb, payload)`` -> :class:`Decision`. Keeps the last accepted nonce and the
     counters; one lock makes it safe to call from several zenoh threads."""
 
-    def __init__(self, params: CommandParams, car_id: str, key: bytes | None) -> None:
+    def __init__(self, params: CommandParams, car_id: str, key: bytes | None,
+                 wall_ns: Callable[[], int] = wall_ns) -> None:
         if key is None and not params.allow_unauthenticated:
             raise ValueError("commands: a key is required unless commands.allow_unauthenticated")
         self.params = params
         self.car_id = car_id
         self.key = key
+        self._wall_ns = wall_ns
+        self.boot_wall_ns = wall_ns()  # a command signed before this gate existed was meant for an earlier boot
         self.last_nonce = 0
         self.received = 0
         self.accepted: dict[str, int] = {}
@@ -205,10 +211,31 @@ class CommandGate:
             if not authenticated:
                 return _refuse(verb, "unauthenticated", "mac does not verify")
         if authenticated:
+            stale = self._staleness(t_ns)
+            if stale:
+                return _refuse(verb, "stale", stale)
             if nonce <= self.last_nonce:
                 return _refuse(verb, "replayed", f"nonce {nonce} is not greater than the last accepted")
             self.last_nonce = nonce
         return Decision(True, verb, _typed(args), "", "", authenticated)
+
+    def _staleness(self, t_ns: int | None) -> str:
+        """Why a signed command's ``t_ns`` (the sender's wall clock) is not fresh, or "": within
+        ``commands.max_age_s`` of the car's wall clock, and not before this daemon started (the last nonce is kept in
+        memory only: without this a command captured before a restart could be replayed once after it)."""
+        max_age_s = self.params.max_age_s
+        if max_age_s <= 0:
+            return ""
+        if t_ns is None:
+            return "t_ns (the sender's wall clock, ns) is required in a signed command"
+        age_s = (self._wall_ns() - t_ns) / NS_PER_S
+        if abs(age_s) > max_age_s:
+            when = f"{age_s:.1f} s ago" if age_s > 0 else f"{-age_s:.1f} s in the future"
+            return (f"signed {when} by the car's clock, beyond commands.max_age_s {max_age_s:g} s (a replay, or "
+                    "the two clocks differ: sync them)")
+        if t_ns < self.boot_wall_ns:
+            return f"signed {(self.boot_wall_ns - t_ns) / NS_PER_S:.3f} s before this daemon started"
+        return ""
 
     def _estop(self, msg: dict[str, Any]) -> Decision:
         if msg.get("verb", "estop") != "estop":

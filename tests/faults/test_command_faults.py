@@ -182,7 +182,7 @@ def test_command_flood_is_counted_ticks_keep_their_period_and_estop_acts_next_ti
     # Signed commands still in the inbox when the e-stop came are answered "superseded", never executed after it.
     superseded = [q for q in h.queries["signed"] if q.replies[0]["reason"].startswith("superseded")]
     assert refused == {"oversized": N_BIG, "malformed": N_GARBAGE, "unknown_verb": 0,
-                       "unauthenticated": N_UNSIGNED, "replayed": N_REPLAY, "overloaded": 0,
+                       "unauthenticated": N_UNSIGNED, "stale": 0, "replayed": N_REPLAY, "overloaded": 0,
                        "superseded": len(superseded), "no_answer": 0, "internal": 0}
     assert c["accepted"] == {"arm": 1, "set_reference": N_SIGNED, "estop": 1}
     assert c["last_nonce"] == 100 + N_SIGNED - 1
@@ -254,7 +254,7 @@ def test_malformed_zenoh_payloads_on_the_command_key_are_refused_counted_and_the
     # Every request is counted by kind; nothing reached the controller. The unreadable payload never reached the
     # gate (counted internal), and the refusal whose reply could not be sent is counted twice (its kind + internal).
     assert c["received"] - h.pre["received"] == n - 1
-    assert refused == {"oversized": 1, "malformed": 8, "unknown_verb": 4, "unauthenticated": 1, "replayed": 0,
+    assert refused == {"oversized": 1, "malformed": 8, "unknown_verb": 4, "unauthenticated": 1, "stale": 0, "replayed": 0,
                        "overloaded": 0, "superseded": 0, "no_answer": 0, "internal": 2}
     assert c["accepted"] == {} and c["executed_ok"] + c["executed_refused"] == 0
     replied = [q for q in cases if q.replies]
@@ -319,7 +319,7 @@ def test_estop_behind_a_storm_of_refusals_and_estops_acts_within_one_period(faul
     c = server.counters()
     refused = {k: c["refused"][k] - h.pre["refused"][k] for k in c["refused"]}
     assert refused == {"oversized": 0, "malformed": N_STORM, "unknown_verb": 0, "unauthenticated": N_STORM,
-                       "replayed": 0, "overloaded": N_QUEUED - n_fit, "superseded": n_fit, "no_answer": 0,
+                       "stale": 0, "replayed": 0, "overloaded": N_QUEUED - n_fit, "superseded": n_fit, "no_answer": 0,
                        "internal": 0}
     # The e-stops that waited together were one apply on the loop; the queued commands before them never ran.
     assert server.estop_applies == 1 and len(h.apply_ns) == 1

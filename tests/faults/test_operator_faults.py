@@ -81,7 +81,7 @@ def test_estop_to_a_wildcard_car_is_answered_by_every_car(fault_row, capsys):
         tick = first_estop_tick(cars[r["car"]])
         assert tick.command.brake
         latencies_ns.append(tick.t_ns - r["t_ns"])
-    assert all(0 <= lat <= PERIOD_NS for lat in latencies_ns), latencies_ns
+    assert all(0 <= lat <= PERIOD_NS + 1_000 for lat in latencies_ns), latencies_ns  # asyncio's float timers
     fault_row(Row("bus", "`driftd cmd estop --car '*'` through a router to two cars (the reply used to go to "
                          "driftd/<car>/cmd/unknown, which zenoh drops: 'no reply', exit 2)",
                   "each car replies on driftd/<its id>/cmd/estop (intersects the wildcard query); the client "
@@ -213,7 +213,8 @@ def test_watch_shows_spoofed_telemetry_as_text_in_a_bounded_table(fault_row):
         router.close()
     controls = [ch for ch in frame if not ch.isprintable() and ch != "\n"]
     assert controls == []
-    assert len(fleet.cars) <= MAX_CARS and "real" in fleet.cars and fleet.evicted >= N_SPOOFED - MAX_CARS
+    # Rows ever made = evicted + kept (the bus may drop some spoofed puts: DROP congestion control).
+    assert len(fleet.cars) == MAX_CARS and "real" in fleet.cars and fleet.evicted >= MAX_CARS
     real_row = next(line for line in frame.splitlines() if line.startswith("real "))
     assert "?" not in real_row.split("  ")[0]
     assert "e+" not in frame and "-18000" not in frame
@@ -222,5 +223,122 @@ def test_watch_shows_spoofed_telemetry_as_text_in_a_bounded_table(fault_row):
                          "mode, an OSC/bidi reason, speed -1.8e28, beta 1e300) and a diag counter that jumps back "
                          "2^63, next to a real car (`driftd watch` used to print them raw and keep every row)",
                   f"every non-printable character shown as an escape, values outside their range as '?'; the table "
-                  f"holds at most {MAX_CARS} cars (the least recently heard evicted: {fleet.evicted} were), the "
+                  f"holds at most {MAX_CARS} cars (the least recently heard evicted: {fleet.evicted} of the "
+                  f"{fleet.evicted + len(fleet.cars) - 1} spoofed ids that arrived were), the "
                   "real car (100 Hz) stays in it", "- (on each redraw)", True, True))
+
+
+# ------------------------------------------------------------------------------------------------ security posture
+
+EXPOSED = [
+    ("lan_listen", '[telemetry]\nlisten = ["tcp/192.0.2.10:7447"]\n', "telemetry.listen[0]"),
+    ("all_interfaces", '[telemetry]\nlisten = ["tcp/0.0.0.0:7447"]\n', "telemetry.listen[0]"),
+    ("lan_router", '[telemetry]\nlisten = []\nconnect = ["tcp/192.0.2.1:7448"]\n', "telemetry.connect[0]"),
+    ("operator_lan", '[commands]\nlisten = ["tcp/[2001:db8::1]:7450"]\n', "commands.listen[0]"),
+    ("multicast", "[telemetry]\nmulticast_scouting = true\n", "telemetry.multicast_scouting"),
+]
+
+
+@pytest.fixture
+def no_daemon(monkeypatch):
+    """Fails the test if ``driftd run`` gets as far as building the daemon."""
+    from driftd import runtime
+
+    def refuse(*args: object, **kwargs: object) -> None:
+        raise AssertionError("driftd run built the daemon from a refused config")
+
+    monkeypatch.setattr(runtime, "Daemon", refuse)
+
+
+@pytest.mark.parametrize("case", EXPOSED, ids=[c[0] for c in EXPOSED])
+def test_unauthenticated_commands_beyond_loopback_are_refused(tmp_path, capsys, no_daemon, fault_row, case):
+    from driftd.cli import main
+
+    name, body, key = case
+    path = tmp_path / "exposed.toml"
+    path.write_text('extends = "builtin:sim"\n' + body)  # allow_unauthenticated = true, inherited
+    assert main(["check-config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert key in err and "allow_unauthenticated" in err and "builtin:sim" in err, err
+    assert main(["run", "--config", str(path), "--virtual-time", "--duration", "1"]) == 2
+    assert key in capsys.readouterr().err
+    # The same endpoints with authenticated commands are a valid car; without telemetry nothing is exposed.
+    key_file = tmp_path / "cmd.key"
+    key_file.write_text("0123456789abcdef0123456789abcdef")
+    key_file.chmod(0o600)
+    auth = tmp_path / "auth.toml"
+    auth.write_text(f'extends = "exposed.toml"\n[commands]\nallow_unauthenticated = false\nkey_file = "{key_file}"\n')
+    assert main(["check-config", str(auth)]) == 0, capsys.readouterr().err
+    if name == "lan_listen":
+        fault_row(Row("config", "a config listening beyond loopback (LAN address, 0.0.0.0, a LAN router, an "
+                                "operator listener, multicast scouting) while commands.allow_unauthenticated = true "
+                                "inherited from builtin:sim (accepted without a word before)",
+                      "check-config and run exit 2 naming the endpoint and the fix (authenticated commands or "
+                      "127.0.0.1); the same file with a key file is valid", "0 ticks (refused at load)", True, True))
+
+
+@pytest.mark.parametrize("endpoint, local", [
+    ("tcp/127.0.0.1:7447", True), ("tcp/127.1.2.3:1", True), ("tcp/[::1]:7447", True), ("tcp/localhost:7447", True),
+    ("udp/127.0.0.1:7447#iface=lo", True), ("unixsock-stream//tmp/z.sock", True), ("tcp/0.0.0.0:7447", False),
+    ("tcp/[::]:7447", False), ("tcp/192.168.1.4:7447", False), ("tcp/car.local:7447", False), ("tcp", False)])
+def test_what_counts_as_loopback(endpoint, local):
+    from driftd.bus.exposure import is_local
+
+    assert is_local(endpoint) is local
+
+
+KEY = b"operator-faults-key-of-32-bytes!"
+
+
+def test_a_signed_command_captured_before_a_restart_or_a_day_old_is_refused_stale(tmp_path, fault_row):
+    import msgpack
+
+    from driftd.bus.commands import encode_request
+    from hal.clock import wall_ns
+
+    key_file = tmp_path / "cmd.key"
+    key_file.write_bytes(KEY)
+    key_file.chmod(0o600)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    over = {"run": {"auto_start": False}, "telemetry": {"listen": [endpoint]},
+            "commands": {"allow_unauthenticated": False, "key_file": str(key_file)}}
+    day_ns = 86_400 * 10**9
+    captured = encode_request("sim", "arm", nonce=cmdclient.next_nonce(), key=KEY)  # signed now, before the boots
+    day_old = encode_request("sim", "arm", nonce=cmdclient.next_nonce(), key=KEY, t_ns=wall_ns() - day_ns)
+    replies = {}
+    for boot in (1, 2):
+        d = DaemonThread(over).start()
+        session = client_session(endpoint)
+        try:
+            if boot == 1:  # the command as sent before the restart; the car obeys it once
+                fresh = encode_request("sim", "disarm", nonce=cmdclient.next_nonce(), key=KEY)
+                replies["fresh"] = query(session, "driftd/sim/cmd/disarm", fresh)
+            else:
+                replies["captured"] = query(session, "driftd/sim/cmd/arm", captured)
+                replies["day_old"] = query(session, "driftd/sim/cmd/arm", day_old)
+                replies["after"] = query(session, "driftd/sim/cmd/disarm",
+                                         encode_request("sim", "disarm", nonce=cmdclient.next_nonce(), key=KEY))
+                replies["counters"] = d.daemon.commands.counters()
+        finally:
+            session.close()
+            d.stop()
+        assert d.error is None, d.error
+    assert isinstance(replies["fresh"]["t_ns"], int)  # reached the controller
+    assert replies["captured"]["ok"] is False and replies["captured"]["reason"].startswith("stale: signed")
+    assert "before this daemon started" in replies["captured"]["reason"]
+    assert replies["day_old"]["reason"].startswith("stale: signed 86400.") and replies["day_old"]["t_ns"] is None
+    assert isinstance(replies["after"]["t_ns"], int)  # a fresh one still works
+    assert replies["counters"]["refused"]["stale"] == 2
+    fault_row(Row("bus", "signed commands replayed after a daemon restart: one captured (signed) before the restart, "
+                         "one signed a day earlier (the nonce memory starts from 0 at boot: both used to be obeyed)",
+                  "both refused 'stale' (t_ns is the sender's wall clock, covered by the MAC: signed before this "
+                  "daemon started / outside commands.max_age_s 30 s); a fresh signed command is executed",
+                  "- (refused by the gate; 0 ticks affected)", True, True))
+
+
+def query(session: object, key: str, payload: bytes) -> dict:
+    import msgpack
+
+    replies = [r for r in session.get(key, payload=payload, timeout=5) if r.ok is not None]
+    assert len(replies) == 1, f"{len(replies)} replies to {key}"
+    return msgpack.unpackb(replies[0].ok.payload.to_bytes(), raw=False)

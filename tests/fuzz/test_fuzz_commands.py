@@ -23,6 +23,7 @@ from hypothesis import strategies as st
 from driftd.bus.commands import REFERENCE_ARGS, VERBS, CommandGate, CommandServer, decode_reply, encode_request, sign
 from driftd.config import CommandParams, load
 from driftd.pipeline import Pipeline
+from hal.clock import wall_ns
 
 KEY = b"fuzz-key-fuzz-key-fuzz-key-32byt"
 AUTH = CommandParams(allow_unauthenticated=False, key_file="unused")
@@ -60,6 +61,8 @@ def test_signed_set_reference_with_hostile_numbers_sets_only_bounded_references(
 
 
 def _through_gate_and_controller(pipeline_factory, verb, args, nonce, t_ns):
+    if t_ns is None:  # "no t_ns" stands for a fresh one here: a signed command needs it (the stale test has its own)
+        t_ns = wall_ns()
     try:
         payload = _signed(verb, args, nonce, t_ns)
     except (OverflowError, TypeError, ValueError):  # msgpack cannot even carry it
@@ -68,7 +71,7 @@ def _through_gate_and_controller(pipeline_factory, verb, args, nonce, t_ns):
     d = g.check(verb, payload)
     event(f"accepted={d.accepted}")
     if not d.accepted:
-        assert d.refusal in ("malformed", "unauthenticated", "replayed", "oversized"), d
+        assert d.refusal in ("malformed", "unauthenticated", "stale", "replayed", "oversized"), d
         return
     assert 1 <= nonce <= 2**64 - 1 or verb == "estop"
     for k, v in d.args.items():

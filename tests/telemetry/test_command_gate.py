@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from driftd.bus.commands import CommandGate, KeyFileError, canonical, encode_request, load_key, sign
 from driftd.config import CommandParams
+from hal.clock import wall_ns
 
 KEY = b"0123456789abcdef0123456789abcdef"
 AUTH = CommandParams(allow_unauthenticated=False, key_file="unused", max_payload_bytes=4096)
@@ -100,7 +101,7 @@ def test_canonical_form_is_independent_of_argument_order_and_covers_t_ns():
                                     [["centre_x_m", 0.5], ["radius_m", 1.0]]])
     assert sign(KEY, "a", "arm", {}, 7, 1) != sign(KEY, "a", "arm", {}, 7, 2)
     g = gate()
-    assert g.check("arm", encode_request("a", "arm", nonce=7, t_ns=123, key=KEY)).accepted
+    assert g.check("arm", encode_request("a", "arm", nonce=7, t_ns=wall_ns(), key=KEY)).accepted
 
 
 VERB = st.sampled_from(["arm", "disarm", "start", "stop", "reset", "set_reference", "x", "", "cmd"])
@@ -214,3 +215,28 @@ def test_a_command_the_loop_never_executes_is_answered_no_answer():
         assert len(q.replies) == 1  # answered once
     finally:
         loop.close()
+
+
+def test_signed_commands_must_be_fresh_by_the_cars_wall_clock():
+    now = [10**18]
+    g = CommandGate(AUTH, "a", KEY, wall_ns=lambda: now[0])  # booted at 10**18 ns
+
+    def arm(nonce, t_ns):
+        return g.check("arm", encode_request("a", "arm", nonce=nonce, key=KEY, t_ns=t_ns))
+
+    now[0] += 10**9
+    assert arm(1, 10**18 - 10**6).reason.startswith("signed 0.001 s before this daemon started")
+    now[0] += 60 * 10**9
+    assert arm(1, now[0] - 10**9).accepted  # 1 s old
+    assert arm(2, now[0] + 10**9).accepted  # 1 s ahead (clock skew)
+    old = arm(3, now[0] - 31 * 10**9)
+    assert old.refusal == "stale" and "signed 31.0 s ago" in old.reason
+    assert arm(4, now[0] + 31 * 10**9).refusal == "stale"
+    assert g.check("arm", encode_request("a", "arm", nonce=6)).refusal == "unauthenticated"
+    assert g.last_nonce == 2  # a stale command consumes no nonce
+    missing = msgpack.unpackb(encode_request("a", "arm", nonce=7, key=KEY, t_ns=now[0]))
+    del missing["t_ns"]
+    missing["mac"] = sign(KEY, "a", "arm", {}, 7, None)
+    assert "t_ns (the sender's wall clock" in g.check("arm", msgpack.packb(missing)).reason
+    off = CommandGate(CommandParams(allow_unauthenticated=False, key_file="k", max_age_s=0.0), "a", KEY)
+    assert off.check("arm", encode_request("a", "arm", nonce=1, key=KEY, t_ns=1)).accepted  # the check turned off
