@@ -56,6 +56,7 @@ def benches(long_seconds: float) -> list[Bench]:
         Bench("sim", "bench_sim.py", ("--repeat", "1")),
         Bench("loop", "bench_loop.py", ("--seconds", "5")),
         Bench("recording", "bench_recording.py", ("--duration", "10", "--rounds", "1")),
+        Bench("commands", "bench_commands.py", ("--rounds", "3")),
         # the long ones: the durations the issue asks for (bench_realtime runs each of its variants this long)
         Bench("realtime", "bench_realtime.py", ("--seconds", s, "--hog"), long=True, timeout_s=math.inf),
         Bench("memory", "bench_memory.py", ("--seconds", s), long=True, timeout_s=math.inf),

@@ -29,9 +29,9 @@ import hashlib
 import hmac
 import math
 import os
+import queue
 import re
 import stat
-import queue
 import threading
 from collections import deque
 from collections.abc import Callable, Mapping
@@ -171,9 +171,9 @@ class CommandGate:
                 self.refused[d.refusal] = self.refused.get(d.refusal, 0) + 1
             return d
 
-    def count(self, refusal: str) -> None:
+    def count(self, refusal: str, n: int = 1) -> None:
         with self._lock:
-            self.refused[refusal] = self.refused.get(refusal, 0) + 1
+            self.refused[refusal] = self.refused.get(refusal, 0) + n
 
     def counters(self) -> dict[str, Any]:
         with self._lock:
@@ -507,10 +507,8 @@ class CommandServer:
                 self._inbox_commands += 1
             wake, self._drain_scheduled = not self._drain_scheduled, True
         if wake:
-            try:
+            with contextlib.suppress(RuntimeError):  # the loop is closed: the close answers it
                 self._loop.call_soon_threadsafe(self._drain)
-            except RuntimeError:  # the loop is closed: the close answers it
-                pass
         if first:
             self._outbox.put(([], {}))  # wakes the replier to watch this deadline
         return None
@@ -535,11 +533,7 @@ class CommandServer:
                 return
             requests, body = item
             for req in self._claim(requests):
-                try:
-                    self._send(req.query, req.decision.verb, body)
-                except Exception as exc:
-                    self.gate.count("internal")
-                    self.log.error("command_reply_failed", error=f"{type(exc).__name__}: {exc}")
+                self._send_safely(req, body)
 
     def _claim(self, requests: list[_Request]) -> list[_Request]:
         """The requests nobody answered yet, now marked answered (the first replier wins)."""
@@ -583,6 +577,8 @@ class CommandServer:
         """Loop. Every e-stop waiting (and everything before the last of them), or else one command; called again
         while the inbox is not empty, so a tick that falls due runs in between."""
         with self._lock:
+            if self._closing:  # answered "daemon stopping" already; the final command has been sent
+                return
             if self._inbox_estops:
                 last = max(i for i, r in enumerate(self._inbox) if r.decision.verb == "estop")
                 batch = [self._inbox.popleft() for _ in range(last + 1)]
@@ -604,8 +600,7 @@ class CommandServer:
         self.estop_applies += 1
         self._execute("estop", {}, estops)
         if superseded:
-            for r in superseded:
-                self.gate.count("superseded")
+            self.gate.count("superseded", len(superseded))
             self._outbox.put((superseded, {"ok": False, "mode": self._safe_mode(), "t_ns": None,
                                            "reason": "superseded: an estop arrived before it was executed"}))
 

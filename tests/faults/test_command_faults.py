@@ -254,8 +254,8 @@ def test_malformed_zenoh_payloads_on_the_command_key_are_refused_counted_and_the
     # Every request is counted by kind; nothing reached the controller. The unreadable payload never reached the
     # gate (counted internal), and the refusal whose reply could not be sent is counted twice (its kind + internal).
     assert c["received"] - h.pre["received"] == n - 1
-    assert refused == {"oversized": 1, "malformed": 8, "unknown_verb": 4, "unauthenticated": 1, "stale": 0, "replayed": 0,
-                       "overloaded": 0, "superseded": 0, "no_answer": 0, "internal": 2}
+    assert refused == {"oversized": 1, "malformed": 8, "unknown_verb": 4, "unauthenticated": 1, "stale": 0,
+                       "replayed": 0, "overloaded": 0, "superseded": 0, "no_answer": 0, "internal": 2}
     assert c["accepted"] == {} and c["executed_ok"] + c["executed_refused"] == 0
     replied = [q for q in cases if q.replies]
     assert len(replied) == n - 2 and all(q.replies[0]["ok"] is False for q in replied)
@@ -302,7 +302,7 @@ def _storm(h: Harness) -> None:
     h.storm_ns = time.perf_counter_ns() - t0
     refusals = unsigned + garbage + queued[server.gate.params.max_pending:]
     h.answered_in_the_tick = (sum(len(q.replies) for q in refusals), len(refusals),
-                              sum(len(q.replies) for q in estops + [real] + queued[:server.gate.params.max_pending]))
+                              sum(len(q.replies) for q in [*estops, real, *queued[:server.gate.params.max_pending]]))
     h.queries = {"queued": queued, "unsigned": unsigned, "garbage": garbage, "estops": estops, "real": [real]}
 
 

@@ -17,10 +17,10 @@ import pytest
 import zenoh
 from fault_matrix import Row
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "telemetry"))
-from zenoh_live import DaemonThread, client_session, free_port  # noqa: E402  (the live-bus helpers, shared with tests/telemetry)
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "telemetry"))  # the live-bus helpers of tests/telemetry
+from zenoh_live import DaemonThread, client_session, free_port
 
-from driftd.bus import cmdclient  # noqa: E402
+from driftd.bus import cmdclient
 
 PERIOD_NS = 10_000_000
 
@@ -291,7 +291,6 @@ KEY = b"operator-faults-key-of-32-bytes!"
 
 
 def test_a_signed_command_captured_before_a_restart_or_a_day_old_is_refused_stale(tmp_path, fault_row):
-    import msgpack
 
     from driftd.bus.commands import encode_request
     from hal.clock import wall_ns
