@@ -111,6 +111,13 @@ class TelemetryParams:
     connect: tuple[str, ...] = param((), doc="zenoh endpoints to connect to (a router)")
     multicast_scouting: bool = param(False, doc="zenoh multicast scouting (off: explicit endpoints only)")
     queue_max: int = param(1024, ge=8, le=100_000, doc="bounded hand-off to the publisher; the oldest is dropped")
+    accept_pending: int = param(256, ge=8, le=10_000, doc="zenoh transport/unicast/accept_pending: connections "
+                                "still in their handshake; past it a new one is closed at once (zenoh's 100 let 110 "
+                                "idle TCP connections lock every new session out)")
+    accept_timeout_s: float = param(2.0, ge=0.1, le=60.0, doc="zenoh transport/unicast/accept_timeout: a connection "
+                                    "that has not finished its handshake by then is closed (zenoh's default: 10 s)")
+    max_sessions: int = param(64, ge=1, le=10_000, doc="zenoh transport/unicast/max_sessions: established sessions "
+                              "(zenoh's default 1000 would let sessions exhaust the car's file descriptors)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,6 +125,14 @@ class CommandParams:
     allow_unauthenticated: bool = param(False, doc="accept commands without HMAC (loopback simulation only)")
     key_file: str = param("", doc="HMAC-SHA256 key file (mode 0600); required unless allow_unauthenticated")
     max_payload_bytes: int = param(4096, ge=64, le=1_000_000, doc="larger command payloads are refused")
+    listen: tuple[str, ...] = param((), doc="endpoints of a second zenoh session that serves only commands (its own "
+                                    "accept limits: a flood on telemetry.listen cannot lock the operator out); "
+                                    "none by default")
+    max_age_s: float = param(30.0, ge=0.0, le=86_400.0, doc="a signed command whose t_ns (the sender's wall clock) "
+                             "is further than this from the car's, or before the daemon started, is refused "
+                             "'stale'; 0 turns the check off (then a captured command replays after a restart)")
+    max_pending: int = param(16, ge=1, le=10_000, doc="accepted commands (e-stops aside) waiting for the control "
+                             "loop; more are refused 'overloaded' (an e-stop is always taken and goes first)")
 
 
 @dataclass(frozen=True)
@@ -615,6 +630,7 @@ def cross_checks(cfg: DaemonConfig) -> list[str]:
         problems.append("commands.key_file: required unless commands.allow_unauthenticated = true")
     if len(cfg.commands.key_file) > PATH_MAX:
         problems.append(f"commands.key_file: {excerpt(cfg.commands.key_file)} is longer than {PATH_MAX} characters")
+    problems.extend(_exposure_problems(cfg))
     if cfg.simulated and cfg.components.get("sim") is None and "hal.sim.world" in sys.modules:
         problems.append("sim: mock devices need the [sim] section's world")
     detector = cfg.components.get("detector")
@@ -635,6 +651,12 @@ def _endpoint_problem(ep: str) -> str:
     if not sep or not host or not re.fullmatch(r"[0-9]{1,5}", port) or not 1 <= int(port) <= 65535:
         return "needs HOST:PORT with a port of 1-65535, like 'tcp/127.0.0.1:7447'"
     return ""
+
+
+def _exposure_problems(cfg: DaemonConfig) -> list[str]:
+    from driftd.bus.exposure import exposure_problems  # the bus's own rule (imported here: it is not config's)
+
+    return exposure_problems(cfg.telemetry, cfg.commands)
 
 
 def _colour_problems(anchors: tuple[AnchorSpec, ...], detector: Any) -> list[str]:

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 
 from driftd.bus.commands import CommandGate, KeyFileError, canonical, encode_request, load_key, sign
 from driftd.config import CommandParams
+from hal.clock import wall_ns
 
 KEY = b"0123456789abcdef0123456789abcdef"
 AUTH = CommandParams(allow_unauthenticated=False, key_file="unused", max_payload_bytes=4096)
@@ -100,7 +101,7 @@ def test_canonical_form_is_independent_of_argument_order_and_covers_t_ns():
                                     [["centre_x_m", 0.5], ["radius_m", 1.0]]])
     assert sign(KEY, "a", "arm", {}, 7, 1) != sign(KEY, "a", "arm", {}, 7, 2)
     g = gate()
-    assert g.check("arm", encode_request("a", "arm", nonce=7, t_ns=123, key=KEY)).accepted
+    assert g.check("arm", encode_request("a", "arm", nonce=7, t_ns=wall_ns(), key=KEY)).accepted
 
 
 VERB = st.sampled_from(["arm", "disarm", "start", "stop", "reset", "set_reference", "x", "", "cmd"])
@@ -147,3 +148,95 @@ def test_key_file_permissions_and_presence(tmp_path):
     with pytest.raises(KeyFileError, match="not a regular file"):
         os.chmod(tmp_path, 0o700)
         load_key(tmp_path)
+
+
+# ------------------------------------------------------------------------------------------------ the server's inbox
+
+class _Query:
+    def __init__(self, verb: str, payload: bytes) -> None:
+        import threading
+
+        self.key_expr, self.payload = f"driftd/a/cmd/{verb}", _Bytes(payload)
+        self.replies: list[dict] = []
+        self.replied = threading.Event()
+
+    def reply(self, key: str, data: bytes) -> None:
+        self.replies.append(msgpack.unpackb(data, raw=False))
+        self.replied.set()
+
+    def drop(self) -> None:
+        pass
+
+
+class _Bytes:
+    def __init__(self, data: bytes) -> None:
+        self.data = data
+
+    def to_bytes(self) -> bytes:
+        return self.data
+
+
+def _idle_server(max_pending: int = 2, timeout_s: float = 30.0):
+    """A server on a loop that never runs: nothing accepted is ever executed."""
+    import asyncio
+
+    from driftd.bus.commands import CommandServer
+
+    server = CommandServer(CommandParams(allow_unauthenticated=True, max_pending=max_pending), "a", lambda: 0,
+                           lambda *a: None, lambda: "disarmed", reply_timeout_s=timeout_s)
+    loop = asyncio.new_event_loop()
+    server.attach(loop)
+    return server, loop
+
+
+def test_accepted_commands_past_max_pending_are_overloaded_and_estops_always_taken():
+    server, loop = _idle_server(max_pending=2)
+    try:
+        qs = [_Query("arm", msgpack.packb({"verb": "arm"})) for _ in range(4)] + [_Query("estop", b"")]
+        for q in qs:
+            server._on_query(q)  # returns at once: the loop is not even running
+        assert [len(q.replies) for q in qs] == [0, 0, 1, 1, 0]
+        assert qs[2].replies[0]["reason"].startswith("overloaded")
+        assert server.counters()["refused"]["overloaded"] == 2
+        server.close()
+        assert all(q.replies[-1]["reason"] == "daemon stopping" for q in (qs[0], qs[1], qs[4]))
+    finally:
+        loop.close()
+
+
+def test_a_command_the_loop_never_executes_is_answered_no_answer():
+    server, loop = _idle_server(timeout_s=0.05)
+    try:
+        q = _Query("disarm", msgpack.packb({"verb": "disarm"}))
+        server._on_query(q)
+        assert q.replied.wait(10)  # the replier's deadline, real time
+        assert q.replies[0]["reason"].startswith("no_answer") and server.counters()["refused"]["no_answer"] == 1
+        server.close()
+        assert len(q.replies) == 1  # answered once
+    finally:
+        loop.close()
+
+
+def test_signed_commands_must_be_fresh_by_the_cars_wall_clock():
+    now = [10**18]
+    g = CommandGate(AUTH, "a", KEY, wall_ns=lambda: now[0])  # booted at 10**18 ns
+
+    def arm(nonce, t_ns):
+        return g.check("arm", encode_request("a", "arm", nonce=nonce, key=KEY, t_ns=t_ns))
+
+    now[0] += 10**9
+    assert arm(1, 10**18 - 10**6).reason.startswith("signed 0.001 s before this daemon started")
+    now[0] += 60 * 10**9
+    assert arm(1, now[0] - 10**9).accepted  # 1 s old
+    assert arm(2, now[0] + 10**9).accepted  # 1 s ahead (clock skew)
+    old = arm(3, now[0] - 31 * 10**9)
+    assert old.refusal == "stale" and "signed 31.0 s ago" in old.reason
+    assert arm(4, now[0] + 31 * 10**9).refusal == "stale"
+    assert g.check("arm", encode_request("a", "arm", nonce=6)).refusal == "unauthenticated"
+    assert g.last_nonce == 2  # a stale command consumes no nonce
+    missing = msgpack.unpackb(encode_request("a", "arm", nonce=7, key=KEY, t_ns=now[0]))
+    del missing["t_ns"]
+    missing["mac"] = sign(KEY, "a", "arm", {}, 7, None)
+    assert "t_ns (the sender's wall clock" in g.check("arm", msgpack.packb(missing)).reason
+    off = CommandGate(CommandParams(allow_unauthenticated=False, key_file="k", max_age_s=0.0), "a", KEY)
+    assert off.check("arm", encode_request("a", "arm", nonce=1, key=KEY, t_ns=1)).accepted  # the check turned off
