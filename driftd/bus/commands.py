@@ -14,23 +14,26 @@ Rules, in the order the gate applies them:
    than the last accepted one (``replayed``): a verified nonce is consumed even when the controller then refuses
    the command.
 
-Threads: zenoh calls :meth:`CommandServer._on_query` on one of its own threads. The gate runs there (under a lock:
-it is cheap, and a flood of refusals then never reaches the event loop); an accepted command is handed to the asyncio
-loop with ``call_soon_threadsafe`` where ``Daemon.command`` runs between two control ticks (so the next tick sees
-the new mode); the zenoh thread waits for the result on a ``concurrent.futures.Future`` (``reply_timeout_s``) and
-sends the reply itself, so no network call ever runs on the control loop.
+Threads: zenoh calls :meth:`CommandServer._on_query` on one of its own threads and it never waits there. The gate
+runs there (under a lock: it is cheap, and a flood of refusals then never reaches the event loop) and a refusal is
+answered at once; an accepted command joins a bounded inbox that the asyncio loop drains between two control ticks
+(``Daemon.command``: the next tick sees the new mode), e-stops first and coalesced; one replier thread sends the
+replies of executed commands, so no network call ever runs on the control loop (and no zenoh thread is held by
+it: behind 2000 e-stops a real one used to wait 260 ms for the 2000 round trips to the loop before it).
 """
 
 from __future__ import annotations
 
-import concurrent.futures
 import contextlib
 import hashlib
 import hmac
 import math
 import os
+import queue
+import re
 import stat
 import threading
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,6 +44,9 @@ import msgpack
 from driftd import logs
 from driftd.bus.telemetry import SCHEMA
 from driftd.config import CommandParams
+from driftd.files import read_regular
+from hal.clock import MonotonicClock, wall_ns
+from hal.units import NS_PER_S
 
 VERBS = ("arm", "disarm", "start", "stop", "estop", "reset", "set_reference")
 REFERENCE_ARGS: dict[str, type] = {"centre_x_m": float, "centre_y_m": float, "radius_m": float,
@@ -49,7 +55,10 @@ FIELDS = frozenset({"verb", "args", "nonce", "t_ns", "mac"})
 DOMAIN = "driftd-cmd-v1"  # first element of the canonical form: a MAC for anything else never verifies here
 NONCE_MAX = 2**64 - 1
 KEY_MIN_BYTES = 16
-REFUSALS = ("oversized", "malformed", "unknown_verb", "unauthenticated", "replayed", "no_answer", "internal")
+_PLAIN_VERB = re.compile(r"[A-Za-z0-9_-]{1,64}")  # a key chunk with no wildcard or separator: safe to reply on
+REFUSALS = ("oversized", "malformed", "unknown_verb", "unauthenticated", "stale", "replayed", "overloaded",
+            "superseded", "no_answer", "internal")
+_WATCH = MonotonicClock(spin_ns=0)  # real time for the reply deadlines (the loop's clock may be virtual)
 
 
 class KeyFileError(OSError):
@@ -75,7 +84,7 @@ def load_key(path: str | os.PathLike[str]) -> bytes:
         raise KeyFileError(f"commands.key_file {p}: mode {mode:04o} lets group/others access the key; "
                            f"run 'chmod 600 {p}'")
     try:
-        key = p.read_bytes().strip()
+        key = read_regular(p, 1 << 16).strip()  # bounded, regular files only (driftd/files.py): a key is ~64 bytes
     except OSError as exc:
         raise KeyFileError(f"commands.key_file {p}: cannot read: {exc.strerror or exc}") from exc
     if len(key) < KEY_MIN_BYTES:
@@ -97,8 +106,11 @@ def sign(key: bytes, car: str, verb: str, args: Mapping[str, Any], nonce: int, t
 
 def encode_request(car: str, verb: str, args: Mapping[str, Any] | None = None, *, nonce: int,
                    key: bytes | None = None, t_ns: int | None = None) -> bytes:
-    """A request payload (the client side); unsigned when ``key`` is None."""
+    """A request payload (the client side); unsigned when ``key`` is None. A signed request carries ``t_ns``, the
+    sender's wall clock now unless given (the car refuses one outside ``commands.max_age_s``)."""
     args = dict(args or {})
+    if key is not None and t_ns is None:
+        t_ns = wall_ns()
     msg: dict[str, Any] = {"verb": verb, "args": args, "nonce": nonce}
     if t_ns is not None:
         msg["t_ns"] = t_ns
@@ -135,12 +147,15 @@ class CommandGate:
     """Pure and synchronous: ``check(verb, payload)`` -> :class:`Decision`. Keeps the last accepted nonce and the
     counters; one lock makes it safe to call from several zenoh threads."""
 
-    def __init__(self, params: CommandParams, car_id: str, key: bytes | None) -> None:
+    def __init__(self, params: CommandParams, car_id: str, key: bytes | None,
+                 wall_ns: Callable[[], int] = wall_ns) -> None:
         if key is None and not params.allow_unauthenticated:
             raise ValueError("commands: a key is required unless commands.allow_unauthenticated")
         self.params = params
         self.car_id = car_id
         self.key = key
+        self._wall_ns = wall_ns
+        self.boot_wall_ns = wall_ns()  # a command signed before this gate existed was meant for an earlier boot
         self.last_nonce = 0
         self.received = 0
         self.accepted: dict[str, int] = {}
@@ -157,9 +172,9 @@ class CommandGate:
                 self.refused[d.refusal] = self.refused.get(d.refusal, 0) + 1
             return d
 
-    def count(self, refusal: str) -> None:
+    def count(self, refusal: str, n: int = 1) -> None:
         with self._lock:
-            self.refused[refusal] = self.refused.get(refusal, 0) + 1
+            self.refused[refusal] = self.refused.get(refusal, 0) + n
 
     def counters(self) -> dict[str, Any]:
         with self._lock:
@@ -197,10 +212,31 @@ class CommandGate:
             if not authenticated:
                 return _refuse(verb, "unauthenticated", "mac does not verify")
         if authenticated:
+            stale = self._staleness(t_ns)
+            if stale:
+                return _refuse(verb, "stale", stale)
             if nonce <= self.last_nonce:
                 return _refuse(verb, "replayed", f"nonce {nonce} is not greater than the last accepted")
             self.last_nonce = nonce
         return Decision(True, verb, _typed(args), "", "", authenticated)
+
+    def _staleness(self, t_ns: int | None) -> str:
+        """Why a signed command's ``t_ns`` (the sender's wall clock) is not fresh, or "": within
+        ``commands.max_age_s`` of the car's wall clock, and not before this daemon started (the last nonce is kept in
+        memory only: without this a command captured before a restart could be replayed once after it)."""
+        max_age_s = self.params.max_age_s
+        if max_age_s <= 0:
+            return ""
+        if t_ns is None:
+            return "t_ns (the sender's wall clock, ns) is required in a signed command"
+        age_s = (self._wall_ns() - t_ns) / NS_PER_S
+        if abs(age_s) > max_age_s:
+            when = f"{age_s:.1f} s ago" if age_s > 0 else f"{-age_s:.1f} s in the future"
+            return (f"signed {when} by the car's clock, beyond commands.max_age_s {max_age_s:g} s (a replay, or "
+                    "the two clocks differ: sync them)")
+        if t_ns < self.boot_wall_ns:
+            return f"signed {(self.boot_wall_ns - t_ns) / NS_PER_S:.3f} s before this daemon started"
+        return ""
 
     def _estop(self, msg: dict[str, Any]) -> Decision:
         if msg.get("verb", "estop") != "estop":
@@ -277,12 +313,34 @@ class _RateLimitedLog:
                          suppressed=suppressed)
 
 
+@dataclass(slots=True, eq=False)
+class _Request:
+    """An accepted command on its way to the loop: the zenoh query it answers, the gate's decision, and the
+    watcher's monotonic time by which it must be answered (``no_answer`` after). ``answered`` is set, under the
+    server's lock, by whoever replies first (the replier thread or the close)."""
+
+    query: Any
+    decision: Decision
+    deadline_ns: int
+    answered: bool = False
+
+
 class CommandServer:
     """The queryable ``driftd/<car>/cmd/*`` on an open zenoh session.
 
     ``apply(verb, now_ns, args) -> CommandResult`` is ``Daemon.command``: it is only ever called on the asyncio
     loop passed to :meth:`open`. ``mode()`` is read from the zenoh thread for refusal replies (a snapshot).
-    ``reply_timeout_s``: how long a zenoh thread waits for the loop before replying ``no_answer``.
+    ``reply_timeout_s``: real time within which the loop must have executed an accepted command (``no_answer``
+    after).
+
+    No zenoh thread ever waits for the loop: the gate runs on the zenoh thread and a refusal is answered there
+    (counted, rate-limited log, one reply); an accepted command joins a FIFO inbox (at most
+    ``commands.max_pending`` commands other than e-stops: past that ``overloaded``) and the thread returns. The loop
+    drains the inbox one command per callback (so the control tick interleaves), except that an e-stop in the
+    inbox is executed at once, ahead of everything: one ``apply("estop")`` for every e-stop waiting, and every
+    command that arrived before the last of them is answered ``superseded`` without being executed (it would
+    otherwise run after the e-stop, a ``reset`` undoing it). Replies to executed commands are sent by one replier
+    thread, never on the loop.
     """
 
     def __init__(self, params: CommandParams, car_id: str, now_ns: Callable[[], int],
@@ -298,12 +356,20 @@ class CommandServer:
         self.log = logs.get("commands")
         self._refusal_log = _RateLimitedLog(self.log, now_ns)
         self._loop: Any = None
-        self._queryable: Any = None
-        self._pending: set[concurrent.futures.Future[dict[str, Any]]] = set()
+        self._queryables: list[Any] = []  # on the telemetry session, and on the operator session if any
+        self._operator_session: Any = None
         self._lock = threading.Lock()
+        self._inbox: deque[_Request] = deque()  # accepted, not yet taken by the loop, arrival order
+        self._inbox_commands = 0  # of which not e-stops (bounded by max_pending)
+        self._inbox_estops = 0
+        self._drain_scheduled = False
+        self._waiting: deque[_Request] = deque()  # accepted, maybe not yet answered, arrival (= deadline) order
+        self._outbox: queue.SimpleQueue[tuple[list[_Request], dict[str, Any]] | None] = queue.SimpleQueue()
+        self._replier: threading.Thread | None = None
         self._closing = False
         self.executed_ok = 0
         self.executed_refused = 0
+        self.estop_applies = 0  # apply("estop") calls: one per batch of e-stops waiting together
 
     @classmethod
     def from_config(cls, params: CommandParams, car_id: str, now_ns: Callable[[], int],
@@ -326,31 +392,70 @@ class CommandServer:
         server = cls.from_config(daemon.cfg.commands, daemon.cfg.car.id, daemon.clock.now_ns, daemon.command,
                                  daemon.pipeline.mode)
         server.open(session, asyncio.get_running_loop())
+        if daemon.cfg.commands.listen:
+            try:
+                server.open_operator_session(daemon.cfg.telemetry, daemon.cfg.commands.listen)
+            except OSError:
+                server.close()
+                raise
         return server
 
-    def open(self, session: Any, loop: Any) -> None:
-        self._loop = loop
+    def open_operator_session(self, telemetry: Any, listen: tuple[str, ...]) -> None:
+        """A second zenoh session (peer, ``listen`` only, nothing published) with the same queryable: zenoh counts
+        pending connections per session runtime, so idle connections flooding ``telemetry.listen`` do not reach
+        this one's ``accept_pending`` (give it an interface or port only operators can reach)."""
+        import resource
+
+        import zenoh
+
+        from driftd.bus.telemetry import fd_budget_problem, zenoh_config
+
+        problem = fd_budget_problem(telemetry, 2, resource.getrlimit(resource.RLIMIT_NOFILE)[0])
+        if problem:
+            raise OSError(f"{problem} (commands.listen opens a second session)")
         try:
-            self._queryable = session.declare_queryable(self.key_expr, self._on_query)
+            self._operator_session = zenoh.open(zenoh_config(telemetry, mode="peer", listen=listen, connect=()))
+            self._queryables.append(self._operator_session.declare_queryable(self.key_expr, self._on_query))
+        except Exception as exc:  # zenoh's ZError
+            raise OSError(f"commands.listen {list(listen)}: operator session not opened: {exc}") from exc
+        self.log.info("commands_operator_listen", listen=list(listen))
+
+    def open(self, session: Any, loop: Any) -> None:
+        self.attach(loop)
+        try:
+            self._queryables.append(session.declare_queryable(self.key_expr, self._on_query))
         except Exception as exc:  # zenoh's ZError
             raise OSError(f"zenoh queryable {self.key_expr} not declared: {exc}") from exc
         self.log.info("commands_open", key_expr=self.key_expr, authenticated=self.gate.key is not None,
                       allow_unauthenticated=self.gate.params.allow_unauthenticated)
 
+    def attach(self, loop: Any) -> None:
+        """Serve commands onto ``loop`` (without a zenoh session: the tests feed :meth:`_on_query` themselves)."""
+        self._loop = loop
+        if self._replier is None:
+            self._replier = threading.Thread(target=self._replier_main, name="driftd-cmd-reply", daemon=True)
+            self._replier.start()
+
     def close(self) -> None:
-        """Answers every command still waiting for the loop, then undeclares the queryable."""
+        """Answers every command still waiting (``daemon stopping``), sends the replies due, then undeclares the
+        queryable."""
         with self._lock:
             self._closing = True
-            pending, self._pending = self._pending, set()
-        for fut in pending:
-            if not fut.done():
-                fut.set_result({"ok": False, "mode": self._safe_mode(), "reason": "daemon stopping", "t_ns": None})
-        if self._queryable is not None:
+            left = [r for r in self._waiting if not r.answered]
+        self._outbox.put((left, {"ok": False, "mode": self._safe_mode(), "reason": "daemon stopping", "t_ns": None}))
+        self._outbox.put(None)
+        if self._replier is not None:
+            self._replier.join(5.0)
+        queryables, self._queryables = self._queryables, []
+        for q in queryables:
             try:
-                self._queryable.undeclare()
+                q.undeclare()
             except Exception as exc:
                 self.log.warning("commands_undeclare_failed", error=str(exc))
-            self._queryable = None
+        session, self._operator_session = self._operator_session, None
+        if session is not None:
+            with contextlib.suppress(Exception):
+                session.close()
 
     def counters(self) -> dict[str, Any]:
         """For ``diag``: received, accepted by verb, refused by kind, executed ok/refused, the last nonce."""
@@ -358,70 +463,174 @@ class CommandServer:
         c["executed_ok"], c["executed_refused"] = self.executed_ok, self.executed_refused
         return c
 
-    # ------------------------------------------------------------------------------------------------ threads
-
-    def handle(self, verb: str, payload: bytes) -> dict[str, Any]:
-        """One request to its reply map (any thread but the loop's: it may wait ``reply_timeout_s`` for it)."""
-        d = self.gate.check(verb, payload)
-        if not d.accepted:
-            self._refusal_log.refused(d)
-            return self._reply(d.verb, {"ok": False, "mode": self._safe_mode(), "reason": f"{d.refusal}: {d.reason}",
-                                        "t_ns": None})
-        fut: concurrent.futures.Future[dict[str, Any]] = concurrent.futures.Future()
-        with self._lock:
-            closing = self._closing
-            if not closing:
-                self._pending.add(fut)
-        try:
-            if closing:
-                raise RuntimeError("closing")
-            self._loop.call_soon_threadsafe(self._run_on_loop, fut, d)
-            result = fut.result(timeout=self.reply_timeout_s)
-        except (RuntimeError, concurrent.futures.TimeoutError) as exc:
-            self.gate.count("no_answer")
-            self.log.warning("command_no_answer", verb=d.verb, error=type(exc).__name__)
-            result = {"ok": False, "mode": self._safe_mode(), "t_ns": None,
-                      "reason": f"no_answer: the control loop did not answer within {self.reply_timeout_s} s"}
-        finally:
-            with self._lock:
-                self._pending.discard(fut)
-        return self._reply(d.verb, result)
-
-    def _run_on_loop(self, fut: concurrent.futures.Future[dict[str, Any]], d: Decision) -> None:
-        if fut.done():  # timed out or closing: too late to act (the reply already said so)
-            return
-        now = self._now_ns()
-        try:
-            res = self._apply(d.verb, now, d.args)
-            out = {"ok": bool(res.ok), "mode": str(res.mode), "reason": res.reason, "t_ns": now}
-        except Exception as exc:
-            self.gate.count("internal")
-            self.log.error("command_failed", verb=d.verb, error=f"{type(exc).__name__}: {exc}")
-            out = {"ok": False, "mode": self._safe_mode(), "reason": f"internal: {type(exc).__name__}", "t_ns": now}
-        if out["ok"]:
-            self.executed_ok += 1
-        else:
-            self.executed_refused += 1
-        self.log.info("command", verb=d.verb, ok=out["ok"], mode=out["mode"], reason=out["reason"],
-                      authenticated=d.authenticated)
-        if not fut.done():
-            fut.set_result(out)
+    # ------------------------------------------------------------------------------------------- zenoh threads
 
     def _on_query(self, query: Any) -> None:
-        """Zenoh thread. Never raises: a failure is counted and logged."""
+        """Zenoh thread. Never raises and never waits for the loop: a failure is counted and logged."""
         try:
             key = str(query.key_expr)
             verb = key.rsplit("/", 1)[-1]
             payload = query.payload.to_bytes() if query.payload is not None else b""
-            reply = self.handle(verb, payload)
-            reply_key = key if "*" not in key and "$" not in key else f"driftd/{self.car_id}/cmd/unknown"
-            query.reply(reply_key, msgpack.packb(reply, use_bin_type=True))
+            d = self.gate.check(verb, payload)
+            if d.accepted:
+                refusal = self._enqueue(query, d)
+                if not refusal:
+                    return  # answered by the replier once the loop has executed it
+                d = _refuse(d.verb, *refusal)
+                self.gate.count(d.refusal)
+            self._refusal_log.refused(d)
+            self._send(query, d.verb, {"ok": False, "mode": self._safe_mode(),
+                                       "reason": f"{d.refusal}: {d.reason}", "t_ns": None})
         except Exception as exc:
             self.gate.count("internal")
             self.log.error("command_reply_failed", error=f"{type(exc).__name__}: {exc}")
+            with contextlib.suppress(Exception):  # already finalised
+                query.drop()
+
+    def _enqueue(self, query: Any, d: Decision) -> tuple[str, str] | None:
+        """Into the inbox, the loop woken once per drain: None, or the (refusal, reason) that kept it out."""
+        estop = d.verb == "estop"
+        with self._lock:
+            if self._closing or self._loop is None:
+                return ("no_answer", "daemon stopping")
+            if not estop and self._inbox_commands >= self.gate.params.max_pending:
+                return ("overloaded", f"{self._inbox_commands} commands already wait for the control loop "
+                                      f"(commands.max_pending); an estop is always taken")
+            req = _Request(query, d, _WATCH.now_ns() + int(self.reply_timeout_s * NS_PER_S))
+            while self._waiting and self._waiting[0].answered:
+                self._waiting.popleft()
+            first = not self._waiting  # the replier may be waiting without a deadline: wake it
+            self._inbox.append(req)
+            self._waiting.append(req)
+            if estop:
+                self._inbox_estops += 1
+            else:
+                self._inbox_commands += 1
+            wake, self._drain_scheduled = not self._drain_scheduled, True
+        if wake:
+            with contextlib.suppress(RuntimeError):  # the loop is closed: the close answers it
+                self._loop.call_soon_threadsafe(self._drain)
+        if first:
+            self._outbox.put(([], {}))  # wakes the replier to watch this deadline
+        return None
+
+    def _send(self, query: Any, verb: str, body: dict[str, Any]) -> None:
+        try:
+            query.reply(self.reply_key(verb), msgpack.packb(self._reply(verb, body), use_bin_type=True))
         finally:
             with contextlib.suppress(Exception):  # already finalised
                 query.drop()
+
+    def _replier_main(self) -> None:
+        """Sends the replies the loop hands over, and ``no_answer`` to a request past its deadline."""
+        while True:
+            timeout_s = self._next_deadline_s()
+            try:
+                item = self._outbox.get(timeout=timeout_s)
+            except queue.Empty:
+                self._expire()
+                continue
+            if item is None:
+                return
+            requests, body = item
+            for req in self._claim(requests):
+                self._send_safely(req, body)
+
+    def _claim(self, requests: list[_Request]) -> list[_Request]:
+        """The requests nobody answered yet, now marked answered (the first replier wins)."""
+        with self._lock:
+            mine = [r for r in requests if not r.answered]
+            for r in mine:
+                r.answered = True
+            while self._waiting and self._waiting[0].answered:
+                self._waiting.popleft()
+        return mine
+
+    def _next_deadline_s(self) -> float | None:
+        with self._lock:
+            while self._waiting and self._waiting[0].answered:
+                self._waiting.popleft()
+            if not self._waiting:
+                return None
+            return max(0.0, (self._waiting[0].deadline_ns - _WATCH.now_ns()) / NS_PER_S)
+
+    def _expire(self) -> None:
+        now = _WATCH.now_ns()
+        with self._lock:
+            late = [r for r in self._waiting if not r.answered and r.deadline_ns <= now]
+        for req in self._claim(late):
+            self.gate.count("no_answer")
+            self.log.warning("command_no_answer", verb=req.decision.verb)
+            self._send_safely(req, {"ok": False, "mode": self._safe_mode(), "t_ns": None,
+                                    "reason": f"no_answer: the control loop did not answer within "
+                                              f"{self.reply_timeout_s} s"})
+
+    def _send_safely(self, req: _Request, body: dict[str, Any]) -> None:
+        try:
+            self._send(req.query, req.decision.verb, body)
+        except Exception as exc:
+            self.gate.count("internal")
+            self.log.error("command_reply_failed", error=f"{type(exc).__name__}: {exc}")
+
+    # ------------------------------------------------------------------------------------------------- the loop
+
+    def _drain(self) -> None:
+        """Loop. Every e-stop waiting (and everything before the last of them), or else one command; called again
+        while the inbox is not empty, so a tick that falls due runs in between."""
+        with self._lock:
+            if self._closing:  # answered "daemon stopping" already; the final command has been sent
+                return
+            if self._inbox_estops:
+                last = max(i for i, r in enumerate(self._inbox) if r.decision.verb == "estop")
+                batch = [self._inbox.popleft() for _ in range(last + 1)]
+                self._inbox_estops, self._inbox_commands = 0, len(self._inbox)  # only commands after it remain
+            else:
+                batch = [self._inbox.popleft()] if self._inbox else []
+                self._inbox_commands -= len(batch)
+            again = self._drain_scheduled = bool(self._inbox)
+        if batch and batch[-1].decision.verb == "estop":
+            self._estops(batch)
+        elif batch and not batch[0].answered:  # past its deadline: too late to act (the reply already said so)
+            self._execute(batch[0].decision.verb, batch[0].decision.args, batch)
+        if again:
+            self._loop.call_soon(self._drain)
+
+    def _estops(self, batch: list[_Request]) -> None:
+        estops = [r for r in batch if r.decision.verb == "estop"]
+        superseded = [r for r in batch if r.decision.verb != "estop"]
+        self.estop_applies += 1
+        self._execute("estop", {}, estops)
+        if superseded:
+            self.gate.count("superseded", len(superseded))
+            self._outbox.put((superseded, {"ok": False, "mode": self._safe_mode(), "t_ns": None,
+                                           "reason": "superseded: an estop arrived before it was executed"}))
+
+    def _execute(self, verb: str, args: dict[str, Any], requests: list[_Request]) -> None:
+        """Loop: one ``apply`` for ``requests`` (one command, or e-stops that waited together); their replies go
+        to the replier thread."""
+        now = self._now_ns()
+        try:
+            res = self._apply(verb, now, args)
+            out = {"ok": bool(res.ok), "mode": str(res.mode), "reason": res.reason, "t_ns": now}
+        except Exception as exc:
+            self.gate.count("internal")
+            self.log.error("command_failed", verb=verb, error=f"{type(exc).__name__}: {exc}")
+            out = {"ok": False, "mode": self._safe_mode(), "reason": f"internal: {type(exc).__name__}", "t_ns": now}
+        if out["ok"]:
+            self.executed_ok += len(requests)
+        else:
+            self.executed_refused += len(requests)
+        self.log.info("command", verb=verb, ok=out["ok"], mode=out["mode"], reason=out["reason"],
+                      authenticated=any(r.decision.authenticated for r in requests), requests=len(requests))
+        self._outbox.put((requests, out))
+
+    def reply_key(self, verb: str) -> str:
+        """Where the reply goes: ``driftd/<this car>/cmd/<verb>``, a concrete key that intersects every query this
+        queryable matched (``driftd/*/cmd/estop`` included: zenoh drops a reply whose key does not intersect the
+        query's, which is how a wildcard query went unanswered); ``.../cmd/unknown`` when the verb chunk is not a
+        plain word (a wildcard verb, already refused as ``unknown_verb``)."""
+        plain = _PLAIN_VERB.fullmatch(verb) is not None
+        return f"driftd/{self.car_id}/cmd/{verb if plain else 'unknown'}"
 
     def _reply(self, verb: str, body: dict[str, Any]) -> dict[str, Any]:
         return {"schema": SCHEMA, "car": self.car_id, "verb": verb[:64], **body}
