@@ -25,7 +25,7 @@ from hal.samples import ActuatorCommand, AnchorFix, RgbdFrame
 
 # Estimator ignore reasons that mean "this sample was bad" (counted as rejected in the summary); the others
 # (not initialised yet, not modelled, disabled) say nothing about the sample.
-_BAD_DATA = frozenset({"non_finite", "tracking_lost", "bad_time", "out_of_order", "unknown_anchor"})
+_BAD_DATA = frozenset({"non_finite", "tracking_lost", "bad_time", "out_of_order", "unknown_anchor", "stuck"})
 
 
 @dataclass(frozen=True, slots=True)

@@ -84,13 +84,32 @@ class _ImuFuser:
 
 
 class GyroFuser(_ImuFuser):
+    """The gyro, with a stuck check: in a steady circle a frozen yaw rate is almost right, so the gate lets it in,
+    and a controller damping the car's motion on it then acts on a motion the estimate no longer sees (measured: a
+    2 s frozen gyro drove the car 0.36 m off its estimate). A live gyro's noise never repeats a value
+    ``gyro_stuck_samples`` times in a row."""
+
     source = GyroSample.SOURCE
 
     def __init__(self, core: EstimatorCore) -> None:
         super().__init__(core, core.p.use_gyro, core.p.gate_prob_gyro)
+        # The sensor's, not the filter's: kept across filter resets (a stuck gyro stays stuck).
+        self._last = math.nan
+        self._repeats = 0
+        self.stuck_rejected = 0
+
+    def stats(self) -> dict[str, Any]:
+        return {"gyro_stuck_rejected": self.stuck_rejected}
 
     def fuse(self, m: GyroSample) -> str:
-        return self._fuse(m.t_ns, m.yaw_rate_rad_s)
+        value = m.yaw_rate_rad_s
+        self._repeats = self._repeats + 1 if value == self._last else 0
+        self._last = value
+        limit = self.core.p.gyro_stuck_samples
+        if limit and self._repeats >= limit:
+            self.stuck_rejected += 1
+            return self.core.ignore(self.source, "stuck")
+        return self._fuse(m.t_ns, value)
 
     def _remember(self, t_ns: int, value: float) -> None:
         self.core.mem.gyro_rad_s, self.core.mem.gyro_t_ns = value, t_ns

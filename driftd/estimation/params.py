@@ -27,6 +27,9 @@ class EstimatorParams:
     use_anchor: bool = param(True, doc="fuse anchor fixes after initialisation (False: ZED-only after the first fix)")
     use_heading: bool = param(True, doc="fuse the AHRS heading")
     use_gyro: bool = param(True, doc="fuse the gyro yaw rate")
+    gyro_stuck_samples: int = param(20, ge=0, le=100000, doc="a gyro that repeats the same yaw rate this many times "
+                                    "in a row is stuck: its samples are rejected (counted) until the value changes; a "
+                                    "live gyro's noise never repeats so (0: no check)")
     anchors_xy_m: tuple[tuple[float, float], ...] = param(
         ((0.0, 0.0),), doc="known anchor positions, ground (east, north) m", filled_from="anchors.xy_m"
     )

@@ -137,11 +137,17 @@ def _stuck(r: DaemonRun, src: str, err: float) -> tuple[str, str]:
         return (f"{stuck} of {n} stuck values rejected by the NIS gate (counted){extra}; drift held",
                 f"{t - START_S:.3f} s to the first rejection")
     if src == "gyro":
-        # A steady circle has a constant yaw rate: a frozen gyro is almost right, so it is fused. The heading gate
-        # catches the disagreement in part.
-        heading_rejected = r.outcomes("heading", START_S, END_S + 0.1)["rejected"]
-        return (f"not detected: fused (a steady circle's yaw rate is constant); the heading gate rejects "
-                f"{heading_rejected} headings; drift held (position error <= {err * 100:.1f} cm)", "-")
+        # A steady circle has a constant yaw rate: a frozen gyro is almost right, and the gate would let it in; the
+        # gyro fuser's stuck check (estimator.gyro_stuck_samples exact repeats) rejects it instead.
+        limit = r.daemon.cfg.component("estimator").gyro_stuck_samples
+        rejected = r.outcomes(src, START_S, END_S + HORIZON_S)["ignored.stuck"]
+        assert rejected >= n - limit - 1 and est.summary()["gyro_stuck_rejected"] == rejected
+        assert est.ignore_reasons.get("gyro.stuck") == rejected
+        t = r.first_outcome(src, "ignored.stuck", after_s=START_S)
+        assert t is not None and t - START_S < (limit + 2) / RATE_HZ[src] + HORIZON_S + 0.05
+        return (f"{rejected} of {n} stuck values rejected after {limit} identical ones (counted as "
+                f"gyro_stuck_rejected); fused again {_after(r, src):.2f} s after; drift held (position error <= "
+                f"{err * 100:.1f} cm)", f"{t - START_S:.3f} s to the first rejection")
     # D435i: a replayed frame's fixes would look right in a steady circle around the anchor (constant range and
     # bearing) and the gate let them in; the pipeline refuses frozen frames (driftd/pipeline.py).
     p = r.daemon.pipeline
