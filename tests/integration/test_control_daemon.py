@@ -77,8 +77,10 @@ def test_shipped_config_carries_the_onboard_entry_and_planner_settings() -> None
     c = load(None, {"telemetry": {"enabled": False}}).components["controller"]
     e = c.entry
     assert (e.steer_kp, e.steer_ki, e.steer_kd, e.steer_tau_s) == (1.0, 0.0, 0.3, 0.1)
-    assert (e.handover_beta_rad, e.handover_hold_s) == (0.3, 1.0)
+    # held 2 s: longer than the radius fit's 1.5 s window (docs/control.md "State feedback")
+    assert (e.handover_beta_rad, e.handover_hold_s) == (0.3, 2.0)
     assert e != EntryParams()
+    assert c.law == "state_feedback"
     assert c.planner.gamma_m_per_rad == 0.9 != PlannerParams().gamma_m_per_rad
 
 
