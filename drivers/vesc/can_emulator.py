@@ -2,7 +2,9 @@
 
 - :class:`CanVescEmulator` runs a :class:`drivers.vesc.emulator.VescModel` on a bus in a thread of its own: it
   answers the motor commands, PROCESS_SHORT_BUFFER (servo, FW_VERSION with a FILL/PROCESS_RX_BUFFER reply) and PING,
-  and broadcasts STATUS, STATUS_4 and STATUS_5 at ``status_rate_hz`` (0 = off, the firmware's default).
+  and broadcasts STATUS, STATUS_4 and STATUS_5 at ``status_rate_hz``: 0 (off) unless given, as the firmware ships
+  (bldc applications/appconf_default.h: ``APPCONF_CAN_STATUS_MSGS_R1 0`` in 6.00/7.01, ``APPCONF_SEND_CAN_STATUS
+  CAN_STATUS_DISABLED`` in 5.x). Values are truncated towards zero as the firmware's casts do.
 - :class:`SlcanAdapter` is the adapter side of an slcan link: the host opens the pty's slave with python-can's
   ``slcan`` interface; the adapter acknowledges each '\\r'-terminated command (``\\r``, ``z\\r``/``Z\\r`` after a
   transmit, ``\\a`` for a frame while the channel is closed) and turns frames into ``can.Message`` and back.
@@ -41,7 +43,7 @@ _CAN_TO_UART = {CanPacketId.SET_RPM: protocol.CommPacketId.SET_RPM,
 class CanVescEmulator:
     """Serves ``model`` on ``bus`` (a python-can bus or a :class:`SlcanAdapter`) from a daemon thread."""
 
-    def __init__(self, bus: Any, model: VescModel | None = None, *, status_rate_hz: float = 50.0,
+    def __init__(self, bus: Any, model: VescModel | None = None, *, status_rate_hz: float = 0.0,
                  clock: Clock | None = None) -> None:
         self.bus = bus
         self.model = model or VescModel()
@@ -223,7 +225,7 @@ class SlcanAdapter:
             os.unlink(self.link_path)
 
 
-def serve_can(spec: str, model: VescModel, *, status_rate_hz: float = 50.0) -> int:
+def serve_can(spec: str, model: VescModel, *, status_rate_hz: float = 0.0) -> int:
     """Serve ``model`` on ``virtual:CHANNEL`` or ``slcan:PATH`` until SIGINT/SIGTERM (the CLI's --can)."""
     kind, _, where = spec.partition(":")
     if kind == "virtual":

@@ -193,15 +193,16 @@ class Status5:
 
 
 def _scaled(name: str, value: float, scale: float, fmt: str) -> int:
-    """``value * scale`` rounded for a struct field ``fmt`` ('i' or 'h'); ValueError naming the field otherwise
-    (round() raised OverflowError on an infinity and struct.error on an out-of-range value)."""
+    """``value * scale`` truncated towards zero for a struct field ``fmt`` ('i' or 'h'), as the firmware's
+    ``(int16_t)(x * 1e1)`` casts do (bldc comm/comm_can.c comm_can_send_status1/4/5); ValueError naming the field
+    otherwise (trunc() raised OverflowError on an infinity and struct.error on an out-of-range value)."""
     if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
         raise ValueError(f"{name}: {value!r} is not a finite number")
     lo, hi = (-(2**31), 2**31 - 1) if fmt == "i" else (-(2**15), 2**15 - 1)
     product = value * scale
-    if not (math.isfinite(product) and lo <= round(product) <= hi):
+    if not (math.isfinite(product) and lo <= math.trunc(product) <= hi):
         raise ValueError(f"{name}: {value!r} does not fit an int{32 if fmt == 'i' else 16} after scaling by {scale:g}")
-    return round(product)
+    return math.trunc(product)
 
 
 def _need(name: str, data: bytes, n: int) -> None:

@@ -4,7 +4,8 @@
   follows a SET_RPM target with a first-order lag ``tau_s``; SET_CURRENT 0 and a timed-out command coast
   (``coast_tau_s``), SET_CURRENT_BRAKE stops with ``brake_tau_s``; the servo takes SET_SERVO_POS at once. The
   firmware's command time-out (``timeout_ms``, 1000 by default) releases the motor when no time-out-resetting command
-  (motor commands, ALIVE; **not** SET_SERVO_POS) arrived for that long. GET_VALUES and FW_VERSION are answered.
+  (motor commands, ALIVE; **not** SET_SERVO_POS) arrived for that long. GET_VALUES and FW_VERSION are answered, in
+  the layout of the configured firmware (no status byte before 5.03), values truncated as the firmware does.
   Counters per command name, with a per-second rate over a sliding window, let a test check the command rate.
 - :class:`PtyVescEmulator` serves the model on the master side of a pty (the driver opens the slave) from the running
   asyncio loop. ``link_path`` is a symlink to the slave that ``unplug`` removes and ``replug`` re-points to a fresh
@@ -139,15 +140,18 @@ class VescModel:
         return []
 
     def values(self) -> VescValues:
+        """What GET_VALUES reports now; unscaled (the encoder truncates as the firmware does), no status byte
+        before firmware 5.03."""
+        c = self.config
         current = 0.0 if self.mode == "released" else (self.target - self.erpm) * 1e-3 if self.mode == "rpm" else (
             self.target if self.mode == "current" else -self.target)
         return VescValues(
             temp_fet_c=30.0, temp_motor_c=35.0, avg_motor_current_a=current, avg_input_current_a=current * 0.5,
-            avg_id_a=0.0, avg_iq_a=current, duty=max(-1.0, min(1.0, self.erpm / 60000.0)), erpm=round(self.erpm),
-            v_in_v=self.config.v_in_v, amp_hours=0.0, amp_hours_charged=0.0, watt_hours=0.0, watt_hours_charged=0.0,
+            avg_id_a=0.0, avg_iq_a=current, duty=max(-1.0, min(1.0, self.erpm / 60000.0)), erpm=self.erpm,
+            v_in_v=c.v_in_v, amp_hours=0.0, amp_hours_charged=0.0, watt_hours=0.0, watt_hours_charged=0.0,
             tachometer=int(self.tachometer), tachometer_abs=int(abs(self.tachometer)), fault_code=0, pid_pos_deg=0.0,
-            controller_id=self.config.controller_id, temp_mos_c=(30.0, 30.0, 30.0), avg_vd_v=0.0, avg_vq_v=0.0,
-            status=1 if self.timed_out else 0,
+            controller_id=c.controller_id, temp_mos_c=(30.0, 30.0, 30.0), avg_vd_v=0.0, avg_vq_v=0.0,
+            status=(1 if self.timed_out else 0) if protocol.firmware_has_status(c.fw.major, c.fw.minor) else None,
         )
 
     def rate_hz(self, kind: str, t_ns: int, window_s: float = 1.0) -> float:
@@ -280,7 +284,9 @@ def _build_parser() -> argparse.ArgumentParser:
     p.add_argument("--fw", type=_parse_fw, default=(6, 2), help="firmware version to report (default 6.2)")
     p.add_argument("--hw", default="60", help="hardware name to report")
     p.add_argument("--id", type=int, default=1, help="CAN controller id (default 1)")
-    p.add_argument("--status-rate-hz", type=float, default=50.0, help="CAN status broadcast rate, 0 = off")
+    p.add_argument("--status-rate-hz", type=float, default=0.0,
+                   help="CAN STATUS, STATUS_4, STATUS_5 broadcast rate; 0 = off, the firmware's default "
+                        "(appconf_default.h APPCONF_CAN_STATUS_MSGS_R1 0)")
     p.add_argument("--timeout-ms", type=float, default=1000.0, help="firmware command time-out")
     return p
 

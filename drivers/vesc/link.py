@@ -55,7 +55,8 @@ class LinkParams:
     open_timeout_ms: float = param(500.0, gt=0.0, le=10000.0, doc="wait for FW_VERSION (and PONG) on open")
     reconnect_min_s: float = param(0.05, gt=0.0, le=60.0, doc="first reconnect delay after a loss")
     reconnect_max_s: float = param(2.0, gt=0.0, le=600.0, doc="longest reconnect delay (doubling back-off)")
-    firmware_majors: tuple[int, ...] = param((5, 6), doc="accepted firmware major versions")
+    firmware_majors: tuple[int, ...] = param((5, 6, 7), doc="accepted firmware major versions (the layouts driftd "
+                                                            "uses are those of bldc 5.00-7.01)")
     command_max_age_ms: float = param(30.0, gt=0.0, le=1000.0,
                                       doc="a driving command older than this when sent (a stalled process) is "
                                           "replaced by neutral")

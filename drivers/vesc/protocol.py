@@ -287,7 +287,8 @@ _OK, _INCOMPLETE, _BAD = 0, 1, 2
 
 @dataclass(frozen=True, slots=True)
 class VescValues:
-    """The COMM_GET_VALUES reply, in SI units (docs/vesc.md, Protocol). ``status``: bit0 timeout, bit1 kill switch."""
+    """The COMM_GET_VALUES reply, in SI units (docs/vesc.md, Protocol). ``status``: bit0 timeout, bit1 kill switch;
+    ``None`` when the firmware does not send it (5.00-5.02: the 73-byte reply)."""
 
     temp_fet_c: float
     temp_motor_c: float
@@ -310,26 +311,39 @@ class VescValues:
     temp_mos_c: tuple[float, float, float]
     avg_vd_v: float
     avg_vq_v: float
-    status: int
+    status: int | None
 
     @property
-    def timed_out(self) -> bool:
-        """The firmware released the motor because no time-out-resetting command arrived in time."""
-        return bool(self.status & 0x01)
+    def timed_out(self) -> bool | None:
+        """The firmware released the motor because no time-out-resetting command arrived in time; ``None`` when the
+        firmware does not report it (no status byte)."""
+        return None if self.status is None else bool(self.status & 0x01)
 
 
-_VALUES = struct.Struct(">hhiiiihihiiiiiiBiBhhhiiB")
-assert _VALUES.size == 73  # 74 with the id byte
+# The reply of bldc comm/commands.c ``case COMM_GET_VALUES`` (mask 0xFFFFFFFF), one field per mask bit 0..20, then
+# bit 21, the status byte (``timeout_has_timeout() | timeout_kill_sw_active() << 1``), which firmware 5.03 added:
+# 5.00-5.02 (and 4.x) stop after avg_vq (73 bytes with the id), 5.03, 6.00 and 7.01 send 74 (identical apart from the
+# dual-motor temp_mos branch, which keeps the size). Values go out as ``(int32_t)(number * scale)`` /
+# ``(int16_t)(...)`` (util/buffer.c buffer_append_float32/16): truncated towards zero, not rounded.
+_VALUES = struct.Struct(">hhiiiihihiiiiiiBiBhhhii")
+assert _VALUES.size == 72  # 73 with the id byte (5.00-5.02); the status byte makes 74 (5.03+)
 _VALUES_SCALE = (10, 10, 100, 100, 100, 100, 1000, 1, 10, 10000, 10000, 10000, 10000, 1, 1, 1, 1e6, 1,
-                 10, 10, 10, 1000, 1000, 1)
+                 10, 10, 10, 1000, 1000)
+VALUES_LEN_NO_STATUS = 1 + _VALUES.size
+"""GET_VALUES reply length (id included) of firmware 5.00-5.02: no status byte."""
+VALUES_LEN = VALUES_LEN_NO_STATUS + 1
+"""GET_VALUES reply length (id included) of firmware 5.03 and later (7.01 included)."""
 
 
 def decode_values(payload: bytes) -> VescValues:
-    """Decode a GET_VALUES reply payload (id byte included). Raises ValueError naming what is wrong."""
+    """Decode a GET_VALUES reply payload (id byte included): 73 bytes (5.00-5.02, ``status`` None) or 74 and more
+    (5.03+; bytes after the status byte, fields a later firmware may append, are ignored). Raises ValueError naming
+    what is wrong."""
     if not payload or payload[0] != CommPacketId.GET_VALUES:
         raise ValueError(f"not a GET_VALUES reply (id {payload[:1].hex() or 'missing'})")
-    if len(payload) < 1 + _VALUES.size:
-        raise ValueError(f"GET_VALUES reply too short: {len(payload)} bytes, need {1 + _VALUES.size}")
+    if len(payload) < VALUES_LEN_NO_STATUS:
+        raise ValueError(f"GET_VALUES reply too short: {len(payload)} bytes, need {VALUES_LEN_NO_STATUS} "
+                         f"(firmware 5.00-5.02) or {VALUES_LEN} (5.03+)")
     raw = _VALUES.unpack_from(payload, 1)
     v = [r / s if s != 1 else r for r, s in zip(raw, _VALUES_SCALE, strict=True)]
     return VescValues(
@@ -337,23 +351,30 @@ def decode_values(payload: bytes) -> VescValues:
         avg_iq_a=v[5], duty=v[6], erpm=float(v[7]), v_in_v=v[8], amp_hours=v[9], amp_hours_charged=v[10],
         watt_hours=v[11], watt_hours_charged=v[12], tachometer=raw[13], tachometer_abs=raw[14], fault_code=raw[15],
         pid_pos_deg=v[16], controller_id=raw[17], temp_mos_c=(v[18], v[19], v[20]), avg_vd_v=v[21], avg_vq_v=v[22],
-        status=raw[23],
+        status=payload[VALUES_LEN_NO_STATUS] if len(payload) >= VALUES_LEN else None,
     )
 
 
 def encode_values(values: VescValues) -> bytes:
-    """The GET_VALUES reply payload for ``values`` (what the firmware sends; used by the emulator). ValueError when a
-    value is not finite or does not fit its scaled field."""
+    """The GET_VALUES reply payload for ``values`` as the firmware sends it (used by the emulator): each value
+    scaled and truncated towards zero, then the status byte unless ``status`` is None (the 73-byte reply of
+    5.00-5.02). ValueError when a value is not finite or does not fit its scaled field."""
     fields = (values.temp_fet_c, values.temp_motor_c, values.avg_motor_current_a, values.avg_input_current_a,
               values.avg_id_a, values.avg_iq_a, values.duty, values.erpm, values.v_in_v, values.amp_hours,
               values.amp_hours_charged, values.watt_hours, values.watt_hours_charged, values.tachometer,
               values.tachometer_abs, values.fault_code, values.pid_pos_deg, values.controller_id,
-              *values.temp_mos_c, values.avg_vd_v, values.avg_vq_v, values.status)
+              *values.temp_mos_c, values.avg_vd_v, values.avg_vq_v)
     try:
-        scaled = [round(f * s) for f, s in zip(fields, _VALUES_SCALE, strict=True)]
-        return bytes((CommPacketId.GET_VALUES,)) + _VALUES.pack(*scaled)
+        scaled = [math.trunc(f * s) for f, s in zip(fields, _VALUES_SCALE, strict=True)]
+        status = b"" if values.status is None else struct.pack(">B", values.status)
+        return bytes((CommPacketId.GET_VALUES,)) + _VALUES.pack(*scaled) + status
     except (OverflowError, ValueError, TypeError, struct.error) as exc:  # the documented error is ValueError
         raise ValueError(f"GET_VALUES reply: a value does not fit its field ({exc})") from exc
+
+
+def firmware_has_status(major: int, minor: int) -> bool:
+    """Whether this firmware's GET_VALUES reply carries the status byte (5.03 and later: bldc 5.03 commands.c)."""
+    return (major, minor) >= (5, 3)
 
 
 @dataclass(frozen=True, slots=True)

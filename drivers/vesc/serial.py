@@ -7,6 +7,11 @@ the request and the reply. The port is opened, read and closed by :mod:`drivers.
 ``loop.add_reader`` on its file descriptor); writes are plain non-blocking ``os.write`` calls (a short write is
 finished by ``add_writer``), so the event loop never blocks. A hang-up (read returns nothing or EIO, as on a USB
 unplug), a write error or silence for ``link_timeout_ms`` is a link loss (drivers.vesc.link).
+
+GET_VALUES replies of firmware 5.00-5.02 (73 bytes, no status byte) are decoded like those of 5.03-7.x (74): the
+wheel speed is there, only the firmware's time-out flag is unknown (logged once at open, ``vesc_no_status``). A reply
+that does not decode turns health DEGRADED (``bad_replies``, warning ``vesc_values_refused`` naming the firmware and
+the length): the link answers but the estimator gets no wheel speed. The next good reply makes it OK again.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from drivers.vesc.protocol import CommPacketId
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError
 from hal.params import param
+from hal.roles import HealthState
 
 MAX_PENDING_WRITE = 4096
 """Bytes a device may leave unread before we call it gone (about 200 control ticks of commands)."""
@@ -50,6 +56,7 @@ class VescSerialActuator(VescLink):
         self._fw_future: asyncio.Future[bytes] | None = None
         self._poll_sent_ns = 0
         self._rx_log = bytearray()  # the first bytes after open, for the error message when no frame comes
+        self._values_refused = False  # DEGRADED because GET_VALUES replies do not decode
 
     @property
     def where(self) -> str:
@@ -83,6 +90,11 @@ class VescSerialActuator(VescLink):
                 raise DeviceOpenError(f"{self.where}: bad FW_VERSION reply {reply.hex(' ')}: {exc}") from exc
             check_firmware(self.where, fw, self.params.firmware_majors)
             self.firmware = fw
+            self._values_refused = False
+            if not protocol.firmware_has_status(fw.major, fw.minor):
+                self._log.info("vesc_no_status", where=self.where, firmware=str(fw),
+                               hint="GET_VALUES has no status byte before firmware 5.03: wheel speed is read, the "
+                                    "VESC's own command time-out is not reported")
         except BaseException:
             self._connected = False
             self._disconnect()
@@ -180,9 +192,14 @@ class VescSerialActuator(VescLink):
         if cid == CommPacketId.GET_VALUES:
             try:
                 values = protocol.decode_values(payload)
-            except ValueError:
-                self.counters["bad_replies"] += 1
+            except ValueError as exc:
+                self._refuse_values(len(payload), exc)
                 return
+            if self._values_refused:
+                self._values_refused = False
+                if self._state is HealthState.DEGRADED:
+                    self._state, self._detail = HealthState.OK, f"firmware {self.firmware}"
+                self._log.info("vesc_values_understood", where=self.where)
             sent = self._poll_sent_ns
             t_ns = (sent + now) // 2 if 0 < sent <= now else now
             self._emit(self._feedback_sample(t_ns, now, values.erpm))
@@ -193,3 +210,14 @@ class VescSerialActuator(VescLink):
                 self._fw_future.set_result(payload)
         else:
             self.counters["unexpected_replies"] += 1
+
+    def _refuse_values(self, length: int, exc: ValueError) -> None:
+        """A GET_VALUES reply that does not decode: counted, and DEGRADED (the link works, the wheel speed does not)."""
+        self.counters["bad_replies"] += 1
+        if self._values_refused or self._state is not HealthState.OK:
+            return
+        self._values_refused = True
+        self._state, self._detail = HealthState.DEGRADED, (
+            f"GET_VALUES reply of {length} bytes from firmware {self.firmware} not understood: no wheel-speed feedback")
+        self._log.warning("vesc_values_refused", where=self.where, firmware=str(self.firmware), length=length,
+                          error=str(exc))

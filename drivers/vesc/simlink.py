@@ -81,7 +81,7 @@ class WorldVescModel(VescModel):
     def values(self) -> VescValues:
         v = super().values()
         wheel = self.world.state_at(self._t_ns).wheel_speed_rad_s
-        return dataclasses.replace(v, erpm=round(wheel * self.units.erpm_per_rad_s))
+        return dataclasses.replace(v, erpm=wheel * self.units.erpm_per_rad_s)
 
 
 class _EmulatorDrain:
@@ -203,7 +203,7 @@ class ThreadedWorldVescModel(WorldVescModel):
     def values(self) -> VescValues:
         v = VescModel.values(self)
         wheel = self.world.state_at(0).wheel_speed_rad_s  # the committed state: no integration off the loop
-        return dataclasses.replace(v, erpm=round(wheel * self.units.erpm_per_rad_s))
+        return dataclasses.replace(v, erpm=wheel * self.units.erpm_per_rad_s)
 
 
 @dataclass(frozen=True, slots=True)
@@ -211,7 +211,9 @@ class VescCanSimParams(VescCanParams):
     interface: str = param("virtual", choices=("virtual",), doc="always a python-can virtual bus of its own")
     channel: str = param("", doc="virtual channel name; empty: a unique one per driver")
     emulator_timeout_ms: float = param(1000.0, gt=0.0, le=10000.0, doc="the emulated firmware's command time-out")
-    emulator_status_rate_hz: float = param(50.0, ge=0.0, le=1000.0, doc="STATUS broadcast rate, 0 = off")
+    emulator_status_rate_hz: float = param(50.0, ge=0.0, le=1000.0,
+                                           doc="STATUS broadcast rate of the emulated VESC, set up as docs/vesc.md "
+                                               "asks; 0 = off, the firmware's default")
 
 
 class VescCanSimActuator(_EmulatorDrain, VescCanActuator):

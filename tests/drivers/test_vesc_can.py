@@ -32,9 +32,12 @@ def channel() -> str:
     return f"vesc-{uuid.uuid4().hex[:8]}"
 
 
-def serve(channel: str, status_rate_hz: float = 50.0, model: VescModel | None = None) -> Iterator[CanVescEmulator]:
+def serve(channel: str, status_rate_hz: float | None = 50.0,
+          model: VescModel | None = None) -> Iterator[CanVescEmulator]:
+    """The emulator on ``channel``, broadcasting STATUS at ``status_rate_hz`` (None: the emulator's default)."""
     bus = can.Bus(interface="virtual", channel=channel)
-    emu = CanVescEmulator(bus, model or VescModel(), status_rate_hz=status_rate_hz)
+    rate = {} if status_rate_hz is None else {"status_rate_hz": status_rate_hz}
+    emu = CanVescEmulator(bus, model or VescModel(), **rate)
     emu.start()
     try:
         yield emu
@@ -83,7 +86,7 @@ async def test_commands_servo_and_status_feedback(emu: CanVescEmulator, channel:
 
 
 async def test_no_status_broadcast_warns(channel: str, ctx: DriverContext, until: Any) -> None:
-    for _emu in serve(channel, status_rate_hz=0.0):
+    for emu in serve(channel, status_rate_hz=None):  # the emulator's default is the firmware's: no STATUS
         with capture_logs() as logs:
             drv = make(channel, ctx, status_timeout_s=0.2)
             await drv.open()
@@ -94,6 +97,7 @@ async def test_no_status_broadcast_warns(channel: str, ctx: DriverContext, until
         warn = [e for e in logs if e["event"] == "vesc_status_missing"]
         assert len(warn) == 1 and "Status Message" in warn[0]["hint"]
         assert drv.health().counters.get("link_lost", 0) == 0  # no STATUS is not a lost link: PONGs prove it
+        assert emu.status_sent == 0 and emu.pings >= 1
 
 
 async def test_no_pong_and_firmware_mismatch(channel: str, ctx: DriverContext) -> None:

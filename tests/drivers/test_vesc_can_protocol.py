@@ -43,6 +43,14 @@ def test_status_frames_round_trip() -> None:
         cp.decode_status(bytes(4))
 
 
+def test_status_frames_truncate_as_the_firmware_does() -> None:
+    # comm/comm_can.c comm_can_send_status1: (int32_t)rpm, (int16_t)(current * 1e1), (int16_t)(duty * 1e3)
+    _, data = cp.encode_status(1, cp.Status(-12000.9, 12.39, -0.4569))
+    assert cp.decode_status(data) == cp.Status(-12000.0, 12.3, -0.456)
+    _, d5 = cp.encode_status5(1, cp.Status5(7, 12.19))
+    assert cp.decode_status5(d5).v_in_v == 12.1
+
+
 @pytest.mark.parametrize("size", [3, 6, 7, 30, 300])
 def test_buffered_reply_reassembles(size: int) -> None:
     payload = bytes([0]) + bytes(range(1, size)) if size < 256 else bytes([0]) + bytes(i % 251 for i in range(size - 1))

@@ -7,7 +7,7 @@ import math
 import pytest
 
 from drivers.vesc import protocol as p
-from drivers.vesc.emulator import ModelConfig, VescModel, main
+from drivers.vesc.emulator import ModelConfig, VescModel, _build_parser, main
 from hal.clock import VirtualClock
 
 MS = 1_000_000
@@ -21,7 +21,7 @@ def test_first_order_speed() -> None:
     m.handle(p.alive(), clock.now_ns())
     assert m.erpm == pytest.approx(10000 * (1 - math.exp(-1)), rel=1e-6)
     values = p.decode_values(m.handle(p.get_values(), clock.now_ns())[0])
-    assert values.erpm == round(m.erpm) and not values.timed_out
+    assert values.erpm == math.trunc(m.erpm) and values.timed_out is False
 
 
 def test_timeout_releases_the_motor_and_servo_does_not_reset_it() -> None:
@@ -46,6 +46,13 @@ def test_alive_and_motor_commands_reset_the_timeout() -> None:
     assert m.mode == "released" and m.timeouts == 1
 
 
+@pytest.mark.parametrize(("fw", "length"), [((5, 2), 73), ((5, 3), 74), ((6, 5), 74), ((7, 1), 74)])
+def test_get_values_reply_has_the_layout_of_the_configured_firmware(fw: tuple[int, int], length: int) -> None:
+    m = VescModel(ModelConfig(fw=p.FirmwareVersion(*fw, "60")))
+    reply = m.handle(p.get_values(), 0)[0]
+    assert len(reply) == length and (p.decode_values(reply).status is None) == (length == 73)
+
+
 def test_fw_version_reply_and_mute() -> None:
     m = VescModel(ModelConfig(fw=p.FirmwareVersion(5, 3, "410")))
     assert p.decode_fw_version(m.handle(p.fw_version(), 0)[0]).major == 5
@@ -68,3 +75,8 @@ def test_cli_refuses_bad_arguments() -> None:
         main(["--pty", "--fw", "six"])
     with pytest.raises(SystemExit):
         main([])
+
+
+def test_cli_sends_no_can_status_unless_asked() -> None:
+    # bldc applications/appconf_default.h: APPCONF_CAN_STATUS_MSGS_R1 0 (6.00, 7.01), CAN_STATUS_DISABLED (5.x)
+    assert _build_parser().parse_args(["--can", "virtual:x"]).status_rate_hz == 0.0

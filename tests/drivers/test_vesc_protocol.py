@@ -119,8 +119,29 @@ def test_get_values_reply_round_trip_and_layout() -> None:
     assert got == v and got.timed_out
 
 
+def test_get_values_reply_of_firmware_5_00_to_5_02_has_no_status_byte() -> None:
+    # bldc 5.02 commands.c COMM_GET_VALUES ends with avg_vq (mask bit 20); 5.03 added the status byte (bit 21).
+    v = _values(status=None)
+    payload = p.encode_values(v)
+    assert len(payload) == p.VALUES_LEN_NO_STATUS == 73
+    got = p.decode_values(payload)
+    assert got == v and got.erpm == -12345.0 and got.fault_code == 0 and got.timed_out is None
+    assert p.firmware_has_status(5, 3) and p.firmware_has_status(7, 1) and not p.firmware_has_status(5, 2)
+
+
+def test_get_values_reply_ignores_fields_a_later_firmware_appends() -> None:
+    payload = p.encode_values(_values(status=0)) + bytes(8)
+    assert p.decode_values(payload).status == 0
+
+
+def test_get_values_encoding_truncates_as_the_firmware_does() -> None:
+    # util/buffer.c: buffer_append_float32(b, x, scale) is (int32_t)(x * scale): towards zero, not rounded.
+    got = p.decode_values(p.encode_values(_values(erpm=-12345.9, temp_fet_c=31.59, duty=0.1239)))
+    assert (got.erpm, got.temp_fet_c, got.duty) == (-12345.0, 31.5, 0.123)
+
+
 def test_get_values_decode_errors_name_the_problem() -> None:
-    with pytest.raises(ValueError, match="too short"):
+    with pytest.raises(ValueError, match="too short: 11 bytes, need 73 .firmware 5.00-5.02. or 74"):
         p.decode_values(bytes([4]) + bytes(10))
     with pytest.raises(ValueError, match="not a GET_VALUES"):
         p.decode_values(bytes([0]) + bytes(80))

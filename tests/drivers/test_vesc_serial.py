@@ -178,3 +178,73 @@ async def test_silence_while_polling_is_a_lost_link(emu: PtyVescEmulator, ctx: D
         await asyncio.wait_for(drv.connected_event.wait(), 3.0)
     finally:
         await drv.close()
+
+
+async def first_feedback_above(drv: VescSerialActuator, wheel_rad_s: float) -> float:
+    async def take() -> float:
+        async for fb in drv.feedback():
+            if fb.wheel_speed_rad_s > wheel_rad_s:
+                return fb.wheel_speed_rad_s
+        raise AssertionError("feedback ended")
+    return await asyncio.wait_for(take(), 3.0)
+
+
+@pytest.mark.parametrize("fw", [(5, 2), (7, 1)])
+async def test_firmware_5_02_and_7_01_give_wheel_speed(fw: tuple[int, int], tmp_path: Path,
+                                                        ctx: DriverContext) -> None:
+    """5.00-5.02 reply with 73 bytes (no status byte), 7.x with the 74 of 5.03/6.x: both are read."""
+    model = VescModel(ModelConfig(fw=FirmwareVersion(*fw, "60")), t0_ns=ctx.clock.now_ns())
+    model.erpm = 5000.0  # spinning down (released, 1 s coast): the reply carries a wheel speed
+    e = PtyVescEmulator(model, link_path=str(tmp_path / "v"))
+    e.start()
+    drv = make(e, ctx)
+    try:
+        await drv.open()
+        wheel = await first_feedback_above(drv, 1.0)
+        assert wheel == pytest.approx(VescUnits().erpm_to_wheel(model.erpm), rel=0.2)
+        health = drv.health()
+        assert health.state == HealthState.OK and health.counters.get("bad_replies", 0) == 0
+    finally:
+        await drv.close()
+        e.close()
+
+
+async def test_unknown_firmware_is_refused_in_one_line_naming_it(tmp_path: Path, ctx: DriverContext) -> None:
+    e = PtyVescEmulator(VescModel(ModelConfig(fw=FirmwareVersion(8, 0, "60"))), link_path=str(tmp_path / "v"))
+    e.start()
+    try:
+        with pytest.raises(FirmwareMismatchError) as info:
+            await make(e, ctx).open()
+        msg = str(info.value)
+        assert "8.00" in msg and "5, 6, 7" in msg and "\n" not in msg
+    finally:
+        e.close()
+
+
+class ShortValuesModel(VescModel):
+    """Firmware that answers FW_VERSION 6.02 but GET_VALUES in a layout nobody knows (60 bytes)."""
+
+    short = True
+
+    def handle(self, payload: bytes, t_ns: int) -> list[bytes]:
+        replies = super().handle(payload, t_ns)
+        return [r[:60] if self.short and r[:1] == b"\x04" else r for r in replies]
+
+
+async def test_a_get_values_layout_not_understood_is_degraded_not_healthy(tmp_path: Path, ctx: DriverContext,
+                                                                          until: Any) -> None:
+    model = ShortValuesModel()
+    e = PtyVescEmulator(model, link_path=str(tmp_path / "v"))
+    e.start()
+    drv = make(e, ctx)
+    try:
+        await drv.open()
+        await until(lambda: drv.health().state == HealthState.DEGRADED, what="degraded")
+        detail = drv.health().detail
+        assert "60 bytes" in detail and "6.02" in detail and "no wheel-speed feedback" in detail
+        assert drv.health().counters["bad_replies"] >= 1
+        model.short = False
+        await until(lambda: drv.health().state == HealthState.OK, what="ok again")
+    finally:
+        await drv.close()
+        e.close()
