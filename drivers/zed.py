@@ -5,8 +5,15 @@ Contract (:class:`hal.roles.PoseSource`):
 - Construction does no I/O and does not import the SDK. ``await open()`` imports ``pyzed.sl`` (a missing SDK is a
   :class:`hal.errors.DeviceOpenError` saying how to install it), asks for host-monotonic time stamps
   (``sl.set_timestamp_clock(MONOTONIC_CLOCK)``, where the SDK has it), opens the camera at VGA / ``fps`` in
-  RIGHT_HANDED_Z_UP (X right, Y forward, Z up) and METER, enables positional tracking, starts the reader thread and
+  RIGHT_HANDED_Z_UP (X right, Y forward, Z up) and METER with ``depth_mode`` (:func:`resolve_depth_mode`), enables
+  positional tracking with spatial memory as ``area_memory`` says (off by default), starts the reader thread and
   waits up to ``open_timeout_s`` for the first grabbed frame. The blocking SDK calls run in the loop's executor.
+- Vendor defaults not kept (stereolabs/zed-python-api src/pyzed/sl.pyx, 5.4): ``InitParameters`` defaults to
+  ``depth_mode=DEPTH_MODE.NEURAL`` (an AI model that may not keep 100 Hz on a Jetson) and
+  ``PositionalTrackingParameters`` to ``_enable_memory=True`` (spatial memory: the SDK may relocalise and make the
+  pose jump a lap later). Tracking needs no depth with ``POSITIONAL_TRACKING_MODE.GEN_3`` ("Can be used even if
+  depth_mode is set to DEPTH_MODE::NONE", SDK 5.1+; the default mode from 5.2, GEN_1 "Requires depth computation"
+  before).
 - A reader thread calls the blocking ``grab()`` and ``get_position(pose, WORLD)`` and hands each pose to the event
   loop with ``loop.call_soon_threadsafe``; the loop side maps the time stamp and puts a :class:`hal.samples.PoseSample`
   into a bounded queue (the oldest is dropped and counted when the consumer falls behind). Fields: ``x_m, y_m, z_m``
@@ -44,6 +51,9 @@ from hal.roles import Health, HealthState
 from hal.samples import PoseSample
 from hal.units import NS_PER_S
 
+DEPTH_MODES = ("none", "performance", "quality", "ultra", "neural_light", "neural", "neural_plus")
+"""The ZED SDK's DEPTH_MODE members a config may name (lower case; CUSTOM needs depth ingestion, not offered)."""
+
 SDK_HINT = ("install the ZED SDK (it needs CUDA; on a Jetson the JetPack build), then its Python API with "
             "`python3 /usr/local/zed/get_python_api.py` into this interpreter; the PyPI package named pyzed is "
             "unrelated")
@@ -61,6 +71,36 @@ class ZedParams:
     close_timeout_s: float = param(2.0, gt=0.0, le=60.0, doc="wait for the reader thread to stop")
     queue_len: int = param(64, ge=1, le=10000, doc="poses kept for a slow consumer (the oldest go first)")
     min_var_xy_m2: float = param(1e-6, gt=0.0, le=1.0, doc="floor under the SDK's reported position variance")
+    depth_mode: str = param("auto", choices=("auto", *DEPTH_MODES),
+                            doc="SDK depth mode (the SDK's default is neural); auto: none where tracking runs "
+                                "without depth (GEN_3, ZED SDK 5.1+), else performance, the cheapest")
+    area_memory: bool = param(False, doc="SDK spatial memory (enable_area_memory, on in the SDK): it can "
+                                         "relocalise and make the pose jump; leave off on a track")
+
+
+def _sdk_version(text: str) -> tuple[int, int]:
+    """``"5.1.2"`` -> ``(5, 1)``; ``(0, 0)`` when it does not parse (treated as old)."""
+    try:
+        major, minor = text.split(".")[:2]
+        return int(major), int(minor)
+    except ValueError:
+        return 0, 0
+
+
+def resolve_depth_mode(requested: str, sdk_version: str, has_gen3: bool) -> tuple[str, bool]:
+    """``(DEPTH_MODE member name, set tracking mode GEN_3)`` for the configured ``depth_mode`` on this SDK.
+
+    Tracking without depth needs GEN_3 on SDK 5.1+: ``auto`` picks NONE there (and asks for GEN_3, which 5.1 does
+    not default to), PERFORMANCE elsewhere. An explicit ``none`` where GEN_3 cannot run raises DeviceOpenError saying
+    what to set instead; any other explicit mode is passed through with the SDK's tracking mode.
+    """
+    depth_free = has_gen3 and _sdk_version(sdk_version) >= (5, 1)
+    if requested == "auto":
+        return ("NONE", True) if depth_free else ("PERFORMANCE", False)
+    if requested == "none" and not depth_free:
+        raise DeviceOpenError(f"ZED: depth_mode = none needs positional tracking GEN_3 (ZED SDK 5.1+), this SDK is "
+                              f"{sdk_version or 'unknown'}: set depth_mode = \"performance\" or update the SDK")
+    return requested.upper(), requested == "none"
 
 
 class DeviceClockMapper:
@@ -148,15 +188,24 @@ class ZedPoseSource:
         init.camera_fps = p.fps
         init.coordinate_system = sl.COORDINATE_SYSTEM.RIGHT_HANDED_Z_UP
         init.coordinate_units = sl.UNIT.METER  # the defaults are MILLIMETER and IMAGE: always set both
+        sdk = str(sl.Camera.get_sdk_version()) if hasattr(sl.Camera, "get_sdk_version") else ""
+        gen3 = getattr(getattr(sl, "POSITIONAL_TRACKING_MODE", None), "GEN_3", None)
+        depth, want_gen3 = resolve_depth_mode(p.depth_mode, sdk, gen3 is not None)
+        init.depth_mode = getattr(sl.DEPTH_MODE, depth)
+        tracking = sl.PositionalTrackingParameters()
+        tracking.enable_area_memory = p.area_memory
+        if want_gen3:
+            tracking.mode = gen3
         cam = sl.Camera()
         err = await loop.run_in_executor(None, cam.open, init)
         if err != sl.ERROR_CODE.SUCCESS:
             raise DeviceOpenError(f"ZED: camera open failed: {err} (is it on a USB 3 port, powered, and not in use "
                                   "by another program?)")
-        err = await loop.run_in_executor(None, cam.enable_positional_tracking, sl.PositionalTrackingParameters())
+        err = await loop.run_in_executor(None, cam.enable_positional_tracking, tracking)
         if err != sl.ERROR_CODE.SUCCESS:
             await loop.run_in_executor(None, cam.close)
-            raise DeviceOpenError(f"ZED: enable_positional_tracking failed: {err}")
+            raise DeviceOpenError(f"ZED: enable_positional_tracking failed: {err} (depth_mode {depth}, tracking mode "
+                                  f"{getattr(tracking, 'mode', '?')}, SDK {sdk or 'unknown'})")
         self._cam = cam
         self._mapper = DeviceClockMapper(p.clock_mapping)
         self._feed.reset()
@@ -174,7 +223,9 @@ class ZedPoseSource:
             await self._shutdown()
             self._state, self._detail = HealthState.CLOSED, "open failed"
             raise DeviceOpenError(f"ZED: {why}") from None
-        self._log.info("zed_open", fps=p.fps, monotonic_stamps_requested=monotonic, clock_mapping=self._mapper.mode)
+        self._log.info("zed_open", fps=p.fps, sdk=sdk, depth_mode=depth,
+                       tracking_mode=str(getattr(tracking, "mode", "")), area_memory=p.area_memory, monotonic_stamps_requested=monotonic,
+                       clock_mapping=self._mapper.mode)
 
     async def close(self) -> None:
         if self._state is HealthState.CLOSED:

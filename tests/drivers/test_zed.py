@@ -13,7 +13,7 @@ from typing import Any
 
 import pytest
 
-from drivers.zed import DeviceClockMapper, ZedPoseSource, yaw_from_quaternion
+from drivers.zed import DeviceClockMapper, ZedPoseSource, resolve_depth_mode, yaw_from_quaternion
 from hal.clock import MonotonicClock
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError
@@ -84,7 +84,63 @@ def test_clock_mapper_identity_offset_and_switch():
         DeviceClockMapper("gps")
 
 
+def test_depth_mode_auto_is_none_where_tracking_needs_no_depth():
+    assert resolve_depth_mode("auto", "5.4.0", has_gen3=True) == ("NONE", True)
+    assert resolve_depth_mode("auto", "5.1.2", has_gen3=True) == ("NONE", True)  # GEN_3 asked for: 5.1 has GEN_1
+    assert resolve_depth_mode("auto", "5.0.7", has_gen3=True) == ("PERFORMANCE", False)
+    assert resolve_depth_mode("auto", "4.1.4", has_gen3=False) == ("PERFORMANCE", False)
+    assert resolve_depth_mode("neural", "5.4.0", has_gen3=True) == ("NEURAL", False)
+    assert resolve_depth_mode("none", "5.4.0", has_gen3=True) == ("NONE", True)
+    with pytest.raises(DeviceOpenError, match=r"needs positional tracking GEN_3 .*5\.0\.7.*performance"):
+        resolve_depth_mode("none", "5.0.7", has_gen3=True)
+
+
+def test_fake_pyzed_has_the_real_defaults_and_names(sl: Any):
+    """What stereolabs/zed-python-api src/pyzed/sl.pyx (5.4) has, so a driver passing here does not pass by accident."""
+    init = sl.InitParameters()
+    assert (init.camera_resolution, init.camera_fps, init.depth_mode) == (sl.RESOLUTION.AUTO, 0, sl.DEPTH_MODE.NEURAL)
+    assert (init.coordinate_system, init.coordinate_units) == (sl.COORDINATE_SYSTEM.IMAGE, sl.UNIT.MILLIMETER)
+    tracking = sl.PositionalTrackingParameters()
+    assert tracking.enable_area_memory and tracking.mode is sl.POSITIONAL_TRACKING_MODE.GEN_3
+    assert [c.name for c in sl.TIMESTAMP_CLOCK][:3] == ["SYSTEM_CLOCK", "MONOTONIC_CLOCK", "MONOTONIC_RAW_CLOCK"]
+    assert {"IMAGE", "CURRENT"} <= {t.name for t in sl.TIME_REFERENCE}
+    assert "UNAVAILABLE" in sl.POSITIONAL_TRACKING_STATE.__members__
+
+
 # ------------------------------------------------------------------------------------------------ driver on the fake
+
+@pytest.mark.asyncio
+@pytest.mark.parametrize(("sdk", "depth", "mode"), [("5.4.0", "NONE", "GEN_3"), ("5.1.2", "NONE", "GEN_3"),
+                                                    ("5.0.7", "PERFORMANCE", "GEN_1")])
+async def test_opens_with_car_safe_depth_and_no_spatial_memory(sl: Any, sdk: str, depth: str, mode: str):
+    sl.set_script(sl.Script(frames=sl.circle(20), sdk_version=sdk))
+    drv = make()
+    await drv.open()
+    try:
+        cam = sl.LAST_CAMERA
+        assert cam.init.depth_mode is getattr(sl.DEPTH_MODE, depth) and cam.tracking
+        assert cam.tracking_params.mode is getattr(sl.POSITIONAL_TRACKING_MODE, mode)
+        assert cam.tracking_params.enable_area_memory is False
+        got, _ = await collect(drv, 5)
+        assert len(got) == 5
+    finally:
+        await drv.close()
+
+
+@pytest.mark.asyncio
+async def test_depth_mode_and_area_memory_are_options(sl: Any):
+    sl.set_script(sl.Script(frames=sl.circle(20)))
+    drv = make(depth_mode="neural_light", area_memory=True)
+    await drv.open()
+    try:
+        cam = sl.LAST_CAMERA
+        assert cam.init.depth_mode is sl.DEPTH_MODE.NEURAL_LIGHT and cam.tracking_params.enable_area_memory
+    finally:
+        await drv.close()
+    sl.set_script(sl.Script(frames=sl.circle(20), sdk_version="5.0.7"))
+    with pytest.raises(DeviceOpenError, match="depth_mode = none needs"):
+        await make(depth_mode="none").open()
+
 
 @pytest.mark.asyncio
 async def test_missing_sdk_is_an_open_error_that_says_how_to_install(monkeypatch: pytest.MonkeyPatch):
@@ -126,8 +182,9 @@ async def test_plays_the_trajectory_with_monotonic_stamps_then_lost_after_n_fail
 
 
 @pytest.mark.asyncio
-async def test_tracking_loss_is_flagged_and_degrades_health(sl: Any):
-    searching = sl.POSITIONAL_TRACKING_STATE.SEARCHING
+@pytest.mark.parametrize("state_name", ["SEARCHING", "UNAVAILABLE"])
+async def test_tracking_loss_is_flagged_and_degrades_health(sl: Any, state_name: str):
+    searching = getattr(sl.POSITIONAL_TRACKING_STATE, state_name)  # UNAVAILABLE: SDK 4.1+, no pose this frame
     frames = sl.circle(5) + [sl.Frame(x=9.0, state=searching)] * 5 + sl.circle(3)
     sl.set_script(sl.Script(frames=frames + [sl.Frame()] * 200))
     drv = make()
@@ -135,7 +192,7 @@ async def test_tracking_loss_is_flagged_and_degrades_health(sl: Any):
     try:
         got, _ = await collect(drv, 8)
         assert [s.tracking_ok for s in got] == [True] * 5 + [False] * 3
-        assert drv.health().state is HealthState.DEGRADED and "SEARCHING" in drv.health().detail
+        assert drv.health().state is HealthState.DEGRADED and state_name in drv.health().detail
         got, _ = await collect(drv, 5)
         assert got[-1].tracking_ok and drv.health().state is HealthState.OK
         assert drv.health().counters["tracking_not_ok"] == 5

@@ -1,18 +1,29 @@
 """A fake ``pyzed.sl`` with the part of the ZED SDK Python API the ZED driver uses, playing back a script.
 
-Names and call shapes follow the documented API (stereolabs/zed-python-api; docs/drivers.md): ``Camera``
-(``open``, ``enable_positional_tracking``, ``grab``, ``get_position``, ``disable_positional_tracking``, ``close``),
-``InitParameters``, ``RuntimeParameters``, ``PositionalTrackingParameters``, ``Pose`` (``get_translation().get()``,
-``get_orientation().get()`` as [x, y, z, w], ``get_euler_angles(radian=True)``, ``timestamp.get_nanoseconds()``,
-``pose_confidence``, ``pose_covariance``), the enums ``RESOLUTION``, ``COORDINATE_SYSTEM``, ``UNIT``, ``ERROR_CODE``,
-``POSITIONAL_TRACKING_STATE``, ``REFERENCE_FRAME``, ``TIMESTAMP_CLOCK`` and ``set_timestamp_clock``.
+Names, enum members, defaults and call shapes follow stereolabs/zed-python-api ``src/pyzed/sl.pyx`` (5.4, commit
+0b750e3): ``Camera`` (``open``, ``enable_positional_tracking``, ``grab``, ``get_position``, ``get_timestamp``,
+``disable_positional_tracking``, ``close``, static ``get_sdk_version``), ``InitParameters`` (defaults of its
+``__cinit__``: ``camera_resolution=RESOLUTION.AUTO, camera_fps=0, depth_mode=DEPTH_MODE.NEURAL,
+coordinate_units=UNIT.MILLIMETER, coordinate_system=COORDINATE_SYSTEM.IMAGE``), ``RuntimeParameters``,
+``PositionalTrackingParameters`` (``_enable_memory=True``, ``_enable_imu_fusion=True``, ``_mode=GEN_3`` from SDK
+5.2, ``GEN_1`` before), ``Pose`` (``get_translation().get()``, ``get_orientation().get()`` as [x, y, z, w],
+``get_euler_angles(radian=True)``, ``timestamp.get_nanoseconds()``, ``pose_confidence``, ``pose_covariance``), the
+enums ``RESOLUTION``, ``DEPTH_MODE``, ``COORDINATE_SYSTEM``, ``UNIT``, ``ERROR_CODE``, ``POSITIONAL_TRACKING_STATE``
+(with ``UNAVAILABLE``), ``POSITIONAL_TRACKING_MODE``, ``REFERENCE_FRAME``, ``TIME_REFERENCE`` (IMAGE, CURRENT), and
+``TIMESTAMP_CLOCK`` (SYSTEM_CLOCK, MONOTONIC_CLOCK, MONOTONIC_RAW_CLOCK; SDK 5.3+) with ``set_timestamp_clock`` /
+``get_timestamp_clock``.
 
-Test control (not part of the real API): :func:`set_script` installs a :class:`Script`; each ``grab`` plays its
-next :class:`Frame` (pose in the requested units and axes must be RIGHT_HANDED_Z_UP/METER, else ``open`` refuses,
-so a driver that forgets them fails), paced at ``1 / camera_fps`` in real time as the camera is (grab blocks).
-Time stamps are the host monotonic clock when ``set_timestamp_clock(MONOTONIC_CLOCK)`` was called before ``open``,
-else the wall clock (epoch ns, the SDK's default), so both mapping paths of a driver can be tested. After the last
-frame ``grab`` returns ``script.after_end`` for ever. :data:`LAST_CAMERA` is the most recent camera, for asserts.
+As the SDK documents for ``POSITIONAL_TRACKING_MODE``, GEN_1 "Requires depth computation" and GEN_3 "Can be used
+even if depth_mode is set to DEPTH_MODE::NONE" (SDK 5.1+): ``enable_positional_tracking`` refuses
+(``INVALID_FUNCTION_PARAMETERS``) depth ``NONE`` with GEN_1, or on a scripted SDK older than 5.1.
+
+Test control (not part of the real API): :func:`set_script` installs a :class:`Script` (its ``sdk_version`` is what
+``get_sdk_version`` reports, and sets the tracking mode default); each ``grab`` plays its next :class:`Frame` (pose
+in the requested units and axes must be RIGHT_HANDED_Z_UP/METER, else ``open`` refuses, so a driver that forgets
+them fails), paced at ``1 / camera_fps`` in real time as the camera is (grab blocks). Time stamps are the host
+monotonic clock when ``set_timestamp_clock(MONOTONIC_CLOCK)`` was called before ``open``, else the wall clock (epoch
+ns, the SDK's default), so both mapping paths of a driver can be tested. After the last frame ``grab`` returns
+``script.after_end`` for ever. :data:`LAST_CAMERA` is the most recent camera, for asserts.
 """
 
 from __future__ import annotations
@@ -37,10 +48,31 @@ class ERROR_CODE(enum.Enum):
 
 
 class RESOLUTION(enum.Enum):
-    HD2K = 0
-    HD1080 = 1
-    HD720 = 2
-    VGA = 3
+    HD4K = 0
+    QHDPLUS = 1
+    HD2K = 2
+    HD1080 = 3
+    HD1200 = 4
+    HD1536 = 5
+    HD720 = 6
+    SVGA = 7
+    VGA = 8
+    XVGA = 9
+    TXGA = 10
+    AUTO = 11
+    LAST = 12
+
+
+class DEPTH_MODE(enum.Enum):
+    NONE = 0
+    PERFORMANCE = 1
+    QUALITY = 2
+    ULTRA = 3
+    NEURAL_LIGHT = 4
+    NEURAL = 5
+    NEURAL_PLUS = 6
+    CUSTOM = 7
+    LAST = 8
 
 
 class COORDINATE_SYSTEM(enum.Enum):
@@ -66,6 +98,14 @@ class POSITIONAL_TRACKING_STATE(enum.Enum):
     OFF = 2
     FPS_TOO_LOW = 3
     SEARCHING_FLOOR_PLANE = 4
+    UNAVAILABLE = 5
+    LAST = 6
+
+
+class POSITIONAL_TRACKING_MODE(enum.Enum):
+    GEN_1 = 0
+    GEN_2 = 1
+    GEN_3 = 2
 
 
 class REFERENCE_FRAME(enum.Enum):
@@ -73,21 +113,35 @@ class REFERENCE_FRAME(enum.Enum):
     CAMERA = 1
 
 
+class TIME_REFERENCE(enum.Enum):
+    IMAGE = 0
+    CURRENT = 1
+    LAST = 2
+
+
 class TIMESTAMP_CLOCK(enum.Enum):
-    REAL_TIME_CLOCK = 0
+    SYSTEM_CLOCK = 0
     MONOTONIC_CLOCK = 1
+    MONOTONIC_RAW_CLOCK = 2
+    LAST = 3
 
 
-_clock = TIMESTAMP_CLOCK.REAL_TIME_CLOCK
+_clock = TIMESTAMP_CLOCK.SYSTEM_CLOCK
 
 
 def set_timestamp_clock(clock: TIMESTAMP_CLOCK) -> None:
     global _clock
+    if not isinstance(clock, TIMESTAMP_CLOCK):
+        raise TypeError(f"Expected TIMESTAMP_CLOCK enum, got {type(clock)}")
     _clock = clock
 
 
+def get_timestamp_clock() -> TIMESTAMP_CLOCK:
+    return _clock
+
+
 def _now_ns() -> int:
-    return time.monotonic_ns() if _clock is TIMESTAMP_CLOCK.MONOTONIC_CLOCK else time.time_ns()
+    return time.time_ns() if _clock is TIMESTAMP_CLOCK.SYSTEM_CLOCK else time.monotonic_ns()
 
 
 # ---------------------------------------------------------------------------------------------------- script
@@ -112,6 +166,7 @@ class Script:
     tracking_error: ERROR_CODE = ERROR_CODE.SUCCESS
     after_end: ERROR_CODE = ERROR_CODE.END_OF_SVOFILE_REACHED
     latency_ns: int = 0  # how old a pose's time stamp is when grab returns
+    sdk_version: str = "5.4.0"
 
 
 _script = Script()
@@ -121,7 +176,7 @@ LAST_CAMERA: Camera | None = None
 def set_script(script: Script) -> None:
     global _script, _clock
     _script = script
-    _clock = TIMESTAMP_CLOCK.REAL_TIME_CLOCK
+    _clock = TIMESTAMP_CLOCK.SYSTEM_CLOCK
 
 
 def circle(n: int, radius_m: float = 1.0, omega_rad_s: float = 2.0, fps: float = 100.0, **kw: object) -> list[Frame]:
@@ -135,10 +190,20 @@ def circle(n: int, radius_m: float = 1.0, omega_rad_s: float = 2.0, fps: float =
 
 # ---------------------------------------------------------------------------------------------------- API
 
+def _sdk_at_least(major: int, minor: int) -> bool:
+    got = tuple(int(p) for p in _script.sdk_version.split(".")[:2])
+    return got >= (major, minor)
+
+
+def _default_tracking_mode() -> POSITIONAL_TRACKING_MODE:
+    return POSITIONAL_TRACKING_MODE.GEN_3 if _sdk_at_least(5, 2) else POSITIONAL_TRACKING_MODE.GEN_1
+
+
 @dataclass
 class InitParameters:
-    camera_resolution: RESOLUTION = RESOLUTION.HD720
+    camera_resolution: RESOLUTION = RESOLUTION.AUTO
     camera_fps: int = 0
+    depth_mode: DEPTH_MODE = DEPTH_MODE.NEURAL
     coordinate_system: COORDINATE_SYSTEM = COORDINATE_SYSTEM.IMAGE
     coordinate_units: UNIT = UNIT.MILLIMETER
     sdk_verbose: int = 1
@@ -153,6 +218,9 @@ class RuntimeParameters:
 class PositionalTrackingParameters:
     enable_area_memory: bool = True
     enable_imu_fusion: bool = True
+    enable_pose_smoothing: bool = False
+    set_floor_as_origin: bool = False
+    mode: POSITIONAL_TRACKING_MODE = field(default_factory=_default_tracking_mode)
 
 
 class Timestamp:
@@ -203,6 +271,7 @@ class Camera:
         self.closed_calls = 0
         self.grabs = 0
         self.init: InitParameters | None = None
+        self.tracking_params: PositionalTrackingParameters | None = None
         self._k = 0
         self._next_ns = 0
         self._period_ns = 10_000_000
@@ -229,6 +298,12 @@ class Camera:
             return ERROR_CODE.CAMERA_NOT_INITIALIZED
         if _script.tracking_error is not ERROR_CODE.SUCCESS:
             return _script.tracking_error
+        params = params or PositionalTrackingParameters()
+        self.tracking_params = params
+        assert self.init is not None
+        if self.init.depth_mode is DEPTH_MODE.NONE and (
+                params.mode is not POSITIONAL_TRACKING_MODE.GEN_3 or not _sdk_at_least(5, 1)):
+            return ERROR_CODE.INVALID_FUNCTION_PARAMETERS  # GEN_1 "Requires depth computation"
         self.tracking = True
         return ERROR_CODE.SUCCESS
 
@@ -267,6 +342,14 @@ class Camera:
         pose.pose_confidence = 100 if f.state is POSITIONAL_TRACKING_STATE.OK else 0
         pose.valid = f.state is POSITIONAL_TRACKING_STATE.OK
         return f.state
+
+    def get_timestamp(self, time_reference: TIME_REFERENCE) -> Timestamp:
+        """IMAGE: the last grabbed image's stamp; CURRENT: now, on the selected clock."""
+        return Timestamp(self._stamp_ns if time_reference is TIME_REFERENCE.IMAGE else _now_ns())
+
+    @staticmethod
+    def get_sdk_version() -> str:
+        return _script.sdk_version
 
     def close(self) -> None:
         self.closed_calls += 1
