@@ -31,6 +31,15 @@ COUNTERS = ("frames", "skipped_no_color", "skipped_no_depth", "skipped_bad_forma
             "dropped", "timeouts", "wait_errors", "clock_resets")
 
 
+def domain_name(frame: Any) -> str:
+    """``frame.get_frame_timestamp_domain()`` as its bare name (``system_time``); ``unknown`` when not reported."""
+    getter = getattr(frame, "get_frame_timestamp_domain", None)
+    if getter is None:
+        return "unknown"
+    domain = getter()
+    return str(getattr(domain, "name", domain)).split(".")[-1]
+
+
 @dataclass(frozen=True, slots=True)
 class StreamIntrinsics:
     """A stream's intrinsics as librealsense reports them (pixels; ``model`` the distortion name)."""
@@ -70,6 +79,7 @@ class FramesetConverter:
         self.last_t_ns: int | None = None
         self.last_number: int | None = None
         self.last_problem = ""
+        self.timestamp_domain: str | None = None  # of the first colour frame: hardware_clock, global_time, system_time
 
     def _skip(self, reason: str, detail: str) -> None:
         self.counters[reason] += 1
@@ -86,6 +96,8 @@ class FramesetConverter:
         color, depth = fs.get_color_frame(), fs.get_depth_frame()
         if color:
             self._count_gap(int(color.get_frame_number()))
+            if self.timestamp_domain is None:
+                self.timestamp_domain = domain_name(color)
         if not color or not depth:
             if not color:
                 self._skip("skipped_no_color", "frameset without a colour frame")

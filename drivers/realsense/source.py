@@ -20,7 +20,15 @@ Time-outs: a wait that returns nothing within ``wait_timeout_ms`` (``first_frame
 pair: the camera's auto-exposure settles first) counts ``timeouts``; ``max_consecutive_timeouts`` in a row, or
 ``max_consecutive_skipped`` framesets in a row without a usable pair, raise :class:`hal.errors.DeviceLostError`.
 Timestamps: see :mod:`drivers.realsense.timebase` (``t_ns`` = camera time mapped onto the host clock, minus
-``latency_ms``).
+``latency_ms``). The first colour frame's ``get_frame_timestamp_domain()`` is logged once per open
+(``timestamp_domain``); ``system_time`` (librealsense could not read the frame metadata, so the stamp is the USB
+arrival time with its jitter: doc/rs400_support.md "you will receive a system-time instead of an optical
+timestamp") is a warning naming the fix.
+
+Vendor default not kept: the colour sensor's ``auto_exposure_priority`` (librealsense src/platform/uvc-option.cpp:
+"Restrict Auto-Exposure to enforce constant FPS rate. Turn ON to remove the restrictions (may result in FPS drop)")
+is on in the camera, so in dim light colour falls to ~30 fps. ``open()`` sets it to the ``auto_exposure_priority``
+option (off by default) on every sensor that has it (pyrealsense2 or an injected ``device``; the shim has none).
 """
 
 from __future__ import annotations
@@ -65,6 +73,16 @@ class RealsenseParams:
     clock_reset_ms: float = param(500.0, gt=0.0, le=60_000.0, doc="a camera time step this big is a clock reset")
     replay_realtime: bool = param(True, doc="files/video sources: one frame per period (False: as fast as read)")
     sim_noise: bool = param(True, doc="sim source: image noise, depth noise and holes like hal.mock.rgbd's")
+    auto_exposure_priority: bool = param(False, doc="colour auto-exposure may lower the frame rate (on in the "
+                                                    "camera: ~30 fps in dim light); off keeps fps")
+
+
+SYSTEM_TIME_FIX = {
+    "pyrealsense2": "librealsense reads no frame metadata: patch the uvcvideo module (librealsense "
+                    "scripts/patch-realsense-ubuntu-L4T.sh on a Jetson, doc/installation_jetson.md) or use a "
+                    "librealsense built with -DFORCE_RSUSB_BACKEND=ON",
+    "shim": "the OpenCV shim stamps arrival times: install pyrealsense2 (with frame metadata) for camera stamps",
+}
 
 
 _TIMEOUT = object()
@@ -75,16 +93,18 @@ class RealsenseRgbdSource:
 
     ``frame_source``/``depth_scale_m``: read from this already-started object (anything with
     ``try_wait_for_frames(timeout_ms)`` and ``poll_for_frames()``, such as an ``rs.syncer``) instead of opening a
-    pipeline; ``close()`` leaves it to its owner.
+    pipeline; ``close()`` leaves it to its owner. ``device``: the device behind it (an ``rs.software_device``), whose
+    sensors get ``auto_exposure_priority``.
     """
 
     Params = RealsenseParams
     name = "d435i"
 
     def __init__(self, params: RealsenseParams, ctx: DriverContext, *, frame_source: Any = None,
-                 depth_scale_m: float | None = None) -> None:
+                 depth_scale_m: float | None = None, device: Any = None) -> None:
         self.params, self.ctx = params, ctx
-        self._injected, self._injected_scale = frame_source, depth_scale_m
+        self._injected, self._injected_scale, self._injected_device = frame_source, depth_scale_m, device
+        self._domain_logged = False
         self.counters: dict[str, int] = {}
         self.backend = ""
         self._src: Any = None
@@ -119,8 +139,10 @@ class RealsenseRgbdSource:
             return
         p, clock = self.params, self.ctx.clock
         scale: float | None
+        device: Any = None
         if self._injected is not None:
             self._src, scale, self.backend, why = self._injected, self._injected_scale, "injected", ""
+            device = self._injected_device
         else:
             rs, rs_ctx, self.backend, why = self._choose_backend()
             cfg = rs.config()
@@ -134,7 +156,8 @@ class RealsenseRgbdSource:
                     profile = pipe.start(cfg)
                 else:  # librealsense takes ~1 s to start the streams
                     profile = await asyncio.to_thread(pipe.start, cfg)
-                scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
+                device = profile.get_device()
+                scale = float(device.first_depth_sensor().get_depth_scale())
             except RuntimeError as exc:
                 raise DeviceOpenError(f"{self.name} ({self.backend}): cannot stream {p.width}x{p.height} bgr8 + z16 "
                                       f"at {p.fps} fps: {exc}") from exc
@@ -148,9 +171,34 @@ class RealsenseRgbdSource:
             round(p.latency_ms * NS_PER_MS), self.counters, scale)
         self._timeouts_in_row = self._skipped_in_row = 0
         self._closing = False
+        self._domain_logged = False
         self._state, self._detail = HealthState.OK, self.backend
+        priority = self._set_auto_exposure_priority(device)
         self._log.info("device_opened", backend=self.backend, fallback_reason=why or None, width=p.width,
-                       height=p.height, fps=p.fps, depth_scale_m=scale)
+                       height=p.height, fps=p.fps, depth_scale_m=scale, auto_exposure_priority=priority)
+
+    def _set_auto_exposure_priority(self, device: Any) -> str:
+        """Write ``auto_exposure_priority`` to every sensor of ``device`` that has the option; what was done, in words
+        for the open log. A sensor that refuses is a warning, not an open error (the stream still works)."""
+        sensors = getattr(device, "query_sensors", None)
+        if sensors is None:
+            return "not applicable (no librealsense device)"
+        import pyrealsense2 as rs  # a device with sensors comes from the real library
+
+        option, value = rs.option.auto_exposure_priority, 1.0 if self.params.auto_exposure_priority else 0.0
+        done = []
+        for sensor in sensors():
+            if not sensor.supports(option):
+                continue
+            name = sensor.get_info(rs.camera_info.name) if sensor.supports(rs.camera_info.name) else "sensor"
+            try:
+                sensor.set_option(option, value)
+            except RuntimeError as exc:
+                self._log.warning("realsense_option_failed", option="auto_exposure_priority", sensor=name,
+                                  value=value, error=str(exc))
+                continue
+            done.append(f"{name}={value:g}")
+        return ", ".join(done) or "no sensor has it"
 
     def _choose_backend(self) -> tuple[Any, Any, str, str]:
         """(rs module, rs.context, backend name, why the real library was not used) or DeviceOpenError."""
@@ -264,6 +312,8 @@ class RealsenseRgbdSource:
                 self._lost_check_timeout(timeout_ms)
                 continue
             self._timeouts_in_row = 0
+            if not self._domain_logged and self._conv.timestamp_domain is not None:
+                self._log_timestamp_domain(self._conv.timestamp_domain)
             if got is None:
                 self._skipped_in_row += 1
                 if self._skipped_in_row >= p.max_consecutive_skipped:
@@ -272,6 +322,20 @@ class RealsenseRgbdSource:
                 continue
             self._skipped_in_row = 0
             yield got
+
+    @property
+    def timestamp_domain(self) -> str | None:
+        """The colour stream's timestamp domain (``hardware_clock``, ``global_time``, ``system_time``), once known."""
+        return self._conv.timestamp_domain if self._conv else None
+
+    def _log_timestamp_domain(self, domain: str) -> None:
+        """Once per open: the domain, and a warning with the fix when the stamps are host arrival times."""
+        self._domain_logged = True
+        self._log.info("timestamp_domain", backend=self.backend, domain=domain)
+        if domain == "system_time":
+            fix = SYSTEM_TIME_FIX["shim" if self.backend.startswith("shim") else "pyrealsense2"]
+            self._log.warning("realsense_system_time_stamps", backend=self.backend,
+                              effect="frame stamps are USB arrival times: their jitter goes into t_ns", fix=fix)
 
     def _lost_check_timeout(self, timeout_ms: int) -> None:
         self.counters["timeouts"] += 1

@@ -11,6 +11,7 @@ from typing import Any
 import cv2
 import numpy as np
 import pytest
+from structlog.testing import capture_logs
 
 from drivers.realsense import shim
 from drivers.realsense.source import RealsenseParams, RealsenseRgbdSource
@@ -107,6 +108,9 @@ class SoftwareD435:
         self.color_profile = rs.video_stream_profile(
             self.color_sensor.add_video_stream(stream(rs.stream.color, 1, 3, rs.format.bgr8)))
         self.depth_sensor.add_read_only_option(rs.option.depth_units, 0.001)
+        # The D435i's RGB camera has the option (src/ds/d400/d400-color.cpp registers it), on by default.
+        self.color_sensor.add_option(rs.option.auto_exposure_priority, rs.option_range(0, 1, 1, 1), True)
+        self.domain = rs.timestamp_domain.global_time
         self.dev.create_matcher(rs.matchers.default)
         self.syncer = rs.syncer(100)  # big queue: the test pushes everything before the driver reads
         self.depth_sensor.open(self.depth_profile)
@@ -122,12 +126,12 @@ class SoftwareD435:
         if with_depth:
             f = rs.software_video_frame()
             f.pixels, f.stride, f.bpp = depth_of(n), W * 2, 2
-            f.timestamp, f.domain, f.frame_number = t_ms, rs.timestamp_domain.global_time, n
+            f.timestamp, f.domain, f.frame_number = t_ms, self.domain, n
             f.profile, f.depth_units = self.depth_profile, 0.001
             self.depth_sensor.on_video_frame(f)
         g = rs.software_video_frame()
         g.pixels, g.stride, g.bpp = color_of(n), W * 3, 3
-        g.timestamp, g.domain, g.frame_number = t_ms, rs.timestamp_domain.global_time, n
+        g.timestamp, g.domain, g.frame_number = t_ms, self.domain, n
         g.profile = self.color_profile
         self.color_sensor.on_video_frame(g)
 
@@ -162,6 +166,47 @@ def test_scenario_on_real_pyrealsense2(rs: Any) -> None:
         sw.close()
 
 
+def open_software_d435(rs: Any, sw: SoftwareD435, **params: Any) -> tuple[list[Any], list[dict[str, Any]]]:
+    """Push the scenario, read it through the driver (device injected); the frames and the driver's log events."""
+    for n in range(1, N + 1):
+        sw.push(n, with_depth=n != 4)
+    drv = RealsenseRgbdSource(RealsenseParams(**TIMEOUT_PARAMS, **params), DriverContext(clock=MonotonicClock()),
+                              frame_source=sw.syncer, depth_scale_m=0.001, device=sw.dev)
+    with capture_logs() as logs:
+        out, _lost, _health = run(collect(drv), MonotonicClock())
+    return out, logs
+
+
+@pytest.mark.parametrize(("wanted", "expected"), [({}, 0.0), ({"auto_exposure_priority": True}, 1.0)])
+def test_auto_exposure_priority_is_off_unless_asked(rs: Any, wanted: dict[str, Any], expected: float) -> None:
+    sw = SoftwareD435(rs)
+    try:
+        assert sw.color_sensor.get_option(rs.option.auto_exposure_priority) == 1.0  # the camera's default
+        _out, logs = open_software_d435(rs, sw, **wanted)
+        assert sw.color_sensor.get_option(rs.option.auto_exposure_priority) == expected
+        opened = [e for e in logs if e["event"] == "device_opened"]
+        assert opened[0]["auto_exposure_priority"] == f"Color={expected:g}"
+    finally:
+        sw.close()
+
+
+@pytest.mark.parametrize("domain", ["global_time", "hardware_clock", "system_time"])
+def test_timestamp_domain_is_logged_once_and_system_time_warns(rs: Any, domain: str) -> None:
+    sw = SoftwareD435(rs)
+    sw.domain = getattr(rs.timestamp_domain, domain)
+    try:
+        out, logs = open_software_d435(rs, sw)
+    finally:
+        sw.close()
+    assert [f.frame_number for f in out] == EXPECTED_NUMBERS
+    seen = [e for e in logs if e["event"] == "timestamp_domain"]
+    assert len(seen) == 1 and seen[0]["domain"] == domain
+    warned = [e for e in logs if e["event"] == "realsense_system_time_stamps"]
+    assert len(warned) == (domain == "system_time")
+    if warned:
+        assert "patch-realsense-ubuntu-L4T.sh" in warned[0]["fix"] and "FORCE_RSUSB_BACKEND" in warned[0]["fix"]
+
+
 def test_real_library_without_a_camera_fails_fast_naming_it(rs: Any) -> None:
     if rs.context().query_devices().size() > 0:
         pytest.skip("a RealSense camera is plugged in")
@@ -192,10 +237,17 @@ def files_params(source: str, **kw: Any) -> RealsenseParams:
 def test_scenario_on_the_shim_files(tmp_path: Path) -> None:
     source = write_files(tmp_path, missing_depth={1, 4})
     drv = RealsenseRgbdSource(files_params(source), DriverContext(clock=MonotonicClock()))
-    out, lost, health = run(collect(drv), MonotonicClock())
+    with capture_logs() as logs:
+        out, lost, health = run(collect(drv), MonotonicClock())
     check_scenario(drv, out, lost, health)
     assert drv.backend == "shim:files"
     assert drv.depth_scale_m == pytest.approx(0.001)
+    # Files are stamped on arrival, as librealsense without metadata does: the same warning, the shim's fix.
+    assert drv.timestamp_domain == "system_time"
+    warned = [e for e in logs if e["event"] == "realsense_system_time_stamps"]
+    assert len(warned) == 1 and "OpenCV shim" in warned[0]["fix"]
+    opened = [e for e in logs if e["event"] == "device_opened"]
+    assert opened[0]["auto_exposure_priority"].startswith("not applicable")
 
 
 def test_auto_falls_back_to_the_shim_and_file_numbers_show_drops(tmp_path: Path) -> None:
@@ -344,6 +396,7 @@ def test_sim_frames_are_the_renderers_at_capture_time() -> None:
     assert (out[-1].depth_z16 > 0).any()
     assert drv.color_intrinsics.fx_px == pytest.approx(D435iRig().color.fx_px)
     assert health.counters["frames"] == 20 and health.counters["timeouts"] == 0
+    assert drv.timestamp_domain == "global_time"  # capture times: no warning
 
 
 def test_sim_is_deterministic_for_a_seed() -> None:
