@@ -224,8 +224,8 @@ class ZedPoseSource:
             self._state, self._detail = HealthState.CLOSED, "open failed"
             raise DeviceOpenError(f"ZED: {why}") from None
         self._log.info("zed_open", fps=p.fps, sdk=sdk, depth_mode=depth,
-                       tracking_mode=str(getattr(tracking, "mode", "")), area_memory=p.area_memory, monotonic_stamps_requested=monotonic,
-                       clock_mapping=self._mapper.mode)
+                       tracking_mode=str(getattr(tracking, "mode", "")), area_memory=p.area_memory,
+                       monotonic_stamps_requested=monotonic, clock_mapping=self._mapper.mode)
 
     async def close(self) -> None:
         if self._state is HealthState.CLOSED:

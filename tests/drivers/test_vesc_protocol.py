@@ -141,7 +141,7 @@ def test_get_values_encoding_truncates_as_the_firmware_does() -> None:
 
 
 def test_get_values_decode_errors_name_the_problem() -> None:
-    with pytest.raises(ValueError, match="too short: 11 bytes, need 73 .firmware 5.00-5.02. or 74"):
+    with pytest.raises(ValueError, match=r"too short: 11 bytes, need 73 \(firmware 5\.00-5\.02\) or 74"):
         p.decode_values(bytes([4]) + bytes(10))
     with pytest.raises(ValueError, match="not a GET_VALUES"):
         p.decode_values(bytes([0]) + bytes(80))
