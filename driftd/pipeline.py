@@ -22,6 +22,7 @@ from driftd.perception.anchor import AnchorDetector, to_anchor_fix
 from driftd.perception.frozen import FrozenFrameCheck
 from driftd.queue import MeasurementQueue
 from hal.samples import ActuatorCommand, AnchorFix, RgbdFrame
+from hal.vehicle.equilibrium import steady_drift
 
 # Estimator ignore reasons that mean "this sample was bad" (counted as rejected in the summary); the others
 # (not initialised yet, not modelled, disabled) say nothing about the sample.
@@ -66,8 +67,9 @@ class Pipeline:
         self.estimator = EstimatorCore(cfg.component("estimator"), logs.get("estimator"))
         ctl = cfg.component("controller")
         vehicle = cfg.vehicle.physics()
-        self.controller = DriftController(ctl, equilibrium_feedforward(vehicle),
-                                          model_gains(vehicle, ctl.state_feedback, ctl.nominal_period_s))
+        steady = steady_drift(vehicle)  # one solve per reference for the feed-forward and the state feedback
+        self.controller = DriftController(ctl, equilibrium_feedforward(vehicle, steady),
+                                          model_gains(vehicle, ctl.state_feedback, ctl.nominal_period_s, steady))
         self.auto_start = cfg.run.auto_start
         self._auto_stage = "arm" if self.auto_start else ""
         self.last_estimate: Estimate | None = None

@@ -41,18 +41,18 @@ def constant_feedforward(delta_ff_rad: float, omega_ff_rad_s: float) -> FeedForw
     return feedforward
 
 
-def equilibrium_feedforward(vehicle: Any) -> FeedForwardFn:
-    """The steady drift of ``vehicle`` (hal.vehicle.model.VehicleParams, the nominal model) on the reference circle:
-    the first call solves it whole, each later one tracks the branch from the previous answer (so a ``set_reference``
-    on the command path costs one Newton run, not a 60-start search)."""
-    from hal.vehicle.equilibrium import solve_equilibrium, track_equilibrium
+def equilibrium_feedforward(vehicle: Any, steady: Any = None) -> FeedForwardFn:
+    """The steady drift of ``vehicle`` (hal.vehicle.model.VehicleParams, the nominal model) on the reference circle,
+    through ``steady`` (hal.vehicle.equilibrium.steady_drift of ``vehicle``, shared with the state feedback; one of
+    its own when None): the first call solves it whole, each later one tracks the branch (so a ``set_reference`` on
+    the command path costs one Newton run, not a 60-start search)."""
+    if steady is None:
+        from hal.vehicle.equilibrium import steady_drift
 
-    last: list[Any] = []
+        steady = steady_drift(vehicle)
 
     def feedforward(radius_m: float, beta_ref_rad: float) -> tuple[float, float]:
-        eq = (track_equilibrium(vehicle, last[0], radius_m, beta_ref_rad) if last
-              else solve_equilibrium(vehicle, radius_m, beta_ref_rad))
-        last[:] = [eq]
+        eq = steady(radius_m, beta_ref_rad)
         return eq.delta_ff_rad, eq.omega_ff_rad_s
 
     return feedforward

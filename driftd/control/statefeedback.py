@@ -114,17 +114,16 @@ def design(vehicle: Any, eq: Any, params: StateFeedbackParams, dt_s: float, stee
                  radius_m=eq.radius_m, beta_ref_rad=b0)
 
 
-def model_gains(vehicle: Any, params: StateFeedbackParams, dt_s: float) -> GainsFn:
-    """The gains of ``vehicle`` (the nominal model) per reference: the steady drift solved (then tracked, like
-    :func:`driftd.control.feedforward.equilibrium_feedforward`), the LQR designed there."""
-    from hal.vehicle.equilibrium import solve_equilibrium, track_equilibrium
+def model_gains(vehicle: Any, params: StateFeedbackParams, dt_s: float, steady: Any = None) -> GainsFn:
+    """The gains of ``vehicle`` (the nominal model) per reference: its steady drift from ``steady``
+    (hal.vehicle.equilibrium.steady_drift of ``vehicle``, shared with the feed-forward so a reference is solved once;
+    one of its own when None), the LQR designed there."""
+    from hal.vehicle.equilibrium import steady_drift, track_equilibrium
 
-    last: list[Any] = []
+    steady = steady or steady_drift(vehicle)
 
     def gains(radius_m: float, beta_ref_rad: float) -> Gains:
-        eq = (track_equilibrium(vehicle, last[0], radius_m, beta_ref_rad) if last
-              else solve_equilibrium(vehicle, radius_m, beta_ref_rad))
-        last[:] = [eq]
+        eq = steady(radius_m, beta_ref_rad)
         wider = track_equilibrium(vehicle, eq, radius_m * 1.05, beta_ref_rad)
         slope = (wider.delta_ff_rad - eq.delta_ff_rad) / (wider.omega_ff_rad_s - eq.omega_ff_rad_s)
         return design(vehicle, eq, params, dt_s, slope)

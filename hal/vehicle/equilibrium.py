@@ -15,6 +15,7 @@ yaw rate; the wheel speed and speed are the same. :attr:`Equilibrium.beta_rad` i
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -170,6 +171,24 @@ def track_equilibrium(params: VehicleParams, near: Equilibrium, radius_m: float,
                                beta_rad=beta_rad, radius_m=radius_m, direction=1, eigenvalues=eig, stable=True,
                                residual=res)
     return solve_equilibrium(params, radius_m, beta_rad)
+
+
+def steady_drift(params: VehicleParams) -> Callable[[float, float], Equilibrium]:
+    """``(radius_m, beta_rad) -> Equilibrium`` of ``params`` along a sequence of references: the first call solves
+    it whole, each later one tracks the branch from the previous answer (:func:`track_equilibrium`), and asking
+    for the previous point again returns it without a solve. One per model: the feed-forward and the state feedback
+    of a controller share it, so a new reference is solved once for both."""
+    last: list[Equilibrium] = []
+
+    def steady(radius_m: float, beta_rad: float) -> Equilibrium:
+        if last and last[0].radius_m == radius_m and last[0].direction * last[0].beta_rad == beta_rad:
+            return last[0]
+        eq = track_equilibrium(params, last[0], radius_m, beta_rad) if last else solve_equilibrium(
+            params, radius_m, beta_rad)
+        last[:] = [eq]
+        return eq
+
+    return steady
 
 
 def equilibrium_state(eq: Equilibrium, centre_xy: tuple[float, float] = (0.0, 0.0), radius_m: float | None = None,
