@@ -218,25 +218,9 @@ def test_sigkill_while_recording(tmp_path, fault_row):
 def test_stop_signal_with_the_log_reader_gone(tmp_path, fault_row, sig):
     """Issue 19 item 1: every log line fails (EPIPE) once the pipe's reader is gone; the stop still stops."""
     child = Child(tmp_path, log_reader_gone=True)
-    out: dict = {}
-
-    async def main() -> None:
-        try:
-            await child.drive(0.5)
-            assert child.proc is not None
-            out["t_sig"] = child.clock.now_ns()
-            child.proc.send_signal(sig)
-            await until(lambda: child.proc.poll() is not None, 10.0, f"the daemon to exit after {sig.name}")
-            out["t_exit"], out["rc"] = child.clock.now_ns(), child.proc.returncode
-        finally:
-            child.close()
-
-    run_async(main())
-    m = child.emu.model
+    out = stop_and_wait(child, sig)  # asserts the ESC's last motor command was neutral
     assert out["rc"] == 0
-    assert m.mode == "current" and m.target == 0.0, "the ESC's last motor command was not neutral"
-    neutral_ms = (m._stamps["SET_CURRENT"][-1] - out["t_sig"]) / 1e6
-    exit_ms = (out["t_exit"] - out["t_sig"]) / 1e6
+    neutral_ms, exit_ms = out["neutral_ms"], out["exit_ms"]
     assert 0 < neutral_ms <= 1000.0 and exit_ms <= 1000.0, (neutral_ms, exit_ms)
     rec = read_recording(child.rec)
     assert rec.complete and rec.end is not None and rec.end["reason"] == sig.name
