@@ -192,15 +192,25 @@ fi
 own "root:$SERVICE_USER" "$CONFIG_DST"
 
 ROUTER_ENV="$DESTDIR/etc/driftd/router.env"
-if [ ! -e "$ROUTER_ENV" ]; then
-    cat > "$TMP/router.env" <<'EOF'
+cat > "$TMP/router.env" <<'EOF'
 # Where the Zenoh router on the car listens (driftd-router.service). Loopback: only programs on the car connect.
-# To watch from a laptop (`driftd watch --connect tcp/CAR:7447`), listen on the car's address or on all:
-#DRIFTD_ROUTER_LISTEN=tcp/0.0.0.0:7447
-DRIFTD_ROUTER_LISTEN=tcp/127.0.0.1:7447
+# The daemon connects to tcp/127.0.0.1:7448 (car.toml [telemetry] connect): keep a listener on that address.
+# To watch from a laptop (`driftd watch --connect tcp/CAR:7448`), listen on every interface (loopback included):
+#DRIFTD_ROUTER_LISTEN=tcp/0.0.0.0:7448
+# or on loopback and the car's Wi-Fi address only:
+#DRIFTD_ROUTER_EXTRA=--listen tcp/192.168.1.20:7448
+DRIFTD_ROUTER_LISTEN=tcp/127.0.0.1:7448
 EOF
+# The router.env of earlier versions listened on 7447, where the daemon no longer connects: replaced when unedited.
+OLD_ROUTER_LISTEN='DRIFTD_ROUTER_LISTEN=tcp/127.0.0.1:7447'
+if [ ! -e "$ROUTER_ENV" ]; then
     install -m 0644 "$TMP/router.env" "$ROUTER_ENV"
     say "installed $ROUTER_ENV"
+elif [ "$(grep -v -e '^#' -e '^$' "$ROUTER_ENV")" = "$OLD_ROUTER_LISTEN" ]; then
+    install -m 0644 "$TMP/router.env" "$ROUTER_ENV"
+    say "updated $ROUTER_ENV (the router moved from port 7447 to 7448, where the daemon connects)"
+elif ! grep -q -e '^DRIFTD_ROUTER_[A-Z]*=.*127\.0\.0\.1:7448' -e '^DRIFTD_ROUTER_LISTEN=tcp/0\.0\.0\.0:7448' "$ROUTER_ENV"; then
+    say "warning: $ROUTER_ENV does not listen on tcp/127.0.0.1:7448, where the daemon connects (docs/deploy.md, 8)"
 fi
 
 KEY="$DESTDIR/etc/driftd/cmd.key"

@@ -144,8 +144,8 @@ def test_driftd_unit_contract():
 
 def test_router_and_can_units_contract():
     r = parse_unit(SYSTEMD_DIR / "driftd-router.service")
-    assert "tcp/127.0.0.1:7447" in r["Service.Environment"][0]  # loopback unless the car's router.env says otherwise
-    assert r["Service.ExecStart"][0].endswith("driftd router --listen ${DRIFTD_ROUTER_LISTEN}")
+    assert "tcp/127.0.0.1:7448" in r["Service.Environment"][0]  # loopback unless the car's router.env says otherwise
+    assert r["Service.ExecStart"][0].endswith("driftd router --listen ${DRIFTD_ROUTER_LISTEN} $DRIFTD_ROUTER_EXTRA")
     c = parse_unit(SYSTEMD_DIR / "driftd-can@.service")
     assert "bitrate ${CAN_BITRATE}" in c["Service.ExecStart"][0]
     assert c["Service.Environment"] == ["CAN_BITRATE=500000"]

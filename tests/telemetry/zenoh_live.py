@@ -39,8 +39,8 @@ class DaemonThread:
     """``Daemon`` on a VirtualClock in a thread, until :meth:`stop`. ``steps`` records every ControlStep;
     ``ticking`` is set at the first one (the zenoh session and the command queryable are open by then)."""
 
-    def __init__(self, overrides: dict[str, Any], seed: int = 0) -> None:
-        self.cfg = load(None, overrides)
+    def __init__(self, overrides: dict[str, Any], seed: int = 0, cfg: Any = None) -> None:
+        self.cfg = load(None, overrides) if cfg is None else cfg  # a DaemonConfig given as is (overrides unused)
         self.clock = VirtualClock()
         self.daemon = Daemon(self.cfg, self.clock, seed=seed)
         self.steps: list[Any] = []
