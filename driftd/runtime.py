@@ -36,7 +36,7 @@ from typing import Any
 from driftd import logs, realtime
 from driftd.bus.commands import CommandServer
 from driftd.bus.telemetry import TelemetryBus, TelemetryTap
-from driftd.config import DaemonConfig
+from driftd.config import ROLES, DaemonConfig, DeviceConfig  # ROLES: the order devices open (close: reverse)
 from driftd.control.modes import CommandResult
 from driftd.observers import Observer, Taps, bind
 from driftd.pipeline import Pipeline
@@ -220,16 +220,11 @@ class Daemon:
         return TelemetryTap(bus, self.commands)
 
     async def _open_devices(self, stack: contextlib.AsyncExitStack) -> None:
-        faults = FaultSchedule(self.cfg.faults, t0_ns=self.t_start_ns)
-        if self.cfg.simulated:
-            from hal.sim.world import SimWorld
-
-            self.world = SimWorld(self.cfg.component("sim"), self.clock, self.seed)
-        ctx = DriverContext(clock=self.clock, world=self.world, seed=self.seed, faults=faults)
-        for role in ("pose", "rgbd", "imu", "actuator"):
+        ctx = driver_context(self.cfg, self.clock, self.seed, self.t_start_ns)
+        self.world = ctx.world
+        for role in ROLES:
             dc = self.cfg.devices[role]
-            cls = registry.resolve(role, dc.driver)
-            device = cls(dc.params, ctx) if dc.params is not None else cls(ctx)
+            device = make_device(dc, ctx)
             try:
                 await device.open()
             except (HalError, OSError) as exc:
@@ -446,6 +441,24 @@ class Daemon:
         return s
 
 
+def driver_context(cfg: DaemonConfig, clock: Clock, seed: int, t0_ns: int) -> DriverContext:
+    """What every driver of a run is built with: the clock, the seed, the injected faults and, when a device is
+    simulated, the simulated world (``ctx.world``; None on the car). ``driftd doctor`` and ``driftd jog`` use it too."""
+    world = None
+    if cfg.simulated:
+        from hal.sim.world import SimWorld
+
+        world = SimWorld(cfg.component("sim"), clock, seed)
+    return DriverContext(clock=clock, world=world, seed=seed, faults=FaultSchedule(cfg.faults, t0_ns=t0_ns))
+
+
+def make_device(dc: DeviceConfig, ctx: DriverContext) -> Any:
+    """The configured driver of one role, constructed (no I/O yet: ``await device.open()`` next). Raises
+    :class:`hal.errors.RegistryError` when its module cannot be imported."""
+    cls = registry.resolve(dc.role, dc.driver)
+    return cls(dc.params, ctx) if dc.params is not None else cls(ctx)
+
+
 def process_block(ru0: resource.struct_rusage, ru1: resource.struct_rusage, wall_ns: int) -> dict[str, float | None]:
     """The summary's ``process`` block: CPU seconds of every thread between two getrusage readings, their share of
     the wall time (1.0 = one core busy), and the peak resident set (ru_maxrss, KiB on Linux)."""
@@ -466,4 +479,4 @@ class _StatusSink(Observer):
         self.sink(line)
 
 
-__all__ = ["Daemon", "DeviceOpenError", "StartupError", "process_block"]
+__all__ = ["Daemon", "DeviceOpenError", "StartupError", "driver_context", "make_device", "process_block"]

@@ -250,6 +250,16 @@ class ZedPoseSource:
         counters["dropped"] = self._feed.dropped
         return Health(state, detail, counters)
 
+    @property
+    def tracking_state(self) -> str:
+        """The SDK's last positional-tracking state (``OK``, ``SEARCHING`` ...; ``unknown`` before the first pose)."""
+        return self._tracking
+
+    @property
+    def clock_mapping(self) -> str:
+        """How the pose stamps become host time: ``monotonic`` (the SDK stamps it) or ``offset`` (mapped)."""
+        return self._mapper.mode
+
     def poses(self) -> AsyncIterator[PoseSample]:
         if self._state is HealthState.CLOSED:
             raise DeviceLostError("ZED: not open (call open() first)")
