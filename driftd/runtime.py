@@ -34,6 +34,7 @@ from collections.abc import AsyncIterator, Callable, Sequence
 from typing import Any
 
 from driftd import logs, realtime
+from driftd.actuation import ActuatorPath
 from driftd.bus.commands import CommandServer
 from driftd.bus.telemetry import TelemetryBus, TelemetryTap
 from driftd.config import ROLES, DaemonConfig, DeviceConfig  # ROLES: the order devices open (close: reverse)
@@ -96,15 +97,26 @@ class Daemon:
         self._newest_fused_recv_ns = 0
         self._detect_executor: Any = None  # real time only: frame detection off the loop (driftd/realtime.py)
         self.ticker: Ticker | None = None
-        self.last_command: ActuatorCommand | None = None
-        self.commands_sent = 0
-        self.link_ok = True
+        self.actuation: ActuatorPath | None = None  # once the actuator is open: the one way commands reach it
         self.t_start_ns = 0
         # The taps run() builds, kept for reading their figures (the calls go through _taps only).
         self.telemetry: TelemetryBus | None = None
         self.commands: CommandServer | None = None  # the cmd queryable, on the telemetry session
         self.recorder: Any = None
         self._taps: Taps = bind(())
+
+    @property
+    def link_ok(self) -> bool:
+        """Whether the last send reached the actuator (True before the first)."""
+        return self.actuation is None or self.actuation.link_ok
+
+    @property
+    def commands_sent(self) -> int:
+        return 0 if self.actuation is None else self.actuation.commands_sent
+
+    @property
+    def last_command(self) -> ActuatorCommand | None:
+        return None if self.actuation is None else self.actuation.last_command
 
     # ------------------------------------------------------------------------------------------------ lifecycle
 
@@ -231,6 +243,7 @@ class Daemon:
                 raise StartupError(f"{role} device {dc.driver!r} did not open: {exc}") from exc
             stack.push_async_callback(self._close_device, role, device)
             self.devices[role] = device
+        self.actuation = ActuatorPath(self.devices["actuator"], self.clock, self.log)
 
     async def _close_device(self, role: str, device: Any) -> None:
         try:
@@ -240,19 +253,9 @@ class Daemon:
 
     async def _final_command(self) -> None:
         """Neutral (or brake after a latched fault) to the actuator: the last thing every run sends."""
-        actuator = self.devices.get("actuator")
-        if actuator is None:
+        if self.actuation is None:
             return
-        now = self.clock.now_ns()
-        brake = self.pipeline is not None and self.pipeline.wants_brake(now)
-        cmd = ActuatorCommand.braking(now) if brake else ActuatorCommand.neutral(now)
-        try:
-            await actuator.send(cmd)
-            self.last_command = cmd
-            self.log.info("final_command", steering_rad=cmd.steering_rad, wheel_speed_rad_s=cmd.wheel_speed_rad_s,
-                          brake=cmd.brake)
-        except (HalError, OSError) as exc:
-            self.log.error("final_command_failed", error=str(exc), note="the ESC's own time-out releases the motor")
+        await self.actuation.final(self.pipeline is not None and self.pipeline.wants_brake(self.clock.now_ns()))
 
     # ------------------------------------------------------------------------------------------------ tasks
 
@@ -327,7 +330,8 @@ class Daemon:
         control = self.pipeline.control
         on_step, on_tick = self._taps.on_step, self._taps.on_tick
         self.ticker = ticker = Ticker(self.clock, int(self.cfg.loop.period_s * NS_PER_S))
-        actuator = self.devices["actuator"]
+        assert self.actuation is not None
+        actuation = self.actuation
         while True:
             tick = await ticker.next()
             c0 = perf_ns()
@@ -337,25 +341,14 @@ class Daemon:
             self.tick_compute.add(perf_ns() - c0)
             for tap in on_step:  # before the send's await: the recorder keeps the pipeline's input order
                 tap(step, missed, link_ok)
-            await self._send(actuator, step.command, newest_recv_ns)
+            await self._send(actuation, step.command, newest_recv_ns)
             for tap in on_tick:
                 tap(step, missed)
 
-    async def _send(self, actuator: Any, command: ActuatorCommand, newest_recv_ns: int) -> None:
+    async def _send(self, actuation: ActuatorPath, command: ActuatorCommand, newest_recv_ns: int) -> None:
         """One tick's command to the actuator; a lost link is logged once and reported to the next tick."""
-        try:
-            await actuator.send(command)
-            if newest_recv_ns:
-                self.sensor_to_command.add(self.clock.now_ns() - newest_recv_ns)
-            self.commands_sent += 1
-            self.last_command = command
-            if not self.link_ok:
-                self.log.info("actuator_link_restored")
-            self.link_ok = True
-        except DeviceLostError as exc:
-            if self.link_ok:
-                self.log.error("actuator_link_lost", error=str(exc))
-            self.link_ok = False
+        if await actuation.send(command) and newest_recv_ns:
+            self.sensor_to_command.add(self.clock.now_ns() - newest_recv_ns)
 
     async def _status(self) -> None:
         interval_ns = int(self.cfg.run.status_interval_s * NS_PER_S)
