@@ -40,6 +40,7 @@ TOOLS: dict[str, tuple[str, str]] = {
     "report": ("driftd.recording.report:main",
                "the paper-style figures (trajectory, error boxes, time series) of a recording"),
     "doctor": ("driftd.doctor:main", "open every configured device, sample it, report per role: exit 0 all healthy"),
+    "jog": ("driftd.jog:main", "drive the actuator alone (steering, wheel speed, duration), then neutral: calibration"),
 }
 
 
