@@ -203,8 +203,9 @@ def _equilibrium(args: argparse.Namespace) -> int:
 
         print(json.dumps(out, indent=2))
     else:
-        for k, v in out.items():
-            print(f"{k:<16} {v}")
+        from driftd.control.snippet import feedforward_toml
+
+        print(feedforward_toml(eq, radius, beta, cfg.source))
     return 0 if eq.residual < 1e-6 else 1
 
 
