@@ -90,7 +90,7 @@ async def test_estop_brakes_then_neutral_and_other_verbs_are_refused(emu):
         assert job.command("estop", 0).ok
 
     assert await run_jog(emu, during=estop) == "estop"
-    assert emu.model.counts["SET_CURRENT_BRAKE"] >= 1  # the final command of an e-stop brakes ...
+    await wait_until(lambda: emu.model.counts["SET_CURRENT_BRAKE"] >= 1, "brake")  # an e-stop brakes last ...
     await wait_until(lambda: in_neutral(emu.model), "neutral")  # ... and the driver's close releases
 
 
