@@ -84,8 +84,17 @@ def test_every_simulated_device_is_healthy_at_its_configured_rate():
     assert doctor.verdict(result) == "driftd doctor: all 4 devices healthy"
 
 
-def test_cli_json_and_exit_code_with_one_device_unplugged(tmp_path, capsys, monkeypatch):
-    monkeypatch.setattr("driftd.logs.configure", lambda level: None)  # the CLI's global log set-up: not in-process
+def test_cli_json_and_exit_code_with_one_device_unplugged(tmp_path, capsys):
+    import structlog
+
+    before = structlog.get_config()  # the CLI configures logging for the process: give the others theirs back
+    try:
+        _cli_with_actuator_unplugged(tmp_path, capsys)
+    finally:
+        structlog.configure(**before)
+
+
+def _cli_with_actuator_unplugged(tmp_path, capsys):
     cfg = tmp_path / "car.toml"
     cfg.write_text('extends = "builtin:sim"\n[devices.actuator]\ndriver = "vesc-serial"\n'
                    f'[devices.actuator.options]\nport = "{tmp_path / "vesc"}"\n', encoding="utf-8")
