@@ -27,7 +27,9 @@ from driftd.config import TelemetryParams
 from driftd.observers import Observer
 
 SCHEMA = 1
-TOPICS = ("state", "diag", "event", "anchor")
+TOPICS = ("state", "diag", "event", "anchor", "truth")
+WANTED_ONLY = ("truth",)
+"""Topics published only while a subscriber matches them (zenoh's matching status): no cost without a viewer."""
 RECONNECT_INIT_MS = 250
 RECONNECT_MAX_MS = 1000
 RECONNECT_RETRY = json.dumps({"period_init_ms": RECONNECT_INIT_MS, "period_max_ms": RECONNECT_MAX_MS,
@@ -94,6 +96,8 @@ class TelemetryBus:
         self.published = 0
         self.dropped = 0
         self.errors = 0
+        self.wanted: dict[str, bool] = dict.fromkeys(WANTED_ONLY, False)
+        self._listeners: list[Any] = []
         self.log = logs.get("telemetry")
 
     def open(self) -> None:
@@ -112,11 +116,24 @@ class TelemetryBus:
             self._pubs[topic] = self.session.declare_publisher(
                 f"{self.prefix}/{topic}", congestion_control=zenoh.CongestionControl.DROP,
                 priority=zenoh.Priority.REAL_TIME if topic == "state" else zenoh.Priority.DATA, express=True)
+        for topic in WANTED_ONLY:
+            self._listeners.append(self._pubs[topic].declare_matching_listener(self._matching(topic)))
         self.log.info("telemetry_open", prefix=self.prefix, listen=list(self.params.listen),
                       connect=list(self.params.connect))
 
+    def _matching(self, topic: str) -> Any:
+        """zenoh's matching-status callback for ``topic`` (on a zenoh thread: one bool store)."""
+
+        def changed(status: Any) -> None:
+            self.wanted[topic] = bool(status.matching)
+
+        return changed
+
     def close(self) -> None:
         self.flush()
+        for listener in self._listeners:
+            listener.undeclare()
+        self._listeners.clear()
         for pub in self._pubs.values():
             try:
                 pub.undeclare()
@@ -156,12 +173,19 @@ class TelemetryBus:
 
 class TelemetryTap(Observer):
     """The daemon's observer that feeds a :class:`TelemetryBus`: ``state`` and ``event`` per tick, ``anchor`` per
-    frame, ``diag`` at 1 Hz. ``commands`` (the cmd queryable on the bus's session, or None) adds its counters to
-    ``diag``."""
+    frame, ``diag`` at 1 Hz (with the configured anchors). In simulation, ``truth`` per tick, only while someone
+    subscribes to it (``bus.wanted``: a live Foxglove bridge). ``commands`` (the cmd queryable on the bus's session,
+    or None) adds its counters to ``diag``."""
 
     def __init__(self, bus: TelemetryBus, commands: Any = None) -> None:
         self.bus = bus
         self.commands = commands
+        self._truth: Any = None  # the simulated world's truth_at, when there is one
+        self._anchors: list[dict[str, float]] = []
+
+    def on_start(self, daemon: Any) -> None:
+        self._truth = daemon.world.truth_at if daemon.world is not None else None
+        self._anchors = anchors_message(daemon.cfg.anchors)
 
     async def run(self) -> None:
         await self.bus.run()
@@ -171,6 +195,8 @@ class TelemetryTap(Observer):
 
     def on_tick(self, step: Any, missed: int) -> None:
         tap = self.bus.tap
+        if self._truth is not None and self.bus.wanted["truth"]:  # first: a viewer pairs a state with its truth
+            tap("truth", step.t_ns, truth_message(self._truth(step.t_ns)))
         tap("state", step.t_ns, state_message(step))
         for ev in step.output.events:
             tap("event", ev.t_ns, event_message(ev))
@@ -180,7 +206,8 @@ class TelemetryTap(Observer):
 
     def diag_fields(self) -> dict[str, Any]:
         return {"telemetry_dropped": self.bus.dropped,
-                "commands": self.commands.counters() if self.commands is not None else None}
+                "commands": self.commands.counters() if self.commands is not None else None,
+                "anchors": self._anchors}
 
 
 def state_message(step: Any) -> dict[str, Any]:
@@ -201,6 +228,18 @@ def state_message(step: Any) -> dict[str, Any]:
         "steering_rad": cmd.steering_rad, "wheel_speed_rad_s": cmd.wheel_speed_rad_s, "brake": bool(cmd.brake),
         "estimate_age_s": diag.estimate_age_s, "position_age_s": diag.position_age_s,
     }
+
+
+def truth_message(truth: Any) -> dict[str, Any]:
+    """``driftd/<car>/truth`` (simulation, while subscribed): the simulator's ground truth at the tick (a
+    TruthSample's fields: CG, ground frame, SI units)."""
+    return {f: getattr(truth, f) for f in truth.__slots__ if f != "t_ns"}
+
+
+def anchors_message(anchors: Any) -> list[dict[str, float]]:
+    """``diag.anchors``: the configured anchors (``[[anchors]]``) a viewer draws, ground frame."""
+    return [{"x_m": a.x_m, "y_m": a.y_m, "bottom_height_m": a.bottom_height_m, "height_m": a.height_m,
+             "diameter_m": a.diameter_m} for a in anchors]
 
 
 def event_message(ev: Any) -> dict[str, Any]:

@@ -17,6 +17,7 @@ class FakeBus:
     def __init__(self) -> None:
         self.taps: list[tuple[str, int, dict]] = []
         self.dropped = 0
+        self.wanted = {"truth": True}  # a viewer subscribes to the truth
 
     def tap(self, topic: str, t_ns: int, body: dict) -> None:
         self.taps.append((topic, t_ns, body))
@@ -37,6 +38,10 @@ def test_taps_per_tick_per_frame_and_per_second():
     assert abs(len(by_topic["state"]) - 300) <= 1  # every 100 Hz tick
     assert abs(len(by_topic["anchor"]) - 180) <= 3  # every 60 Hz frame
     assert 2 <= len(by_topic["diag"]) <= 3  # 1 Hz
+    assert by_topic["diag"][-1][1]["anchors"] == [{"x_m": 0.0, "y_m": 0.0, "bottom_height_m": 0.3, "height_m": 0.4,
+                                                   "diameter_m": 0.3}]  # the sim's one barrel, for the viewers
+    assert [t for t, _ in by_topic["truth"]] == [t for t, _ in by_topic["state"]]  # subscribed: every tick
+    assert by_topic["truth"][-1][1].keys() >= {"x_m", "y_m", "psi_rad", "vx_m_s", "vy_m_s", "beta_rad"}
     assert any(b["to"] == "drift" for _, b in by_topic["event"])
     seen = [b for _, b in by_topic["anchor"] if b["detections"]]
     assert len(seen) >= 0.9 * len(by_topic["anchor"])  # the barrel is in view during the drift
