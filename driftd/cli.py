@@ -35,6 +35,7 @@ TOOLS: dict[str, tuple[str, str]] = {
     "cmd": ("driftd.bus.cmdclient:main", "send a command (arm, start, estop, set_reference ...) to a car"),
     "router": ("driftd.bus.router:main", "a Zenoh router where cars and dashboards meet (default tcp/127.0.0.1:7448)"),
     "watch": ("driftd.bus.watch:main", "a live terminal dashboard of every car on the bus"),
+    "foxglove": ("driftd.bus.foxglove:main", "the cars on the bus, live in Foxglove (default ws://127.0.0.1:8765)"),
     "replay": ("driftd.recording.replay:main",
                "replay a recording through a fresh pipeline: exit 0 same outputs, 1 differs, 3 cut file"),
     "report": ("driftd.recording.report:main",
