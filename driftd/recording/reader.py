@@ -1,9 +1,10 @@
 """Reading a flight recording back: every message in file order, tolerant of a file cut by a crash.
 
 ``read_recording(path)`` returns a :class:`Recording`: the ``driftd`` metadata (format, seed, t0, the effective
-configuration), the messages per topic (decoded JSON, in file order = hand-off order) and ``damage``: None for a
-complete file, else one sentence saying where reading stopped and why (a file cut by a kill ends inside its last
-chunk; a corrupted chunk fails its CRC). Messages up to the damage are kept; nothing after it is trusted.
+configuration), the messages per driftd topic (decoded JSON, in file order = hand-off order; the Foxglove view's
+channels, for viewers only, are skipped) and ``damage``: None for a complete file, else one sentence saying where
+reading stopped and why (a file cut by a kill ends inside its last chunk; a corrupted chunk fails its CRC).
+Messages up to the damage are kept; nothing after it is trusted.
 
 Raises :class:`RecordingError` (a ValueError) with a one-line reason when the file cannot be used at all: not
 readable, not MCAP, not a driftd recording (no metadata), an unknown format version, a message that is not JSON.
@@ -136,6 +137,8 @@ def read_recording(path: str | Path) -> Recording:
                     topic = channels.get(r.channel_id)
                     if topic is None:
                         raise RecordingError(f"{path}: message on unknown channel {r.channel_id}")
+                    if topic not in rs.ALL_TOPICS:  # the Foxglove view's channels: for the viewer, not replay
+                        continue
                     try:
                         body = json.loads(r.data)
                     except (ValueError, RecursionError) as exc:  # RecursionError: arrays nested ~1000 deep

@@ -15,6 +15,10 @@ Contract:
   a ``driftd`` metadata record (format version, the effective configuration as a TOML-shaped table in JSON, seed,
   the pipeline's t0) flushed before any message: a cut file still says how to replay it.
 - :meth:`close` drains what is left, writes ``driftd.end`` metadata (counters, stop reason) and the MCAP summary.
+- Besides the driftd channels (what replay reads), the writer adds the Foxglove view of the run: the channels of
+  ``driftd foxglove`` (``/<car>/scene``, ``tf``, ``log`` in Foxglove's well-known schemas, protobuf-encoded by the
+  SDK; ``state``, ``errors``, ``diag`` as JSON), mapped by :mod:`driftd.bus.foxglove_view` from the same telemetry
+  maps the bus carries, so a recording opens in Foxglove with the live layout. Off the tick like the rest.
 - A write error (ENOSPC, EIO, the file gone) stops the recording, never the car: ``failure`` says why (once in the
   log as ``recording_failed``), every hand-off from then on counts as ``dropped`` (diag's ``recorder``, the run
   summary's ``recording`` block, and ``driftd run`` exits 4). The file ends at its last flushed chunk, without a
@@ -35,6 +39,7 @@ from pathlib import Path
 from typing import Any, BinaryIO
 
 from driftd import __version__, logs
+from driftd.bus.telemetry import event_message, state_message, truth_message
 from driftd.observers import Observer
 from driftd.recording import schema as rs
 from hal.clock import perf_ns
@@ -86,8 +91,11 @@ class Recorder(Observer):
         self._channels: dict[str, int] = {}
         self._last_flush_ns: int | None = None
         self._truth: Callable[[int], Any] | None = None
+        self._view: Any = None  # the Foxglove view (driftd.bus.foxglove_view.CarView) of the recorded car
+        self._view_channels: dict[str, int] = {}
         self.dropped = 0
         self.written = 0
+        self.view_written = 0  # messages of the Foxglove view (not in ``written``: replay does not read them)
         self.flushes = 0
         self.failure: str | None = None  # why the recording stopped early (None: it did not)
 
@@ -108,6 +116,7 @@ class Recorder(Observer):
             sid = w.register_schema(name=rs.SCHEMAS[topic]["title"], encoding="jsonschema",
                                     data=json.dumps(rs.SCHEMAS[topic]).encode())
             self._channels[topic] = w.register_channel(topic=topic, message_encoding="json", schema_id=sid)
+        self._open_view(w, cfg)
         w.add_metadata("driftd", {
             "format": str(rs.SCHEMA_VERSION), "driftd_version": __version__, "seed": str(seed), "t0_ns": str(t0_ns),
             "virtual_time": json.dumps(bool(virtual_time)), "config_source": str(cfg.source),
@@ -115,6 +124,24 @@ class Recorder(Observer):
         })
         self._stream.flush()
         self.log.info("recording_open", path=str(self.path), virtual_time=virtual_time)
+
+    def _open_view(self, w: Any, cfg: Any) -> None:
+        """The Foxglove view's channels: the SDK's schemas for the well-known kinds, ours for the JSON ones."""
+        from driftd.bus import foxglove_view as fv
+        from driftd.bus.telemetry import anchors_message
+
+        self._view = fv.CarView(cfg.car.id, anchors=anchors_message(cfg.anchors))
+        for kind in fv.KINDS:
+            if kind in fv.SDK_TYPES:
+                schema = fv.SDK_TYPES[kind].get_schema()
+                sid = w.register_schema(name=schema.name, encoding=schema.encoding, data=bytes(schema.data))
+                encoding = schema.encoding
+            else:
+                sid = w.register_schema(name=fv.JSON_SCHEMAS[kind]["title"], encoding="jsonschema",
+                                        data=json.dumps(fv.JSON_SCHEMAS[kind]).encode())
+                encoding = "json"
+            self._view_channels[kind] = w.register_channel(topic=fv.topic(cfg.car.id, kind), message_encoding=encoding,
+                                                           schema_id=sid)
 
     def close(self, reason: str = "") -> None:
         """Write what is queued, the end metadata and the summary; close the file. Never raises."""
@@ -216,6 +243,14 @@ class Recorder(Observer):
                                  sequence=body["seq"] & 0xFFFFFFFF)
         self.written += 1
 
+    def _view_msgs(self, seq: int, log_ns: int, out: list[tuple[str, Any]]) -> None:
+        """The Foxglove view's messages: SDK messages encode themselves, the JSON kinds are JSON."""
+        for kind, message in out:
+            data = rs.dumps(message) if isinstance(message, dict) else message.encode()
+            self._writer.add_message(self._view_channels[kind], log_time=log_ns, data=data, publish_time=log_ns,
+                                     sequence=seq & 0xFFFFFFFF)
+            self.view_written += 1
+
     def _write(self, item: tuple[Any, ...]) -> None:
         kind, seq = item[0], item[1]
         if kind == _PUSH:
@@ -237,6 +272,10 @@ class Recorder(Observer):
                 self._msg(topic, t, body)
             if truth is not None:
                 self._msg(rs.TRUTH, t, {"seq": seq, "tick_ns": t, **rs.sample_body(truth)}, truth.t_ns)
+                self._view_msgs(seq, t, self._view.on_truth(t, truth_message(truth)))
+            self._view_msgs(seq, t, self._view.on_state(t, state_message(step)))
+            for ev in step.output.events:
+                self._view_msgs(seq, ev.t_ns, self._view.on_event(ev.t_ns, event_message(ev)))
         elif kind == _CMD:
             _, _, now, verb, args, res = item
             self._msg(rs.OPERATOR, now, {"seq": seq, "t_ns": now, "verb": verb, "args": rs.plain(args),
@@ -245,6 +284,7 @@ class Recorder(Observer):
         else:
             _, _, now, diag = item
             self._msg(rs.DIAG, now, {"seq": seq, "t_ns": now, "diag": rs.plain(diag)})
+            self._view_msgs(seq, now, self._view.on_diag(now, rs.plain(diag)))
             t = now
         if self._last_flush_ns is None:
             self._last_flush_ns = t

@@ -17,8 +17,10 @@ def test_file_opens_with_the_mcap_reader_and_has_every_channel_with_a_schema(rec
         reader = make_reader(f)
         summary = reader.get_summary()
         assert summary is not None  # finished cleanly: indexed
-        topics = {c.topic: c for c in summary.channels.values()}
+        topics = {c.topic: c for c in summary.channels.values() if c.topic in rs.ALL_TOPICS}
         assert set(topics) == set(rs.ALL_TOPICS)  # truth too: this is a simulation
+        view = {c.topic for c in summary.channels.values()} - set(topics)
+        assert view == {f"/sim/{k}" for k in ("scene", "tf", "log", "state", "errors", "diag")}  # the Foxglove view
         for topic, ch in topics.items():
             assert ch.message_encoding == "json"
             schema = summary.schemas[ch.schema_id]
