@@ -152,8 +152,25 @@ def circle_points(cx_m: float, cy_m: float, r_m: float, n: int = CIRCLE_POINTS) 
                    z=0.005) for k in range(n)]
 
 
+def check_state(state: dict[str, Any]) -> None:
+    """TypeError (KeyError for a missing one) unless every :data:`STATE_FIELDS` field has its schema's type."""
+    for k in _STATE_NUMBERS:
+        if not _number(state[k]):
+            raise TypeError(f"state.{k} must be a number, got {type(state[k]).__name__}")
+    for k in ("mode", "reason"):
+        if not isinstance(state[k], str):
+            raise TypeError(f"state.{k} must be a string")
+    for k in ("estimate_valid", "radius_ready", "brake"):
+        if not isinstance(state[k], bool):
+            raise TypeError(f"state.{k} must be true or false")
+
+
+def _number(v: Any) -> bool:
+    return isinstance(v, int | float) and not isinstance(v, bool)
+
+
 def _finite(*values: Any) -> bool:
-    return all(isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in values)
+    return all(_number(v) and math.isfinite(v) for v in values)
 
 
 def car_entity(entity_id: str, t_ns: int, x_m: float, y_m: float, psi_rad: float, vx_m_s: float, vy_m_s: float,
@@ -262,6 +279,7 @@ class CarView:
 
     def on_state(self, t_ns: int, state: dict[str, Any]) -> list[tuple[str, Any]]:
         """The state map's JSON copy and errors; its transform when the estimate is valid; the scene when due."""
+        check_state(state)
         out: list[tuple[str, Any]] = [(STATE, {"t_ns": t_ns, **{k: json_safe(state[k]) for k in STATE_FIELDS}}),
                                       (ERRORS, self._errors(t_ns, state))]
         x, y, psi = state["x_m"], state["y_m"], state["psi_rad"]
@@ -321,7 +339,7 @@ class CarView:
         est = (state["x_m"], state["y_m"], state["psi_rad"], state["vx_m_s"], state["vy_m_s"])
         if _finite(*est):
             beta = state["beta_rad"]
-            label = f"{self.car} {state['mode']}" + (f" beta {beta:+.2f}" if _finite(beta) else "")
+            label = f"{self.car} {state['mode']!s}" + (f" beta {beta:+.2f}" if _finite(beta) else "")
             entities.append(car_entity("estimate", t_ns, *est, list(self.trail), _ESTIMATE, label[:80]))
         truth = self._fresh_truth(t_ns)
         if truth is not None:
