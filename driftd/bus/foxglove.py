@@ -166,6 +166,50 @@ class Inbox:
         self._subs.clear()
 
 
+def _plot(title: str, car: str, paths: list[tuple[str, str]]) -> dict[str, Any]:
+    return {"title": title, "paths": [{"value": fv.topic(car, kind), "label": label, "enabled": True,
+                                       "timestampMethod": "receiveTime"} for kind, label in paths],
+            "showLegend": True, "legendDisplay": "floating", "showXAxisLabels": True, "showYAxisLabels": True,
+            "isSynced": True, "xAxisVal": "timestamp", "followingViewWidth": 20}
+
+
+def layout(car: str = "sim") -> dict[str, Any]:
+    """The Foxglove layout for one car's channels (docs/foxglove-layout.json is ``layout("sim")``): the 3D scene
+    in the ground frame, the tracking errors, beta and speed, the mode log and the 1 Hz diag."""
+    three_d = {"followTf": fv.WORLD, "followMode": "follow-none",
+               "cameraState": {"distance": 5.0, "perspective": True, "phi": 35.0, "thetaOffset": 0.0,
+                               "targetOffset": [0.0, 0.0, 0.0], "target": [0.0, 0.0, 0.0],
+                               "targetOrientation": [0.0, 0.0, 0.0, 1.0], "fovy": 45.0, "near": 0.01, "far": 1000.0},
+               "topics": {fv.topic(car, fv.SCENE): {"visible": True}},
+               "layers": {"grid": {"layerId": "foxglove.Grid", "visible": True, "frameId": fv.WORLD, "size": 6,
+                                   "divisions": 12, "lineWidth": 1, "color": "#248eff66", "position": [0, 0, 0],
+                                   "rotation": [0, 0, 0], "order": 1}},
+               "scene": {"transforms": {"showLabel": True}}}
+    errors = _plot("tracking errors", car, [(f"{fv.ERRORS}.e_distance_m", "distance - r_ref (m)"),
+                                            (f"{fv.ERRORS}.e_radius_m", "fitted radius - r_ref (m)"),
+                                            (f"{fv.ERRORS}.truth_e_distance_m", "truth distance - r_ref (m)"),
+                                            (f"{fv.ERRORS}.e_beta_rad", "beta - beta_ref (rad)")])
+    motion = _plot("sideslip, yaw rate, speed", car, [(f"{fv.STATE}.beta_rad", "beta (rad)"),
+                                                      (f"{fv.STATE}.beta_ref_rad", "beta_ref (rad)"),
+                                                      (f"{fv.STATE}.yaw_rate_rad_s", "yaw rate (rad/s)"),
+                                                      (f"{fv.STATE}.speed_m_s", "speed (m/s)")])
+    return {
+        "configById": {
+            "3D!scene": three_d,
+            "Plot!errors": errors,
+            "Plot!motion": motion,
+            "RosOut!log": {"searchTerms": [], "minLogLevel": 1, "topicToRender": fv.topic(car, fv.LOG)},
+            "RawMessages!diag": {"topicPath": fv.topic(car, fv.DIAG), "diffEnabled": False, "expansion": "auto"},
+        },
+        "globalVariables": {}, "userNodes": {}, "playbackConfig": {"speed": 1},
+        "layout": {"direction": "row", "splitPercentage": 55, "first": "3D!scene",
+                   "second": {"direction": "column", "first": "Plot!errors",
+                              "second": {"direction": "column", "first": "Plot!motion",
+                                         "second": {"direction": "row", "first": "RosOut!log",
+                                                    "second": "RawMessages!diag"}}}},
+    }
+
+
 def _parser() -> Any:
     import argparse
 
@@ -178,6 +222,8 @@ def _parser() -> Any:
     p.add_argument("--port", type=int, default=8765, help="WebSocket port (default 8765; 0 picks a free one)")
     p.add_argument("--scene-hz", type=float, default=fv.SCENE_HZ, metavar="HZ",
                    help=f"3D scene updates per second of the car's clock (default {fv.SCENE_HZ:g})")
+    p.add_argument("--layout", action="store_true",
+                   help="print the Foxglove layout for --car (default sim) as JSON and exit (Import from file)")
     return p
 
 
@@ -185,6 +231,14 @@ def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     if not 0 <= args.port <= 65535 or not 0.1 <= args.scene_hz <= 100:
         print("driftd foxglove: --port must be 0-65535 and --scene-hz 0.1-100", file=sys.stderr)
+        return 2
+    if args.layout:
+        import json
+
+        print(json.dumps(layout("sim" if args.car == "*" else args.car), indent=2))
+        return 0
+    if args.car != "*" and not CAR_ID.fullmatch(args.car):
+        print(f"driftd foxglove: --car {args.car!r}: a car id is 1-64 of A-Z a-z 0-9 _ . -", file=sys.stderr)
         return 2
     connect = args.connect or ["tcp/127.0.0.1:7447"]
     import foxglove

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import foxglove
@@ -91,3 +92,17 @@ def test_a_car_clock_maps_onto_the_wall_clock_and_resyncs_after_a_jump():
     assert base.wall(10 * S, 1000 * S) == 1000 * S
     assert base.wall(10 * S + 5, 1000 * S + 999) == 1000 * S + 5  # the car's cadence, not the arrival jitter
     assert base.wall(3 * S, 1001 * S) == 1001 * S and base.resyncs == 1  # the car restarted: clock went back
+
+
+def test_the_docs_layout_is_current_and_names_only_real_fields():
+    from pathlib import Path
+
+    from driftd.bus.foxglove import layout
+
+    doc = Path(__file__).parents[2] / "docs" / "foxglove-layout.json"
+    assert json.loads(doc.read_text()) == layout("sim"), "run: driftd foxglove --layout > docs/foxglove-layout.json"
+    for panel in layout("car7")["configById"].values():
+        for path in panel.get("paths", []):
+            topic, _, field = path["value"].partition(".")
+            kind = topic.removeprefix("/car7/")
+            assert field in fv.JSON_SCHEMAS[kind]["properties"], path["value"]
