@@ -242,7 +242,7 @@ def log_level(event: dict[str, Any]) -> LogLevel:
     """Error for a fault or an e-stop, warning for a failsafe or a refusal, info for the rest."""
     if event.get("to") in ("fault", "estop"):
         return LogLevel.Error
-    if event.get("trigger") == "failsafe" or event.get("from") == event.get("to"):
+    if str(event.get("trigger", "")).startswith("failsafe") or event.get("from") == event.get("to"):
         return LogLevel.Warning
     return LogLevel.Info
 

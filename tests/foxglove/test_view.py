@@ -140,7 +140,7 @@ def test_anchors_come_from_diag_and_are_checked():
 
 @pytest.mark.parametrize(("event", "level"), [
     ({"from": "armed", "to": "entry", "trigger": "command", "reason": "cmd_start"}, 2),
-    ({"from": "drift", "to": "stopping", "trigger": "failsafe", "reason": "position_lost"}, 3),
+    ({"from": "drift", "to": "stopping", "trigger": "failsafe_stop", "reason": "position_lost"}, 3),
     ({"from": "drift", "to": "estop", "trigger": "command", "reason": "cmd_estop"}, 4),
 ])
 def test_mode_events_are_log_lines(event, level):
