@@ -5,7 +5,12 @@ SIGALRM ... all mean "stop safely"; a second one during the shutdown is ignored;
 daemon as soon as it runs, or before anything was opened), 1 start-up failed (one line on stderr says why), 2 invalid
 configuration or usage (every problem listed), 3 the daemon stopped on an internal error (after sending neutral), 4
 the run ended normally but its ``--record`` recording failed (disk full, I/O error: the summary's
-``recording.failed`` says why; the file is cut there and ``driftd replay`` says so).
+``recording.failed`` says why; the file is cut there and ``driftd replay`` says so). A bare ``driftd`` prints the
+help on stderr and exits 2 (a command is required: ``driftd run`` runs the simulated car).
+
+The global options ``--log-level`` and ``--log-format`` (:func:`split_globals`) stand before or after any
+sub-command, the sub-commands of :data:`TOOLS` included: the CLI takes them out of the arguments and records them
+(:func:`driftd.logs.choose`) before the sub-command parses the rest.
 
 Only the standard library is imported at the top: ``driftd run`` catches the stop signals before its slow imports
 (structlog, numpy: ~0.3 s), so only the interpreter's own start (~30 ms, nothing open yet) is left to the signals'
@@ -17,6 +22,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
+import re
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -25,6 +31,8 @@ from driftd import __version__, logs
 from driftd.signals import StopSignals
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
     from driftd.config import DaemonConfig
 
 # Sub-commands that live with their component, imported only when used: "name": ("module:function", help).
@@ -42,33 +50,85 @@ TOOLS: dict[str, tuple[str, str]] = {
 }
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="driftd", description="Onboard runtime of a drifting 1/10 race car.")
-    p.add_argument("--version", action="version", version=f"driftd {__version__}")
-    p.add_argument("--log-level", default="info", choices=logs.LEVELS, help="log level (default info)")
-    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+GLOBAL_OPTIONS = ("--log-level", "--log-format")
+"""Options of every command, accepted before or after the sub-command's name (:func:`split_globals`)."""
 
-    run = sub.add_parser("run", help="run the daemon (default config: the simulated car, real time, until Ctrl-C)")
-    run.add_argument("--config", type=Path, help="TOML config file (default: the packaged sim.toml)")
+
+def plain(doc: str) -> str:
+    """Docstring text as ``--help`` prose: the reST markup (````code````, ``:func:`name```) taken out."""
+    return re.sub(r":[a-z]+:`([^`]*)`", r"\1", doc).replace("``", "")
+
+
+def _globals_parser(suppress: bool = False) -> argparse.ArgumentParser:
+    """The global options (``suppress``: without defaults, for a sub-command's help only)."""
+    g = argparse.ArgumentParser(prog="driftd", add_help=False)
+    opts = g.add_argument_group("global options (before or after the command)")
+    default: Any = argparse.SUPPRESS if suppress else None
+    opts.add_argument("--log-level", choices=logs.LEVELS, default=default, help="log level (default info)")
+    opts.add_argument("--log-format", choices=logs.FORMATS, default=default,
+                      help="console, json, or auto (default): json under systemd or when stderr is not a terminal")
+    return g
+
+
+def split_globals(argv: list[str]) -> tuple[list[str], list[str]]:
+    """(the global options' words, the rest) of ``argv``: ``--log-level X``, ``--log-level=X`` and the same for
+    ``--log-format``, wherever they stand before a ``--``, so that ``driftd watch --log-level debug`` and
+    ``driftd --log-level debug watch`` mean the same (a sub-command's own parser never sees them)."""
+    found: list[str] = []
+    rest: list[str] = []
+    words = iter(argv)
+    for word in words:
+        if word == "--":
+            rest.append(word)
+            rest.extend(words)
+        elif word in GLOBAL_OPTIONS:
+            found.append(word)
+            value = next(words, None)
+            if value is not None:
+                found.append(value)
+        elif word.partition("=")[0] in GLOBAL_OPTIONS:
+            found.append(word)
+        else:
+            rest.append(word)
+    return found, rest
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="driftd", description="Onboard runtime of a drifting 1/10 race car.", parents=[_globals_parser()],
+        epilog="Without a command this help is printed (exit 2). 'driftd COMMAND --help' describes each command; "
+               "'driftd run' runs the simulated car in real time until Ctrl-C.")
+    p.add_argument("--version", action="version", version=f"driftd {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND", help="one of these ('driftd COMMAND --help')")
+    g = [_globals_parser(suppress=True)]
+
+    run = sub.add_parser("run", parents=g, help="run the daemon (default config: the simulated car, real time, until "
+                                                "Ctrl-C)")
+    run.add_argument("--config", type=Path, metavar="FILE", help="TOML config file (default: the packaged sim.toml)")
     run.add_argument("--duration", type=float, metavar="SECONDS", help="stop after this many (simulated) seconds")
     run.add_argument("--virtual-time", action="store_true", help="simulated time: as fast as the CPU allows")
     run.add_argument("--seed", type=int, default=0, help="seed of every random stream (default 0)")
     run.add_argument("--summary", type=Path, metavar="FILE", help="write the run summary as JSON")
     run.add_argument("--no-telemetry", action="store_true", help="do not open the Zenoh session")
     run.add_argument("--record", type=Path, metavar="FILE.mcap", help="flight recording (MCAP, docs/recording.md)")
+    run.add_argument("--status", action=argparse.BooleanOptionalAction, default=None,
+                     help="the live status line on stderr (default: only when stderr is a terminal; off one, "
+                          "--status prints it one line at a time)")
 
-    chk = sub.add_parser("check-config", help="validate a config file: exit 0 valid, 2 invalid (all problems listed)")
-    chk.add_argument("file", type=Path)
+    chk = sub.add_parser("check-config", parents=g,
+                         help="validate a config file: exit 0 valid, 2 invalid (all problems listed)")
+    chk.add_argument("file", type=Path, help="the TOML config file to check")
 
-    eq = sub.add_parser("equilibrium", help="solve the steady drift of the configured car ([vehicle])")
-    eq.add_argument("--config", type=Path)
-    eq.add_argument("--radius", type=float, metavar="M")
-    eq.add_argument("--sideslip", type=float, metavar="RAD")
-    eq.add_argument("--json", action="store_true")
+    eq = sub.add_parser("equilibrium", parents=g, help="solve the steady drift of the configured car ([vehicle])")
+    eq.add_argument("--config", type=Path, metavar="FILE", help="TOML config file (default: the packaged sim.toml)")
+    eq.add_argument("--radius", type=float, metavar="M", help="circle radius (default: the planner's radius_m)")
+    eq.add_argument("--sideslip", type=float, metavar="RAD",
+                    help="sideslip angle (default: the planner's beta_ref_rad)")
+    eq.add_argument("--json", action="store_true", help="print JSON instead of a table")
 
     for name, (_, help_text) in TOOLS.items():
         t = sub.add_parser(name, help=help_text, add_help=False)
-        t.add_argument("args", nargs=argparse.REMAINDER)
+        t.add_argument("args", nargs=argparse.REMAINDER, help=f"its own arguments: driftd {name} --help")
     return p
 
 
@@ -81,52 +141,45 @@ def main(argv: list[str] | None = None) -> int:
     handlers back."""
     process = argv is None
     argv = sys.argv[1:] if argv is None else argv
-    stops = StopSignals().install() if _command_of(argv) in (None, "run") else None
+    stops = StopSignals().install() if _command_of(argv) == "run" else None
     try:
         return _main(argv, stops)
     finally:
+        logs.choose()
         if stops is not None:
             stops.ignore() if process else stops.restore()
 
 
 def _main(argv: list[str], stops: StopSignals | None) -> int:
+    global_words, argv = split_globals(argv)
+    chosen = _globals_parser().parse_args(global_words)  # a bad value: argparse's usage error, exit 2
+    logs.choose(chosen.log_level, chosen.log_format)
     if argv and argv[0] in TOOLS:
-        # Straight to the tool: argparse's REMAINDER would take a leading option (``watch --car a``) as the
-        # top-level parser's own and refuse it.
-        module, _, func = TOOLS[argv[0]][0].partition(":")
-        return int(getattr(importlib.import_module(module), func)(argv[1:]) or 0)
+        return _tool(argv[0], argv[1:])
     parser = _parser()
     args = parser.parse_args(argv)
-    if args.command in TOOLS:
-        target, _ = TOOLS[args.command]
-        module, _, func = target.partition(":")
-        return int(getattr(importlib.import_module(module), func)(args.args) or 0)
-    try:
-        logs.configure(args.log_level)
-    except ValueError as exc:
-        print(f"driftd: {exc}", file=sys.stderr)
+    if args.command in TOOLS:  # after a top-level option such as ``--``
+        return _tool(args.command, args.args)
+    if args.command is None:  # a bare ``driftd`` once started the daemon and held the terminal
+        parser.print_help(sys.stderr)
         return 2
+    logs.configure()
     if args.command == "check-config":
         return _check_config(args.file)
     if args.command == "equilibrium":
         return _equilibrium(args)
-    if args.command in (None, "run"):
-        if args.command is None:
-            args = parser.parse_args(["run"])
-        return _run(args, stops or StopSignals().install())
-    parser.error(f"unknown command {args.command}")
-    return 2
+    return _run(args, stops or StopSignals().install())
+
+
+def _tool(name: str, argv: list[str]) -> int:
+    """Run one of :data:`TOOLS`: its module parses its own arguments (and prints its own ``--help``)."""
+    module, _, func = TOOLS[name][0].partition(":")
+    return int(getattr(importlib.import_module(module), func)(argv) or 0)
 
 
 def _command_of(argv: list[str]) -> str | None:
-    """The sub-command ``argv`` names (its first word that is not an option or ``--log-level``'s value)."""
-    words = iter(argv)
-    for word in words:
-        if word == "--log-level":
-            next(words, None)
-        elif not word.startswith("-"):
-            return word
-    return None
+    """The sub-command ``argv`` names (its first word that is not an option, global options skipped)."""
+    return next((word for word in split_globals(argv)[1] if not word.startswith("-")), None)
 
 
 def _load(path: Path | None, overrides: dict[str, Any] | None = None) -> DaemonConfig | None:
@@ -225,10 +278,7 @@ def _run(args: argparse.Namespace, stops: StopSignals) -> int:
         return 2
     clock = VirtualClock() if args.virtual_time else MonotonicClock(spin_ns=int(cfg.loop.spin_s * 1e9))
     tty = sys.stderr.isatty()
-
-    def status(line: str) -> None:
-        if tty:
-            logs.write_line("\r" + line, end="")
+    status = _status_writer(tty, args.status)
 
     from driftd.sdnotify import Notifier
 
@@ -253,12 +303,30 @@ def _run(args: argparse.Namespace, stops: StopSignals) -> int:
     except Exception as exc:
         logs.write_line(f"\ndriftd: stopped on an internal error (neutral was sent): {type(exc).__name__}: {exc}")
         raise SystemExit(3) from exc
-    if tty:
-        logs.write_line("")
+    if tty and status is not None:
+        logs.write_line("")  # past the status line
     logs.write_line(format_table(summary), sys.stdout)  # lost with its reader: --summary FILE keeps it
     if args.summary:
         args.summary.write_text(json.dumps(summary, indent=2, sort_keys=True) + "\n", encoding="utf-8")
     return _recording_status(summary)
+
+
+def _status_writer(tty: bool, wanted: bool | None) -> Callable[[str], None] | None:
+    """The daemon's status-line callback: redrawn in place on a terminal, one line per update off one (a log file,
+    ``| tee``) when ``--status`` asks for it, none with ``--no-status``; off a terminal by default it is off, and one
+    log line says so (it went silently)."""
+    if wanted is False:
+        return None
+    if not tty and wanted is None:
+        logs.get("cli").info("status_line_off", why="stderr is not a terminal", show_it_with="--status")
+        return None
+    def write(line: str) -> None:
+        if tty:
+            logs.write_line("\r" + line, end="")
+        else:
+            logs.write_line(line)
+
+    return write
 
 
 def _recording_status(summary: dict[str, Any]) -> int:

@@ -136,6 +136,12 @@ def _moved(cls: Any, prefix: str, where: str) -> list[tuple[str, str, str]]:
             for f in config.filled_fields(cls) if not f.metadata.get("overrides")]
 
 
-def main(argv: list[str]) -> int:
+def main(argv: list[str] | None = None) -> int:
+    """``driftd config-doc``: the reference as Markdown on stdout (``> docs/config.md``); ``--help`` says so."""
+    import argparse
+
+    argparse.ArgumentParser(prog="driftd config-doc",
+                            description="Print the configuration reference (every key, its type, default, bounds "
+                                        "and meaning) as Markdown: docs/config.md is its output.").parse_args(argv)
     print(markdown(), end="")
     return 0

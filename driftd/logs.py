@@ -1,4 +1,5 @@
-"""structlog set-up: JSON lines under systemd or when stdout is not a terminal, readable console on a terminal.
+"""structlog set-up: JSON lines under systemd or when stderr is not a terminal, readable console on a terminal;
+the command line's global ``--log-level`` / ``--log-format`` (:func:`choose`) override both.
 
 One bound logger per component (``structlog.get_logger(name).bind(component=name)``), snake_case event names,
 key/value context, no per-tick logs: periodic summaries instead.
@@ -20,6 +21,11 @@ import sys
 from typing import Any, TextIO
 
 LEVELS = ("debug", "info", "warning", "error", "critical")
+FORMATS = ("auto", "console", "json")
+"""``--log-format``: auto is JSON under systemd or off a terminal, console on one."""
+
+_CHOSEN: dict[str, Any] = {}
+"""The operator's global options (``level``, ``json``), set by :func:`choose`: they win over a caller's defaults."""
 
 LOST: collections.Counter[str] = collections.Counter()
 """Lines that could not be written, per errno name (``EPIPE``, ``EAGAIN``, ``ENOSPC`` ...; ``closed``)."""
@@ -32,13 +38,31 @@ def want_json(stream: TextIO, environ: dict[str, str] | None = None) -> bool:
     return not (hasattr(stream, "isatty") and stream.isatty())
 
 
+def choose(level: str | None = None, fmt: str | None = None) -> None:
+    """Record the command line's global ``--log-level`` and ``--log-format`` (None, "auto": not given): every later
+    :func:`configure` uses them instead of its caller's own defaults (a tool's ``configure("warning")``, the
+    router's "info"), so the options mean the same before or after any sub-command. ``choose()`` forgets them."""
+    if level is not None and level not in LEVELS:
+        raise ValueError(f"--log-level: {level!r} is not one of {', '.join(LEVELS)}")
+    if fmt is not None and fmt not in FORMATS:
+        raise ValueError(f"--log-format: {fmt!r} is not one of {', '.join(FORMATS)}")
+    _CHOSEN.clear()
+    if level is not None:
+        _CHOSEN["level"] = level
+    if fmt not in (None, "auto"):
+        _CHOSEN["json"] = fmt == "json"
+
+
 def configure(level: str = "info", stream: TextIO | None = None, json: bool | None = None) -> None:
     """Configure structlog (and the stdlib root logger, for libraries) once per process. Logs go to stderr.
+    ``level`` and ``json`` (None: :func:`want_json`) are defaults: what :func:`choose` recorded wins.
 
     structlog is imported here and in :func:`get`, not at the top: ``driftd run`` imports this module before it
     catches the stop signals (driftd/signals.py) and must get there fast."""
     import structlog
 
+    level = _CHOSEN.get("level", level)
+    json = _CHOSEN.get("json", json)
     if level not in LEVELS:
         raise ValueError(f"--log-level: {level!r} is not one of {', '.join(LEVELS)}")
     stream = stream or sys.stderr

@@ -96,7 +96,7 @@ def send_all(session: Any, car: str, verb: str, payload: bytes, timeout_s: float
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="driftd cmd", description="Send a command to a car; print its reply.")
-    p.add_argument("verb", choices=VERBS)
+    p.add_argument("verb", choices=VERBS, help="what to ask the car (set_reference takes --arg)")
     p.add_argument("--arg", action="append", default=[], metavar="K=V",
                    help="set_reference fields: centre_x_m, centre_y_m, radius_m, beta_ref_rad, direction")
     p.add_argument("--connect", default=DEFAULT_CONNECT, help=f"zenoh endpoint (default {DEFAULT_CONNECT})")

@@ -43,9 +43,8 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"listen endpoint, repeatable (default {DEFAULT_LISTEN})")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="another router to connect to, repeatable")
-    p.add_argument("--log-level", default="info", choices=logs.LEVELS)
     args = p.parse_args(argv)
-    logs.configure(args.log_level)
+    logs.configure()  # driftd's global --log-level / --log-format
     log = logs.get("router")
     listen = args.listen or [DEFAULT_LISTEN]
     stop = threading.Event()

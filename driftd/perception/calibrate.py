@@ -184,7 +184,9 @@ def read_records(lines: Iterable[str], source: str = "<input>") -> list[dict[str
 
 def main(argv: Sequence[str] | None = None) -> int:
     """``driftd calibrate FILE [--cx-px C] [--no-offset]``: TOML on stdout; exit 2 with a message on bad input."""
-    ap = argparse.ArgumentParser(prog="driftd calibrate", description=__doc__.split("\n\n")[0])
+    from driftd.cli import plain
+
+    ap = argparse.ArgumentParser(prog="driftd calibrate", description=plain(__doc__.split("\n\n")[0]))
     ap.add_argument("file", help="JSON lines of records ('-' for stdin)")
     ap.add_argument("--cx-px", type=float, default=320.0, help="colour principal point column (default 320)")
     ap.add_argument("--no-offset", action="store_true", help="fit range = k1'/w only (the paper's exact form)")

@@ -176,7 +176,7 @@ def cut_at(rec: Recording) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="driftd replay", description=__doc__.splitlines()[0])
-    ap.add_argument("file", type=Path)
+    ap.add_argument("file", type=Path, help="the flight recording (driftd run --record)")
     ap.add_argument("--summary", type=Path, metavar="FILE", help="write the replay summary as JSON")
     args = ap.parse_args(argv)
     from driftd import logs

@@ -239,8 +239,10 @@ def report(path: str | Path, out_dir: str | Path) -> dict[str, Any]:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="driftd report", description=__doc__.splitlines()[0])
-    ap.add_argument("file", type=Path)
+    from driftd.cli import plain
+
+    ap = argparse.ArgumentParser(prog="driftd report", description=plain(__doc__.splitlines()[0]))
+    ap.add_argument("file", type=Path, help="the flight recording (driftd run --record)")
     ap.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory for the PNGs and summary.json")
     args = ap.parse_args(argv)
     from driftd import logs
