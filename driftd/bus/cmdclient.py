@@ -21,6 +21,7 @@ import time
 from typing import Any
 
 from driftd.bus.commands import REFERENCE_ARGS, VERBS, KeyFileError, decode_reply, encode_request, load_key
+from driftd.bus.zenoh_errors import explain
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"  # the simulated daemon's default listener
 _last_nonce = 0
@@ -125,7 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         session = zenoh.open(client_config(args.connect))
     except Exception as exc:
-        print(f"driftd cmd: no zenoh session to {args.connect}: {exc}", file=sys.stderr)
+        print(f"driftd cmd: {explain(exc, connect_key='--connect')}", file=sys.stderr)
         return 2
     try:
         replies = send_all(session, args.car, args.verb, payload, args.timeout, first_only=not wildcard)

@@ -409,6 +409,7 @@ class CommandServer:
         import zenoh
 
         from driftd.bus.telemetry import fd_budget_problem, zenoh_config
+        from driftd.bus.zenoh_errors import explain
 
         problem = fd_budget_problem(telemetry, 2, resource.getrlimit(resource.RLIMIT_NOFILE)[0])
         if problem:
@@ -417,7 +418,7 @@ class CommandServer:
             self._operator_session = zenoh.open(zenoh_config(telemetry, mode="peer", listen=listen, connect=()))
             self._queryables.append(self._operator_session.declare_queryable(self.key_expr, self._on_query))
         except Exception as exc:  # zenoh's ZError
-            raise OSError(f"commands.listen {list(listen)}: operator session not opened: {exc}") from exc
+            raise OSError(f"operator session not opened: {explain(exc, '[commands] listen')}") from exc
         self.log.info("commands_operator_listen", listen=list(listen))
 
     def open(self, session: Any, loop: Any) -> None:

@@ -17,6 +17,7 @@ from typing import Any
 
 from driftd import logs
 from driftd.bus.telemetry import RECONNECT_RETRY, insert_accept_limits
+from driftd.bus.zenoh_errors import explain
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7448"
 # As the car's (docs/telemetry.md, "Network"): zenoh's 100 pending / 10 s let ~100 idle TCP connections lock every
@@ -55,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         session = zenoh.open(router_config(listen, args.connect))
     except Exception as exc:
-        print(f"driftd router: did not start on {listen}: {exc}", file=sys.stderr)
+        print(f"driftd router: did not start: {explain(exc, '--listen', '--connect')}", file=sys.stderr)
         return 1
     log.info("router_started", listen=listen, connect=args.connect, zid=str(session.zid()))
     try:

@@ -17,12 +17,14 @@ from __future__ import annotations
 import asyncio
 import json
 import resource
+import secrets
 from collections import deque
 from typing import Any
 
 import msgpack
 
 from driftd import logs
+from driftd.bus.zenoh_errors import explain
 from driftd.config import TelemetryParams
 from driftd.observers import Observer
 
@@ -76,8 +78,18 @@ def fd_budget_problem(params: TelemetryParams, sessions: int, soft_limit: int) -
             f"{soft_limit}: lower them or raise the limit (systemd LimitNOFILE=, ulimit -n)")
 
 
-def encode(topic: str, t_ns: int, body: dict[str, Any]) -> bytes:
-    return msgpack.packb({"schema": SCHEMA, "topic": topic, "t_ns": t_ns, **body}, use_bin_type=True)
+def new_run_id() -> str:
+    """A fresh id for one run of the daemon (16 hex digits, random): a watcher tells a restarted car by it, which
+    neither ``t_ns`` (monotonic, it keeps growing across a restart in real time) nor the car id shows."""
+    return secrets.token_hex(8)
+
+
+def encode(topic: str, t_ns: int, body: dict[str, Any], run_id: str = "") -> bytes:
+    """The msgpack map of one message: ``schema``, ``topic``, ``t_ns``, ``run_id`` (when given), then ``body``."""
+    head: dict[str, Any] = {"schema": SCHEMA, "topic": topic, "t_ns": t_ns}
+    if run_id:
+        head["run_id"] = run_id
+    return msgpack.packb({**head, **body}, use_bin_type=True)
 
 
 class TelemetryBus:
@@ -87,6 +99,7 @@ class TelemetryBus:
         self.params = params
         self.car_id = car_id
         self.prefix = f"driftd/{car_id}"
+        self.run_id = new_run_id()
         self.session: Any = None
         self._pubs: dict[str, Any] = {}
         self._out: deque[tuple[str, int, dict[str, Any]]] = deque(maxlen=params.queue_max)
@@ -106,13 +119,12 @@ class TelemetryBus:
         try:
             self.session = zenoh.open(zenoh_config(self.params))
         except Exception as exc:  # zenoh raises its own ZError
-            raise OSError(f"zenoh session did not open (listen {list(self.params.listen)}, "
-                          f"connect {list(self.params.connect)}): {exc}") from exc
+            raise OSError(explain(exc, "[telemetry] listen", "[telemetry] connect")) from exc
         for topic in TOPICS:
             self._pubs[topic] = self.session.declare_publisher(
                 f"{self.prefix}/{topic}", congestion_control=zenoh.CongestionControl.DROP,
                 priority=zenoh.Priority.REAL_TIME if topic == "state" else zenoh.Priority.DATA, express=True)
-        self.log.info("telemetry_open", prefix=self.prefix, listen=list(self.params.listen),
+        self.log.info("telemetry_open", prefix=self.prefix, run_id=self.run_id, listen=list(self.params.listen),
                       connect=list(self.params.connect))
 
     def close(self) -> None:
@@ -140,7 +152,7 @@ class TelemetryBus:
             if pub is None:
                 continue
             try:
-                pub.put(encode(topic, t_ns, body))
+                pub.put(encode(topic, t_ns, body, self.run_id))
                 self.published += 1
             except Exception as exc:
                 self.errors += 1

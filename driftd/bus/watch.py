@@ -12,10 +12,17 @@ Two layers:
 - :func:`render` (pure) turns a fleet into text; :func:`main` subscribes (``driftd/<car>/state|diag|event``,
   callbacks append to a bounded deque), folds and redraws several times per second until Ctrl-C.
 
+A car that restarts starts a new row: every message carries its daemon's ``run_id`` (docs/telemetry.md), and a
+new one resets what the row knew (circles, faults, rates); a car that sends none is taken as restarted when its
+``state`` time goes back more than :data:`RESTART_BACK_S` (virtual time starts again at 1 s).
+
 Circles are counted here from the state stream: the unwrapped angle of the estimated position around the published
 circle centre while the car is in ``entry`` or ``drift`` (gaps over 0.5 s are not bridged), so a dashboard started
 mid-run counts from when it started. Per-source rates are the differences of the ``diag`` queue counters over the
 diag messages' own ``t_ns`` (so they are right in virtual time too).
+
+With nothing answering on the endpoint (no car, no router yet) the dashboard waits and retries
+(:func:`open_session`) instead of failing.
 """
 
 from __future__ import annotations
@@ -26,12 +33,14 @@ import signal
 import sys
 import threading
 from collections import deque
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 import msgpack
 
-from driftd.bus.telemetry import RECONNECT_RETRY, SCHEMA
+from driftd.bus.telemetry import RECONNECT_INIT_MS, RECONNECT_MAX_MS, RECONNECT_RETRY, SCHEMA
+from driftd.bus.zenoh_errors import explain, unreachable
 from hal.clock import MonotonicClock
 from hal.samples import ActuatorFeedback, AnchorFix, GyroSample, HeadingSample, PoseSample
 from hal.units import NS_PER_S
@@ -40,6 +49,8 @@ _CLOCK = MonotonicClock(spin_ns=0)  # receipt times of the watcher (staleness on
 STATE_NUMBERS = ("x_m", "y_m", "speed_m_s", "beta_rad", "beta_ref_rad", "e_beta_rad", "radius_m", "r_ref_m",
                  "centre_x_m", "centre_y_m")
 STALE_S = 2.0
+RESTART_BACK_S = 1.0  # a state t_ns this far behind the last one, without run ids: the car restarted
+MAX_RUN_ID = 64  # characters of a run id (the daemon's are 16)
 MAX_FAULTS = 4
 MAX_CARS = 64  # rows kept; a new car past it evicts the one heard from least recently (spoofed ids churn, real
 EVICT_S = 30.0  # cars publishing at 100 Hz stay); a car silent this long is dropped from the table
@@ -47,8 +58,8 @@ EVICT_S = 30.0  # cars publishing at 100 Hz stay); a car silent this long is dro
 # counter showed as -1.8e28 Hz). Keyed by CarRow field; rates_hz entries use "rate_hz".
 PLAUSIBLE: dict[str, tuple[float, float]] = {
     "beta_rad": (-2 * math.pi, 2 * math.pi), "e_beta_rad": (-4 * math.pi, 4 * math.pi), "radius_m": (0.0, 1e3),
-    "r_ref_m": (0.0, 1e3), "speed_m_s": (0.0, 1e3), "state_rate_hz": (0.0, 1e5), "rate_hz": (0.0, 1e5),
-    "circles": (0.0, 1e7), "deadline_misses": (0, 1e12)}
+    "r_ref_m": (0.0, 1e3), "centre_m": (-1e4, 1e4), "speed_m_s": (0.0, 1e3), "state_rate_hz": (0.0, 1e5),
+    "rate_hz": (0.0, 1e5), "circles": (0.0, 1e7), "deadline_misses": (0, 1e12)}
 MODE_CHARS, CAR_CHARS, REASON_CHARS = 9, 24, 40
 MAX_TEXT = 200  # characters of a mode or reason kept per row
 
@@ -58,6 +69,7 @@ class CarRow:
     """What the dashboard knows of one car. Floats are NaN until seen."""
 
     car: str
+    run_id: str = ""  # the daemon run the row describes ("" until a message names one)
     mode: str = "?"
     reason: str = ""
     t_ns: int = 0  # the car's clock, last state
@@ -67,6 +79,8 @@ class CarRow:
     e_beta_rad: float = math.nan
     radius_m: float = math.nan
     r_ref_m: float = math.nan
+    centre_x_m: float = math.nan
+    centre_y_m: float = math.nan
     speed_m_s: float = math.nan
     circles: float = 0.0
     state_count: int = 0
@@ -92,6 +106,7 @@ class Fleet:
         self.messages = 0
         self.malformed = 0
         self.evicted = 0
+        self.restarts = 0  # rows reset because their car started a new run
         self.max_cars = max_cars
         self.evict_after_ns = int(evict_after_s * NS_PER_S)
 
@@ -130,7 +145,10 @@ class Fleet:
             return False
         if not isinstance(msg, dict) or msg.get("schema") != SCHEMA or not _int(msg.get("t_ns")):
             return False
-        if msg.get("topic", topic) != topic:
+        if msg.setdefault("topic", topic) != topic:
+            return False
+        run_id = msg.get("run_id", "")
+        if not isinstance(run_id, str) or len(run_id) > MAX_RUN_ID:
             return False
         if topic == "state":
             return self._state(car, msg, recv_ns)
@@ -138,14 +156,20 @@ class Fleet:
             return self._diag(car, msg, recv_ns)
         return self._event(car, msg, recv_ns)
 
-    def _row(self, car: str) -> CarRow:
-        """The car's row; a new car in a full table evicts the one heard from least recently."""
+    def _row(self, car: str, msg: dict[str, Any]) -> CarRow:
+        """The car's row for a valid message ``msg``; a new car in a full table evicts the one heard from least
+        recently, and a message from another run than the row's (:meth:`_another_run`) resets the row: it keeps
+        its place in the table (``recv_ns``), not what it had counted (counted in ``restarts``)."""
         row = self.cars.get(car)
+        if row is not None and _another_run(row, msg):
+            row = self.cars[car] = CarRow(car, recv_ns=row.recv_ns)
+            self.restarts += 1
         if row is None:
             if len(self.cars) >= self.max_cars:
                 del self.cars[min(self.cars, key=lambda c: self.cars[c].recv_ns)]
                 self.evicted += 1
             row = self.cars[car] = CarRow(car)
+        row.run_id = row.run_id or msg.get("run_id", "")
         return row
 
     def _state(self, car: str, msg: dict[str, Any], recv_ns: int) -> bool:
@@ -159,11 +183,12 @@ class Fleet:
                 return False
         if not isinstance(msg.get("mode"), str) or not isinstance(msg.get("reason", ""), str):
             return False
-        row = self._row(car)
+        row = self._row(car, msg)
         t_ns = int(msg["t_ns"])
         # Cut at a bound here (memory), escaped at render (the terminal).
         row.mode, row.reason, row.recv_ns = msg["mode"][:MAX_TEXT], msg.get("reason", "")[:MAX_TEXT], recv_ns
-        for k in ("beta_rad", "beta_ref_rad", "e_beta_rad", "radius_m", "r_ref_m", "speed_m_s"):
+        for k in ("beta_rad", "beta_ref_rad", "e_beta_rad", "radius_m", "r_ref_m", "centre_x_m", "centre_y_m",
+                  "speed_m_s"):
             setattr(row, k, nums[k])
         row.state_count += 1
         if row._rate_window is None or t_ns < row._rate_window[0]:
@@ -198,7 +223,7 @@ class Fleet:
         misses, dropped = msg.get("deadline_misses"), msg.get("telemetry_dropped")
         if (misses is not None and not _int(misses)) or (dropped is not None and not _int(dropped)):
             return False
-        row = self._row(car)
+        row = self._row(car, msg)
         row.recv_ns = recv_ns
         t_ns = int(msg["t_ns"])
         if row._last_diag is not None and t_ns > row._last_diag[0]:
@@ -218,7 +243,7 @@ class Fleet:
         to, reason = msg.get("to"), msg.get("reason", "")
         if not isinstance(to, str) or not isinstance(reason, str):
             return False
-        row = self._row(car)
+        row = self._row(car, msg)
         row.recv_ns = recv_ns
         if to in ("fault", "estop"):
             self._fault(row, (reason or to)[:MAX_TEXT])
@@ -229,6 +254,15 @@ class Fleet:
         if reason not in row.faults[-1:]:
             row.faults.append(reason)
             del row.faults[:-MAX_FAULTS]
+
+
+def _another_run(row: CarRow, msg: dict[str, Any]) -> bool:
+    """``msg`` comes from another run of the car than ``row``: another ``run_id``, or, from a car that sends none,
+    a ``state`` whose time went back more than :data:`RESTART_BACK_S`."""
+    run_id = msg.get("run_id", "")
+    if run_id or row.run_id:
+        return run_id != row.run_id
+    return msg.get("topic") == "state" and msg["t_ns"] < row.t_ns - RESTART_BACK_S * NS_PER_S
 
 
 def _int(v: Any) -> bool:
@@ -268,15 +302,22 @@ SOURCE_ORDER = (PoseSample.SOURCE, GyroSample.SOURCE, HeadingSample.SOURCE, Anch
 _RATE_W = tuple(max(5, len(s)) for s in SOURCE_ORDER)  # column widths: the name or the rate, whichever is wider
 
 
-def render(fleet: Fleet, now_ns: int, endpoint: str = "") -> str:
-    """The dashboard as text (no terminal codes)."""
+LEGEND = ("total: over the car's current run (circles: since this dashboard first saw the run); rates: from diag; "
+          "age: since its last message; (mode): stale")
+
+
+def render(fleet: Fleet, now_ns: int, endpoint: str = "", waiting: str = "") -> str:
+    """The dashboard as text (no terminal codes); ``waiting``: why there is no session yet (shown instead of the
+    table's emptiness)."""
     head = (f"{'car':<10} {'mode':<9} {'circles':>7} {'beta':>7} {'e_beta':>7} {'r':>6} {'r_ref':>6} "
-            f"{'speed':>6} {'state':>6}  {' '.join(s.rjust(w) for s, w in zip(SOURCE_ORDER, _RATE_W, strict=True))} "
-            f"{'miss':>5} {'age':>5}  faults")
-    units = (f"{'':<10} {'':<9} {'':>7} {'rad':>7} {'rad':>7} {'m':>6} {'m':>6} {'m/s':>6} {'Hz':>6}  "
-             f"{'rates from diag, Hz':>{sum(_RATE_W) + len(_RATE_W) - 1}} {'':>5} {'s':>5}")
-    lines = [f"driftd watch  {printable(endpoint, 200)}  cars {len(fleet.cars)}  messages {fleet.messages}  "
-             f"malformed {fleet.malformed}  evicted {fleet.evicted}", "", head, units]
+            f"{'centre':>13} {'speed':>6} {'state':>6}  "
+            f"{' '.join(s.rjust(w) for s, w in zip(SOURCE_ORDER, _RATE_W, strict=True))} {'miss':>5} {'age':>5}  "
+            "faults")
+    units = (f"{'':<10} {'':<9} {'total':>7} {'rad':>7} {'rad':>7} {'m':>6} {'m':>6} {'x,y m':>13} {'m/s':>6} "
+             f"{'Hz':>6}  {'rates from diag, Hz':>{sum(_RATE_W) + len(_RATE_W) - 1}} {'total':>5} {'s':>5}")
+    lines = [f"driftd watch  {printable(endpoint, 200)}  cars {len(fleet.cars)}  (since this dashboard started: "
+             f"messages {fleet.messages}  malformed {fleet.malformed}  evicted {fleet.evicted}  "
+             f"new runs {fleet.restarts})", LEGEND, "", head, units]
     for r in fleet.rows():
         age_s = (now_ns - r.recv_ns) / NS_PER_S
         rates = " ".join(_f(r.rates_hz.get(s, math.nan), ".0f", "rate_hz").rjust(w)
@@ -285,14 +326,17 @@ def render(fleet: Fleet, now_ns: int, endpoint: str = "") -> str:
         mode = printable(r.mode, MODE_CHARS)
         mode = mode if age_s < STALE_S else f"({mode})"
         faults = ",".join(printable(f, REASON_CHARS) for f in r.faults) or "-"
+        centre = f"{_f(r.centre_x_m, '+.2f', 'centre_m')},{_f(r.centre_y_m, '+.2f', 'centre_m')}"
         lines.append(
             f"{printable(r.car, CAR_CHARS):<10} {mode:<9} {_f(r.circles, '7.1f', 'circles'):>7} "
             f"{_f(r.beta_rad, '+.3f', 'beta_rad'):>7} {_f(r.e_beta_rad, '+.3f', 'e_beta_rad'):>7} "
-            f"{_f(r.radius_m, '.3f', 'radius_m'):>6} {_f(r.r_ref_m, '.3f', 'r_ref_m'):>6} "
+            f"{_f(r.radius_m, '.3f', 'radius_m'):>6} {_f(r.r_ref_m, '.3f', 'r_ref_m'):>6} {centre:>13} "
             f"{_f(r.speed_m_s, '.2f', 'speed_m_s'):>6} {_f(r.state_rate_hz, '.0f', 'state_rate_hz'):>6}  {rates} "
             f"{misses:>5} {age_s:5.1f}  {faults}")
-    if not fleet.cars:
-        lines.append("(no car seen yet)")
+    if waiting:
+        lines.append(f"(waiting: {printable(waiting, 300)})")
+    elif not fleet.cars:
+        lines.append("(no car seen yet: waiting for one to publish on driftd/<car>/state)")
     return "\n".join(lines)
 
 
@@ -336,43 +380,90 @@ class Feed:
         self._subs.clear()
 
 
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    p = argparse.ArgumentParser(prog="driftd watch", description="Live dashboard of every car on the bus.")
-    p.add_argument("--connect", action="append", metavar="ENDPOINT",
-                   help="zenoh endpoint: a router or a daemon (default tcp/127.0.0.1:7447)")
-    p.add_argument("--car", default="*", help="one car id, or * for all (default)")
-    p.add_argument("--refresh", type=float, default=5.0, metavar="HZ", help="redraws per second (default 5)")
-    p.add_argument("--once", type=float, metavar="S", help="print one frame after S seconds and exit")
-    args = p.parse_args(argv)
-    connect = args.connect or ["tcp/127.0.0.1:7447"]
+def open_session(connect: list[str], stop: threading.Event, on_wait: Callable[[str], None],
+                 timeout_s: float | None = None) -> Any:
+    """A client session to ``connect``. While nothing answers there (no car, no router yet) ``on_wait(why)`` is
+    told and the open is retried after 0.25 s doubling to 1 s (the car's own reconnect back-off), until ``stop`` is
+    set or ``timeout_s`` has passed: None then. Any other failure (a malformed endpoint) raises ValueError with the
+    one-line explanation."""
     import zenoh
 
-    try:
-        session = zenoh.open(client_config(connect))
-    except Exception as exc:
-        print(f"driftd watch: no zenoh session to {connect}: {exc}", file=sys.stderr)
-        return 2
+    end_ns = None if timeout_s is None else _CLOCK.now_ns() + int(timeout_s * NS_PER_S)
+    period_s = RECONNECT_INIT_MS / 1000
+    while True:
+        try:
+            return zenoh.open(client_config(connect))
+        except Exception as exc:  # zenoh's ZError
+            why = explain(exc, connect_key="--connect")
+            if not unreachable(exc):
+                raise ValueError(why) from exc
+            on_wait(why)
+        left_s = math.inf if end_ns is None else (end_ns - _CLOCK.now_ns()) / NS_PER_S
+        if left_s <= 0 or stop.wait(min(period_s, left_s)):
+            return None
+        period_s = min(2 * period_s, RECONNECT_MAX_MS / 1000)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``driftd watch``: exit 0 at Ctrl-C (or after ``--once``'s frame), 2 on a bad endpoint, or when ``--once``
+    found nothing answering on it in its time."""
+    import argparse
+
+    p = argparse.ArgumentParser(prog="driftd watch", description="Live dashboard of every car on the bus; it waits "
+                                "for a car or router to answer on the endpoint.")
+    p.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="zenoh endpoint: a router or a daemon, repeatable (default tcp/127.0.0.1:7447)")
+    p.add_argument("--car", default="*", help="one car id, or * for all (default)")
+    p.add_argument("--refresh", type=float, default=5.0, metavar="HZ", help="redraws per second (default 5)")
+    p.add_argument("--once", type=float, metavar="S",
+                   help="print one frame after S seconds and exit (exit 2: nothing answered on the endpoint by then)")
+    args = p.parse_args(argv)
     stop = threading.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda signum, frame: stop.set())
+    previous = {sig: signal.signal(sig, lambda signum, frame: stop.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        return _watch(args, stop)
+    finally:
+        for sig, handler in previous.items():  # a caller in this process (a test) gets its own back
+            signal.signal(sig, handler)
+
+
+def _watch(args: Any, stop: threading.Event) -> int:
+    """The dashboard's loop until ``stop`` (see :func:`main`)."""
+    connect = args.connect or ["tcp/127.0.0.1:7447"]
+    endpoint = " ".join(connect)
     fleet = Fleet(args.car)
+    tty = sys.stdout.isatty()
+
+    def draw(waiting: str = "") -> None:
+        frame = render(fleet, _CLOCK.now_ns(), endpoint, waiting)
+        sys.stdout.write(("\x1b[H\x1b[2J" if tty else "") + frame + "\n")
+        sys.stdout.flush()
+
+    waited: list[str] = []
+    on_wait = waited.append if args.once is not None else (lambda why: draw(f"{why}; retrying, Ctrl-C stops"))
+    t0_ns = _CLOCK.now_ns()
+    try:
+        session = open_session(connect, stop, on_wait, args.once)
+    except ValueError as exc:
+        print(f"driftd watch: {exc}", file=sys.stderr)
+        return 2
+    if session is None:
+        if args.once is not None and waited:
+            draw(waited[-1])
+            return 2
+        return 0
     feed = Feed(session, args.car)
     period = 1.0 / max(args.refresh, 0.5)
     try:
         if args.once is not None:
-            stop.wait(args.once)
+            stop.wait(max(args.once - (_CLOCK.now_ns() - t0_ns) / NS_PER_S, 0.0))
             feed.drain(fleet)
-            print(render(fleet, _CLOCK.now_ns(), " ".join(connect)))
+            draw()
             return 0
-        tty = sys.stdout.isatty()
         while not stop.wait(period):
             feed.drain(fleet)
             fleet.expire(_CLOCK.now_ns())
-            frame = render(fleet, _CLOCK.now_ns(), " ".join(connect))
-            sys.stdout.write(("\x1b[H\x1b[2J" if tty else "") + frame + "\n")
-            sys.stdout.flush()
+            draw()
     finally:
         feed.close()
         session.close()

@@ -167,3 +167,10 @@ def test_cmd_client_exit_codes(car, capsys):
     assert "unauthenticated" in capsys.readouterr().out
     assert cmdclient.main(["arm", "--connect", car.endpoint, "--car", "nobody", "--timeout", "0.3"]) == 2
     assert "no reply" in capsys.readouterr().err
+
+
+def test_every_topic_carries_the_daemons_run_id(car):
+    run_id = car.daemon.telemetry.run_id
+    assert re.fullmatch(r"[0-9a-f]{16}", run_id)
+    for topic in ("state", "diag"):
+        assert {m["run_id"] for m in next_messages(car.session, f"driftd/t1/{topic}", 3)} == {run_id}

@@ -105,7 +105,7 @@ def test_car_filter_and_render():
     assert "tcp/127.0.0.1:7448" in text and "-0.031" in text
     row = text.splitlines()[-1]
     assert row.startswith("b ") and "(drift)" in row  # 3 s without a message: shown stale
-    assert "(no car seen yet)" in render(Fleet(), 0)
+    assert "(no car seen yet" in render(Fleet(), 0)
 
 
 def test_printable_escapes_terminal_controls_and_cuts():
@@ -136,3 +136,54 @@ def test_the_car_table_is_bounded_and_silent_cars_are_evicted():
         f.fold(f"driftd/spoof{k}/state", state(0), recv_ns=k * 10 + 1)
     assert len(f.cars) == 8 and "real" in f.cars and f.evicted == 100 - 7
     assert f.expire(now_ns=31 * NS_PER_S) == 8 and not f.cars and f.evicted == 101
+
+
+def test_a_new_run_id_resets_the_cars_row():
+    f = Fleet()
+    for k in range(300):  # 3 s of drifting once around the centre, then an e-stop
+        a = 2 * math.pi * k / 300
+        f.fold("driftd/a/state", state(k * NS_PER_S // 100, run_id="run1", x_m=math.cos(a), y_m=math.sin(a)),
+               recv_ns=k)
+    f.fold("driftd/a/state", state(3 * NS_PER_S, run_id="run1", mode="estop", reason="cmd_estop"), recv_ns=300)
+    f.fold("driftd/a/diag", diag(3 * NS_PER_S, {"zed": 300}, run_id="run1", deadline_misses=7), recv_ns=301)
+    old = f.cars["a"]
+    assert old.circles > 0.9 and old.faults == ["cmd_estop"] and old.deadline_misses == 7
+    # the car restarts: real time, so its t_ns keeps growing; only the run id says it is another run
+    f.fold("driftd/a/state", state(40 * NS_PER_S, run_id="run2", mode="armed", reason=""), recv_ns=400)
+    new = f.cars["a"]
+    assert (new.run_id, new.mode, new.circles, new.faults, new.deadline_misses) == ("run2", "armed", 0.0, [], None)
+    assert new.state_count == 1 and f.restarts == 1 and f.malformed == 0
+    assert "new runs 1" in render(f, 400)
+
+
+def test_without_run_ids_a_state_time_that_goes_back_is_a_new_run():
+    f = Fleet()
+    f.fold("driftd/a/state", state(60 * NS_PER_S, mode="estop", reason="cmd_estop"), recv_ns=0)
+    f.fold("driftd/a/event", msgpack.packb({"schema": 1, "topic": "event", "t_ns": 59 * NS_PER_S, "to": "estop",
+                                            "reason": "cmd_estop"}), recv_ns=0)  # an event a little older: same run
+    assert f.restarts == 0 and f.cars["a"].faults == ["cmd_estop"]
+    f.fold("driftd/a/state", state(NS_PER_S, mode="disarmed", reason=""), recv_ns=0)  # virtual time starts at 1 s
+    assert f.restarts == 1 and f.cars["a"].faults == [] and f.cars["a"].mode == "disarmed"
+
+
+def test_a_malformed_message_with_another_run_id_resets_nothing():
+    f = Fleet()
+    f.fold("driftd/a/state", state(1, run_id="run1", mode="estop", reason="cmd_estop"), recv_ns=0)
+    for bad in (state(2, run_id="run2", beta_rad="x"), state(2, run_id=7), state(2, run_id="r" * 65)):
+        assert f.fold("driftd/a/state", bad, recv_ns=0) is False
+    assert f.restarts == 0 and f.cars["a"].faults == ["cmd_estop"] and f.cars["a"].run_id == "run1"
+
+
+def test_render_shows_the_reference_centre_and_radius_and_labels_the_totals():
+    f = Fleet()
+    f.fold("driftd/a/state", state(1, centre_x_m=0.5, centre_y_m=-1.25, r_ref_m=1.5), recv_ns=0)
+    text = render(f, 0)
+    head, units, row = text.splitlines()[-3:]
+    assert "+0.50,-1.25" in row.split() and "1.500" in row.split()
+    assert head.split()[:4] == ["car", "mode", "circles", "beta"] and units.split()[0] == "total"
+    assert "total: over the car's current run" in text and "since this dashboard started" in text
+
+
+def test_render_while_waiting_for_a_session_says_why():
+    text = render(Fleet(), 0, "tcp/127.0.0.1:1", waiting="nothing answers on tcp/127.0.0.1:1")
+    assert text.splitlines()[-1] == "(waiting: nothing answers on tcp/127.0.0.1:1)"
