@@ -42,12 +42,14 @@ from __future__ import annotations
 
 import colorsys
 import dataclasses
+import difflib
 import importlib
 import math
 import re
 import sys
 import types
 import typing
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
@@ -322,6 +324,16 @@ def _convert(value: Any, tp: Any, path: str, problems: list[str]) -> Any:
 _BAD = object()
 
 
+def unknown(prefix: str, key: Any, what: str, known: Iterable[str]) -> str:
+    """The problem "``prefix + key``: unknown ``what``", with the nearest of the ``known`` names suggested when one
+    is close (difflib: a typo such as ``enabeld``) and all of them listed."""
+    name = clip(str(key))
+    names = sorted(known)
+    near = difflib.get_close_matches(name, names, n=1, cutoff=0.6)
+    hint = f", did you mean {prefix}{near[0]}?" if near else ""
+    return f"{prefix}{name}: unknown {what}{hint} (known: {', '.join(names)})"
+
+
 def _field_default(f: Any) -> Any:
     if f.default is not dataclasses.MISSING:
         return f.default
@@ -337,7 +349,7 @@ def build(cls: Any, table: dict[str, Any], path: str, problems: list[str], base:
     prefix = f"{path}." if path else ""
     for key in table:
         if key not in known:
-            problems.append(f"{prefix}{clip(str(key))}: unknown key (known: {', '.join(sorted(known))})")
+            problems.append(unknown(prefix, key, "key", known))
     kwargs: dict[str, Any] = {}
     ok = True
     for name, f in known.items():
@@ -480,7 +492,7 @@ def from_table(table: dict[str, Any], source: str = "<table>") -> DaemonConfig:
                  *COMPONENT_SECTIONS}
     for key in table:
         if key not in known_top:
-            problems.append(f"{clip(str(key))}: unknown section (known: {', '.join(sorted(known_top))})")
+            problems.append(unknown("", key, "section", known_top))
 
     def section(name: str, cls: Any, shared: dict[str, Any] | None = None) -> Any:
         base = _filled_base(cls, shared, name, problems) if shared is not None else None
@@ -520,7 +532,7 @@ def from_table(table: dict[str, Any], source: str = "<table>") -> DaemonConfig:
         raw_devices = {}
     for role in raw_devices:
         if role not in ROLES:
-            problems.append(f"devices.{clip(str(role))}: unknown role (roles: {', '.join(ROLES)})")
+            problems.append(unknown("devices.", role, "role", ROLES))
     for role in ROLES:
         raw = raw_devices.get(role, {"driver": "mock"})
         devices[role] = _device(role, raw, problems, shared, warnings)
@@ -574,7 +586,7 @@ def _device(role: str, raw: Any, problems: list[str], shared: dict[str, Any], wa
         return DeviceConfig(role, "mock", None)
     extra = set(raw) - {"driver", "options"}
     for key in sorted(extra):
-        problems.append(f"{path}.{clip(str(key))}: unknown key (known: driver, options)")
+        problems.append(unknown(f"{path}.", key, "key", ("driver", "options")))
     driver = raw.get("driver", "mock")
     if not isinstance(driver, str):
         problems.append(f"{path}.driver: expected a string, got {excerpt(driver)}")
@@ -644,12 +656,12 @@ def _endpoint_problem(ep: str) -> str:
     checked here too, so check-config refuses what the session would refuse at start-up."""
     m = re.match(r"^(tcp|udp|tls|quic|unixsock-stream)/([^?#]+)", ep)
     if not m:
-        return "is not a zenoh endpoint like 'tcp/127.0.0.1:7447'"
+        return 'is not a zenoh endpoint like "tcp/127.0.0.1:7447"'
     if m.group(1) == "unixsock-stream":
         return ""
     host, sep, port = m.group(2).rpartition(":")
     if not sep or not host or not re.fullmatch(r"[0-9]{1,5}", port) or not 1 <= int(port) <= 65535:
-        return "needs HOST:PORT with a port of 1-65535, like 'tcp/127.0.0.1:7447'"
+        return 'needs HOST:PORT with a port of 1-65535, like "tcp/127.0.0.1:7447"'
     return ""
 
 

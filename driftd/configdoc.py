@@ -7,13 +7,13 @@ reference cannot drift from what the loader accepts. ``docs/config.md`` is this 
 from __future__ import annotations
 
 import dataclasses
-import math
 import typing
 from typing import Any
 
 from driftd import config
 from hal import registry
 from hal.anchors import AnchorSpec
+from hal.params import toml_value
 from hal.vehicle.description import VehicleDescription
 
 
@@ -35,18 +35,15 @@ def _bounds(meta: Any) -> str:
         if meta.get(key) is not None:
             parts.append(f"{sym} {meta[key]}")
     if meta.get("choices"):
-        parts.append("one of " + ", ".join(repr(c) for c in meta["choices"]))
+        parts.append("one of " + ", ".join(toml_value(c) for c in meta["choices"]))
     return ", ".join(parts)
 
 
 def _default(value: Any) -> str:
-    if isinstance(value, float) and math.isinf(value):
-        return "inf" if value > 0 else "-inf"
-    if isinstance(value, str):
-        return repr(value)
+    """The default as a TOML file writes it (``true``, ``"peer"``, ``[0.0, 0.0]``); a list of tables by its length."""
     if isinstance(value, tuple) and value and dataclasses.is_dataclass(value[0]):
         return f"{len(value)} table(s)"
-    return str(value).lower() if isinstance(value, bool) else str(value)
+    return toml_value(value)
 
 
 def rows(cls: Any, prefix: str, instance: Any = None) -> list[tuple[str, str, str, str, str]]:

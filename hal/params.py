@@ -61,10 +61,49 @@ def clip(text: str, limit: int = EXCERPT_CHARS) -> str:
 
 
 def excerpt(value: Any, limit: int = EXCERPT_CHARS) -> str:
-    """``repr(value)``, clipped (a long string is cut before its repr is built)."""
-    if isinstance(value, str | bytes) and len(value) > limit:
-        return clip(repr(value[:limit]), limit)
-    return clip(repr(value), limit)
+    """``value`` as TOML writes it (:func:`toml_value`), clipped (a long string or array is cut before it is
+    rendered)."""
+    if isinstance(value, str | bytes | list | tuple) and len(value) > limit:
+        value = value[:limit]
+    return clip(toml_value(value), limit)
+
+
+def toml_value(value: Any) -> str:
+    """``value`` as a TOML file spells it: ``true``, ``"text"``, ``[1, 2]``, ``inf``, ``{ k = 1 }``: the messages
+    and the reference quote the file's language, not Python's (``True``, ``'text'``, ``(1, 2)``)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, str):
+        return _toml_string(value)
+    if isinstance(value, float) and not math.isfinite(value):
+        return "nan" if math.isnan(value) else "inf" if value > 0 else "-inf"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(map(toml_value, value)) + "]"
+    if isinstance(value, dict):
+        return "{ " + ", ".join(f"{_toml_key(k)} = {toml_value(v)}" for k, v in value.items()) + " }"
+    return repr(value)
+
+
+_TOML_ESCAPES = {"\\": "\\\\", '"': '\\"', "\b": "\\b", "\t": "\\t", "\n": "\\n", "\f": "\\f", "\r": "\\r"}
+
+
+def _toml_string(text: str) -> str:
+    """A TOML basic string; every other non-printable character (ESC, bidi overrides) as a ``\\u`` escape."""
+    def esc(ch: str) -> str:
+        if ch in _TOML_ESCAPES:
+            return _TOML_ESCAPES[ch]
+        if ch.isprintable():
+            return ch
+        return f"\\u{ord(ch):04X}" if ord(ch) < 0x10000 else f"\\U{ord(ch):08X}"
+
+    return '"' + "".join(map(esc, text)) + '"'
+
+
+def _toml_key(key: Any) -> str:
+    text = str(key)
+    return text if text and all(c.isascii() and (c.isalnum() or c in "-_") for c in text) else _toml_string(text)
 
 
 def check_value(name: str, value: Any, meta: Any) -> str | None:
@@ -73,7 +112,7 @@ def check_value(name: str, value: Any, meta: Any) -> str | None:
         return None
     choices = meta.get("choices")
     if choices is not None and value not in choices:
-        return f"{name}: {excerpt(value)} is not one of {', '.join(map(repr, choices))}"
+        return f"{name}: {excerpt(value)} is not one of {', '.join(map(toml_value, choices))}"
     if isinstance(value, bool) or not isinstance(value, int | float):
         return None
     if isinstance(value, float) and not math.isfinite(value):

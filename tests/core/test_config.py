@@ -35,6 +35,41 @@ def test_unknown_key_and_negative_period_are_both_named(tmp_path, capsys):
     assert str(p) in err
 
 
+def test_an_unknown_key_or_section_suggests_the_nearest_known_one(tmp_path):
+    p = write(tmp_path, "[telemetry]\nenabeld = true\n[controler]\nx = 1\n[devices.imu]\ndriver = \"mock\"\n"
+                        "drivr = \"mock\"\n[queue]\nzzz = 1\n")
+    with pytest.raises(ConfigError) as exc:
+        load(p)
+    text = "\n".join(exc.value.problems)
+    assert "telemetry.enabeld: unknown key, did you mean telemetry.enabled? (known: accept_pending," in text
+    assert "controler: unknown section, did you mean controller? (known: anchors," in text
+    assert "devices.imu.drivr: unknown key, did you mean devices.imu.driver? (known: driver, options)" in text
+    assert "queue.zzz: unknown key (known: " in text  # nothing close: no guess
+
+
+def test_values_in_messages_are_written_as_toml(tmp_path):
+    p = write(tmp_path, '[telemetry]\nenabled = "yes"\nmode = true\n[estimator]\nmodel = "paperr"\n'
+                        '[run]\nsettle_s = [1, 2.5]\n')
+    with pytest.raises(ConfigError) as exc:
+        load(p)
+    text = "\n".join(exc.value.problems)
+    assert 'telemetry.enabled: expected true or false, got "yes"' in text
+    assert "telemetry.mode: expected a string, got true" in text
+    assert 'estimator.model: "paperr" is not one of "drift", "paper"' in text
+    assert "run.settle_s: expected a number, got [1, 2.5]" in text
+    assert "True" not in text and "'" not in text
+
+
+def test_toml_value_spells_what_a_file_would():
+    from hal.params import excerpt, toml_value
+
+    assert [toml_value(v) for v in (True, False, 3, 0.5, float("inf"), float("nan"), "a\"b\n", (1, "x"))] == [
+        "true", "false", "3", "0.5", "inf", "nan", '"a\\"b\\n"', '[1, "x"]']
+    assert toml_value({"a": 1, "b c": [True]}) == '{ a = 1, "b c" = [true] }'
+    assert toml_value("\x1b[2J\u202e") == '"\\u001B[2J\\u202E"'  # no terminal control reaches the screen
+    assert excerpt("x" * 1000, 10) == '"xxxxxxxxx...' and excerpt(list(range(10**6)), 12) == "[0, 1, 2, 3,..."
+
+
 def test_wrong_types_unknown_sections_and_drivers(tmp_path):
     p = write(tmp_path, '[run]\nsettle_s = "ten"\n[bogus]\nx = 1\n[devices.actuator]\ndriver = "warp-drive"\n'
                         '[telemetry]\nlisten = ["127.0.0.1:7447"]\n')

@@ -151,7 +151,7 @@ def test_a_huge_value_is_quoted_as_a_short_excerpt(tmp_path, fault_row):
     path.write_text(AUTH_OFF + '[car]\nid = "' + "x" * 500_000 + '"\n')
     rc, err, check_ms = _driftd("check-config", str(path))
     lines = _problem_lines(err)
-    assert rc == 2 and len(lines) == 1 and "car.id: '" + "x" * 59 + "..." in lines[0], err[:500]
+    assert rc == 2 and len(lines) == 1 and 'car.id: "' + "x" * 59 + "..." in lines[0], err[:500]
     assert len(err) < 500, f"{len(err)} characters of error"
     fault_row(Row("config", "a 500 kB car.id",
                   f"check-config exits 2; the error quotes 60 characters + '...' ({len(err)} characters on stderr)",
@@ -167,7 +167,7 @@ def _free_port() -> int:
 START_UP = [
     # (id, fault, config text after AUTH-less [commands], what both must name)
     ("endpoint_port", "telemetry.listen = tcp/127.0.0.1:99999", '[telemetry]\nlisten = ["tcp/127.0.0.1:99999"]\n',
-     "telemetry.listen[0]: 'tcp/127.0.0.1:99999' needs HOST:PORT with a port of 1-65535"),
+     'telemetry.listen[0]: "tcp/127.0.0.1:99999" needs HOST:PORT with a port of 1-65535'),
     ("key_file_device", "commands.key_file = /dev/zero", '[commands]\nallow_unauthenticated = false\n'
      'key_file = "/dev/zero"\n[telemetry]\nlisten = ["tcp/127.0.0.1:PORT"]\n',
      "commands.key_file /dev/zero: not a regular file"),
