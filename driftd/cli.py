@@ -254,8 +254,10 @@ def _equilibrium(args: argparse.Namespace) -> int:
 
         print(json.dumps(out, indent=2))
     else:
+        from hal.params import toml_value
+
         for k, v in out.items():
-            print(f"{k:<16} {v}")
+            print(f"{k:<16} {toml_value(v)}")  # as the config writes values: true, not True
     return 0 if eq.residual < 1e-6 else 1
 
 

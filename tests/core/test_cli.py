@@ -39,6 +39,12 @@ def test_equilibrium_at_another_radius(capsys):
     assert out["speed_m_s"] > 1.382  # a larger circle at the same friction is driven faster
 
 
+def test_equilibrium_table_prints_values_as_toml(capsys):
+    assert main(["equilibrium"]) == 0
+    rows = dict(line.split(None, 1) for line in capsys.readouterr().out.splitlines())
+    assert rows["stable"] == "true" and rows["radius_m"] == "1.0" and rows["eigenvalues"].startswith("[[")
+
+
 def test_unknown_option_is_a_usage_error():
     with pytest.raises(SystemExit) as exc:
         main(["run", "--warp", "9"])
