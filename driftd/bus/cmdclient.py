@@ -133,8 +133,8 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         session.close()
     if not replies:
-        print(f"driftd cmd: no reply from car {args.car!r} via {args.connect} within {args.timeout} s",
-              file=sys.stderr)
+        print(f"driftd cmd: no reply from car {args.car!r} via {args.connect} within {args.timeout} s: is that "
+              f"car's driftd on this bus? (driftd watch --connect {args.connect} lists the cars)", file=sys.stderr)
         return 2
     for reply in replies:
         print(json.dumps(reply, sort_keys=True))

@@ -115,3 +115,16 @@ def test_watch_stops_waiting_when_told_and_once_exits_2(capsys):
 def test_watch_with_a_malformed_endpoint_fails_at_once(capsys):
     assert main(["watch", "--connect", "foo", "--once", "5"]) == 2
     assert capsys.readouterr().err.startswith("driftd watch: 'foo' is not an endpoint")
+
+
+def test_cmd_through_a_router_without_that_car_says_how_to_list_the_cars(capsys):
+    import zenoh
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(router_config([ep], []))
+    try:
+        assert main(["cmd", "estop", "--connect", ep, "--car", "nosuch", "--timeout", "0.2"]) == 2
+    finally:
+        router.close()
+    err = capsys.readouterr().err
+    assert err.startswith("driftd cmd: no reply from car 'nosuch'") and f"driftd watch --connect {ep}" in err
