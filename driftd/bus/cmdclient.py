@@ -21,6 +21,7 @@ import time
 from typing import Any
 
 from driftd.bus.commands import REFERENCE_ARGS, VERBS, KeyFileError, decode_reply, encode_request, load_key
+from driftd.bus.zenoh_errors import explain
 
 DEFAULT_CONNECT = "tcp/127.0.0.1:7447"  # the simulated daemon's default listener
 _last_nonce = 0
@@ -96,7 +97,7 @@ def send_all(session: Any, car: str, verb: str, payload: bytes, timeout_s: float
 
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="driftd cmd", description="Send a command to a car; print its reply.")
-    p.add_argument("verb", choices=VERBS)
+    p.add_argument("verb", choices=VERBS, help="what to ask the car (set_reference takes --arg)")
     p.add_argument("--arg", action="append", default=[], metavar="K=V",
                    help="set_reference fields: centre_x_m, centre_y_m, radius_m, beta_ref_rad, direction")
     p.add_argument("--connect", default=DEFAULT_CONNECT, help=f"zenoh endpoint (default {DEFAULT_CONNECT})")
@@ -125,15 +126,15 @@ def main(argv: list[str] | None = None) -> int:
     try:
         session = zenoh.open(client_config(args.connect))
     except Exception as exc:
-        print(f"driftd cmd: no zenoh session to {args.connect}: {exc}", file=sys.stderr)
+        print(f"driftd cmd: {explain(exc, connect_key='--connect')}", file=sys.stderr)
         return 2
     try:
         replies = send_all(session, args.car, args.verb, payload, args.timeout, first_only=not wildcard)
     finally:
         session.close()
     if not replies:
-        print(f"driftd cmd: no reply from car {args.car!r} via {args.connect} within {args.timeout} s",
-              file=sys.stderr)
+        print(f"driftd cmd: no reply from car {args.car!r} via {args.connect} within {args.timeout} s: is that "
+              f"car's driftd on this bus? (driftd watch --connect {args.connect} lists the cars)", file=sys.stderr)
         return 2
     for reply in replies:
         print(json.dumps(reply, sort_keys=True))

@@ -17,6 +17,7 @@ from typing import Any
 
 from driftd import logs
 from driftd.bus.telemetry import RECONNECT_RETRY, insert_accept_limits
+from driftd.bus.zenoh_errors import explain
 
 DEFAULT_LISTEN = "tcp/127.0.0.1:7448"
 # As the car's (docs/telemetry.md, "Network"): zenoh's 100 pending / 10 s let ~100 idle TCP connections lock every
@@ -43,9 +44,8 @@ def main(argv: list[str] | None = None) -> int:
                    help=f"listen endpoint, repeatable (default {DEFAULT_LISTEN})")
     p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
                    help="another router to connect to, repeatable")
-    p.add_argument("--log-level", default="info", choices=logs.LEVELS)
     args = p.parse_args(argv)
-    logs.configure(args.log_level)
+    logs.configure()  # driftd's global --log-level / --log-format
     log = logs.get("router")
     listen = args.listen or [DEFAULT_LISTEN]
     stop = threading.Event()
@@ -56,7 +56,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         session = zenoh.open(router_config(listen, args.connect))
     except Exception as exc:
-        print(f"driftd router: did not start on {listen}: {exc}", file=sys.stderr)
+        print(f"driftd router: did not start: {explain(exc, '--listen', '--connect')}", file=sys.stderr)
         return 1
     log.info("router_started", listen=listen, connect=args.connect, zid=str(session.zid()))
     try:
