@@ -8,7 +8,7 @@ checks run after the sections are built.
 Layout of a file (every table optional; defaults are the simulated car's)::
 
     [car]          id
-    [run]          auto_start, settle_s, status_interval_s
+    [run]          auto_start, settle_s, status_interval_s, [[run.commands]] (driftd/script.py)
     [loop]         period_s, spin_s, realtime_priority, cpu, mlockall
     [queue]        horizon_s, capacity, future_tolerance_s
     [vehicle]      the car the daemon believes: see hal.vehicle.description.VehicleDescription
@@ -54,6 +54,7 @@ from pathlib import Path
 from typing import Any
 
 from driftd.files import read_regular
+from driftd.script import ScriptedCommand
 from hal import registry
 from hal.anchors import AnchorSpec
 from hal.errors import RegistryError
@@ -87,6 +88,8 @@ class RunParams:
     auto_start: bool = param(True, doc="arm and start the drift as soon as the estimate is ready (simulation)")
     settle_s: float = param(10.0, ge=0.0, le=600.0, doc="the summary counts from this long after the drift began")
     status_interval_s: float = param(0.5, gt=0.0, le=60.0, doc="live status line / sd_notify STATUS period")
+    commands: tuple[ScriptedCommand, ...] = param((), doc="operator commands the daemon gives itself during the "
+                                                  "run, e.g. a mid-run set_reference (driftd/script.py)")
 
 
 @dataclass(frozen=True, slots=True)

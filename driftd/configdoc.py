@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
 import typing
 from typing import Any
 
 from driftd import config
+from driftd.script import ScriptedCommand
 from hal import registry
 from hal.anchors import AnchorSpec
 from hal.vehicle.description import VehicleDescription
@@ -24,6 +26,8 @@ def _type_name(tp: Any) -> str:
         return f"array of {_type_name(args[0])}" if args else "array"
     if dataclasses.is_dataclass(tp):
         return "table"
+    if origin in (typing.Union, types.UnionType):  # X | None: a "|" would split the Markdown table's cell
+        return " or ".join(_type_name(a) for a in typing.get_args(tp) if a is not type(None)) + ", optional"
     return getattr(tp, "__name__", str(tp)).replace("NoneType", "none")
 
 
@@ -44,6 +48,8 @@ def _default(value: Any) -> str:
         return "inf" if value > 0 else "-inf"
     if isinstance(value, str):
         return repr(value)
+    if value is None:
+        return "unset"
     if isinstance(value, tuple) and value and dataclasses.is_dataclass(value[0]):
         return f"{len(value)} table(s)"
     return str(value).lower() if isinstance(value, bool) else str(value)
@@ -92,6 +98,7 @@ def markdown() -> str:
     for name, cls in (("car", config.CarParams), ("run", config.RunParams), ("loop", config.LoopParams),
                       ("telemetry", config.TelemetryParams), ("commands", config.CommandParams)):
         table(f"[{name}]", rows(cls, name))
+    table("[[run.commands]] (each entry)", rows(ScriptedCommand, "run.commands[]"))
     table("[vehicle]", rows(VehicleDescription, "vehicle"),
           ("The car the daemon believes, one table for the estimator, the detector, the mock camera and",
            "`driftd equilibrium`. `[sim.vehicle]` (the simulated car's true parameters) defaults to it."))

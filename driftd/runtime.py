@@ -40,6 +40,7 @@ from driftd.config import DaemonConfig
 from driftd.control.modes import CommandResult
 from driftd.observers import Observer, Taps, bind
 from driftd.pipeline import Pipeline
+from driftd.script import CommandScript, ScriptedCommand
 from driftd.sdnotify import Notifier, SystemdTap
 from driftd.summary import SummaryCollector, SummaryTap, empty
 from driftd.timing import Histogram, Ticker
@@ -333,8 +334,11 @@ class Daemon:
         on_step, on_tick = self._taps.on_step, self._taps.on_tick
         self.ticker = ticker = Ticker(self.clock, int(self.cfg.loop.period_s * NS_PER_S))
         actuator = self.devices["actuator"]
+        script = CommandScript(self.cfg.run.commands, self.t_start_ns)
         while True:
             tick = await ticker.next()
+            for scripted in script.due(tick.woke_ns):  # before the tick: it sees the command, as a Zenoh one's next
+                self._scripted(scripted, tick.woke_ns)
             c0 = perf_ns()
             link_ok, missed = self.link_ok, tick.missed_before
             newest_recv_ns = self._newest_fused_recv_ns  # the estimate below is built from these measurements
@@ -345,6 +349,13 @@ class Daemon:
             await self._send(actuator, step.command, newest_recv_ns)
             for tap in on_tick:
                 tap(step, missed)
+
+    def _scripted(self, scripted: ScriptedCommand, now_ns: int) -> None:
+        """A ``[[run.commands]]`` entry in through :meth:`command`, logged with its result (a refusal is not fatal)."""
+        result = self.command(scripted.verb, now_ns, scripted.args())
+        log = self.log.info if result.ok else self.log.warning
+        log("scripted_command", verb=scripted.verb, at_s=scripted.at_s, args=scripted.args(), ok=result.ok,
+            mode=str(result.mode), reason=result.reason)
 
     async def _send(self, actuator: Any, command: ActuatorCommand, newest_recv_ns: int) -> None:
         """One tick's command to the actuator; a lost link is logged once and reported to the next tick."""
