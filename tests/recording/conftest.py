@@ -16,3 +16,8 @@ def rec20() -> Path:
 @pytest.fixture(scope="session")
 def rec_short() -> Path:
     return recording(3.0)
+
+
+@pytest.fixture(scope="session")
+def rec_moved() -> Path:
+    return recording(8.0, moved=True)
