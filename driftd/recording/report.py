@@ -256,7 +256,7 @@ def _box(plt: Any, d: dict[str, Any], errs: dict[str, dict[str, np.ndarray]], wh
         ax.set_xticks([1], [LABELS[name]])
         ax.set_ylim(bottom=0.0)
         ax.grid(True, axis="y", alpha=0.3)
-        ax.set_title(f"median {np.median(v):.3g} {unit}, mean {np.mean(v):.3g} {unit}\nN = {v.size}", fontsize=8)
+        ax.set_title(f"median {np.median(v):.3g} {unit}\nmean {np.mean(v):.3g} {unit}, N = {v.size}", fontsize=8)
     axes[0][0].set_ylabel(f"{title} ({unit})")
     fig.suptitle(f"{title}: tracking (Truth) and estimation errors against truth, each panel on its own scale\n"
                  "box: quartiles, band: median, whiskers: min/max, triangle: mean", fontsize=9)
@@ -264,15 +264,18 @@ def _box(plt: Any, d: dict[str, Any], errs: dict[str, dict[str, np.ndarray]], wh
     return fig, caption(d, sel, n or "0")
 
 
-def _magnification(err_m: np.ndarray, r0_m: float) -> float:
-    """The largest 1/2/5 x 10^n that draws the radial error (99.9th percentile) within 30 % of r0."""
+def zoom(err_m: np.ndarray, r0_m: float) -> tuple[float, float]:
+    """(k, ring step mm) for a magnified panel: k the largest 1/2/5 x 10^n that draws the radial error's 95th
+    percentile within 30 % of r0, rings every 1/2/5 x 10^n mm at least half of it. The rare larger errors (the
+    window's first seconds, the estimate's outliers) reach the outer rings or run off the panel rather than shrink
+    the drift's millimetres."""
     e = np.abs(err_m[np.isfinite(err_m)])
-    big = float(np.percentile(e, 99.9)) if e.size else 0.0
-    if not big > 0.0:
-        return 1.0
-    k = 0.3 * r0_m / big
+    big_m = float(np.percentile(e, 95.0)) if e.size else 0.0
+    if not big_m > 0.0:
+        return 1.0, 1.0
+    k = 0.3 * r0_m / big_m
     p = 10.0 ** math.floor(math.log10(k))
-    return max(1.0, max(m * p for m in (1.0, 2.0, 5.0) if m * p <= k))
+    return max(1.0, max(m * p for m in (1.0, 2.0, 5.0) if m * p <= k)), _nice_step(big_m * 1e3 / 2.0)
 
 
 def _nice_step(span: float) -> float:
@@ -332,13 +335,11 @@ def _rings(ax: Any, r0: float, k: float, step_mm: float) -> None:
 def _magnified(ax: Any, d: dict[str, Any], part: np.ndarray) -> None:
     """Ticks ``part`` around the reference circle of each tick: angle about its centre, radius r0 + k (r - r0)."""
     ref, t = d["ref"], d["t_s"]
-    names = [n for n in ("truth", "fused") if d["has_truth"] or n == "fused"]
+    names = [n for n in ("fused", "truth") if d["has_truth"] or n == "fused"]  # truth drawn on top
     radial = {n: tracking(d, n)[0][part] for n in names}
     both = np.concatenate(list(radial.values()))
     r0 = float(np.nanmedian(ref["r"][part]))
-    k = _magnification(both, r0)
-    big_mm = float(np.nanpercentile(np.abs(both), 99.9)) * 1e3 if np.isfinite(both).any() else 1.0
-    step_mm = _nice_step(max(big_mm, 0.1) / 2.0)
+    k, step_mm = zoom(both, r0)
     _rings(ax, r0, k, step_mm)
     styles = {"truth": ("k", 0.7, "truth"), "fused": ("tab:blue", 0.5, "fused estimate")}
     for n in names:
@@ -519,4 +520,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 __all__ = ["FIGURES", "FORMATS", "caption", "collect", "errors", "main", "marks", "report", "stretches", "tracking",
-           "window"]
+           "window", "zoom"]

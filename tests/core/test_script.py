@@ -3,6 +3,7 @@ as an operator command before the first tick at or after its time (a short virtu
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -74,7 +75,5 @@ def test_the_daemon_applies_a_scripted_set_reference_as_an_operator_command() ->
 
 
 def test_the_shipped_move_centre_config_moves_the_centre_half_a_metre_at_30_s() -> None:
-    from pathlib import Path
-
     cfg = load(Path(__file__).parents[2] / "config" / "move-centre.toml")
     assert cfg.run.commands == (ScriptedCommand(at_s=30.0, verb="set_reference", centre_x_m=0.5),)

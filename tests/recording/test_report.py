@@ -100,3 +100,13 @@ def test_shadow_cores_differ_from_the_fused_estimate(rec_short):
     assert errs["zed_only"]["radius"].size == errs["fused"]["radius"].size > 100
     assert not (errs["zed_only"]["radius"] == errs["fused"]["radius"]).all()
     assert not (errs["d435i_only"]["sideslip"] == errs["fused"]["sideslip"]).all()
+
+
+def test_the_magnified_trajectory_draws_a_millimetre_of_a_steady_drift_large_enough_to_see():
+    rng = np.random.default_rng(1)
+    err_m = rng.normal(0.0, 0.002, 5000)  # the steady drift's radial error: a few mm
+    err_m[:50] = 0.012  # the window's first seconds
+    k, step_mm = rpt.zoom(err_m, 1.0)
+    assert k * 1e-3 >= 0.02  # 1 mm drawn as 2 cm or more of a 1 m circle
+    assert k * np.percentile(np.abs(err_m), 95) <= 0.3  # the 95th percentile stays within 30 % of r0
+    assert step_mm in (1.0, 2.0, 5.0)
