@@ -307,7 +307,8 @@ def _ground(ax: Any, d: dict[str, Any], sel: np.ndarray) -> None:
     ax.plot(src["x"], src["y"], color="0.8", lw=0.6, label="whole run")
     ax.plot(src["x"][sel], src["y"][sel], color="k", lw=0.6,
             label="truth (evaluation window)" if d["has_truth"] else "fused estimate (evaluation window)")
-    ax.plot(d["ref"]["x"], d["ref"]["y"], "-", color="tab:red", lw=2.0, label="active centre (its path)")
+    ax.plot(d["ref"]["x"], d["ref"]["y"], "-", color="tab:red", lw=2.0, marker="+", ms=12, markevery=[0, -1],
+            label="active centre (+: first and last)")
     anchors = np.array(d["anchors_xy_m"], dtype=float).reshape(-1, 2)
     ax.plot(anchors[:, 0], anchors[:, 1], "o", color="tab:blue", mfc="none", ms=9, label="anchor")
     ax.set_aspect("equal", adjustable="datalim")

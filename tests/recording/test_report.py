@@ -110,3 +110,17 @@ def test_the_magnified_trajectory_draws_a_millimetre_of_a_steady_drift_large_eno
     assert k * 1e-3 >= 0.02  # 1 mm drawn as 2 cm or more of a 1 m circle
     assert k * np.percentile(np.abs(err_m), 95) <= 0.3  # the 95th percentile stays within 30 % of r0
     assert step_mm in (1.0, 2.0, 5.0)
+
+
+def test_a_recording_without_truth_gets_the_figures_of_its_estimate(rec_short, tmp_path, monkeypatch):
+    read = rpt.read_recording
+
+    def without_truth(path):
+        rec = read(path)
+        rec.messages.pop("/truth")
+        return rec
+
+    monkeypatch.setattr(rpt, "read_recording", without_truth)
+    s = rpt.report(rec_short, tmp_path)
+    assert s["figures"] == ["trajectory.png", "errors.png", "timeseries.png"]
+    assert "radius_error_m" not in s and "no truth" in s["note"]
