@@ -6,9 +6,9 @@ applied to the whole run. Figures (each in every ``--format``, in DIR; each says
 evaluation window and N in its footer):
 
 - ``trajectory``: left, the path in the ground frame (truth when recorded, else the fused estimate) with every
-  commanded reference circle, the active centre's path, the anchors, the evaluation window solid; right, the same
-  window around the reference circle of each moment with the radial error magnified (x k, rings every few mm), so
-  a 1 mm error is visible.
+  commanded reference circle, the active centre's path, the anchors, the evaluation window solid; right, one panel
+  per commanded reference (the window cut at each change): the path about the reference circle of each moment with
+  the radial error magnified (x k, rings every few mm), so a 1 mm error of a steady drift is visible.
 - ``radius_error``, ``sideslip_error``: box plots as in the paper's radius and sideslip figures (box: quartiles;
   band: median; whiskers: minimum and maximum; triangle: mean), in mm and mrad, one panel per source on its own
   scale (the ZED-only error is ten times the others'). "Truth" is the tracking error of the car itself
