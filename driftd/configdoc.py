@@ -7,10 +7,12 @@ reference cannot drift from what the loader accepts. ``docs/config.md`` is this 
 from __future__ import annotations
 
 import dataclasses
+import types
 import typing
 from typing import Any
 
 from driftd import config
+from driftd.script import ScriptedCommand
 from hal import registry
 from hal.anchors import AnchorSpec
 from hal.params import toml_value
@@ -24,6 +26,8 @@ def _type_name(tp: Any) -> str:
         return f"array of {_type_name(args[0])}" if args else "array"
     if dataclasses.is_dataclass(tp):
         return "table"
+    if origin in (typing.Union, types.UnionType):  # X | None: a "|" would split the Markdown table's cell
+        return " or ".join(_type_name(a) for a in typing.get_args(tp) if a is not type(None)) + ", optional"
     return getattr(tp, "__name__", str(tp)).replace("NoneType", "none")
 
 
@@ -41,6 +45,8 @@ def _bounds(meta: Any) -> str:
 
 def _default(value: Any) -> str:
     """The default as a TOML file writes it (``true``, ``"peer"``, ``[0.0, 0.0]``); a list of tables by its length."""
+    if value is None:
+        return "unset"
     if isinstance(value, tuple) and value and dataclasses.is_dataclass(value[0]):
         return f"{len(value)} table(s)"
     return toml_value(value)
@@ -89,6 +95,7 @@ def markdown() -> str:
     for name, cls in (("car", config.CarParams), ("run", config.RunParams), ("loop", config.LoopParams),
                       ("telemetry", config.TelemetryParams), ("commands", config.CommandParams)):
         table(f"[{name}]", rows(cls, name))
+    table("[[run.commands]] (each entry)", rows(ScriptedCommand, "run.commands[]"))
     table("[vehicle]", rows(VehicleDescription, "vehicle"),
           ("The car the daemon believes, one table for the estimator, the detector, the mock camera and",
            "`driftd equilibrium`. `[sim.vehicle]` (the simulated car's true parameters) defaults to it."))
