@@ -3,8 +3,11 @@
     /work/venv/bin/python bench/bench_vision.py [--frames 500] [--threads 1]
 
 Prints median and p99 (ms) of: rendering one pair (noise on, as the mock does), ``AnchorDetector.detect`` on each
-frame, and the naive pipeline on the same frame: the same detector with ``search_downsample = 1`` (HSV threshold
-and opening over the whole full-resolution frame, then the same measurement), and the ratio naive / detect.
+frame searched around the previous frame's box (as the daemon does with one anchor in view: target median
+<= 0.4 ms), the same frame searched whole (today's fallback, and the detector before the window: target <= 1 ms),
+and the naive pipeline on the same frame: the same detector with ``search_downsample = 1`` (HSV threshold and
+opening over the whole full-resolution frame, then the same measurement); the ratios to the whole-frame search, and
+how often the window's detections differed from the whole frame's (they must not).
 OpenCV runs on ``--threads`` threads (1: the "one core" of the target).
 """
 
@@ -17,7 +20,7 @@ import time
 import cv2
 import numpy as np
 
-from driftd.perception.anchor import AnchorDetector, DetectorParams
+from driftd.perception.anchor import AnchorDetector, DetectorParams, search_window
 from hal.samples import RgbdFrame
 from hal.sim.render import BarrelRenderer, Cylinder, RenderParams
 
@@ -47,28 +50,40 @@ def main() -> None:
         psi = math.atan2(-y, -x) + 0.17 + 0.1 * math.sin(1.7 * a)
         poses.append((x - 0.15 * math.cos(psi), y - 0.15 * math.sin(psi), psi))
     # One frame at a time, as the simulation does (keeping 500 frames would time page faults, not rendering).
-    render_ts, det_ts, naive_ts, found = [], [], [], 0
+    render_ts, near_ts, det_ts, naive_ts, found, windowed, differ = [], [], [], [], 0, 0, 0
     renderer.render_car(*poses[0], anchors)  # the noise pools are built on the first call
+    near = None
     for i, (x, y, psi) in enumerate(poses):
         t0 = time.perf_counter()
         color, depth = renderer.render_car(x, y, psi, anchors)
         t1 = time.perf_counter()
         frame = RgbdFrame(0, 0, i, color, depth)
-        found += bool(det.detect(frame))
+        tracked = det.detect(frame, near)
         t2 = time.perf_counter()
-        baseline.detect(frame)
+        whole = det.detect(frame)
         t3 = time.perf_counter()
+        baseline.detect(frame)
+        t4 = time.perf_counter()
+        found += bool(whole)
+        differ += tracked != whole
+        if near is not None:
+            windowed += 1
+            near_ts.append(t2 - t1)
+        near = search_window(tracked[0], det.params.track_margin_px) if len(tracked) == 1 else None
         render_ts.append(t1 - t0)
-        det_ts.append(t2 - t1)
-        naive_ts.append(t3 - t2)
+        det_ts.append(t3 - t2)
+        naive_ts.append(t4 - t3)
     r_med, r_p99 = stats(render_ts)
+    w_med, w_p99 = stats(near_ts)
     d_med, d_p99 = stats(det_ts)
     n_med, n_p99 = stats(naive_ts)
-    print(f"frames {len(poses)} (640x480), opencv threads {cv2.getNumThreads()}, anchor found in {found}")
+    print(f"frames {len(poses)} (640x480), opencv threads {cv2.getNumThreads()}, anchor found in {found}, "
+          f"searched from the previous box in {windowed}, detections differing from the whole frame's: {differ}")
     print(f"render colour+depth pair   median {r_med:.3f} ms   p99 {r_p99:.3f} ms   (target <= 1 ms)")
-    print(f"detect (2x search + ROI)   median {d_med:.3f} ms   p99 {d_p99:.3f} ms   (target <= 2 ms)")
+    print(f"detect, previous box first median {w_med:.3f} ms   p99 {w_p99:.3f} ms   (target median <= 0.4 ms)")
+    print(f"detect, whole frame        median {d_med:.3f} ms   p99 {d_p99:.3f} ms   (target <= 1 ms)")
     print(f"naive full-frame baseline  median {n_med:.3f} ms   p99 {n_p99:.3f} ms   (full-frame HSV + opening)")
-    print(f"naive / detect             median {n_med / d_med:.2f}x")
+    print(f"whole / previous box first median {d_med / w_med:.2f}x;  naive / whole {n_med / d_med:.2f}x")
 
 
 if __name__ == "__main__":

@@ -18,7 +18,7 @@ from driftd.control.modes import CommandResult, Mode
 from driftd.control.statefeedback import model_gains
 from driftd.estimation.core import EstimatorCore
 from driftd.estimation.estimate import Estimate
-from driftd.perception.anchor import AnchorDetector, to_anchor_fix
+from driftd.perception.anchor import AnchorDetector, search_window, to_anchor_fix
 from driftd.perception.frozen import FrozenFrameCheck
 from driftd.queue import MeasurementQueue
 from hal.samples import ActuatorCommand, AnchorFix, RgbdFrame
@@ -77,6 +77,11 @@ class Pipeline:
         self.frames = 0
         self.detections = 0
         self.frozen = FrozenFrameCheck(self.log)  # frames that repeat the previous one give no fixes
+        # Where the next frame's search starts: only with a lone anchor (a window would hide the others) and after
+        # a frame with one detection (with two, either may be a distractor: the whole frame decides).
+        margin_px = self.detector.params.track_margin_px
+        self._track_margin_px = margin_px if len(cfg.anchors) == 1 else 0
+        self._search_near: tuple[int, int, int, int] | None = None
         self._faults: list[str] = []
 
     # -------------------------------------------------------------------------------------------- estimation
@@ -87,7 +92,10 @@ class Pipeline:
         self.frames += 1
         if self.frozen.is_frozen(frame):
             return []
-        fixes = [to_anchor_fix(d, frame) for d in self.detector.detect(frame)]
+        dets = self.detector.detect(frame, self._search_near)
+        self._search_near = search_window(dets[0], self._track_margin_px) if (
+            len(dets) == 1 and self._track_margin_px > 0) else None
+        fixes = [to_anchor_fix(d, frame) for d in dets]
         self.detections += len(fixes)
         return fixes
 

@@ -3,6 +3,10 @@
 :meth:`AnchorDetector.detect` is pure and synchronous: colour + depth in, candidate barrels out, best first.
 
 1. Search on a 2x-downsampled colour image: HSV threshold of the anchor colour, a 3x3 opening, connected components.
+   Given ``near`` (where the anchor is expected: :func:`search_window` of the previous frame's detection), search
+   that window of the downsampled image first, and the whole image only when nothing is found there; a window's
+   result is kept only when no blob comes within 3 pixels of its inner edges, so that the blobs it finds are
+   exactly the whole image's (a 3x3 opening reaches 2 pixels), only fewer of them.
 2. Refine each candidate in its region of interest at full resolution (same threshold and opening): the box.
 3. Filter on size, height/width ratio and fill (mask area over box area); boxes cut by the left, right or bottom
    image border are *truncated* (width and centre are biased) and dropped unless ``keep_truncated``; a box cut only
@@ -19,7 +23,8 @@
    thing of the barrel's shape but another size, or a depth window off the barrel) the detection is flagged
    ``consistent=False``, its score drops and its variance covers the disagreement.
 
-Cost: ~0.7 ms per 640x480 frame on one x86 core (``bench/bench_vision.py``).
+Cost (``bench/bench_vision.py``, one x86 core): ~0.9 ms per 640x480 frame searched whole, a third of that in a
+window around the previous frame's box.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from hal.samples import AnchorFix, RgbdFrame
 
 _DEFAULT_AFFINE = color_to_depth_affine(D435iRig())
 _KERNEL = np.ones((3, 3), np.uint8)
+_RING_PX = 3  # a window's blob this close to an inner edge may differ from the whole image's (opening: 2 px)
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,6 +85,8 @@ class DetectorParams:
     consistency_gate: float = param(4.0, gt=0.0, le=100.0, doc="|d1 - d2| beyond this many sigmas: inconsistent")
     min_range_m: float = param(0.25, ge=0.0, le=10.0, doc="closer detections are dropped")
     max_range_m: float = param(5.0, gt=0.0, le=50.0, doc="farther detections are dropped")
+    track_margin_px: int = param(32, ge=0, le=640, doc="search first this far around the previous frame's box "
+                                 "(a lone anchor; the whole frame when it is not found there; 0: always the whole frame)")
 
 
 @dataclass(frozen=True, slots=True)
@@ -139,8 +147,11 @@ class AnchorDetector:
 
     # ---------------------------------------------------------------------------------------------- pipeline
 
-    def detect(self, frame: RgbdFrame) -> list[Detection]:
-        """Candidate barrels in ``frame``, best first (possibly none). Raises ValueError for malformed images."""
+    def detect(self, frame: RgbdFrame, near: tuple[int, int, int, int] | None = None) -> list[Detection]:
+        """Candidate barrels in ``frame``, best first (possibly none). Raises ValueError for malformed images.
+
+        ``near``: a colour-pixel window (u0, v0, u1, v1) searched first (:func:`search_window`); the whole frame
+        is searched when the window gives no detection (or the search is not downsampled)."""
         color, depth = frame.color_bgr, frame.depth_z16
         c = self.params.rig.color
         if not (isinstance(color, np.ndarray) and color.dtype == np.uint8 and color.shape == (c.height_px,
@@ -153,20 +164,49 @@ class AnchorDetector:
             raise ValueError(f"detector: depth_z16 must be a {d.height_px}x{d.width_px} uint16 array, got "
                              f"{getattr(depth, 'shape', None)} {getattr(depth, 'dtype', type(depth).__name__)}")
         ds = self.params.search_downsample
+        if near is not None and ds == 2:
+            coarse = self._search_near(color, near)
+            if coarse:
+                out = self._measure(color, None, depth, frame.depth_scale_m, coarse, ds)
+                if out:
+                    return out
         full = None
         if ds == 2:
+            # INTER_NEAREST at exactly half picks the even rows and columns: the window search's color[::2, ::2].
             small = cv2.resize(color, (c.width_px // 2, c.height_px // 2), interpolation=cv2.INTER_NEAREST)
             search = self._mask(small)
         else:
             search = full = self._mask(color)
-        # Contours, not connected components: on a sparse mask findContours is ~20x faster.
-        contours, _ = cv2.findContours(search, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
-        coarse = [cv2.boundingRect(cnt) for cnt in contours]
+        return self._measure(color, full, depth, frame.depth_scale_m, _boxes(search), ds)
+
+    def _search_near(self, color: np.ndarray, near: tuple[int, int, int, int]) -> list[tuple[int, int, int, int]]:
+        """The downsampled search's blob boxes (downsampled pixels) inside ``near``, or [] when a blob comes within
+        ``_RING_PX`` of an edge of the window that is not the image's (it may be cut, or joined outside)."""
+        hs, ws = color.shape[0] // 2, color.shape[1] // 2
+        x0, y0 = max(near[0] // 2, 0), max(near[1] // 2, 0)
+        x1, y1 = min(-(-near[2] // 2), ws), min(-(-near[3] // 2), hs)
+        if x1 - x0 <= 2 * _RING_PX or y1 - y0 <= 2 * _RING_PX:
+            return []
+        # The crop starts on an even pixel: halving it picks the whole image's even rows and columns (the whole
+        # search's pixels); cv2.resize gathers them 10x faster than a strided numpy copy.
+        win = cv2.resize(color[2 * y0:2 * y1, 2 * x0:2 * x1], (x1 - x0, y1 - y0), interpolation=cv2.INTER_NEAREST)
+        lo_u, lo_v = (_RING_PX if x0 > 0 else -1), (_RING_PX if y0 > 0 else -1)
+        hi_u, hi_v = (x1 - x0 - _RING_PX if x1 < ws else ws + 1), (y1 - y0 - _RING_PX if y1 < hs else hs + 1)
+        boxes = []
+        for x, y, w, h in _boxes(self._mask(win)):
+            if x < lo_u or y < lo_v or x + w > hi_u or y + h > hi_v:
+                return []
+            boxes.append((x + x0, y + y0, w, h))
+        return boxes
+
+    def _measure(self, color: np.ndarray, full_mask: np.ndarray | None, depth: np.ndarray, scale_m: float,
+                 coarse: list[tuple[int, int, int, int]], ds: int) -> list[Detection]:
+        """The detections of the search's blob boxes ``coarse`` (search pixels, ``ds`` x coarser), best first."""
         coarse = [b for b in coarse if b[2] * ds >= self.params.min_width_px - 2]
         coarse.sort(key=lambda b: -b[2] * b[3])
         out = []
         for x, y, w, h in coarse[: self.params.max_candidates]:
-            det = self._refine(color, full, depth, frame.depth_scale_m, ds * x, ds * y, ds * w, ds * h)
+            det = self._refine(color, full_mask, depth, scale_m, ds * x, ds * y, ds * w, ds * h)
             if det is not None:
                 out.append(det)
         out.sort(key=lambda det: -det.score)
@@ -338,6 +378,21 @@ class AnchorDetector:
         sigma_px = zm * zm * p.depth_subpixel_px / (d.fx_px * 0.050)
         var = p.depth_sigma_m ** 2 + sigma_px ** 2 * (math.pi / 2) / n_keep
         return rng, var
+
+
+def _boxes(mask: np.ndarray) -> list[tuple[int, int, int, int]]:
+    """Bounding boxes (x, y, w, h) of the mask's blobs. Contours, not connected components: on a sparse mask
+    findContours is ~20x faster."""
+    contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    return [cv2.boundingRect(cnt) for cnt in contours]
+
+
+def search_window(det: Detection, margin_px: int) -> tuple[int, int, int, int]:
+    """The colour-pixel window (u0, v0, u1, v1) where the barrel of ``det`` is looked for in the next frame: its
+    box grown by ``margin_px`` on every side (frame to frame, a drifting car moves it by ~15 px at 60 Hz)."""
+    half_w, half_h = 0.5 * det.box_w_px + margin_px, 0.5 * det.box_h_px + margin_px
+    return (math.floor(det.box_u_px - half_w), math.floor(det.box_v_px - half_h),
+            math.ceil(det.box_u_px + half_w) + 1, math.ceil(det.box_v_px + half_h) + 1)
 
 
 def _median(a: np.ndarray) -> float:

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from vision_kit import anchor_at, frame_of
 
-from driftd.perception.anchor import AnchorDetector, DetectorParams, to_anchor_fix
+from driftd.perception.anchor import AnchorDetector, DetectorParams, search_window, to_anchor_fix
 from hal.samples import RgbdFrame
 from hal.sim.render import ImageBlob
 
@@ -138,3 +138,32 @@ def test_a_wrong_mount_pitch_shows_as_inconsistent(clean_renderer) -> None:
     wrong = dataclasses.replace(p, mount=dataclasses.replace(p.mount, pitch_rad=p.mount.pitch_rad + 0.15))
     d = AnchorDetector(wrong).detect(frame_of(clean_renderer, [anchor_at(1.0, 0.0)]))[0]
     assert abs(d.range_width_m - d.range_depth_m) > 0.03
+
+
+def test_the_window_search_finds_what_the_whole_frame_finds(noisy_renderer) -> None:
+    det = AnchorDetector()
+    for rng, bearing in SWEEP:
+        f = frame_of(noisy_renderer, [anchor_at(rng, bearing)])
+        whole = det.detect(f)
+        near = search_window(whole[0], det.params.track_margin_px)
+        assert det.detect(f, near) == whole, (rng, bearing)
+        # A window a few pixels off the box still holds it; one that cuts it falls back to the whole frame.
+        shifted = (near[0] + 20, near[1] + 20, near[2] + 20, near[3] + 20)
+        assert det.detect(f, shifted) == whole, (rng, bearing)
+        cut = (near[0], near[1], round(whole[0].box_u_px), near[3])
+        assert det.detect(f, cut) == whole, (rng, bearing)
+
+
+def test_the_window_search_misses_a_distractor_outside_it(clean_renderer) -> None:
+    det = AnchorDetector()
+    alone = det.detect(frame_of(clean_renderer, [anchor_at(1.0, 0.15)]))[0]
+    fake = ImageBlob(120, 300, 50, 75, depth_m=1.5, ellipse=False)
+    f = frame_of(clean_renderer, [anchor_at(1.0, 0.15)], [fake])
+    assert len(det.detect(f)) == 2
+    assert det.detect(f, search_window(alone, det.params.track_margin_px)) == [alone]
+
+
+def test_an_empty_window_falls_back_to_the_whole_frame(clean_renderer) -> None:
+    det = AnchorDetector()
+    f = frame_of(clean_renderer, [anchor_at(1.0, 0.2)])
+    assert det.detect(f, (0, 0, 100, 100)) == det.detect(f)
