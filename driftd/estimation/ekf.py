@@ -140,6 +140,8 @@ class Ekf:
         P = self.P
         PHt = P @ H.T
         S = H @ PHt
+        if S.shape[0] == 1:
+            return self._update_scalar(y, PHt, float(S[0, 0]), float(R[0, 0]), gate)
         S += R
         Si = _inv_small(S)
         if Si is None:
@@ -158,6 +160,31 @@ class Ekf:
         AHt = PHt - K @ (S - R)
         A += (K @ R - AHt) @ K.T
         # Symmetrise: rounding leaves P asymmetric at the 1e-17 level, which compounds over thousands of updates.
+        A += A.T
+        A *= 0.5
+        self.P = A
+        return True, nis
+
+    def _update_scalar(self, y: np.ndarray, PHt: np.ndarray, hph: float, r: float, gate: float) -> tuple[bool, float]:
+        """``update`` of a scalar measurement (m = 1) given ``PHt`` = P H^T and ``hph`` = H P H^T: the same float
+        operations as the matrix path (every product there has one term when m = 1), so bit-identical, on vectors
+        and floats instead of 1 x 1 matrices (half the numpy calls: the gyro and the heading are most updates)."""
+        s = hph + r
+        if not (s > 0.0 and math.isfinite(s)):
+            self.last_nis = math.inf
+            return False, math.inf
+        si = 1.0 / s
+        yv = float(y[0])
+        siy = si * yv
+        nis = yv * siy
+        self.last_nis = nis
+        if not nis <= gate:
+            return False, nis
+        ph = PHt[:, 0]
+        k = ph * si
+        self.x = self.x + ph * siy
+        A = self.P - np.multiply.outer(k, ph)  # the Joseph form as in update, with K R = k r and S - R = s - r
+        A += np.multiply.outer(k * r - (ph - k * (s - r)), k)
         A += A.T
         A *= 0.5
         self.P = A

@@ -69,3 +69,31 @@ def test_gated_measurement_leaves_the_state_untouched():
     ok, nis = ekf.update(np.array([5.0]), H, np.array([[0.01]]), gate=chi2_quantile(0.9999, 1))
     assert not ok and nis == pytest.approx(25.0 / 0.02)
     assert ekf.x.tolist() == [1.0, 2.0] and ekf.P.tolist() == [[0.01, 0.0], [0.0, 0.01]]
+
+
+def test_scalar_update_is_the_matrix_update_bit_for_bit() -> None:
+    """m = 1 takes a vector path: it must give exactly the matrix path's floats (the replay and the summaries
+    depend on it)."""
+    from driftd.estimation.ekf import _inv_small
+
+    rng = np.random.default_rng(3)
+    n = 10
+    for _ in range(300):
+        M = rng.normal(size=(n, n))
+        P, x = M @ M.T + 0.1 * np.eye(n), rng.normal(size=n)
+        H = np.zeros((1, n))
+        H[0, rng.choice(n, 2, replace=False)] = (1.0, rng.normal())
+        R, y = np.array([[0.01 * rng.random() + 1e-4]]), 0.3 * rng.normal(size=1)
+        ekf = Ekf(n)
+        ekf.reset(x, P)
+        P0 = ekf.P
+        _, nis = ekf.update(y, H, R, 1e9)
+        PHt = P0 @ H.T
+        S = H @ PHt + R
+        K = PHt @ _inv_small(S)
+        A = P0 - K @ PHt.T
+        A += (K @ R - (PHt - K @ (S - R))) @ K.T
+        A += A.T
+        A *= 0.5
+        assert nis == float(y @ _inv_small(S) @ y)
+        assert np.array_equal(ekf.x, x + PHt @ (_inv_small(S) @ y)) and np.array_equal(ekf.P, A)
