@@ -83,7 +83,8 @@ def main() -> None:
     print(f"detect, previous box first median {w_med:.3f} ms   p99 {w_p99:.3f} ms   (target median <= 0.4 ms)")
     print(f"detect, whole frame        median {d_med:.3f} ms   p99 {d_p99:.3f} ms   (target <= 1 ms)")
     print(f"naive full-frame baseline  median {n_med:.3f} ms   p99 {n_p99:.3f} ms   (full-frame HSV + opening)")
-    print(f"whole / previous box first median {d_med / w_med:.2f}x;  naive / whole {n_med / d_med:.2f}x")
+    print(f"naive / detect             median {n_med / d_med:.2f}x   (the whole-frame search)")
+    print(f"whole / previous box first median {d_med / w_med:.2f}x")
 
 
 if __name__ == "__main__":

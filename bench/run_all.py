@@ -54,6 +54,7 @@ def benches(long_seconds: float) -> list[Bench]:
         Bench("vision", "bench_vision.py", ratio=(r"naive / detect\s+median ([0-9.]+)x",
                                                   "anchor detection 640x480: naive full-frame cost / driftd's")),
         Bench("sim", "bench_sim.py", ("--repeat", "1")),
+        Bench("run", "bench_run.py", ("--runs", "1")),
         Bench("loop", "bench_loop.py", ("--seconds", "5")),
         Bench("recording", "bench_recording.py", ("--duration", "10", "--rounds", "1")),
         Bench("commands", "bench_commands.py", ("--rounds", "3")),

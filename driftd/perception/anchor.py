@@ -85,8 +85,8 @@ class DetectorParams:
     consistency_gate: float = param(4.0, gt=0.0, le=100.0, doc="|d1 - d2| beyond this many sigmas: inconsistent")
     min_range_m: float = param(0.25, ge=0.0, le=10.0, doc="closer detections are dropped")
     max_range_m: float = param(5.0, gt=0.0, le=50.0, doc="farther detections are dropped")
-    track_margin_px: int = param(32, ge=0, le=640, doc="search first this far around the previous frame's box "
-                                 "(a lone anchor; the whole frame when it is not found there; 0: always the whole frame)")
+    track_margin_px: int = param(32, ge=0, le=640, doc="search first this far around the previous frame's box (a "
+                                 "lone anchor; the whole frame when it is not found there; 0: always the whole frame)")
 
 
 @dataclass(frozen=True, slots=True)

@@ -167,3 +167,23 @@ def test_an_empty_window_falls_back_to_the_whole_frame(clean_renderer) -> None:
     det = AnchorDetector()
     f = frame_of(clean_renderer, [anchor_at(1.0, 0.2)])
     assert det.detect(f, (0, 0, 100, 100)) == det.detect(f)
+
+
+@pytest.mark.parametrize("anchors", [1, 2])
+def test_the_pipeline_starts_the_next_search_at_a_lone_anchors_box(clean_renderer, anchors) -> None:
+    from dataclasses import asdict
+
+    from driftd.config import load
+    from driftd.pipeline import Pipeline
+
+    first = asdict(load(None).anchors[0])
+    cfg = load(None, {"telemetry": {"enabled": False}, "anchors": [dict(first, x_m=9.0 + i) for i in range(anchors)]})
+    pipe = Pipeline(cfg, 0)
+    seen = []
+    detect = pipe.detector.detect
+    pipe.detector.detect = lambda frame, near=None: seen.append(near) or detect(frame, near)  # type: ignore[method-assign]
+    for n in (1, 2):
+        f = frame_of(clean_renderer, [anchor_at(1.0, 0.1 * n)])  # two different frames: neither reads as frozen
+        pipe.detect_fixes(RgbdFrame(f.t_ns + n, f.t_recv_ns + n, n, f.color_bgr, f.depth_z16))
+    assert seen[0] is None
+    assert (seen[1] is not None) == (anchors == 1)
