@@ -26,6 +26,7 @@ the controller), odd cars from rest at bench/eval_control.py's ``barrel_ahead`` 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import multiprocessing
@@ -78,6 +79,8 @@ class Car:
     patch_seed: int = 0
     pose: tuple[float, float, float] = (0.0, 0.0, 0.0)  # rest start: x, y, psi
     centre_barrel: bool = True  # rest start: a second barrel hangs at the circle's centre (--rest-barrels 2)
+    accel_bias_m_s2: tuple[float, float] = (0.0, 0.0)  # the IMU's accelerometer (forward, left)
+    accel_scale_error: float = 0.0
 
     def overrides(self) -> dict[str, Any]:
         """The config overrides that make this car (``[sim]``; a rest start also moves the planner's circle)."""
@@ -93,6 +96,9 @@ class Car:
             sim.update(floor_patch_amplitude=PATCH_AMPLITUDE, floor_patch_size_m=PATCH_SIZE_M,
                        floor_patch_seed=self.patch_seed)
         over: dict[str, Any] = {"sim": sim}
+        if self.accel_bias_m_s2 != (0.0, 0.0) or self.accel_scale_error:
+            over["devices"] = {"imu": {"driver": "mock", "options": {"accel_bias_m_s2": list(self.accel_bias_m_s2),
+                                                  "accel_scale_error": self.accel_scale_error}}}
         if self.start == "rest":
             _, _, _, cx, cy = POSES[REST_POSE]
             sim.update(start="rest", start_x_m=self.pose[0], start_y_m=self.pose[1], start_psi_rad=self.pose[2])
@@ -107,11 +113,13 @@ def draw_car(seed: int, index: int) -> Car:
     start = "drift" if index % 2 == 0 else "rest"
     x, y, psi, _, _ = POSES[REST_POSE]
     pose = (x + u(-0.05, 0.05), y + u(-0.05, 0.05), psi + u(-0.03, 0.03))
-    return Car(name=f"car{index:02d}", start=start, run_seed=rng.randrange(1, 2**31), grip=u(0.7, 1.3),
-               mass=u(0.85, 1.15), yaw_inertia=u(0.8, 1.2), lf=u(0.95, 1.05), tyre_b=u(0.85, 1.15),
-               tyre_c=u(0.85, 1.15), servo_tau_s=u(0.03, 0.10), esc_tau_s=u(0.03, 0.10), trim_rad=u(-0.03, 0.03),
-               esc_gain_error=u(-0.10, 0.10), patches=(index // 2) % 2 == 1, patch_seed=rng.randrange(2**31),
-               pose=pose if start == "rest" else (0.0, 0.0, 0.0))
+    car = Car(name=f"car{index:02d}", start=start, run_seed=rng.randrange(1, 2**31), grip=u(0.7, 1.3),
+              mass=u(0.85, 1.15), yaw_inertia=u(0.8, 1.2), lf=u(0.95, 1.05), tyre_b=u(0.85, 1.15),
+              tyre_c=u(0.85, 1.15), servo_tau_s=u(0.03, 0.10), esc_tau_s=u(0.03, 0.10), trim_rad=u(-0.03, 0.03),
+              esc_gain_error=u(-0.10, 0.10), patches=(index // 2) % 2 == 1, patch_seed=rng.randrange(2**31),
+              pose=pose if start == "rest" else (0.0, 0.0, 0.0))
+    # Drawn last, so that every car keeps the draws it had before the accelerometer existed.
+    return dataclasses.replace(car, accel_bias_m_s2=(u(-0.2, 0.2), u(-0.2, 0.2)), accel_scale_error=u(-0.03, 0.03))
 
 
 # One effect at a time on the nominal car, at an end of its range (``--sensitivity``): which effect costs what.

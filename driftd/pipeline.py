@@ -21,7 +21,7 @@ from driftd.estimation.estimate import Estimate
 from driftd.perception.anchor import AnchorDetector, to_anchor_fix
 from driftd.perception.frozen import FrozenFrameCheck
 from driftd.queue import MeasurementQueue
-from hal.samples import ActuatorCommand, AnchorFix, RgbdFrame
+from hal.samples import AccelSample, ActuatorCommand, AnchorFix, RgbdFrame
 from hal.vehicle.equilibrium import steady_drift
 
 # Estimator ignore reasons that mean "this sample was bad" (counted as rejected in the summary); the others
@@ -114,7 +114,8 @@ class Pipeline:
     # -------------------------------------------------------------------------------------------- control
 
     def control(self, now_ns: int, *, missed: int, link_ok: bool) -> ControlStep:
-        est = self.estimator.estimate(now_ns)
+        fresh = self.queue.pending(AccelSample.SOURCE) if self.estimator.p.use_accel else ()
+        est = self.estimator.estimate(now_ns, fresh)
         self.last_estimate = est
         out = self.controller.tick(est, now_ns, consecutive_misses=missed, actuator_ok=link_ok)
         self.last_output = out

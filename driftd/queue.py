@@ -132,6 +132,10 @@ class MeasurementQueue:
             out.append(m)
         return out
 
+    def pending(self, source: str) -> list[Measurement]:
+        """The queued (not yet due) samples of ``source``, in ``t_ns`` order; the queue is unchanged."""
+        return [m for _, _, m in sorted(e for e in self._heap if source == e[2].SOURCE)]
+
     def counters(self) -> dict[str, dict[str, int]]:
         """``{"accepted": {source: n}, "late": {...}, ...}`` for diagnostics and the run summary."""
         out = {"accepted": dict(self.accepted)}

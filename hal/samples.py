@@ -67,7 +67,23 @@ class HeadingSample:
     heading_rad: float
 
 
-ImuSample = GyroSample | HeadingSample
+@dataclass(frozen=True, slots=True)
+class AccelSample:
+    """Specific force (acceleration minus gravity) in body axes, m/s^2: ``fwd`` along the car's nose, ``left`` to its
+    left, as the IMU's accelerometer measures it (bias and noise included; the IMU at the centre of gravity).
+
+    In a drift this is the tyres' total force over the mass: the one measurement that sees a change of grip at once
+    (the positions see it only as the path bends, a few tenths of a second later)."""
+
+    SOURCE: ClassVar[str] = "accel"
+
+    t_ns: int
+    t_recv_ns: int
+    fwd_m_s2: float
+    left_m_s2: float
+
+
+ImuSample = GyroSample | HeadingSample | AccelSample
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -180,18 +196,18 @@ class TruthSample:
     wheel_speed_rad_s: float
 
 
-Measurement = PoseSample | GyroSample | HeadingSample | AnchorFix | ActuatorFeedback
+Measurement = PoseSample | GyroSample | HeadingSample | AccelSample | AnchorFix | ActuatorFeedback
 """What the estimator's measurement queue carries (frames become AnchorFixes before they are queued)."""
 
-MEASUREMENT_TYPES: tuple[type, ...] = (PoseSample, AnchorFix, GyroSample, HeadingSample, ActuatorFeedback)
-SOURCES: tuple[str, ...] = (PoseSample.SOURCE, AnchorFix.SOURCE, GyroSample.SOURCE, HeadingSample.SOURCE,
-                             ActuatorFeedback.SOURCE)
+MEASUREMENT_TYPES: tuple[type, ...] = (PoseSample, AnchorFix, GyroSample, HeadingSample, AccelSample,
+                                       ActuatorFeedback)
+SOURCES: tuple[str, ...] = tuple(t.SOURCE for t in MEASUREMENT_TYPES)
 """Every measurement source name, one per measurement type (in the order of MEASUREMENT_TYPES)."""
 
 ROLE_SOURCES: dict[str, tuple[str, ...]] = {
     "pose": (PoseSample.SOURCE,),
     "rgbd": (AnchorFix.SOURCE,),  # the D435i's frames become its anchor fixes
-    "imu": (GyroSample.SOURCE, HeadingSample.SOURCE),
+    "imu": (GyroSample.SOURCE, HeadingSample.SOURCE, AccelSample.SOURCE),
     "actuator": (ActuatorFeedback.SOURCE,),
 }
 """Per device role (``hal.roles``), the sources of the measurements its stream yields."""

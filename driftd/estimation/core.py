@@ -21,14 +21,14 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
 import structlog
 
 from driftd.estimation.circle import RadiusEstimator
-from driftd.estimation.ekf import Ekf
+from driftd.estimation.ekf import Ekf, kalman_update
 from driftd.estimation.estimate import Estimate
 from driftd.estimation.fusers import finite, make_fusers
 from driftd.estimation.models import DriftModel, EkfModel, Meas, SensorMemory
@@ -36,6 +36,7 @@ from driftd.estimation.paper_model import PaperModel
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.sideslip import ResilientSideslip
 from driftd.estimation.vehicle_input import ActuatorInput
+from hal.samples import AccelSample
 from hal.units import wrap_angle
 
 __all__ = ["EstimatorCore", "EstimatorParams"]
@@ -179,9 +180,15 @@ class EstimatorCore:
         self.sideslip.update(t_ns, o.vx_m_s, o.vy_m_s, o.psi_rad, rate)
 
     # -- output ----------------------------------------------------------------------------------------------
-    def estimate(self, now_ns: int) -> Estimate:
+    def estimate(self, now_ns: int, fresh: Sequence[AccelSample] = ()) -> Estimate:
         """The fused state predicted to ``now_ns`` (not before the fused time); ``valid`` False before the
-        filter is initialised or when anything is not finite. Does not change the filter."""
+        filter is initialised or when anything is not finite. Does not change the filter.
+
+        ``fresh``: accelerometer samples still inside the fusion horizon (queued, not yet fused), in ``t_ns``
+        order. With ``use_accel`` the prediction is updated with each one at its time (PX4 ekf2's output
+        predictor runs on the IMU the same way): the tyre model does not know the floor under the car, the
+        accelerometer does, and the velocity's direction is what the horizon's prediction gets wrong (measured
+        on grip patches, docs/estimation.md)."""
         if not self.initialised or self.t_ns is None:
             return Estimate(now_ns, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, valid=False)
         x, P, t = self.ekf.x, self.ekf.P, self.t_ns
@@ -191,8 +198,11 @@ class EstimatorCore:
         if u is not None:
             self.model.u = u  # the last input held to now (the newer feedback is still in the queue)
         first = True
+        pending = self._horizon_samples(fresh, t, now_ns)
         while t < now_ns:
             step = min(self._step_ns, now_ns - t)
+            if pending:
+                step = min(step, pending[0].t_ns - t)
             dt = step * 1e-9
             # After the first step the tyre model's Jacobian is reused (1 model call per step instead of 5): over
             # the ~80 ms horizon it changes little, and it only enters the reported variances, not the state.
@@ -204,6 +214,8 @@ class EstimatorCore:
             t += step
             if u is not None:
                 u.advance(dt)
+            while pending and pending[0].t_ns <= t:
+                x, P = self._horizon_update(x, P, pending.pop(0))
         if u is not None:
             self.model.u = self.actuator
         o = self.model.outputs(x, P, self.mem, t)
@@ -224,6 +236,20 @@ class EstimatorCore:
             last_fix_ns=self.last_fix_ns,
             valid=finite(*values),
         )
+
+    def _horizon_samples(self, fresh: Sequence[AccelSample], t_ns: int, now_ns: int) -> list[AccelSample]:
+        """The fresh samples the output predictor uses: after the fused time, up to now, finite, when fused."""
+        if not (fresh and self.p.use_accel):
+            return []
+        return [m for m in fresh if t_ns < m.t_ns <= now_ns and finite(m.fwd_m_s2, m.left_m_s2)]
+
+    def _horizon_update(self, x: np.ndarray, P: np.ndarray, m: AccelSample) -> tuple[np.ndarray, np.ndarray]:
+        """(x, P) updated with one fresh accelerometer sample (unchanged when it cannot be formed or is gated)."""
+        meas = self.model.accel(x, m.fwd_m_s2, m.left_m_s2)
+        if meas is None:
+            return x, P
+        x_new, P_new, _ = kalman_update(x, P, *meas, self.fusers[AccelSample.SOURCE].gate)
+        return (x, P) if x_new is None else (x_new, P_new)
 
     def summary(self) -> dict[str, Any]:
         """Counters for the 1 Hz diagnostics: per source fused/rejected/ignored, ignore reasons, resets."""

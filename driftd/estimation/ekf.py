@@ -137,28 +137,37 @@ class Ekf:
 
         Returns (accepted, nis). NIS above ``gate`` (or a singular S) leaves the state untouched.
         """
-        P = self.P
-        PHt = P @ H.T
-        S = H @ PHt
-        S += R
-        Si = _inv_small(S)
-        if Si is None:
-            self.last_nis = math.inf
-            return False, math.inf
-        Siy = Si @ y
-        nis = float(y @ Siy)
+        x, P, nis = kalman_update(self.x, self.P, y, H, R, gate)
         self.last_nis = nis
-        if not nis <= gate:
+        if x is None:
             return False, nis
-        K = PHt @ Si
-        self.x = self.x + PHt @ Siy
-        # Joseph form (I - KH) P (I - KH)^T + K R K^T, expanded so that only n x m products appear:
-        # with A = P - K H P and A H^T = P H^T - K (S - R) it equals A + (K R - A H^T) K^T exactly, for any K.
-        A = P - K @ PHt.T
-        AHt = PHt - K @ (S - R)
-        A += (K @ R - AHt) @ K.T
-        # Symmetrise: rounding leaves P asymmetric at the 1e-17 level, which compounds over thousands of updates.
-        A += A.T
-        A *= 0.5
-        self.P = A
+        self.x, self.P = x, P
         return True, nis
+
+
+def kalman_update(x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, R: np.ndarray, gate: float
+                  ) -> tuple[np.ndarray | None, np.ndarray, float]:
+    """One gated EKF update of (x, P), which it does not change: (x+, P+, nis), or (None, P, nis) when the NIS
+    is above ``gate`` or S is singular (nis inf). The filter's and the output predictor's (the fast sensors across
+    the fusion horizon) update."""
+    PHt = P @ H.T
+    S = H @ PHt
+    S += R
+    Si = _inv_small(S)
+    if Si is None:
+        return None, P, math.inf
+    Siy = Si @ y
+    nis = float(y @ Siy)
+    if not nis <= gate:
+        return None, P, nis
+    K = PHt @ Si
+    x = x + PHt @ Siy
+    # Joseph form (I - KH) P (I - KH)^T + K R K^T, expanded so that only n x m products appear:
+    # with A = P - K H P and A H^T = P H^T - K (S - R) it equals A + (K R - A H^T) K^T exactly, for any K.
+    A = P - K @ PHt.T
+    AHt = PHt - K @ (S - R)
+    A += (K @ R - AHt) @ K.T
+    # Symmetrise: rounding leaves P asymmetric at the 1e-17 level, which compounds over thousands of updates.
+    A += A.T
+    A *= 0.5
+    return x, A, nis

@@ -21,7 +21,7 @@ from driftd.estimation.ekf import chi2_quantile
 from driftd.estimation.models import InitFix, Meas
 from driftd.estimation.paper_model import anchor_to_car
 from driftd.estimation.zed_frame import ZedFrame
-from hal.samples import ActuatorFeedback, AnchorFix, GyroSample, HeadingSample, PoseSample
+from hal.samples import AccelSample, ActuatorFeedback, AnchorFix, GyroSample, HeadingSample, PoseSample
 
 if TYPE_CHECKING:
     from driftd.estimation.core import EstimatorCore
@@ -132,6 +132,39 @@ class HeadingFuser(_ImuFuser):
 
     def _measurement(self, value: float) -> Meas | None:
         return self.core.model.heading(self.core.ekf.x, value)
+
+
+class AccelFuser:
+    """The accelerometer's cross-track specific force (:meth:`DriftModel.accel`); ignored by a model that does not
+    form it (the paper's) and off unless ``use_accel``."""
+
+    source = AccelSample.SOURCE
+
+    def __init__(self, core: EstimatorCore) -> None:
+        self.core = core
+        self.gate = chi2_quantile(core.p.gate_prob_accel, 1)
+
+    def reset(self) -> None:
+        """Nothing of its own."""
+
+    def stats(self) -> dict[str, Any]:
+        return {}
+
+    def fuse(self, m: AccelSample) -> str:
+        core, S = self.core, self.source
+        if not finite(m.fwd_m_s2, m.left_m_s2):
+            return core.ignore(S, "non_finite")
+        if not core.p.use_accel:
+            return core.ignore(S, "disabled")
+        if not core.initialised:
+            return core.ignore(S, "not_initialised")
+        core.predict_to(m.t_ns)
+        meas = core.model.accel(core.ekf.x, m.fwd_m_s2, m.left_m_s2)
+        if meas is None:
+            return core.ignore(S, "no_prediction")
+        ok = core.update(meas, self.gate)
+        core.after(m.t_ns)
+        return core.count(S, ok)
 
 
 class WheelFuser:
@@ -366,5 +399,5 @@ class AnchorFuser:
 def make_fusers(core: EstimatorCore) -> dict[str, Fuser]:
     """The fuser of every measurement source, by source name (the order of hal.samples.SOURCES)."""
     fusers: tuple[Fuser, ...] = (ZedFuser(core), AnchorFuser(core), GyroFuser(core), HeadingFuser(core),
-                                 WheelFuser(core))
+                                 AccelFuser(core), WheelFuser(core))
     return {f.source: f for f in fusers}

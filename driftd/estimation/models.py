@@ -48,10 +48,9 @@ from driftd.estimation.zed_frame import ZedFrame
 from hal.samples import AnchorFix, PoseSample
 from hal.units import wrap_angle
 
-X, Y, VX, VY, PSI, W, BG, DX, DY, DA, BR, BA = range(12)
+X, Y, VX, VY, PSI, W, BG, DX, DY, DA, BR, BA, AF, AL = range(14)
 _EYE6 = np.eye(W + 1)
 _EYE6x2 = _EYE6[:, X:VX]  # columns x, y of the identity on the rows x..w
-_Q_DIAG = tuple(i * (BA + 2) for i in (BG, DX, DY, DA, BR, BA))  # flat indices of Q's random-walk diagonal
 
 
 @dataclass(slots=True)
@@ -114,6 +113,8 @@ class EkfModel(Protocol):
 
     def heading(self, x: np.ndarray, heading_rad: float) -> Meas | None: ...
 
+    def accel(self, x: np.ndarray, fwd_m_s2: float, left_m_s2: float) -> Meas | None: ...
+
     def zed(self, x: np.ndarray, pose: PoseSample, mem: SensorMemory) -> Meas | None: ...
 
     def anchor(self, x: np.ndarray, fix: AnchorFix, anchor_xy: tuple[float, float], mem: SensorMemory
@@ -146,12 +147,15 @@ class DriftModel:
     """The default model (an :class:`EkfModel`)."""
 
     name = "drift"
-    n = 12
+    n = 12  # 14 with ``use_accel``: the accelerometer's bias (forward, left)
     fuses_imu = True  # gyro and heading are EKF measurements
     takes_vehicle_input = True  # with ``vehicle_model``: the tyre forces at the actuator input
 
     def __init__(self, p: EstimatorParams) -> None:
         self.p = p
+        self.n = AL + 1 if p.use_accel else BA + 1
+        walks = (BG, DX, DY, DA, BR, BA, AF, AL) if p.use_accel else (BG, DX, DY, DA, BR, BA)
+        self._q_diag = tuple(i * (self.n + 1) for i in walks)  # flat indices of Q's random-walk diagonal
         self.zed_lever = (float(p.zed_lever_m[0]), float(p.zed_lever_m[1]))
         self.cam_lever = (float(p.d435_lever_m[0]), float(p.d435_lever_m[1]))
         self._H_gyro = np.zeros((1, self.n))
@@ -161,6 +165,8 @@ class DriftModel:
         self._H_heading = np.zeros((1, self.n))
         self._H_heading[0, PSI] = 1.0
         self._R_heading = np.array([[p.heading_std_rad**2]])
+        self._H_accel = np.zeros((1, self.n))
+        self._R_accel = np.array([[p.accel_std_m_s2**2]])
         m = 3 if p.zed_fuse_yaw else 2
         self._H_zed = np.zeros((m, self.n))
         self._R_zed = np.zeros((m, m))
@@ -283,17 +289,18 @@ class DriftModel:
         )
         Q[PSI : W + 1, PSI : W + 1] = ((qw * d3, qw * d2), (qw * d2, qw * d1))
         zq = p.q_zed_xy_m2_s * dt
-        Q.put(
-            _Q_DIAG,
-            (
-                p.q_gyro_bias_rad2_s * dt,
-                zq,
-                zq,
-                p.q_zed_yaw_rad2_s * dt,
-                p.q_beta_rate_rad2_s3 * dt,
-                p.q_anchor_range_bias_m2_s * dt,
-            ),
+        walks = (
+            p.q_gyro_bias_rad2_s * dt,
+            zq,
+            zq,
+            p.q_zed_yaw_rad2_s * dt,
+            p.q_beta_rate_rad2_s3 * dt,
+            p.q_anchor_range_bias_m2_s * dt,
         )
+        if p.use_accel:
+            qb = p.q_accel_bias_m2_s5 * dt
+            walks = (*walks, qb, qb)
+        Q.put(self._q_diag, walks)
 
     # -- initialisation --------------------------------------------------------------------------------------
     def initial(self, f: InitFix) -> tuple[np.ndarray, np.ndarray]:
@@ -311,6 +318,8 @@ class DriftModel:
         # The range bias is observable only against the ZED's rigid trajectory shape: without the ZED it would
         # wander on the vehicle model's errors (measured: D435i-only radius error 1.17 -> 1.28 mm), so it stays 0.
         P[BA, BA] = self.p.anchor_range_bias_std_m**2 if self.p.use_zed else 0.0
+        if self.p.use_accel:
+            P[AF, AF] = P[AL, AL] = self.p.accel_bias_std_m_s2**2
         return x, P
 
     def on_zed_frame(self, x: np.ndarray, P: np.ndarray) -> None:
@@ -334,6 +343,33 @@ class DriftModel:
 
     def heading(self, x: np.ndarray, heading_rad: float) -> Meas:
         return np.array([wrap_angle(heading_rad - x[PSI])]), self._H_heading, self._R_heading
+
+    def accel(self, x: np.ndarray, fwd_m_s2: float, left_m_s2: float) -> Meas | None:
+        """The specific force across the velocity, less the accelerometer's bias: the velocity's turn rate times
+        the speed. With the vehicle model the tyres' predicted force is an input, so the accelerometer measures br
+        (the model's turn-rate error): h = a_model . n + br v + b . n_body; without it, h = (w + br) v + b . n_body.
+        Along the velocity it would say how the speed changes, which beta does not need: left out, so an
+        along-track force error cannot pull the velocity. None below 0.3 m/s (no direction)."""
+        vx, vy, psi = x[VX], x[VY], x[PSI]
+        v = math.hypot(vx, vy)
+        if v <= 0.3:
+            return None
+        nx, ny = -vy / v, vx / v  # ground unit vector across the velocity, to its left
+        c, s = math.cos(psi), math.sin(psi)
+        nf, nl = c * nx + s * ny, -s * nx + c * ny  # the same in body axes (forward, left)
+        H = self._H_accel
+        H[0, BR] = v
+        H[0, AF], H[0, AL] = nf, nl
+        u = self.u
+        if u is not None and u.ready:
+            ax, ay, _ = ground_accel_at(vx, vy, psi, x[W], u.servo_rad, u.wheel_rad_s, self.p.vehicle, self._vk)
+            h = ax * nx + ay * ny + x[BR] * v
+            H[0, W] = 0.0
+        else:
+            h = (x[W] + x[BR]) * v
+            H[0, W] = v
+        h += x[AF] * nf + x[AL] * nl
+        return np.array([fwd_m_s2 * nf + left_m_s2 * nl - h]), H, self._R_accel
 
     def zed(self, x: np.ndarray, pose: PoseSample, mem: SensorMemory) -> Meas | None:
         frame = mem.zed_frame

@@ -147,6 +147,9 @@ class PaperModel:
     def heading(self, x: np.ndarray, heading_rad: float) -> Meas | None:
         return None
 
+    def accel(self, x: np.ndarray, fwd_m_s2: float, left_m_s2: float) -> Meas | None:
+        return None
+
     def _lever_cov(self, lever: tuple[float, float], psi: float) -> np.ndarray:
         sx, sy = body_to_ground_dpsi(lever[0], lever[1], psi)
         var = self.p.heading_std_rad**2

@@ -27,6 +27,8 @@ class EstimatorParams:
     use_anchor: bool = param(True, doc="fuse anchor fixes after initialisation (False: ZED-only after the first fix)")
     use_heading: bool = param(True, doc="fuse the AHRS heading")
     use_gyro: bool = param(True, doc="fuse the gyro yaw rate")
+    use_accel: bool = param(False, doc="fuse the accelerometer's cross-track specific force (drift model: the "
+                            "turn-rate error br, the tyres' force error, seen at once)")
     gyro_stuck_samples: int = param(20, ge=0, le=100000, doc="a gyro that repeats the same yaw rate this many times "
                                     "in a row is stuck: its samples are rejected (counted) until the value changes; a "
                                     "live gyro's noise never repeats so (0: no check)")
@@ -45,6 +47,9 @@ class EstimatorParams:
     zed_yaw_std_rad: float = param(0.01, gt=0.0, le=1.0, doc="ZED yaw noise")
     zed_fuse_yaw: bool = param(True, doc="fuse the ZED yaw too (observes the ZED frame yaw offset against the AHRS)")
     gyro_std_rad_s: float = param(0.01, gt=0.0, le=1.0, doc="gyro yaw-rate noise")
+    accel_std_m_s2: float = param(0.3, gt=0.0, le=50.0, doc="accelerometer cross-track noise (vibration included)")
+    accel_bias_std_m_s2: float = param(0.3, gt=0.0, le=10.0, doc="accelerometer bias per axis at start (mounting "
+                                       "tilt included: 1 deg leaks 0.17 m/s^2 of gravity)")
     heading_std_rad: float = param(0.005, gt=0.0, le=1.0, doc="AHRS heading noise")
     anchor_range_std_min_m: float = param(0.005, gt=0.0, le=1.0, doc="floor on the detector's range std")
     anchor_bearing_std_min_rad: float = param(0.002, gt=0.0, le=1.0, doc="floor on the detector's bearing std")
@@ -52,6 +57,8 @@ class EstimatorParams:
     q_accel_cross_m2_s3: float = param(
         0.005, gt=0.0, doc="drift model: acceleration noise across the velocity (beta rate)"
     )
+    q_accel_bias_m2_s5: float = param(1e-5, ge=0.0, doc="drift model with use_accel: accelerometer bias random walk "
+                                      "(temperature, a mount that settles)")
     q_beta_rate_rad2_s3: float = param(
         0.001,
         ge=0.0,
@@ -85,6 +92,7 @@ class EstimatorParams:
     gate_prob_anchor: float = param(0.9999, gt=0.5, lt=1.0, doc="NIS gate acceptance probability, anchor fixes")
     gate_prob_heading: float = param(0.9999, gt=0.5, lt=1.0, doc="NIS gate acceptance probability, AHRS heading")
     gate_prob_gyro: float = param(0.9999, gt=0.5, lt=1.0, doc="NIS gate acceptance probability, gyro")
+    gate_prob_accel: float = param(0.9999, gt=0.5, lt=1.0, doc="NIS gate acceptance probability, accelerometer")
     init_heading_max_age_s: float = param(0.1, gt=0.0, le=1.0, doc="a heading this old or newer may initialise")
     init_baseline_s: float = param(0.1, gt=0.0, le=1.0, doc="time between the two anchor fixes that initialise")
     init_max_gap_s: float = param(0.5, gt=0.0, le=5.0, doc="two initialising fixes further apart start over")

@@ -17,7 +17,16 @@ import json
 import math
 from typing import Any
 
-from hal.samples import ActuatorCommand, ActuatorFeedback, AnchorFix, GyroSample, HeadingSample, PoseSample, TruthSample
+from hal.samples import (
+    AccelSample,
+    ActuatorCommand,
+    ActuatorFeedback,
+    AnchorFix,
+    GyroSample,
+    HeadingSample,
+    PoseSample,
+    TruthSample,
+)
 
 # 2: the config table holds [vehicle] and [[anchors]], and the pipeline wraps angles with hal.units.wrap_angle (the
 # controller's beta error differs from a schema-1 recording's in the last digit). Schema-1 files still read (report,
@@ -33,6 +42,7 @@ MEASUREMENTS: dict[str, type] = {
     "/d435i/anchor_fix": AnchorFix,
     "/imu/gyro": GyroSample,
     "/imu/heading": HeadingSample,
+    "/imu/accel": AccelSample,
     "/actuator/feedback": ActuatorFeedback,
 }
 TOPIC_OF = {cls: topic for topic, cls in MEASUREMENTS.items()}

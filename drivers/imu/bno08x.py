@@ -14,6 +14,10 @@ What it yields (:class:`hal.roles.ImuSource`), per valid frame (100 Hz):
   the difference interval minus the filter lag. It is quantised and delayed compared with a real gyro; a separate
   rate gyro (the SH-2 protocol of the same chip over I2C/SPI/UART, or the D435i's gyro) is future work.
   ``emit_gyro = false`` turns it off.
+- :class:`hal.samples.AccelSample`: the frame's acceleration, ``fwd = x``, ``left = yaw_sign x y`` (the sensor
+  mounted flat with its X axis along the nose, right-handed: Z up gives yaw_sign +1 and Y to the left, Z down
+  -1 and Y to the right). **Check on the car**: in a steady left turn ``left_m_s2`` is positive (towards the
+  centre). ``emit_accel = false`` turns it off.
 
 Time: a frame's ``t_ns`` is its arrival minus ``latency_ms`` (transmission of 19 bytes at 115200 baud is 1.65 ms,
 plus the sensor's own delay), and frames that arrive in one read are spaced back by the frame period (a USB-serial
@@ -43,7 +47,7 @@ from hal.errors import DeviceLostError, DeviceOpenError
 from hal.feed import LatestFeed
 from hal.params import param
 from hal.roles import Health, HealthState
-from hal.samples import GyroSample, HeadingSample, ImuSample
+from hal.samples import AccelSample, GyroSample, HeadingSample, ImuSample
 from hal.units import NS_PER_S, wrap_angle
 
 QUEUE_LEN = 256
@@ -59,6 +63,7 @@ class Bno08xRvcParams:
     frame_rate_hz: float = param(100.0, gt=0.0, le=1000.0, doc="RVC frame rate (the sensor's is fixed at 100)")
     latency_ms: float = param(2.0, ge=0.0, le=100.0, doc="from when a frame is true to its last byte arriving")
     emit_gyro: bool = param(True, doc="also yield a yaw rate differenced from the yaw (RVC has no gyro output)")
+    emit_accel: bool = param(True, doc="also yield the frame's acceleration (forward = x, left = yaw_sign x y)")
     gyro_tau_s: float = param(0.02, ge=0.0, le=1.0, doc="low-pass time constant on the differenced yaw rate")
     max_gap_frames: int = param(10, ge=1, le=128, doc="a longer frame gap restarts the yaw differencing")
     open_timeout_ms: float = param(500.0, gt=0.0, le=10000.0, doc="wait for the first valid frame on open")
@@ -224,6 +229,9 @@ class Bno08xRvcImuSource:
         self._last_heading_ns = t_ns
         self._feed.put(HeadingSample(t_ns=t_ns, t_recv_ns=t_recv_ns,
                                      heading_rad=wrap_angle(p.heading_offset_rad + yaw_rad)))
+        if p.emit_accel:
+            self._feed.put(AccelSample(t_ns=t_ns, t_recv_ns=t_recv_ns, fwd_m_s2=frame.accel_x_m_s2,
+                                       left_m_s2=p.yaw_sign * frame.accel_y_m_s2))
         if not p.emit_gyro:
             return
         rate = self._rate.update(frame.index, yaw_rad)

@@ -27,8 +27,10 @@ def wrap_deg(a: float) -> float:
 
 class PtyRvcEmulator:
     def __init__(self, yaw_deg_at: Callable[[float], float] = lambda t: 0.0, *, rate_hz: float = 100.0,
-                 clock: Clock | None = None) -> None:
+                 clock: Clock | None = None,
+                 accel_m_s2: tuple[float, float, float] = (0.0, 0.0, 9.80665)) -> None:
         self.yaw_deg_at = yaw_deg_at
+        self.accel_m_s2 = accel_m_s2  # the sensor's acceleration (x, y, z) in every frame
         self.rate_hz = rate_hz
         self.clock = clock or MonotonicClock()
         self.index = 0
@@ -46,7 +48,7 @@ class PtyRvcEmulator:
 
     def frame(self, t_s: float) -> bytes:
         """The next frame (advances the index)."""
-        data = encode_frame(self.index, wrap_deg(self.yaw_deg_at(t_s)))
+        data = encode_frame(self.index, wrap_deg(self.yaw_deg_at(t_s)), accel_m_s2=self.accel_m_s2)
         self.index = (self.index + 1) % 256
         return data
 

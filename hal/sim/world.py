@@ -36,7 +36,7 @@ from hal.params import param, validate
 from hal.samples import TruthSample
 from hal.sim.imperfections import Actuators, GripField, SimVehicleParams, as_sim_vehicle
 from hal.vehicle.equilibrium import Equilibrium, equilibrium_state, solve_equilibrium
-from hal.vehicle.model import VehicleState, beta_rad, ground_velocity, step
+from hal.vehicle.model import VehicleState, accel_forward_left, beta_rad, constants, ground_velocity, step
 
 log = structlog.get_logger("hal.sim.world")
 
@@ -231,6 +231,17 @@ class SimWorld:
         self.commands_applied += 1
 
     # -- truth -------------------------------------------------------------------------------------------------
+
+    def specific_force_at(self, t_ns: int) -> tuple[float, float]:
+        """What an accelerometer at the CG measures at ``t_ns``: the tyres' force over the mass in body axes
+        (forward, left), m/s^2, on the grip under the car (the flat floor: gravity is along body z)."""
+        s = self.state_at(t_ns)
+        k = constants(self.vehicle_params)
+        if self.grip is not None:
+            k = k.with_grip(self.grip.scale_at(s.x_m, s.y_m))
+        u, v, r = s.v_fwd_m_s, -s.v_right_m_s, s.yaw_rate_rad_s
+        du, dv, _ = accel_forward_left(k, u, v, r, s.steering_rad, s.wheel_speed_rad_s)
+        return du - r * v, dv + r * u
 
     def truth_at(self, t_ns: int) -> TruthSample:
         """Ground truth at ``t_ns`` (CG, ground frame), stamped with the time it is really for."""

@@ -21,7 +21,7 @@ from hal.clock import MonotonicClock
 from hal.context import DriverContext
 from hal.errors import DeviceLostError, DeviceOpenError
 from hal.roles import HealthState, ImuSource
-from hal.samples import GyroSample, HeadingSample
+from hal.samples import AccelSample, GyroSample, HeadingSample
 
 # ------------------------------------------------------------------------------------------------ codec (pure)
 
@@ -189,10 +189,31 @@ async def test_heading_sign_offset_and_differenced_rate_over_a_pty():
 
 @pytestmark_io
 @pytest.mark.asyncio
+async def test_acceleration_in_body_axes_with_the_yaw_sign():
+    emu = PtyRvcEmulator(accel_m_s2=(1.0, 0.5, 9.8))
+    path = emu.start()
+    drv = make(path)  # yaw_sign -1: the sensor's Z is down, its Y to the right
+    writer = asyncio.ensure_future(emu.run())
+    try:
+        await drv.open()
+        got = await take(drv, 10)
+    finally:
+        await drv.close()
+        emu.unplug()
+        await writer
+    accels = [s for s in got if isinstance(s, AccelSample)]
+    assert len(accels) >= 9
+    for a in accels:
+        assert (a.fwd_m_s2, a.left_m_s2) == pytest.approx((1.0, -0.5), abs=0.01)  # 1 mg steps
+    assert all(b.t_ns > a.t_ns for a, b in itertools.pairwise(accels))
+
+
+@pytestmark_io
+@pytest.mark.asyncio
 async def test_garbage_and_bad_frames_are_counted_and_batches_are_spaced_back():
     emu = PtyRvcEmulator()
     path = emu.start()
-    drv = make(path, emit_gyro=False, open_timeout_ms=2000.0)
+    drv = make(path, emit_gyro=False, emit_accel=False, open_timeout_ms=2000.0)
     bad = bytearray(emu.frame(0.0))
     bad[4] ^= 0x10
     opener = asyncio.ensure_future(drv.open())

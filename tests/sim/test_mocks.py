@@ -22,7 +22,7 @@ from hal.mock.actuator import MockActuator
 from hal.mock.imu import MockImuSource
 from hal.mock.pose import MockPoseSource
 from hal.mock.truth import TruthRecorder
-from hal.samples import ActuatorCommand, GyroSample, HeadingSample
+from hal.samples import AccelSample, ActuatorCommand, GyroSample, HeadingSample
 from hal.sim.world import SimWorld, WorldParams
 from hal.units import wrap_angle
 from hal.vehicle.model import VehicleState
@@ -153,6 +153,26 @@ def test_imu_rates_order_latency_bias_and_noise() -> None:
     h_err = [wrap_angle(s.heading_rad - truth[s.t_ns].psi_rad) for s in heading]
     assert statistics.fmean(h_err) == pytest.approx(0.0, abs=0.001)
     assert statistics.pstdev(h_err) == pytest.approx(0.005, rel=0.1)
+
+
+def test_imu_accelerometer_rate_bias_scale_and_noise() -> None:
+    params = MockImuSource.Params(accel_bias_m_s2=(0.1, -0.2), accel_scale_error=0.05, accel_noise_m_s2=0.3)
+    r = simulate(5.0, FREE, command_until_s=0.0, imu=params)
+    acc = [s for s in r.imu_samples if isinstance(s, AccelSample)]
+    assert len(acc) == 499 and all(b.t_ns - a.t_ns == 10 * MS for a, b in pairwise(acc))
+    w = SimWorld(FREE, VirtualClock())
+    true = {s.t_ns: w.specific_force_at(s.t_ns) for s in acc}
+    e_fwd = [s.fwd_m_s2 - 1.05 * true[s.t_ns][0] for s in acc]
+    e_left = [s.left_m_s2 - 1.05 * true[s.t_ns][1] for s in acc]
+    assert statistics.fmean(e_fwd) == pytest.approx(0.1, abs=0.04)
+    assert statistics.fmean(e_left) == pytest.approx(-0.2, abs=0.04)
+    assert statistics.pstdev(e_fwd) == pytest.approx(0.3, rel=0.1)
+    assert math.hypot(*true[acc[0].t_ns]) > 1.5  # the drift's centripetal force, ~v^2 / r
+
+
+def test_imu_without_accelerometer() -> None:
+    r = simulate(1.0, FREE, command_until_s=0.0, imu=MockImuSource.Params(accel_rate_hz=0.0))
+    assert not any(isinstance(s, AccelSample) for s in r.imu_samples)
 
 
 def test_imu_heading_offset() -> None:
