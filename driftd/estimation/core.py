@@ -239,7 +239,7 @@ class EstimatorCore:
 
     def _horizon_samples(self, fresh: Sequence[AccelSample], t_ns: int, now_ns: int) -> list[AccelSample]:
         """The fresh samples the output predictor uses: after the fused time, up to now, finite, when fused."""
-        if not (fresh and self.p.use_accel):
+        if not (fresh and self.p.use_accel and self.p.accel_in_horizon):
             return []
         return [m for m in fresh if t_ns < m.t_ns <= now_ns and finite(m.fwd_m_s2, m.left_m_s2)]
 

@@ -47,6 +47,8 @@ class EstimatorParams:
     zed_yaw_std_rad: float = param(0.01, gt=0.0, le=1.0, doc="ZED yaw noise")
     zed_fuse_yaw: bool = param(True, doc="fuse the ZED yaw too (observes the ZED frame yaw offset against the AHRS)")
     gyro_std_rad_s: float = param(0.01, gt=0.0, le=1.0, doc="gyro yaw-rate noise")
+    accel_in_horizon: bool = param(True, doc="with use_accel: the output predictor also updates with the accelerometer "
+                                   "samples still inside the fusion horizon")
     accel_std_m_s2: float = param(0.3, gt=0.0, le=50.0, doc="accelerometer cross-track noise (vibration included)")
     accel_bias_std_m_s2: float = param(0.3, gt=0.0, le=10.0, doc="accelerometer bias per axis at start (mounting "
                                        "tilt included: 1 deg leaks 0.17 m/s^2 of gravity)")
