@@ -20,6 +20,7 @@ Layout of a file (every table optional; defaults are the simulated car's)::
     [commands]     allow_unauthenticated, key_file
     [devices.<role>]  driver = "<registry name>", plus [devices.<role>.options] for the driver's Params
     [sim]          see hal.sim.world.WorldParams (used when any device is a mock)
+    [identify]     see driftd.identify.excitation.IdentifyParams (the identification manoeuvre, off by default)
     [[faults]]     see hal.sim.faults.FaultSpec
 
 **One description of the car and of the anchors.** ``[vehicle]`` and ``[[anchors]]`` are built first. A component's
@@ -151,6 +152,7 @@ COMPONENT_SECTIONS: dict[str, str] = {
     "detector": "driftd.perception.anchor:DetectorParams",
     "controller": "driftd.control.controller:ControllerParams",
     "sim": "hal.sim.world:WorldParams",
+    "identify": "driftd.identify.excitation:IdentifyParams",
 }
 
 

@@ -7,7 +7,7 @@ with data alone, through the same calls (``push``, ``fuse_due``, ``control``, ``
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from driftd import logs
@@ -18,6 +18,7 @@ from driftd.control.modes import CommandResult, Mode
 from driftd.control.statefeedback import model_gains
 from driftd.estimation.core import EstimatorCore
 from driftd.estimation.estimate import Estimate
+from driftd.identify.excitation import Excitation
 from driftd.perception.anchor import AnchorDetector, to_anchor_fix
 from driftd.perception.frozen import FrozenFrameCheck
 from driftd.queue import MeasurementQueue
@@ -78,6 +79,8 @@ class Pipeline:
         self.detections = 0
         self.frozen = FrozenFrameCheck(self.log)  # frames that repeat the previous one give no fixes
         self._faults: list[str] = []
+        ident = cfg.component("identify")
+        self.excitation = Excitation(ident) if ident.excite else None
 
     # -------------------------------------------------------------------------------------------- estimation
 
@@ -117,6 +120,8 @@ class Pipeline:
         est = self.estimator.estimate(now_ns)
         self.last_estimate = est
         out = self.controller.tick(est, now_ns, consecutive_misses=missed, actuator_ok=link_ok)
+        if self.excitation is not None:
+            out = self._excite(now_ns, out)
         self.last_output = out
         for ev in out.events:
             self.log.info("mode_change", **ev.to_dict())
@@ -127,6 +132,18 @@ class Pipeline:
         if self._auto_stage:
             self._auto(now_ns, est)
         return ControlStep(est, out)
+
+    def _excite(self, now_ns: int, out: ControlOutput) -> ControlOutput:
+        """The identification manoeuvre (``[identify] excite``): the sweep's next sideslip reference (from the next
+        tick on) and the steering dither on this tick's command."""
+        assert self.excitation is not None
+        drifting = out.mode == Mode.DRIFT
+        beta = self.excitation.reference_at(now_ns, drifting)
+        if beta is not None:
+            result = self.controller.set_reference(now_ns, replace(self.controller.planner.target, beta_ref_rad=beta))
+            self.log.info("identify_step", beta_ref_rad=beta, ok=result.ok, reason=result.reason)
+        command = self.excitation.apply(out.command, now_ns, drifting)
+        return out if command is out.command else replace(out, command=command)
 
     def _auto(self, now_ns: int, est: Estimate) -> None:
         """Simulation convenience: arm, then start, as soon as the supervisor accepts each (refusals retried)."""
