@@ -1,0 +1,100 @@
+"""Issue 16's `driftd identify` validation: record the identification manoeuvre on simulated cars that differ from
+the nominal one, identify each, compare with the true car (docs/identify.md holds the output).
+
+    python bench/identify.py --cars 4 --seed 1        # ~30 s of CPU per car
+
+Car ``i`` is bench/robust.py's car ``i`` of ``--seed`` (grip, B, C, lags, trim, ESC gain drawn there) started in the
+drift, with the mass, inertia and CG of the nominal car (a user measures those) and no grip patches. Each run is
+``driftd run --virtual-time --duration 60`` with ``[identify] excite = true`` and a recording; the truth is the
+drawn car (``tyre_d`` x ``floor_friction_scale``), never read by the fit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import tempfile
+from pathlib import Path
+
+from eval_control import run_daemon
+from robust import draw_car
+
+from driftd.identify.cli import identify
+from driftd.recording.reader import read_recording
+from hal.vehicle.equilibrium import solve_equilibrium
+from hal.vehicle.model import VehicleParams
+
+
+def true_car(car) -> dict[str, float]:
+    nom = VehicleParams()
+    return {"tyre_d": nom.tyre_d * car.grip, "tyre_b": nom.tyre_b * car.tyre_b, "tyre_c": nom.tyre_c * car.tyre_c,
+            "servo_tau_s": car.servo_tau_s, "esc_tau_s": car.esc_tau_s, "steering_trim_rad": car.trim_rad}
+
+
+def one(seed: int, index: int, duration_s: float, tmp: Path) -> dict[str, float]:
+    car = dataclasses.replace(draw_car(seed, index), start="drift", mass=1.0, yaw_inertia=1.0, lf=1.0, patches=False)
+    path = tmp / f"{car.name}.mcap"
+    over = car.overrides()
+    over["identify"] = {"excite": True}
+    from driftd.runtime import Daemon  # noqa: F401  (run_daemon builds it)
+    import eval_control
+
+    orig = eval_control.Daemon
+
+    def recording_daemon(*a, **kw):
+        return orig(*a, record=str(path), **kw)
+
+    eval_control.Daemon = recording_daemon
+    try:
+        run_daemon(over, car.run_seed, duration_s)
+    finally:
+        eval_control.Daemon = orig
+    got = identify(read_recording(path))["vehicle"]
+    true = true_car(car)
+    nom = VehicleParams()
+    eq_t = solve_equilibrium(dataclasses.replace(nom, **{k: true[k] for k in ("tyre_d", "tyre_b", "tyre_c")}))
+    eq_i = solve_equilibrium(dataclasses.replace(nom, **{k: got[k] for k in ("tyre_d", "tyre_b", "tyre_c")}))
+    return {"car": car.name, **{f"{k}_true": true[k] for k in true}, **{f"{k}_fit": got[k] for k in got},
+            "delta_eq_err_rad": eq_i.delta_ff_rad - eq_t.delta_ff_rad,
+            "omega_eq_err": eq_i.omega_ff_rad_s / eq_t.omega_ff_rad_s - 1.0, "esc_gain": car.esc_gain_error}
+
+
+def markdown(rows: list[dict[str, float]]) -> str:
+    head = ("| car | D true | D fit | err % | trim true | trim fit | servo tau true | fit | ESC tau true | fit | "
+            "B true / fit | C true / fit | eq. steering err rad | eq. wheel speed err % |")
+    out = [head, "|" + "---|" * (head.count("|") - 1)]
+    for r in rows:
+        out.append(
+            f"| {r['car']} | {r['tyre_d_true']:.4f} | {r['tyre_d_fit']:.4f} | "
+            f"{100 * (r['tyre_d_fit'] / r['tyre_d_true'] - 1):+.1f} | {r['steering_trim_rad_true']:+.4f} | "
+            f"{r['steering_trim_rad_fit']:+.4f} | {r['servo_tau_s_true']:.3f} | {r['servo_tau_s_fit']:.3f} | "
+            f"{r['esc_tau_s_true']:.3f} | {r['esc_tau_s_fit']:.3f} | {r['tyre_b_true']:.2f} / {r['tyre_b_fit']:.2f} | "
+            f"{r['tyre_c_true']:.2f} / {r['tyre_c_fit']:.2f} | {r['delta_eq_err_rad']:+.4f} | "
+            f"{100 * r['omega_eq_err']:+.1f} |")
+    return "\n".join(out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cars", type=int, default=4)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--only", type=int, nargs="+", metavar="I")
+    ap.add_argument("--duration", type=float, default=60.0)
+    a = ap.parse_args(argv)
+    import logging
+
+    import structlog
+
+    structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in a.only if a.only is not None else range(a.cars):
+            rows.append(one(a.seed, i, a.duration, Path(tmp)))
+            print(rows[-1], file=sys.stderr, flush=True)
+    print(markdown(rows))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
