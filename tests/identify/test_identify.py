@@ -20,9 +20,11 @@ from hal.vehicle.model import VehicleParams, step
 DT_S = 0.01
 
 
-def _drift(true: VehicleParams, trim_rad: float, seconds: float, seed: int = 0) -> DriftSeries:
+def _drift(true: VehicleParams, trim_rad: float, seconds: float, seed: int = 0, lift_every_s: float = 0.0
+           ) -> DriftSeries:
     """The true car in its steady drift, its steering command dithered +/-0.02 rad (1 s square wave) and its
-    wheel command dithered +/-10 rad/s, open loop for ``seconds``: the states are the model's own (no estimator)."""
+    wheel command dithered +/-10 rad/s, open loop for ``seconds``: the states are the model's own (no estimator).
+    ``lift_every_s``: the wheel command cut to 10 % for the last 0.3 s of every such period (0: never)."""
     eq = solve_equilibrium(true)
     s = equilibrium_state(eq)
     rng = np.random.default_rng(seed)
@@ -31,6 +33,8 @@ def _drift(true: VehicleParams, trim_rad: float, seconds: float, seed: int = 0) 
         t = k * DT_S
         steer = eq.delta_ff_rad - trim_rad + (0.02 if int(2 * t) % 2 == 0 else -0.02)
         wheel = eq.omega_ff_rad_s + 10.0 * math.sin(2.0 * math.pi * 0.7 * t)
+        if lift_every_s and t % lift_every_s >= lift_every_s - 0.3:
+            wheel *= 0.1
         rows.append((t, s.v_fwd_m_s, -s.v_right_m_s, s.yaw_rate_rad_s, s.wheel_speed_rad_s, steer, wheel))
         for _ in range(2):
             s = step(s, steer + trim_rad, wheel, DT_S / 2, true)
@@ -60,6 +64,15 @@ def test_chassis_fit_recovers_grip_trim_and_servo_lag_from_a_drift():
     assert fit.values["servo_tau_s"] == pytest.approx(0.08, rel=0.2)
 
 
+def test_throttle_lifts_separate_the_peak_friction_from_b_and_c():
+    # B and C off the nominal car in opposite senses: on the drift's slips alone (~1) D trades against them.
+    true = dataclasses.replace(VehicleParams(), tyre_b=0.9 * 0.85, tyre_c=2.13 * 1.15, tyre_d=0.23)
+    fit = fit_chassis(_drift(true, 0.0, 12.0, lift_every_s=3.0), VehicleParams(), window_s=0.2)
+    assert fit.values["tyre_d"] == pytest.approx(0.23, rel=0.02)
+    assert fit.values["tyre_b"] == pytest.approx(true.tyre_b, rel=0.05)  # without the lifts: 0.89 for 0.77
+    assert fit.sigma["tyre_d"] < 0.002  # without the lifts: 0.02
+
+
 def test_excitation_is_off_by_default_and_leaves_commands_alone():
     ex = Excitation(IdentifyParams())
     cmd = ActuatorCommand(t_ns=0, steering_rad=0.1, wheel_speed_rad_s=170.0)
@@ -68,7 +81,8 @@ def test_excitation_is_off_by_default_and_leaves_commands_alone():
 
 
 def test_excitation_sweeps_once_drifting_then_stops():
-    p = IdentifyParams(excite=True, start_after_s=1.0, beta_steps_rad=(-1.2, -1.4), step_s=2.0, dither_rad=0.02)
+    p = IdentifyParams(excite=True, start_after_s=1.0, beta_steps_rad=(-1.2, -1.4), step_s=2.0, dither_rad=0.02,
+                       cut_count=0)
     ex = Excitation(p)
     s = 10**9
     assert ex.reference_at(0, False) is None  # not drifting: the clock has not started
@@ -79,6 +93,23 @@ def test_excitation_sweeps_once_drifting_then_stops():
     assert abs(ex.dither_rad(1 * s, True)) == 0.02
     assert ex.reference_at(3 * s, True) == -1.4
     assert ex.reference_at(5 * s, True) is None and ex.dither_rad(5 * s, True) == 0.0
+
+
+def test_excitation_lifts_the_throttle_at_the_end_of_each_period_then_sweeps():
+    p = IdentifyParams(excite=True, start_after_s=1.0, beta_steps_rad=(-1.3,), step_s=2.0, cut_count=2,
+                       cut_period_s=1.0, cut_s=0.25, cut_fraction=0.1)
+    ex = Excitation(p)
+    ms = 10**6
+    ex.reference_at(0, True)  # drift begins at 0; the lifts at 1 s
+    cmd = ActuatorCommand(t_ns=0, steering_rad=0.1, wheel_speed_rad_s=170.0)
+    assert ex.apply(cmd, 1500 * ms, True) is cmd  # mid-period: no lift, no dither
+    lifted = ex.apply(cmd, 1800 * ms, True)
+    assert lifted.wheel_speed_rad_s == pytest.approx(17.0) and lifted.steering_rad == 0.1
+    assert ex.wheel_scale(2900 * ms, True) == 0.1  # the second lift, the last 0.25 s of the second period
+    assert ex.wheel_scale(1800 * ms, False) == 1.0  # not drifting: nothing
+    assert ex.reference_at(2900 * ms, True) is None  # the sweep waits for the lifts
+    assert ex.reference_at(3000 * ms, True) == -1.3 and ex.wheel_scale(3900 * ms, True) == 1.0
+    assert abs(ex.dither_rad(3000 * ms, True)) == 0.02
 
 
 def test_excitation_refuses_a_sideslip_outside_the_planner_range():
