@@ -1,11 +1,12 @@
 """Issue 16's `driftd identify` validation: record the identification manoeuvre on simulated cars that differ from
 the nominal one, identify each, compare with the true car (docs/identify.md holds the output).
 
-    python bench/identify.py --cars 4 --seed 1        # ~30 s of CPU per car
+    python bench/identify.py --cars 8 --seed 1        # ~35 s of CPU per car
 
 Car ``i`` is bench/robust.py's car ``i`` of ``--seed`` (grip, B, C, lags, trim, ESC gain drawn there) started in the
-drift, with the mass, inertia and CG of the nominal car (a user measures those) and no grip patches. Each run is
-``driftd run --virtual-time --duration 60`` with ``[identify] excite = true`` and a recording; the truth is the
+drift, with its drawn mass, inertia and CG (x0.85-1.15, x0.8-1.2, lf x0.95-1.05) also given to the `[vehicle]` table
+(the user weighs and measures them: identify takes them as known), and no grip patches. Each run is
+``driftd run --virtual-time --duration 65`` with ``[identify] excite = true`` and a recording; the truth is the
 drawn car (``tyre_d`` x ``floor_friction_scale``), never read by the fit.
 """
 
@@ -32,12 +33,16 @@ def true_car(car) -> dict[str, float]:
             "servo_tau_s": car.servo_tau_s, "esc_tau_s": car.esc_tau_s, "steering_trim_rad": car.trim_rad}
 
 
+MEASURED_KEYS = ("mass_kg", "yaw_inertia_kg_m2", "lf_m", "lr_m")
+
+
 def one(seed: int, index: int, duration_s: float, tmp: Path) -> dict[str, float]:
-    car = dataclasses.replace(draw_car(seed, index), start="drift", mass=1.0, yaw_inertia=1.0, lf=1.0, patches=False)
+    car = dataclasses.replace(draw_car(seed, index), start="drift", patches=False)
     path = tmp / f"{car.name}.mcap"
     over = car.overrides()
     over["identify"] = {"excite": True}
-    from driftd.runtime import Daemon  # noqa: F401  (run_daemon builds it)
+    measured = {k: over["sim"]["vehicle"][k] for k in MEASURED_KEYS}
+    over["vehicle"] = dict(measured)  # the user weighs and measures the car; its tyres and lags stay nominal
     import eval_control
 
     orig = eval_control.Daemon
@@ -52,12 +57,13 @@ def one(seed: int, index: int, duration_s: float, tmp: Path) -> dict[str, float]
         eval_control.Daemon = orig
     got = identify(read_recording(path))["vehicle"]
     true = true_car(car)
-    nom = VehicleParams()
-    eq_t = solve_equilibrium(dataclasses.replace(nom, **{k: true[k] for k in ("tyre_d", "tyre_b", "tyre_c")}))
-    eq_i = solve_equilibrium(dataclasses.replace(nom, **{k: got[k] for k in ("tyre_d", "tyre_b", "tyre_c")}))
+    car_m = dataclasses.replace(VehicleParams(), **measured)
+    eq_t = solve_equilibrium(dataclasses.replace(car_m, **{k: true[k] for k in ("tyre_d", "tyre_b", "tyre_c")}))
+    eq_i = solve_equilibrium(dataclasses.replace(car_m, **{k: got[k] for k in ("tyre_d", "tyre_b", "tyre_c")}))
     return {"car": car.name, **{f"{k}_true": true[k] for k in true}, **{f"{k}_fit": got[k] for k in got},
             "delta_eq_err_rad": eq_i.delta_ff_rad - eq_t.delta_ff_rad,
-            "omega_eq_err": eq_i.omega_ff_rad_s / eq_t.omega_ff_rad_s - 1.0, "esc_gain": car.esc_gain_error}
+            "omega_eq_err": eq_i.omega_ff_rad_s / eq_t.omega_ff_rad_s - 1.0, "esc_gain": car.esc_gain_error,
+            "mass": car.mass, "yaw_inertia": car.yaw_inertia, "lf": car.lf}
 
 
 def markdown(rows: list[dict[str, float]]) -> str:
@@ -80,7 +86,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cars", type=int, default=4)
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--only", type=int, nargs="+", metavar="I")
-    ap.add_argument("--duration", type=float, default=60.0)
+    ap.add_argument("--duration", type=float, default=65.0)
+    ap.add_argument("--keep", type=Path, metavar="DIR", help="keep the recordings in DIR (default: a temporary one)")
     a = ap.parse_args(argv)
     import logging
 
@@ -89,8 +96,10 @@ def main(argv: list[str] | None = None) -> int:
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
+        out = a.keep or Path(tmp)
+        out.mkdir(parents=True, exist_ok=True)
         for i in a.only if a.only is not None else range(a.cars):
-            rows.append(one(a.seed, i, a.duration, Path(tmp)))
+            rows.append(one(a.seed, i, a.duration, out))
             print(rows[-1], file=sys.stderr, flush=True)
     print(markdown(rows))
     return 0
