@@ -39,7 +39,7 @@ TOOLS: dict[str, tuple[str, str]] = {
                "replay a recording through a fresh pipeline: exit 0 same outputs, 1 differs, 3 cut file"),
     "report": ("driftd.recording.report:main",
                "the paper-style figures (trajectory, error boxes, time series) of a recording"),
-    "identify": ("driftd.identify.cli:main", "fit the car's tyres, trim and lags from a recorded drift (docs/identify.md)"),
+    "identify": ("driftd.identify.cli:main", "fit the car's tyres, trim and lags from a recorded drift"),
 }
 
 

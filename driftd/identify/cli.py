@@ -30,7 +30,8 @@ def identify(rec: Any) -> dict[str, Any]:
     fit = {"drift_s": round(float(len(series) * (series.t_s[1] - series.t_s[0])), 2),
            "segments": int(series.segment[-1]) + 1, "windows": chassis.windows, "iterations": chassis.iterations,
            "sigma": {k: float(v) for k, v in chassis.sigma.items()},
-           "residual_rms": {"v_fwd_m_s": chassis.rms[0], "v_left_m_s": chassis.rms[1], "yaw_rate_rad_s": chassis.rms[2]},
+           "residual_rms": {"v_fwd_m_s": chassis.rms[0], "v_left_m_s": chassis.rms[1],
+                            "yaw_rate_rad_s": chassis.rms[2]},
            "esc_gain": esc.gain, "esc_rms_rad_s": esc.rms_rad_s,
            "nominal": {k: getattr(nominal, k) for k in VEHICLE_KEYS if hasattr(nominal, k)}}
     return {"vehicle": {k: float(vehicle[k]) for k in VEHICLE_KEYS}, "fit": fit}

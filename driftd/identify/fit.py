@@ -16,6 +16,7 @@ The mass, inertia, geometry, tyre E and wheel radius are taken as measured (the 
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,7 +45,7 @@ def first_order(u: np.ndarray, dt_s: np.ndarray, tau_s: float, y0: float) -> np.
 def _segments(s: DriftSeries, min_len: int) -> list[slice]:
     edges = np.flatnonzero(np.diff(s.segment)) + 1
     bounds = [0, *edges.tolist(), len(s)]
-    return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:]) if b - a >= min_len]
+    return [slice(a, b) for a, b in itertools.pairwise(bounds) if b - a >= min_len]
 
 
 # ---------------------------------------------------------------------------------------------------- the ESC
