@@ -48,7 +48,7 @@ class IdentifyParams:
     cut_count: int = param(8, ge=0, le=100, doc="throttle lifts before the sweep (0: none)")
     cut_period_s: float = param(3.0, gt=0.0, le=60.0, doc="one throttle lift at the end of every such period")
     cut_s: float = param(0.3, ge=0.0, le=2.0, doc="how long each throttle lift lasts")
-    cut_fraction: float = param(0.1, gt=0.0, le=1.0,
+    cut_fraction: float = param(0.03, gt=0.0, le=1.0,
                                 doc="the wheel-speed command during a lift, as a fraction of the controller's "
                                     "(about the ground speed over the drift's wheel speed)")
 
