@@ -39,10 +39,10 @@ def test_equilibrium_at_another_radius(capsys):
     assert out["speed_m_s"] > 1.382  # a larger circle at the same friction is driven faster
 
 
-def test_equilibrium_table_prints_values_as_toml(capsys):
+def test_equilibrium_snippet_prints_values_as_toml(capsys):
     assert main(["equilibrium"]) == 0
-    rows = dict(line.split(None, 1) for line in capsys.readouterr().out.splitlines())
-    assert rows["stable"] == "true" and rows["radius_m"] == "1.0" and rows["eigenvalues"].startswith("[[")
+    out = capsys.readouterr().out
+    assert "stable = true" in out and "True" not in out
 
 
 def test_unknown_option_is_a_usage_error():

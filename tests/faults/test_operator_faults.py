@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import re
 import socket
 import sys
 import time
@@ -325,7 +326,9 @@ def test_a_signed_command_captured_before_a_restart_or_a_day_old_is_refused_stal
     assert isinstance(replies["fresh"]["t_ns"], int)  # reached the controller
     assert replies["captured"]["ok"] is False and replies["captured"]["reason"].startswith("stale: signed")
     assert "before this daemon started" in replies["captured"]["reason"]
-    assert replies["day_old"]["reason"].startswith("stale: signed 86400.") and replies["day_old"]["t_ns"] is None
+    # signed a day before the test began: a day and the two boots' seconds old (under load: 86401.4 s)
+    age = re.match(r"stale: signed ([0-9.]+)", replies["day_old"]["reason"])
+    assert age is not None and 86_400 <= float(age.group(1)) < 86_400 + 120 and replies["day_old"]["t_ns"] is None
     assert isinstance(replies["after"]["t_ns"], int)  # a fresh one still works
     assert replies["counters"]["refused"]["stale"] == 2
     fault_row(Row("bus", "signed commands replayed after a daemon restart: one captured (signed) before the restart, "
