@@ -25,7 +25,7 @@ from driftd.pipeline import ControlStep
 from driftd.queue import REJECT_KINDS, source_of
 from driftd.runtime import Daemon
 from hal.clock import VirtualClock, run
-from hal.samples import SOURCES
+from hal.samples import ROLE_SOURCES, SOURCES
 from hal.units import NS_PER_S
 
 DRIVING = ("entry", "drift")
@@ -190,7 +190,7 @@ def unaccounted(r: DaemonRun) -> list[str]:
     dev = {role: dev.counters for role, dev in d.devices.items() if hasattr(dev, "counters")}
     expect = {"zed": dev.get("pose", {}).get("samples"), "wheel": dev.get("actuator", {}).get("samples")}
     if "imu" in dev:
-        expect["gyro+heading"] = dev["imu"].get("samples")
+        expect["+".join(ROLE_SOURCES["imu"])] = dev["imu"].get("samples")
     for name, n in expect.items():
         got = sum(pushed[s] for s in name.split("+"))
         if n is not None and n != got:
