@@ -36,10 +36,10 @@ RATE_MIN_SHARE = 0.9
 
 CONFIGURED_RATE_FIELDS: dict[str, dict[str, str]] = {
     "mock": {"zed": "rate_hz", "d435i": "rate_hz", "gyro": "gyro_rate_hz", "heading": "heading_rate_hz",
-             "wheel": "feedback_rate_hz"},
+             "accel": "accel_rate_hz", "wheel": "feedback_rate_hz"},
     "zed": {"zed": "fps"},
     "realsense": {"d435i": "fps"},
-    "bno08x-rvc": {"gyro": "frame_rate_hz", "heading": "frame_rate_hz"},
+    "bno08x-rvc": {"gyro": "frame_rate_hz", "heading": "frame_rate_hz", "accel": "frame_rate_hz"},
     "vesc-serial": {"wheel": "poll_rate_hz"},  # one GET_VALUES reply per poll
     "vesc-serial-sim": {"wheel": "poll_rate_hz"},
     "vesc-can": {},  # feedback is the VESC's STATUS broadcast: its rate is set in VESC Tool, not here
@@ -89,6 +89,8 @@ def configured_rates_hz(role: str, driver: str, params: Any) -> dict[str, float 
         out[source] = None if name is None or params is None else float(getattr(params, name))
     if role == "imu" and getattr(params, "emit_gyro", True) is False:
         out.pop("gyro")  # the RVC driver told not to difference a yaw rate yields none
+    if role == "imu" and (getattr(params, "emit_accel", True) is False or getattr(params, "accel_rate_hz", 1.0) == 0.0):
+        out.pop("accel")  # an IMU told not to yield its acceleration (or a mock without one)
     return out
 
 

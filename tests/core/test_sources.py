@@ -12,6 +12,7 @@ from hal.samples import (
     MEASUREMENT_TYPES,
     ROLE_SOURCES,
     SOURCES,
+    AccelSample,
     ActuatorFeedback,
     AnchorFix,
     GyroSample,
@@ -25,13 +26,15 @@ ONE_OF_EACH = (
     AnchorFix(11 * MS, 11 * MS, 0, 1.0, 0.0, 1e-4, 1e-5),
     GyroSample(12 * MS, 12 * MS, 0.0),
     HeadingSample(13 * MS, 13 * MS, math.nan),
-    ActuatorFeedback(14 * MS, 14 * MS, 0.0, 0.0),
+    AccelSample(14 * MS, 14 * MS, 0.0, 0.0),
+    ActuatorFeedback(15 * MS, 15 * MS, 0.0, 0.0),
 )
 
 
 def test_every_measurement_type_names_one_distinct_source() -> None:
-    assert len(set(SOURCES)) == len(MEASUREMENT_TYPES) == 5
-    assert SOURCES == ("zed", "d435i", "gyro", "heading", "wheel")  # the run summary's keys: they must not change
+    assert len(set(SOURCES)) == len(MEASUREMENT_TYPES) == 6
+    # the run summary's keys: they must not change (a new source adds one)
+    assert SOURCES == ("zed", "d435i", "gyro", "heading", "accel", "wheel")
     assert [type(m) for m in ONE_OF_EACH] == list(MEASUREMENT_TYPES)
 
 

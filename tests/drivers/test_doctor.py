@@ -62,9 +62,11 @@ def test_a_device_that_did_not_open_is_reported_with_its_error():
 
 def test_configured_rates_per_driver():
     cfg = load(None)
-    assert doctor.configured_rates_hz("imu", "mock", cfg.devices["imu"].params) == {"gyro": 200.0, "heading": 100.0}
+    assert doctor.configured_rates_hz("imu", "mock", cfg.devices["imu"].params) == {"gyro": 200.0, "heading": 100.0,
+                                                                                   "accel": 100.0}
     quiet = from_table({"commands": {"allow_unauthenticated": True}, "telemetry": {"enabled": False},
-                        "devices": {"imu": {"driver": "bno08x-rvc", "options": {"emit_gyro": False}},
+                        "devices": {"imu": {"driver": "bno08x-rvc", "options": {"emit_gyro": False,
+                                                                                 "emit_accel": False}},
                                     "actuator": {"driver": "vesc-can"}}})
     assert doctor.configured_rates_hz("imu", "bno08x-rvc", quiet.devices["imu"].params) == {"heading": 100.0}
     assert doctor.configured_rates_hz("actuator", "vesc-can", quiet.devices["actuator"].params) == {"wheel": None}
