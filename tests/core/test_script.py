@@ -28,13 +28,13 @@ def test_entries_load_with_their_arguments() -> None:
 
 
 @pytest.mark.parametrize(("entry", "message"), [
-    ({"at_s": 1.0, "verb": "jump"}, "run.commands[0].verb: "jump" is not one of"),
+    ({"at_s": 1.0, "verb": "jump"}, 'run.commands[0].verb: "jump" is not one of'),
     ({"at_s": -1.0, "verb": "stop"}, "run.commands[0].at_s"),
     ({"at_s": 1.0, "verb": "set_reference"}, "run.commands[0].verb: set_reference needs at least one of centre_x_m"),
     ({"at_s": 1.0, "verb": "stop", "radius_m": 1.2}, "radius_m: only set_reference takes arguments, not stop"),
     ({"at_s": 1.0, "verb": "set_reference", "radius": 1.2, "centre_x_m": 0.5}, "run.commands[0].radius: unknown key"),
     ({"at_s": 1.0, "verb": "set_reference", "beta_ref_rad": 0.5}, "run.commands[0].beta_ref_rad"),
-    ({"at_s": 1.0, "verb": "set_reference", "direction": "left"}, "run.commands[0].direction: "left" is not one"),
+    ({"at_s": 1.0, "verb": "set_reference", "direction": "left"}, 'run.commands[0].direction: "left" is not one'),
 ])
 def test_a_bad_entry_is_one_problem_naming_its_key(entry: dict[str, Any], message: str) -> None:
     with pytest.raises(ConfigError) as exc:
