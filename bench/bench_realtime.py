@@ -24,6 +24,19 @@ window reaches 8 ms past the wake-up). A late tick is "runqueue" when the run-de
 steal around an on-time tick: the chance coincidence to compare with.
 
 Every tick reads both files once (~10 us, in every variant alike), after the wake-up time is taken.
+
+``--compare`` (issue 17: the daemon against its machine's floor, in one session): in rounds, interleaved, the C
+floor (``cyclictest -t1 -a0 -p80 -m -i10000``, Debian's rt-tests), the bare Ticker + SCHED_FIFO (this tree's, and
+the baseline tree's with its own spin), and the daemon on the simulated car (bench/rt_daemon.py: loop on core 0,
+SCHED_FIFO 50, telemetry off) for ``--minutes`` each, the baseline tree's daemon first, then this tree's::
+
+    python bench/bench_realtime.py --compare --minutes 10            # ~30 min: 2 daemons + 3 rounds of floors
+    python bench/bench_realtime.py --compare --minutes 10 --base main --floor-s 60 --json
+
+The baseline is ``git archive`` of ``--base`` (default: the merge-base with main) into a temporary directory,
+imported through ``PYTHONPATH``. Printed: one row per run, then the ratios the issue asks for: the daemon's p99
+period error against the bare Ticker's (median of the rounds), its misses against the bare Ticker's over the same
+time, and the daemon's CPU share (all threads: the simulator's thread is the daemon's) against the baseline's.
 """
 
 from __future__ import annotations
@@ -391,16 +404,154 @@ def fmt_row(r: dict[str, Any]) -> str:
             f" {share} | {r['steal_ms']} ({100 * r['steal_share']:.2f} %) | {r['run_delay_ms']} |")
 
 
+# ---------------------------------------------------------------------------------------------------- --compare
+
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+TREE = os.path.dirname(HERE)
+
+
+def export_tree(rev: str, into: str) -> str:
+    """``git archive`` of ``rev`` (of this repository) into ``into``; returns the commit."""
+    commit = subprocess.run(["git", "-C", TREE, "rev-parse", rev], check=True, capture_output=True,
+                            text=True).stdout.strip()
+    archive = subprocess.Popen(["git", "-C", TREE, "archive", commit], stdout=subprocess.PIPE)
+    subprocess.run(["tar", "-x", "-C", into], stdin=archive.stdout, check=True)
+    archive.wait()
+    return commit
+
+
+def _env(tree: str) -> dict[str, str]:
+    return {**os.environ, "PYTHONPATH": tree}
+
+
+def run_cyclictest(seconds: float) -> dict[str, Any]:
+    """cyclictest on core 0 at 100 Hz, SCHED_FIFO 80, mlockall; its histogram (1 us bins to 10 ms) read back."""
+    cmd = ["cyclictest", "-t1", "-a0", "-p80", "-m", "-i10000", "-q", "-h", "10000", "-D", f"{int(seconds)}"]
+    p = subprocess.run(cmd, capture_output=True, text=True)
+    if p.returncode != 0:
+        return {"what": "cyclictest", "seconds": seconds, "error": p.stderr.strip()[-200:]}
+    counts = np.zeros(10001, dtype=np.int64)
+    overflows = 0
+    for line in p.stdout.splitlines():
+        parts = line.split()
+        if len(parts) == 2 and parts[0].isdigit():
+            counts[int(parts[0])] = int(parts[1])
+        elif line.startswith("# Histogram Overflows"):
+            overflows = int(line.split()[-1])
+    counts[-1] += overflows
+    n = int(counts.sum())
+    cum = np.cumsum(counts)
+    us = lambda q: int(np.searchsorted(cum, max(1, int(np.ceil(q * n))))) if n else None  # noqa: E731
+    mx = int(np.flatnonzero(counts)[-1]) if n else None
+    return {"what": "cyclictest", "seconds": seconds, "ticks": n, "p50_ms": us(0.5) / 1e3, "p99_ms": us(0.99) / 1e3,
+            "max_ms": mx / 1e3, "misses": overflows}
+
+
+def run_bare_ticker(tree: str, label: str, seconds: float, spin_us: float) -> dict[str, Any]:
+    cmd = [sys.executable, os.path.abspath(__file__), "--worker", "ticker+fifo", "--seconds", str(seconds),
+           "--spin-us", str(spin_us)]
+    p = subprocess.run(cmd, capture_output=True, text=True, env=_env(tree))
+    if p.returncode != 0:
+        return {"what": label, "seconds": seconds, "error": p.stderr.strip()[-300:]}
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    return {"what": label, "seconds": seconds, "ticks": r.get("ticks"), "p50_ms": r.get("p50_ms"),
+            "p99_ms": r.get("p99_ms"), "max_ms": r.get("max_ms"), "misses": r.get("misses"),
+            "spin_us": spin_us, "cpu_share": round(r["cpu_ms"] / 1e3 / r["wall_s"], 4) if r.get("cpu_ms") else None}
+
+
+def run_daemon(tree: str, label: str, seconds: float) -> dict[str, Any]:
+    cmd = [sys.executable, os.path.join(HERE, "rt_daemon.py"), "--seconds", str(seconds), "--fifo",
+           str(FIFO_PRIORITY), "--cpu", str(LOOP_CPU)]
+    p = subprocess.run(cmd, capture_output=True, text=True, env=_env(tree))
+    if p.returncode != 0:
+        return {"what": label, "seconds": seconds, "error": p.stderr.strip()[-300:]}
+    r = json.loads(p.stdout.strip().splitlines()[-1])
+    c = r["control"] or {}
+    return {"what": label, "seconds": seconds, "ticks": r["control_step"]["n"], "p50_ms": None,
+            "p99_ms": c.get("period_error_p99_ms"), "max_ms": None, "misses": c.get("deadline_misses"),
+            "cpu_share": r["process"]["cpu_share"], "spin_us": r["spin_us"], "detail": r}
+
+
+def compare_row(r: dict[str, Any]) -> str:
+    if "error" in r:
+        return f"| {r['what']} | {r['seconds']:.0f} | error: {r['error']} |"
+    extra = ""
+    if "detail" in r:
+        d = r["detail"]
+        extra = (f" callbacks > 0.3 ms (not the tick): {d['callbacks']['over_slow']} of {d['callbacks']['n']}, "
+                 f"max {d['callbacks']['max_ms']} ms; late ticks by cause {d['late_ticks']['by_cause']}; "
+                 f"circles {d['circles']}; mode {d['mode_final']}")
+    return (f"| {r['what']} | {r['seconds']:.0f} | {r.get('p50_ms')} | {r['p99_ms']} | {r.get('max_ms')} | "
+            f"{r['misses']} | {r.get('cpu_share')} |{extra}")
+
+
+def compare(minutes: float, floor_s: float, base_rev: str, spin_us: float, base_spin_us: float,
+            as_json: bool) -> None:
+    rows: list[dict[str, Any]] = []
+
+    def add(r: dict[str, Any]) -> None:
+        r["utc"] = time.strftime("%H:%M:%S", time.gmtime())
+        rows.append(r)
+        print(compare_row(r), flush=True)
+
+    def floors() -> None:
+        add(run_cyclictest(floor_s))
+        add(run_bare_ticker(TREE, "ticker+fifo", floor_s, spin_us))
+        add(run_bare_ticker(base, "ticker+fifo (base)", floor_s, base_spin_us))
+
+    t0 = time.time()
+    with tempfile.TemporaryDirectory(prefix="driftd-base-") as base:
+        commit = export_tree(base_rev, base)
+        print(f"baseline {base_rev} = {commit[:12]} in {base}; this tree {TREE}", flush=True)
+        print("| what | s | p50 ms | p99 ms | max ms | misses | cpu share |", flush=True)
+        floors()
+        add(run_daemon(base, "daemon (base)", minutes * 60))
+        floors()
+        add(run_daemon(TREE, "daemon", minutes * 60))
+        floors()
+    tick = [r for r in rows if r["what"] == "ticker+fifo" and "error" not in r]
+    mine = next((r for r in rows if r["what"] == "daemon" and "error" not in r), None)
+    old = next((r for r in rows if r["what"] == "daemon (base)" and "error" not in r), None)
+    cyc = [r for r in rows if r["what"] == "cyclictest" and "error" not in r]
+    out: dict[str, Any] = {"utc": t0, "minutes": minutes, "floor_s": floor_s, "base": commit, "rows": rows}
+    if tick and mine:
+        p99_tick = float(np.median([r["p99_ms"] for r in tick]))
+        miss_tick = sum(r["misses"] for r in tick) * (minutes * 60) / sum(r["seconds"] for r in tick)
+        out["ratios"] = {
+            "daemon_p99_ms": mine["p99_ms"], "ticker_p99_ms_median": p99_tick,
+            "cyclictest_p99_ms_median": float(np.median([r["p99_ms"] for r in cyc])) if cyc else None,
+            "daemon_p99_over_ticker": round(mine["p99_ms"] / p99_tick, 2) if p99_tick else None,
+            "daemon_misses": mine["misses"], "ticker_misses_same_time": round(miss_tick, 1),
+            "daemon_cpu_share": mine["cpu_share"], "base_daemon_cpu_share": old["cpu_share"] if old else None,
+            "base_daemon_p99_ms": old["p99_ms"] if old else None, "base_daemon_misses": old["misses"] if old else None}
+        print("\n" + "\n".join(f"{k}: {v}" for k, v in out["ratios"].items()))
+    print(f"{time.strftime('%Y-%m-%d %H:%M', time.gmtime(t0))} UTC, loop on core {LOOP_CPU}, SCHED_FIFO; "
+          f"load average now {os.getloadavg()[0]:.2f} (a shared machine: compare rows of the same run only)")
+    if as_json:
+        print(json.dumps(out))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--compare", action="store_true", help="the daemon against the floor, interleaved (see above)")
+    ap.add_argument("--minutes", type=float, default=10.0, help="--compare: each daemon run")
+    ap.add_argument("--floor-s", type=float, default=60.0, help="--compare: each floor run (3 rounds)")
+    ap.add_argument("--base", default="", help="--compare: the baseline revision (default: merge-base with main)")
+    ap.add_argument("--base-spin-us", type=float, default=1500.0, help="--compare: the baseline Ticker's spin")
     ap.add_argument("--seconds", type=float, default=10.0, help="per variant unless name=SECONDS")
     ap.add_argument("--hog", action="store_true", help=f"a busy process pinned to core {HOG_CPU} meanwhile")
     ap.add_argument("--variants", default=DEFAULT_VARIANTS)
-    ap.add_argument("--spin-us", type=float, default=1500.0, help="the Ticker's spin (the daemon's loop.spin_s)")
+    ap.add_argument("--spin-us", type=float, default=300.0, help="the Ticker's spin (the daemon's loop.spin_s)")
     ap.add_argument("--thread-spin-us", type=float, default=500.0, help="the loop thread's spin")
     ap.add_argument("--json", action="store_true", help="also print one JSON line with every figure")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.compare:
+        base = args.base or subprocess.run(["git", "-C", TREE, "merge-base", "HEAD", "main"], check=True,
+                                           capture_output=True, text=True).stdout.strip()
+        compare(args.minutes, args.floor_s, base, args.spin_us, args.base_spin_us, args.json)
+        return
     if args.worker:
         try:
             res = run_worker(args.worker, args.seconds, int(args.spin_us * 1e3), int(args.thread_spin_us * 1e3))

@@ -92,8 +92,9 @@ class RunParams:
 @dataclass(frozen=True, slots=True)
 class LoopParams:
     period_s: float = param(0.01, ge=0.001, le=0.1, doc="control period (100 Hz)")
-    spin_s: float = param(0.0015, ge=0.0, le=0.005,
-                          doc="spin this long before each deadline (asyncio wakes ~1 ms late)")
+    spin_s: float = param(0.0003, ge=0.0, le=0.005,
+                          doc="real time: wake (timerfd) this long before each deadline and spin the rest, so a "
+                              "callback still running then delays the tick by less")
     realtime_priority: int = param(0, ge=0, le=99, doc="SCHED_FIFO priority for the event loop's thread; 0 = leave "
                                    "as is")
     cpu: int = param(-1, ge=-1, le=1023, doc="pin the event loop's thread to this core (-1 = leave); frame "

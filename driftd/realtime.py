@@ -1,7 +1,7 @@
 """Real-time setup of the daemon's process (real time only, once the devices are open).
 
-``loop.mlockall``, ``loop.cpu`` and ``loop.realtime_priority`` for the event loop's thread, and the frame-detection
-worker on its own executor. Affinity and SCHED_FIFO are per thread on Linux: they are set on the event loop's thread
+``loop.mlockall``, ``loop.cpu`` and ``loop.realtime_priority`` for the event loop's thread, the frame-detection
+worker on its own executor, and the garbage collector's policy (:class:`GcPolicy`). Affinity and SCHED_FIFO are per thread on Linux: they are set on the event loop's thread
 *after* the devices and Zenoh started theirs, so those keep the default policy and every core. The detection worker
 goes back to SCHED_OTHER and off ``loop.cpu``: OpenCV at the loop's priority on the loop's core would delay its
 wake-ups by a frame's detection (~1 ms). A refusal (no CAP_SYS_NICE, CAP_IPC_LOCK, a CPU not in the cpuset) is
@@ -12,7 +12,9 @@ from __future__ import annotations
 
 import concurrent.futures
 import ctypes
+import gc
 import os
+from collections.abc import Sequence
 from typing import Any
 
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h>
@@ -25,9 +27,14 @@ def setup(loop_cfg: Any, log: Any) -> concurrent.futures.ThreadPoolExecutor:
         _lock_memory(log)
     cpu = _pin(int(loop_cfg.cpu), log)
     _set_priority(int(loop_cfg.realtime_priority), log)
-    others = set(range(os.cpu_count() or 1)) - {cpu} if cpu >= 0 else set()
+    others = other_cpus(cpu)
     return concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="driftd-detect",
                                                  initializer=worker_thread_setup, initargs=(others,))
+
+
+def other_cpus(loop_cpu: int) -> set[int]:
+    """Every core but ``loop_cpu``, for the worker threads; empty (leave them) when the loop is not pinned."""
+    return set(range(os.cpu_count() or 1)) - {loop_cpu} if loop_cpu >= 0 else set()
 
 
 def _lock_memory(log: Any) -> None:
@@ -62,6 +69,59 @@ def _set_priority(priority: int, log: Any) -> None:
         log.warning("realtime_priority_refused", priority=priority, error=str(exc))
 
 
+class GcPolicy:
+    """The garbage collector kept off the tick (real time only).
+
+    :meth:`start` (once start-up is done, before the first tick): a full collection, then ``gc.freeze()`` moves
+    every object alive to the permanent generation (the config, the model, the imported code: never scanned again)
+    and the automatic collector is disabled, so no collection can start inside a tick's allocations.
+    :meth:`after_tick` (the control task, once a tick's command is sent: ~10 ms to the next deadline) runs the
+    collection the automatic collector would have run by then (:func:`due_generation`), so garbage cycles are still
+    reclaimed at the same pace. :meth:`stop` gives the collector back.
+    """
+
+    def __init__(self) -> None:
+        self.collections = [0, 0, 0]
+
+    def start(self) -> None:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+
+    def after_tick(self) -> None:
+        generation = due_generation(gc.get_count(), gc.get_threshold())
+        if generation is not None:
+            gc.collect(generation)
+            self.collections[generation] += 1
+
+    def stop(self) -> None:
+        gc.unfreeze()
+        gc.enable()
+
+
+def due_generation(counts: Sequence[int], thresholds: Sequence[int]) -> int | None:
+    """The generation CPython's automatic collector would collect now: the oldest whose count (``gc.get_count()``:
+    allocations less deallocations for 0, collections of the younger one for 1 and 2) exceeds its threshold
+    (``gc.get_threshold()``), once generation 0's does; None before that (a threshold of 0 disables it)."""
+    if not thresholds or thresholds[0] == 0 or counts[0] <= thresholds[0]:
+        return None
+    return max(g for g, (count, threshold) in enumerate(zip(counts, thresholds)) if count > threshold or g == 0)
+
+
+def sim_thread_setup(loop_cpu: int, loop_priority: int) -> None:
+    """The simulator's thread (real time): on the loop's core, SCHED_FIFO just below the loop. It shares the GIL
+    with the loop's thread: elsewhere, at the default policy on a busy core, it could be descheduled while it holds
+    the GIL and the woken loop would wait for it (a priority inversion); here only the loop preempts it, and the
+    loop gets the GIL back within the switch interval."""
+    try:
+        if loop_cpu >= 0:
+            os.sched_setaffinity(0, {loop_cpu})
+        if loop_priority > 1:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(loop_priority - 1))
+    except (OSError, AttributeError):  # not permitted or not Linux: it runs as it was started
+        pass
+
+
 def worker_thread_setup(cpus: set[int]) -> None:
     """A worker thread of a real-time daemon: the default policy (it inherits the loop thread's SCHED_FIFO), and
     ``cpus`` (every core but the loop's) when the loop is pinned."""
@@ -74,4 +134,4 @@ def worker_thread_setup(cpus: set[int]) -> None:
         pass
 
 
-__all__ = ["setup", "worker_thread_setup"]
+__all__ = ["GcPolicy", "due_generation", "other_cpus", "setup", "worker_thread_setup"]

@@ -95,6 +95,7 @@ class Daemon:
         self.sensor_to_command = Histogram(bin_ns=10_000, max_ns=NS_PER_S)
         self._newest_fused_recv_ns = 0
         self._detect_executor: Any = None  # real time only: frame detection off the loop (driftd/realtime.py)
+        self._gc_policy: realtime.GcPolicy | None = None  # real time only: collections between ticks
         self.ticker: Ticker | None = None
         self.last_command: ActuatorCommand | None = None
         self.commands_sent = 0
@@ -146,8 +147,7 @@ class Daemon:
                                    max_stall_ns=int(5 * self.cfg.loop.period_s * NS_PER_S)))
             self._taps = bind([*taps, *self.observers])
             if not self.clock.virtual:
-                self._detect_executor = realtime.setup(self.cfg.loop, self.log)
-                stack.callback(self._detect_executor.shutdown, wait=False, cancel_futures=True)
+                await self._real_time_setup(stack)
             for on_start in self._taps.on_start:
                 on_start(self)
             self.log.info("started", car=self.cfg.car.id, simulated=self.cfg.simulated, seed=self.seed,
@@ -167,6 +167,17 @@ class Daemon:
         self.log.info("stopped", reason=self.stop_reason, mode=summary["mode_final"],
                       commands_sent=self.commands_sent)
         return summary
+
+    async def _real_time_setup(self, stack: contextlib.AsyncExitStack) -> None:
+        """Real time, once the devices are open: the loop thread's policy and the detection worker
+        (driftd/realtime.py), the worker started before the first tick (its thread, its policy), then the garbage
+        collector's policy: what start-up built is frozen, and collections run between ticks only."""
+        self._detect_executor = realtime.setup(self.cfg.loop, self.log)
+        stack.callback(self._detect_executor.shutdown, wait=False, cancel_futures=True)
+        await asyncio.get_running_loop().run_in_executor(self._detect_executor, int)
+        self._gc_policy = realtime.GcPolicy()
+        self._gc_policy.start()
+        stack.callback(self._gc_policy.stop)
 
     async def _run_tasks(self) -> None:
         """Every task in one TaskGroup until the stop event; then all are cancelled (a task's error ends it too)."""
@@ -221,11 +232,14 @@ class Daemon:
 
     async def _open_devices(self, stack: contextlib.AsyncExitStack) -> None:
         faults = FaultSchedule(self.cfg.faults, t0_ns=self.t_start_ns)
+        sim_thread = None
         if self.cfg.simulated:
             from hal.sim.world import SimWorld
 
             self.world = SimWorld(self.cfg.component("sim"), self.clock, self.seed)
-        ctx = DriverContext(clock=self.clock, world=self.world, seed=self.seed, faults=faults)
+            if not self.clock.virtual:
+                sim_thread, self.world = self._start_sim_thread(stack, self.world)
+        ctx = DriverContext(clock=self.clock, world=self.world, seed=self.seed, faults=faults, sim_thread=sim_thread)
         for role in ("pose", "rgbd", "imu", "actuator"):
             dc = self.cfg.devices[role]
             cls = registry.resolve(role, dc.driver)
@@ -236,6 +250,19 @@ class Daemon:
                 raise StartupError(f"{role} device {dc.driver!r} did not open: {exc}") from exc
             stack.push_async_callback(self._close_device, role, device)
             self.devices[role] = device
+
+    def _start_sim_thread(self, stack: contextlib.AsyncExitStack, world: Any) -> tuple[Any, Any]:
+        """Real time: the simulator's own thread (on ``loop.cpu`` just below the loop's priority), stopped after
+        the devices close, and the world behind the lock both threads share (hal/sim/thread.py)."""
+        from functools import partial
+
+        from hal.sim.thread import LockedWorld, SimThread
+
+        loop = self.cfg.loop
+        sim_thread = SimThread(setup=partial(realtime.sim_thread_setup, int(loop.cpu), int(loop.realtime_priority)))
+        sim_thread.start()
+        stack.callback(sim_thread.stop)
+        return sim_thread, LockedWorld(world)
 
     async def _close_device(self, role: str, device: Any) -> None:
         try:
@@ -308,9 +335,12 @@ class Daemon:
         pipeline = self.pipeline
         on_fuse = self._taps.on_fuse
         loop = asyncio.get_running_loop()
+        fuse_due = pipeline.fuse_due if self.clock.virtual else self._fuse_due_sliced
         while True:
             now = self.clock.now_ns()
-            fused = pipeline.fuse_due(now)
+            fused = fuse_due(now)
+            if not self.clock.virtual:
+                fused = await fused
             if fused:  # released in t_ns order: the last is the newest observation of the car in the estimate
                 self._newest_fused_recv_ns = fused[-1].t_recv_ns
                 for tap in on_fuse:
@@ -327,12 +357,25 @@ class Daemon:
                 if timer is not None:
                     timer.cancel()
 
+    async def _fuse_due_sliced(self, now_ns: int) -> list[Any]:
+        """Real time: :meth:`Pipeline.fuse_due` one measurement per loop turn. A batch comes due at once (~85 us a
+        measurement) and would hold the loop past a tick's deadline; between two, a due tick runs first. (Virtual
+        time fuses the batch in one turn: the interleaving, hence the summary, stays that of every past run.)"""
+        assert self.pipeline is not None
+        due = self.pipeline.queue.pop_due(now_ns)
+        for i, m in enumerate(due):
+            if i:
+                await asyncio.sleep(0)
+            self.pipeline.fuse(m)
+        return due
+
     async def _control(self) -> None:
         assert self.pipeline is not None
         control = self.pipeline.control
         on_step, on_tick = self._taps.on_step, self._taps.on_tick
         self.ticker = ticker = Ticker(self.clock, int(self.cfg.loop.period_s * NS_PER_S))
         actuator = self.devices["actuator"]
+        gc_policy = self._gc_policy
         while True:
             tick = await ticker.next()
             c0 = perf_ns()
@@ -345,6 +388,8 @@ class Daemon:
             await self._send(actuator, step.command, newest_recv_ns)
             for tap in on_tick:
                 tap(step, missed)
+            if gc_policy is not None:
+                gc_policy.after_tick()
 
     async def _send(self, actuator: Any, command: ActuatorCommand, newest_recv_ns: int) -> None:
         """One tick's command to the actuator; a lost link is logged once and reported to the next tick."""

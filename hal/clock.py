@@ -3,9 +3,11 @@
 Nothing outside this module reads ``time.monotonic()`` or ``time.time()``. Time is integer nanoseconds of the host
 monotonic clock (``t_ns``).
 
-- :class:`MonotonicClock` is the car's: ``now_ns`` is ``time.monotonic_ns()``; ``sleep_until`` sleeps with asyncio
-  until shortly before the deadline, then spins the rest, because asyncio timers on Linux wake up to ~1 ms late
-  (epoll rounds its time-out up to whole milliseconds).
+- :class:`MonotonicClock` is the car's: ``now_ns`` is ``time.monotonic_ns()``; ``sleep_until`` sleeps with asyncio.
+  asyncio timers on Linux wake up to ~1 ms late (epoll rounds its time-out up to whole milliseconds), so a
+  ``precise`` sleep (the control ticker's) waits on a :class:`TimerFd` instead: a kernel timer armed at an absolute
+  CLOCK_MONOTONIC time whose descriptor the loop polls, which wakes the loop within the kernel's wake-up latency
+  (tens of us). It wakes ``spin_ns`` early and spins the rest, to absorb a callback still running at the deadline.
 - :class:`VirtualClock` drives a :class:`VirtualEventLoop`: the loop's time *is* the clock, and whenever every task
   waits on a timer, the loop jumps to the next timer instead of sleeping. The same daemon code then runs many times
   faster than real time and, for a seed, deterministically. Real I/O (a Zenoh thread waking the loop) still works:
@@ -17,7 +19,9 @@ Run a coroutine on either with :func:`run`.
 from __future__ import annotations
 
 import asyncio
+import ctypes
 import math
+import os
 import selectors
 import time
 from collections.abc import Coroutine
@@ -43,8 +47,72 @@ class Clock(Protocol):
         ...
 
 
+class _Timespec(ctypes.Structure):
+    _fields_ = [("tv_sec", ctypes.c_long), ("tv_nsec", ctypes.c_long)]
+
+
+class _Itimerspec(ctypes.Structure):
+    _fields_ = [("it_interval", _Timespec), ("it_value", _Timespec)]
+
+
+_CLOCK_MONOTONIC = 1
+_TFD_TIMER_ABSTIME = 1
+_TFD_NONBLOCK = os.O_NONBLOCK
+_TFD_CLOEXEC = os.O_CLOEXEC
+
+
+class TimerFd:
+    """A Linux timerfd on CLOCK_MONOTONIC (``time.monotonic_ns()``'s clock): :meth:`wait_until` arms it at an
+    absolute time and waits for the running loop to see its descriptor readable. :meth:`create` returns None where
+    there is no timerfd (not Linux); Python 3.11 has no ``os.timerfd_*``, hence ctypes."""
+
+    def __init__(self, libc: ctypes.CDLL, fd: int) -> None:
+        self._libc = libc
+        self.fd = fd
+        self._spec = _Itimerspec()
+
+    @classmethod
+    def create(cls) -> TimerFd | None:
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            fd = libc.timerfd_create(_CLOCK_MONOTONIC, _TFD_NONBLOCK | _TFD_CLOEXEC)
+        except (OSError, AttributeError):
+            return None
+        return cls(libc, fd) if fd >= 0 else None
+
+    def _arm(self, t_ns: int) -> None:
+        value = self._spec.it_value
+        value.tv_sec, value.tv_nsec = divmod(t_ns, NS_PER_S)
+        if self._libc.timerfd_settime(self.fd, _TFD_TIMER_ABSTIME, ctypes.byref(self._spec), None) != 0:
+            err = ctypes.get_errno()
+            raise OSError(err, f"timerfd_settime: {os.strerror(err)}")
+
+    async def wait_until(self, t_ns: int) -> None:
+        """Return once the monotonic clock reached ``t_ns`` (not before); one waiter at a time."""
+        loop = asyncio.get_running_loop()
+        fired = loop.create_future()
+        self._arm(t_ns)
+        loop.add_reader(self.fd, _fire, self.fd, fired)
+        try:
+            await fired
+        finally:
+            loop.remove_reader(self.fd)
+
+    def close(self) -> None:
+        os.close(self.fd)
+
+
+def _fire(fd: int, fired: asyncio.Future[None]) -> None:
+    try:
+        os.read(fd, 8)  # the expiry count: reading it clears the readiness
+    except BlockingIOError:  # re-armed before the loop saw it: not expired yet
+        return
+    if not fired.done():
+        fired.set_result(None)
+
+
 class MonotonicClock:
-    """The host monotonic clock. ``spin_ns``: how long before a deadline to stop sleeping and spin."""
+    """The host monotonic clock. ``spin_ns``: how long before a precise deadline to wake and spin the rest."""
 
     virtual = False
 
@@ -52,20 +120,41 @@ class MonotonicClock:
         if spin_ns < 0:
             raise ValueError(f"spin_ns must be >= 0, got {spin_ns}")
         self.spin_ns = spin_ns
+        self._timer: TimerFd | None = None
+        self._timer_tried = False
 
     def now_ns(self) -> int:
         return time.monotonic_ns()
 
     async def sleep_until(self, t_ns: int, precise: bool = False) -> None:
+        if precise:
+            await self._sleep_precise(t_ns)
+            return
         remaining = t_ns - time.monotonic_ns()
-        spin = self.spin_ns if precise else 0
-        if remaining > spin:
-            await asyncio.sleep((remaining - spin) / NS_PER_S)
-        # The spin holds the loop for at most spin_ns; it is what buys sub-millisecond deadlines. Only the control
-        # ticker asks for it: every sensor task spinning too would hold the loop most of the time.
+        if remaining > 0:
+            await asyncio.sleep(remaining / NS_PER_S)
         while time.monotonic_ns() < t_ns:
-            if not precise:
-                await asyncio.sleep(0)  # asyncio woke a hair early: yield, do not spin
+            await asyncio.sleep(0)  # asyncio woke a hair early: yield, do not spin
+
+    async def _sleep_precise(self, t_ns: int) -> None:
+        """The control ticker's sleep: the timerfd (asyncio's timer where there is none) to ``t_ns - spin_ns``, then
+        a spin that holds the event loop for the rest. Only the ticker asks for it: every sensor task spinning too
+        would hold the loop most of the time."""
+        wake_ns = t_ns - self.spin_ns
+        if wake_ns > time.monotonic_ns():
+            timer = self._timerfd()
+            if timer is not None:
+                await timer.wait_until(wake_ns)
+            else:
+                await asyncio.sleep((wake_ns - time.monotonic_ns()) / NS_PER_S)
+        while time.monotonic_ns() < t_ns:
+            pass
+
+    def _timerfd(self) -> TimerFd | None:
+        if not self._timer_tried:
+            self._timer_tried = True
+            self._timer = TimerFd.create()
+        return self._timer
 
 
 class VirtualClock:

@@ -5,7 +5,8 @@
 starts the channels at the clock's now; ``close()`` runs :meth:`MockDevice._on_close` and ends the stream (it raises
 DeviceLostError); both are idempotent. ``health()`` is OK while open, LOST or DEGRADED while one of the faults in
 ``LOST_WHEN`` / ``DEGRADED_WHEN`` (``(source, kind)`` pairs of ``hal.sim.faults``) is active, CLOSED otherwise.
-A mock adds its role's stream method (``return self._stream()``) and its channels' ``produce`` functions.
+In real time with ``ctx.sim_thread`` set, the scheduler's stream runs on the simulator's thread
+and its samples are handed to the caller's loop (:mod:`hal.sim.thread`). A mock adds its role's stream method (``return self._stream()``) and its channels' ``produce`` functions.
 """
 
 from __future__ import annotations
@@ -76,10 +77,11 @@ class MockDevice:
         return any(self._active(source, kind, t_ns) is not None for source, kind in keys)
 
     def _stream(self) -> AsyncIterator[Any]:
-        """The scheduler's stream; DeviceLostError when not open."""
+        """The scheduler's stream (run on the simulator's thread when there is one); DeviceLostError when not open."""
         if self._state is HealthState.CLOSED:
             raise DeviceLostError(f"{self.name}: not open (call open() first)")
-        return self._sched.stream()
+        sim_thread = self.ctx.sim_thread
+        return self._sched.stream() if sim_thread is None else sim_thread.relay(self._sched.stream)
 
     def _on_open(self, t0_ns: int) -> None:
         """Reset what one open keeps (drift, counters of the run); raise DeviceOpenError to refuse. Default: none."""

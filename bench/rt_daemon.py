@@ -1,0 +1,193 @@
+"""Benchmark worker: one real-time daemon run on the simulated car, with every event-loop callback timed.
+
+Runs the shipped sim config (telemetry off) in this process on :class:`hal.clock.MonotonicClock`, with
+``loop.realtime_priority`` / ``loop.cpu`` from the command line, and prints one JSON line: the run summary's
+``control`` and ``process`` blocks and accuracy, plus what held the loop's thread:
+
+- every asyncio callback on the loop's thread is timed (``asyncio.events.Handle._run`` wrapped: ~1 us each); the
+  figures are their count, p99 and max, and the ones longer than ``--slow-us`` by name (the task's name for a task
+  step). The control task's own step (the tick: estimate, controller, send) is reported apart;
+- every tick's deadline and wake-up (``driftd.timing.Ticker.next`` wrapped), and for each tick later than
+  ``--late-us`` what overlapped its wait: a slow callback of another task, a garbage collection (``gc.callbacks``),
+  or nothing the loop's thread did (the kernel, the host, the GIL held by another thread);
+- the garbage collector's passes: count and duration per generation, on the loop's thread or not.
+
+It imports ``driftd`` from the path it is given (``PYTHONPATH``), so the same worker measures another tree (the
+``--compare`` baseline of bench/bench_realtime.py); ``driftd_file`` in its output says which tree ran.
+
+    python bench/rt_daemon.py --seconds 600 --fifo 50 --cpu 0
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import asyncio.events
+import gc
+import json
+import threading
+import time
+from collections import defaultdict
+from typing import Any
+
+import numpy as np
+
+CONTROL_TASK = "control"
+
+
+class LoopMeter:
+    """Times every callback the loop's thread runs and keeps the slow ones and every tick's timing."""
+
+    def __init__(self, slow_ns: int) -> None:
+        self.slow_ns = slow_ns
+        self.thread_id = threading.get_ident()
+        self.durations: list[int] = []       # every callback but the control task's steps, ns
+        self.control: list[int] = []         # the control task's steps, ns
+        # (start, end, name, thread CPU ns) longer than slow_ns, control included: the CPU time says how much of it
+        # the callback computed, the rest it waited (the GIL held by another thread, the kernel, the host)
+        self.slow: list[tuple[int, int, str, int]] = []
+        self.ticks: list[tuple[int, int]] = []      # (deadline, woke) per tick
+        self.gcs: list[tuple[int, int, int, bool]] = []  # (start, end, generation, on the loop's thread)
+        self._gc_start: dict[int, int] = {}
+
+    def install(self) -> None:
+        meter = self
+        run = asyncio.events.Handle._run
+
+        def timed(handle: asyncio.events.Handle) -> None:
+            if threading.get_ident() != meter.thread_id:  # the simulator's own loop
+                run(handle)
+                return
+            c0 = time.thread_time_ns()
+            t0 = time.monotonic_ns()
+            run(handle)
+            t1 = time.monotonic_ns()
+            name = _name(handle)
+            d = t1 - t0
+            (meter.control if name == CONTROL_TASK else meter.durations).append(d)
+            if d > meter.slow_ns:
+                meter.slow.append((t0, t1, name, time.thread_time_ns() - c0))
+
+        asyncio.events.Handle._run = timed  # type: ignore[method-assign]
+        from driftd.timing import Ticker
+
+        nxt = Ticker.next
+
+        async def next_tick(ticker: Ticker) -> Any:
+            tick = await nxt(ticker)
+            meter.ticks.append((tick.deadline_ns - tick.missed_before * ticker.period_ns, tick.woke_ns))
+            return tick
+
+        Ticker.next = next_tick  # type: ignore[method-assign]
+        gc.callbacks.append(self._on_gc)
+
+    def _on_gc(self, phase: str, info: dict[str, Any]) -> None:
+        tid = threading.get_ident()
+        if phase == "start":
+            self._gc_start[tid] = time.monotonic_ns()
+        else:
+            t0 = self._gc_start.pop(tid, None)
+            if t0 is not None:
+                self.gcs.append((t0, time.monotonic_ns(), int(info["generation"]), tid == self.thread_id))
+
+    def report(self, period_ns: int, late_ns: int, spin_ns: int) -> dict[str, Any]:
+        d = np.asarray(self.durations or [0], dtype=np.int64)
+        c = np.asarray(self.control or [0], dtype=np.int64)
+        by_name: dict[str, list[tuple[int, int]]] = defaultdict(list)
+        for t0, t1, name, cpu in self.slow:
+            by_name[name].append((t1 - t0, cpu))
+        slow = {k: {"n": len(v), "max_ms": _ms(max(w for w, _ in v)),
+                    "cpu_over_slow": sum(c > self.slow_ns for _, c in v), "cpu_max_ms": _ms(max(c for _, c in v))}
+                for k, v in sorted(by_name.items(), key=lambda kv: -len(kv[1]))}
+        return {"callbacks": {"n": len(self.durations), "p99_ms": _ms(np.percentile(d, 99)),
+                              "p999_ms": _ms(np.percentile(d, 99.9)), "max_ms": _ms(d.max()),
+                              "over_slow": int((d > self.slow_ns).sum())},
+                "control_step": {"n": len(self.control), "p99_ms": _ms(np.percentile(c, 99)), "max_ms": _ms(c.max())},
+                "slow_by_name": slow, "late_ticks": self._attribute(period_ns, late_ns, spin_ns),
+                "gc": self._gc_report()}
+
+    def _attribute(self, period_ns: int, late_ns: int, spin_ns: int) -> dict[str, Any]:
+        """Each late tick's cause: what the loop's thread ran while the tick waited (from its wake-up's
+        ``spin_ns`` lead up to when it ran), else 'outside' (nothing on the loop's thread: kernel, host, GIL)."""
+        ticks = np.asarray(self.ticks or [(0, 0)], dtype=np.int64)
+        late = ticks[:, 1] - ticks[:, 0]
+        err = np.where(late >= period_ns, late % period_ns, late)
+        slow = sorted((t0, t1, n) for t0, t1, n, _ in self.slow if n != CONTROL_TASK)
+        gcs = [g for g in self.gcs if g[3]]
+        causes: dict[str, int] = defaultdict(int)
+        first_s = None
+        for (due, woke), e in zip(ticks, err):
+            if e <= late_ns and woke - due < period_ns:
+                continue
+            lo = due - spin_ns
+            hit = next((n for t0, t1, n in slow if t0 < woke and t1 > lo), None)
+            if hit is None and any(g0 < woke and g1 > lo for g0, g1, _, _ in gcs):
+                hit = "gc"
+            causes[hit or "outside"] += 1
+            if first_s is None:
+                first_s = round((due - ticks[0, 0]) / 1e9, 2)
+        return {"n": int(sum(causes.values())), "by_cause": dict(causes), "first_at_s": first_s,
+                "n_first_second": int(((err > late_ns) & (ticks[:, 0] - ticks[0, 0] < 1_000_000_000)).sum())}
+
+    def _gc_report(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for gen in (0, 1, 2):
+            for on_loop in (True, False):
+                ds = [t1 - t0 for t0, t1, g, lp in self.gcs if g == gen and lp == on_loop]
+                if ds:
+                    out[f"gen{gen}_{'loop' if on_loop else 'other'}"] = {"n": len(ds), "max_ms": _ms(max(ds))}
+        return out
+
+
+def _name(handle: asyncio.events.Handle) -> str:
+    cb = handle._callback
+    owner = getattr(cb, "__self__", None)
+    if isinstance(owner, asyncio.Task):
+        return owner.get_name()
+    return getattr(cb, "__qualname__", type(cb).__name__)
+
+
+def _ms(v: float) -> float:
+    return round(float(v) / 1e6, 4)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--fifo", type=int, default=50, help="loop.realtime_priority (0: SCHED_OTHER)")
+    ap.add_argument("--cpu", type=int, default=0, help="loop.cpu (-1: not pinned)")
+    ap.add_argument("--slow-us", type=float, default=300.0, help="a callback longer than this is listed")
+    ap.add_argument("--late-us", type=float, default=1000.0, help="a tick later than this is attributed")
+    ap.add_argument("--spin-us", type=float, help="loop.spin_s (default: the config's)")
+    ap.add_argument("--switch-us", type=float, help="sys.setswitchinterval (default: the daemon's own choice)")
+    args = ap.parse_args()
+    if args.switch_us is not None:
+        import sys
+
+        sys.setswitchinterval(args.switch_us / 1e6)
+
+    import driftd
+    from driftd.config import load
+    from driftd.runtime import Daemon
+    from hal.clock import MonotonicClock, run
+
+    loop_keys: dict[str, Any] = {"realtime_priority": args.fifo, "cpu": args.cpu}
+    if args.spin_us is not None:
+        loop_keys["spin_s"] = args.spin_us / 1e6
+    cfg = load(None, {"telemetry": {"enabled": False}, "loop": loop_keys})
+    spin_ns = int(cfg.loop.spin_s * 1e9)
+    meter = LoopMeter(int(args.slow_us * 1e3))
+    meter.install()
+    daemon = Daemon(cfg, MonotonicClock(spin_ns=spin_ns), seed=args.seed, duration_s=args.seconds)
+    summary = run(daemon.run(), MonotonicClock(spin_ns=spin_ns))
+    out = {"driftd_file": driftd.__file__, "seconds": args.seconds, "fifo": args.fifo, "cpu": args.cpu,
+           "spin_us": spin_ns / 1e3, "control": summary.get("control"), "process": summary.get("process"),
+           "circles": summary.get("circles"), "truth": summary.get("truth"), "mode_final": summary.get("mode_final"),
+           "faults": summary.get("faults"),
+           **meter.report(int(cfg.loop.period_s * 1e9), int(args.late_us * 1e3), spin_ns)}
+    print(json.dumps(out))
+
+
+if __name__ == "__main__":
+    main()
