@@ -101,6 +101,9 @@ class LoopParams:
                      "detection runs on the others")
     mlockall: bool = param(False, doc="mlockall(MCL_CURRENT|MCL_FUTURE) once the devices are open (no page faults "
                            "in the loop)")
+    tick_guard_s: float = param(0.001, ge=0.0, le=0.005,
+                                doc="real time: a fusion step (each up to ~1 ms here) does not start this close "
+                                    "before a tick's deadline: it waits for the tick (0 = off)")
 
 
 @dataclass(frozen=True, slots=True)

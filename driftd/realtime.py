@@ -1,11 +1,17 @@
 """Real-time setup of the daemon's process (real time only, once the devices are open).
 
-``loop.mlockall``, ``loop.cpu`` and ``loop.realtime_priority`` for the event loop's thread, the frame-detection
-worker on its own executor, and the garbage collector's policy (:class:`GcPolicy`). Affinity and SCHED_FIFO are per thread on Linux: they are set on the event loop's thread
-*after* the devices and Zenoh started theirs, so those keep the default policy and every core. The detection worker
-goes back to SCHED_OTHER and off ``loop.cpu``: OpenCV at the loop's priority on the loop's core would delay its
-wake-ups by a frame's detection (~1 ms). A refusal (no CAP_SYS_NICE, CAP_IPC_LOCK, a CPU not in the cpuset) is
-logged and the daemon runs on without it. (bench/bench_realtime.py and docs/realtime.md measure each choice.)
+``loop.mlockall``, ``loop.cpu`` and ``loop.realtime_priority`` for the event loop's thread, the policy of the
+daemon's helper threads (the simulator's, frame detection's), and the garbage collector's (:class:`GcPolicy`).
+
+Affinity and SCHED_FIFO are per thread on Linux: they are set on the event loop's thread *after* the devices and
+Zenoh started theirs, so those keep the default policy and every core. The helper threads run Python, so they share
+the GIL with the loop: a helper at the default policy on another (busy) core can be descheduled *while it holds the
+GIL*, and the woken loop then waits for it however high its own priority (a priority inversion: measured, it was
+most of the daemon's late ticks, docs/realtime.md). So every helper runs on the loop's core at SCHED_FIFO just
+below the loop (:func:`helper_thread_setup`): it runs only while the loop waits, nothing else on the core preempts
+it, and when the loop wakes it preempts the helper and gets the GIL at the helper's next release (OpenCV and numpy
+release it for their work). A refusal (no CAP_SYS_NICE, CAP_IPC_LOCK, a CPU not in the cpuset) is logged and the
+daemon runs on without it. (bench/bench_realtime.py and docs/realtime.md measure each choice.)
 """
 
 from __future__ import annotations
@@ -18,6 +24,8 @@ from collections.abc import Sequence
 from typing import Any
 
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h>
+SIM_BELOW = 1     # the simulator's thread: its deliveries stamp the samples' arrival, it goes first
+DETECT_BELOW = 2  # frame detection: a frame waits its turn (the fusion horizon covers its latency)
 
 
 def setup(loop_cfg: Any, log: Any) -> concurrent.futures.ThreadPoolExecutor:
@@ -27,14 +35,15 @@ def setup(loop_cfg: Any, log: Any) -> concurrent.futures.ThreadPoolExecutor:
         _lock_memory(log)
     cpu = _pin(int(loop_cfg.cpu), log)
     _set_priority(int(loop_cfg.realtime_priority), log)
-    others = other_cpus(cpu)
+    detect_priority = helper_priority(int(loop_cfg.realtime_priority), DETECT_BELOW)
     return concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="driftd-detect",
-                                                 initializer=worker_thread_setup, initargs=(others,))
+                                                 initializer=helper_thread_setup, initargs=(cpu, detect_priority))
 
 
-def other_cpus(loop_cpu: int) -> set[int]:
-    """Every core but ``loop_cpu``, for the worker threads; empty (leave them) when the loop is not pinned."""
-    return set(range(os.cpu_count() or 1)) - {loop_cpu} if loop_cpu >= 0 else set()
+def helper_priority(loop_priority: int, below: int) -> int:
+    """A helper thread's SCHED_FIFO priority, ``below`` the loop's; 0 (the default policy) when the loop has none
+    or no priority is left under it."""
+    return max(loop_priority - below, 0) if loop_priority > 0 else 0
 
 
 def _lock_memory(log: Any) -> None:
@@ -108,30 +117,18 @@ def due_generation(counts: Sequence[int], thresholds: Sequence[int]) -> int | No
     return max(g for g, (count, threshold) in enumerate(zip(counts, thresholds)) if count > threshold or g == 0)
 
 
-def sim_thread_setup(loop_cpu: int, loop_priority: int) -> None:
-    """The simulator's thread (real time): on the loop's core, SCHED_FIFO just below the loop. It shares the GIL
-    with the loop's thread: elsewhere, at the default policy on a busy core, it could be descheduled while it holds
-    the GIL and the woken loop would wait for it (a priority inversion); here only the loop preempts it, and the
-    loop gets the GIL back within the switch interval."""
+def helper_thread_setup(loop_cpu: int, priority: int) -> None:
+    """A helper thread of a real-time daemon (run in the thread): pinned to ``loop_cpu`` (< 0: left), SCHED_FIFO at
+    ``priority`` (0: the default policy, also undoing a SCHED_FIFO inherited from the loop's thread)."""
     try:
         if loop_cpu >= 0:
             os.sched_setaffinity(0, {loop_cpu})
-        if loop_priority > 1:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(loop_priority - 1))
-    except (OSError, AttributeError):  # not permitted or not Linux: it runs as it was started
-        pass
-
-
-def worker_thread_setup(cpus: set[int]) -> None:
-    """A worker thread of a real-time daemon: the default policy (it inherits the loop thread's SCHED_FIFO), and
-    ``cpus`` (every core but the loop's) when the loop is pinned."""
-    try:
-        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+        if priority > 0:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        elif os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        if cpus:
-            os.sched_setaffinity(0, cpus)
-    except (OSError, AttributeError):  # not permitted or not Linux: the worker runs as it was started
+    except (OSError, AttributeError):  # not permitted or not Linux: the helper runs as it was started
         pass
 
 
-__all__ = ["GcPolicy", "due_generation", "other_cpus", "setup", "worker_thread_setup"]
+__all__ = ["GcPolicy", "due_generation", "helper_priority", "helper_thread_setup", "setup"]

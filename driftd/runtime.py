@@ -96,6 +96,8 @@ class Daemon:
         self._newest_fused_recv_ns = 0
         self._detect_executor: Any = None  # real time only: frame detection off the loop (driftd/realtime.py)
         self._gc_policy: realtime.GcPolicy | None = None  # real time only: collections between ticks
+        self._tick_ran = asyncio.Event()  # real time: set after each tick (the fusion steps wait for it near one)
+        self._tick_guard_ns = int(cfg.loop.tick_guard_s * NS_PER_S)
         self.ticker: Ticker | None = None
         self.last_command: ActuatorCommand | None = None
         self.commands_sent = 0
@@ -252,14 +254,16 @@ class Daemon:
             self.devices[role] = device
 
     def _start_sim_thread(self, stack: contextlib.AsyncExitStack, world: Any) -> tuple[Any, Any]:
-        """Real time: the simulator's own thread (on ``loop.cpu`` just below the loop's priority), stopped after
-        the devices close, and the world behind the lock both threads share (hal/sim/thread.py)."""
+        """Real time: the simulator's own thread (a helper: on ``loop.cpu``, SCHED_FIFO just below the loop; see
+        driftd/realtime.py), stopped after the devices close, and the world behind the lock both threads share
+        (hal/sim/thread.py)."""
         from functools import partial
 
         from hal.sim.thread import LockedWorld, SimThread
 
         loop = self.cfg.loop
-        sim_thread = SimThread(setup=partial(realtime.sim_thread_setup, int(loop.cpu), int(loop.realtime_priority)))
+        priority = realtime.helper_priority(int(loop.realtime_priority), realtime.SIM_BELOW)
+        sim_thread = SimThread(setup=partial(realtime.helper_thread_setup, int(loop.cpu), priority))
         sim_thread.start()
         stack.callback(sim_thread.stop)
         return sim_thread, LockedWorld(world)
@@ -359,15 +363,24 @@ class Daemon:
 
     async def _fuse_due_sliced(self, now_ns: int) -> list[Any]:
         """Real time: :meth:`Pipeline.fuse_due` one measurement per loop turn. A batch comes due at once (~85 us a
-        measurement) and would hold the loop past a tick's deadline; between two, a due tick runs first. (Virtual
-        time fuses the batch in one turn: the interleaving, hence the summary, stays that of every past run.)"""
+        measurement, up to ~1 ms on this VM) and would hold the loop past a tick's deadline; between two, a due tick
+        runs first, and none starts within ``loop.tick_guard_s`` of the tick's deadline: it waits for the tick.
+        (Virtual time fuses the batch in one turn: the interleaving, hence the summary, stays that of every past
+        run.)"""
         assert self.pipeline is not None
         due = self.pipeline.queue.pop_due(now_ns)
         for i, m in enumerate(due):
-            if i:
+            if self._tick_due_within(self._tick_guard_ns):
+                await self._tick_ran.wait()
+            elif i:
                 await asyncio.sleep(0)
             self.pipeline.fuse(m)
         return due
+
+    def _tick_due_within(self, guard_ns: int) -> bool:
+        """The control tick comes due within ``guard_ns`` (a step started now could still run at its deadline)."""
+        ticker = self.ticker
+        return ticker is not None and guard_ns > 0 and ticker.next_deadline_ns() - self.clock.now_ns() < guard_ns
 
     async def _control(self) -> None:
         assert self.pipeline is not None
@@ -388,8 +401,10 @@ class Daemon:
             await self._send(actuator, step.command, newest_recv_ns)
             for tap in on_tick:
                 tap(step, missed)
-            if gc_policy is not None:
+            if gc_policy is not None:  # real time only
                 gc_policy.after_tick()
+                self._tick_ran.set()
+                self._tick_ran.clear()
 
     async def _send(self, actuator: Any, command: ActuatorCommand, newest_recv_ns: int) -> None:
         """One tick's command to the actuator; a lost link is logged once and reported to the next tick."""

@@ -81,8 +81,12 @@ class Ticker:
         self.last_woke_ns: int | None = None
         self.lateness = Histogram()
 
+    def next_deadline_ns(self) -> int:
+        """When the next tick is due (on the grid; a late wake-up may skip it)."""
+        return self.t0_ns + self._k * self.period_ns
+
     async def next(self) -> Tick:
-        deadline = self.t0_ns + self._k * self.period_ns
+        deadline = self.next_deadline_ns()
         await self.clock.sleep_until(deadline, precise=True)
         woke = self.clock.now_ns()
         # A wake-up later than a whole period past its deadline means ticks were lost: skip them, count them.

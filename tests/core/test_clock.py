@@ -78,3 +78,26 @@ def test_clock_rejects_nonsense():
         MonotonicClock(spin_ns=-1)
     with pytest.raises(ValueError):
         VirtualClock().advance(-5)
+
+
+def test_precise_sleep_on_the_timerfd_never_returns_early():
+    import asyncio
+
+    from hal.clock import MonotonicClock, TimerFd
+
+    clock = MonotonicClock(spin_ns=0)
+
+    async def sleeps():
+        out = []
+        for k in range(5):
+            t = clock.now_ns() + 2_000_000
+            await clock.sleep_until(t, precise=True)
+            out.append(clock.now_ns() - t)
+        return out
+
+    assert all(d >= 0 for d in asyncio.run(sleeps()))
+    timer = TimerFd.create()
+    if timer is None:
+        pytest.skip("no timerfd here (not Linux)")
+    timer.close()
+    assert clock._timerfd() is not None  # the ticker's sleeps above used it

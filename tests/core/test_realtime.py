@@ -1,4 +1,4 @@
-"""driftd/realtime.py: the loop thread pinned and at SCHED_FIFO, the detection worker back at the default policy."""
+"""driftd/realtime.py: the loop thread pinned and at SCHED_FIFO, the helpers on its core just below it; the gc policy."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from driftd import logs, realtime
 
 
 @pytest.mark.skipif(not hasattr(os, "sched_setscheduler") or (os.cpu_count() or 1) < 2, reason="Linux, 2 cores")
-def test_realtime_setup_pins_the_loop_thread_and_sends_detection_back_to_normal_policy():
+def test_realtime_setup_pins_the_loop_thread_and_puts_detection_on_its_core_below_it():
     cpu = sorted(os.sched_getaffinity(0))[-1]
     loop_cfg = SimpleNamespace(realtime_priority=5, cpu=cpu, mlockall=False)
     got: dict = {}
@@ -32,4 +32,66 @@ def test_realtime_setup_pins_the_loop_thread_and_sends_detection_back_to_normal_
         pytest.skip("SCHED_FIFO not permitted here (needs CAP_SYS_NICE)")
     assert cpus == {cpu}
     w_policy, w_cpus = got["worker"]
-    assert w_policy == os.SCHED_OTHER and cpu not in w_cpus and w_cpus
+    assert w_policy == os.SCHED_FIFO and w_cpus == {cpu}
+
+
+@pytest.mark.parametrize(("loop", "below", "want"), [(50, 1, 49), (50, 2, 48), (2, 2, 0), (1, 2, 0), (0, 1, 0)])
+def test_a_helper_runs_below_the_loop_or_at_the_default_policy(loop, below, want):
+    assert realtime.helper_priority(loop, below) == want
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setscheduler"), reason="Linux")
+def test_a_helper_at_priority_0_drops_the_fifo_it_inherited():
+    got: dict = {}
+
+    def helper() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(3))
+        except OSError:
+            got["skip"] = True
+            return
+        realtime.helper_thread_setup(-1, 0)
+        got["policy"] = os.sched_getscheduler(0)
+
+    t = threading.Thread(target=helper)
+    t.start()
+    t.join(timeout=20)
+    if got.get("skip"):
+        pytest.skip("SCHED_FIFO not permitted here (needs CAP_SYS_NICE)")
+    assert got["policy"] == os.SCHED_OTHER
+
+
+# ---------------------------------------------------------------------------------------------- the gc policy
+
+
+@pytest.mark.parametrize(("counts", "thresholds", "want"), [
+    ((700, 0, 0), (700, 10, 10), None),    # generation 0 not past its threshold: nothing yet
+    ((701, 3, 0), (700, 10, 10), 0),
+    ((701, 11, 2), (700, 10, 10), 1),      # the oldest generation past its threshold
+    ((701, 11, 11), (700, 10, 10), 2),
+    ((701, 3, 11), (700, 10, 10), 2),      # CPython looks at each generation, oldest first
+    ((5000, 50, 50), (0, 10, 10), None),   # threshold 0: the collector is off
+])
+def test_due_generation_is_the_one_cpython_would_collect(counts, thresholds, want):
+    assert realtime.due_generation(counts, thresholds) == want
+
+
+def test_gc_policy_freezes_start_up_collects_between_ticks_and_gives_the_collector_back():
+    import gc
+
+    was_enabled = gc.isenabled()
+    policy = realtime.GcPolicy()
+    thresholds = gc.get_threshold()
+    try:
+        policy.start()
+        assert not gc.isenabled() and gc.get_freeze_count() > 0
+        garbage = [[] for _ in range(thresholds[0] + 10)]  # generation 0 past its threshold, the collector off
+        assert gc.get_count()[0] > thresholds[0]
+        policy.after_tick()
+        assert sum(policy.collections) == 1 and gc.get_count()[0] < thresholds[0]
+        del garbage
+    finally:
+        policy.stop()
+    assert gc.get_freeze_count() == 0 and gc.isenabled()
+    if not was_enabled:
+        gc.disable()
