@@ -362,18 +362,15 @@ class Daemon:
                     timer.cancel()
 
     async def _fuse_due_sliced(self, now_ns: int) -> list[Any]:
-        """Real time: :meth:`Pipeline.fuse_due` one measurement per loop turn. A batch comes due at once (~85 us a
-        measurement, up to ~1 ms on this VM) and would hold the loop past a tick's deadline; between two, a due tick
-        runs first, and none starts within ``loop.tick_guard_s`` of the tick's deadline: it waits for the tick.
-        (Virtual time fuses the batch in one turn: the interleaving, hence the summary, stays that of every past
-        run.)"""
+        """Real time: :meth:`Pipeline.fuse_due`, but no measurement's fusion (~85 us each, up to ~1 ms on this VM)
+        starts within ``loop.tick_guard_s`` of the control tick's deadline: a batch that comes due at once would
+        hold the loop past it, so the rest of the batch waits for the tick. (Virtual time fuses the batch in one
+        turn: the interleaving, hence the summary, stays that of every past run.)"""
         assert self.pipeline is not None
         due = self.pipeline.queue.pop_due(now_ns)
-        for i, m in enumerate(due):
+        for m in due:
             if self._tick_due_within(self._tick_guard_ns):
                 await self._tick_ran.wait()
-            elif i:
-                await asyncio.sleep(0)
             self.pipeline.fuse(m)
         return due
 
