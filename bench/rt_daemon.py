@@ -68,7 +68,7 @@ class LoopMeter:
             if d > meter.slow_ns:
                 meter.slow.append((t0, t1, name, time.thread_time_ns() - c0))
 
-        asyncio.events.Handle._run = timed  # type: ignore[method-assign]
+        asyncio.events.Handle._run = timed  # type: ignore[method-assign,assignment]
         from driftd.timing import Ticker
 
         nxt = Ticker.next
@@ -78,7 +78,7 @@ class LoopMeter:
             meter.ticks.append((tick.deadline_ns - tick.missed_before * ticker.period_ns, tick.woke_ns))
             return tick
 
-        Ticker.next = next_tick  # type: ignore[method-assign]
+        Ticker.next = next_tick  # type: ignore[method-assign,assignment]
         gc.callbacks.append(self._on_gc)
 
     def _on_gc(self, phase: str, info: dict[str, Any]) -> None:
@@ -116,7 +116,7 @@ class LoopMeter:
         gcs = [g for g in self.gcs if g[3]]
         causes: dict[str, int] = defaultdict(int)
         first_s = None
-        for (due, woke), e in zip(ticks, err):
+        for (due, woke), e in zip(ticks, err, strict=True):
             if e <= late_ns and woke - due < period_ns:
                 continue
             lo = due - spin_ns
@@ -140,7 +140,7 @@ class LoopMeter:
 
 
 def _name(handle: asyncio.events.Handle) -> str:
-    cb = handle._callback
+    cb = handle._callback  # type: ignore[attr-defined]
     owner = getattr(cb, "__self__", None)
     if isinstance(owner, asyncio.Task):
         return owner.get_name()
@@ -160,6 +160,7 @@ def main() -> None:
     ap.add_argument("--slow-us", type=float, default=300.0, help="a callback longer than this is listed")
     ap.add_argument("--late-us", type=float, default=1000.0, help="a tick later than this is attributed")
     ap.add_argument("--spin-us", type=float, help="loop.spin_s (default: the config's)")
+    ap.add_argument("--no-meter", action="store_true", help="time nothing (the CPU share without the meter's cost)")
     ap.add_argument("--switch-us", type=float, help="sys.setswitchinterval (default: the daemon's own choice)")
     args = ap.parse_args()
     if args.switch_us is not None:
@@ -178,7 +179,8 @@ def main() -> None:
     cfg = load(None, {"telemetry": {"enabled": False}, "loop": loop_keys})
     spin_ns = int(cfg.loop.spin_s * 1e9)
     meter = LoopMeter(int(args.slow_us * 1e3))
-    meter.install()
+    if not args.no_meter:
+        meter.install()
     daemon = Daemon(cfg, MonotonicClock(spin_ns=spin_ns), seed=args.seed, duration_s=args.seconds)
     summary = run(daemon.run(), MonotonicClock(spin_ns=spin_ns))
     out = {"driftd_file": driftd.__file__, "seconds": args.seconds, "fifo": args.fifo, "cpu": args.cpu,

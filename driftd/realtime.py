@@ -114,7 +114,8 @@ def due_generation(counts: Sequence[int], thresholds: Sequence[int]) -> int | No
     (``gc.get_threshold()``), once generation 0's does; None before that (a threshold of 0 disables it)."""
     if not thresholds or thresholds[0] == 0 or counts[0] <= thresholds[0]:
         return None
-    return max(g for g, (count, threshold) in enumerate(zip(counts, thresholds)) if count > threshold or g == 0)
+    pairs = enumerate(zip(counts, thresholds, strict=False))
+    return max(g for g, (count, threshold) in pairs if count > threshold or g == 0)
 
 
 def helper_thread_setup(loop_cpu: int, priority: int) -> None:

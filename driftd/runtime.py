@@ -339,12 +339,10 @@ class Daemon:
         pipeline = self.pipeline
         on_fuse = self._taps.on_fuse
         loop = asyncio.get_running_loop()
-        fuse_due = pipeline.fuse_due if self.clock.virtual else self._fuse_due_sliced
+        virtual = self.clock.virtual
         while True:
             now = self.clock.now_ns()
-            fused = fuse_due(now)
-            if not self.clock.virtual:
-                fused = await fused
+            fused = pipeline.fuse_due(now) if virtual else await self._fuse_due_sliced(now)
             if fused:  # released in t_ns order: the last is the newest observation of the car in the estimate
                 self._newest_fused_recv_ns = fused[-1].t_recv_ns
                 for tap in on_fuse:

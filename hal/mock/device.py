@@ -5,8 +5,9 @@
 starts the channels at the clock's now; ``close()`` runs :meth:`MockDevice._on_close` and ends the stream (it raises
 DeviceLostError); both are idempotent. ``health()`` is OK while open, LOST or DEGRADED while one of the faults in
 ``LOST_WHEN`` / ``DEGRADED_WHEN`` (``(source, kind)`` pairs of ``hal.sim.faults``) is active, CLOSED otherwise.
-In real time with ``ctx.sim_thread`` set, the scheduler's stream runs on the simulator's thread
-and its samples are handed to the caller's loop (:mod:`hal.sim.thread`). A mock adds its role's stream method (``return self._stream()``) and its channels' ``produce`` functions.
+In real time with ``ctx.sim_thread`` set, the scheduler's stream runs on the simulator's thread and its samples are
+handed to the caller's loop (:mod:`hal.sim.thread`). A mock adds its role's stream method (``return
+self._stream()``) and its channels' ``produce`` functions.
 """
 
 from __future__ import annotations

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import concurrent.futures
+import contextlib
 import threading
 from collections.abc import AsyncIterator, Callable
 from typing import Any, TypeVar
@@ -89,10 +90,8 @@ class SimThread:
 
 
 def _post_quietly(loop: asyncio.AbstractEventLoop, post: Callable[[Any], None], item: Any) -> None:
-    try:
+    with contextlib.suppress(RuntimeError):  # the daemon's loop is closed: nobody is listening any more
         loop.call_soon_threadsafe(post, item)
-    except RuntimeError:  # the daemon's loop is closed: nobody is listening any more
-        pass
 
 
 async def _cancel_others() -> None:

@@ -89,7 +89,7 @@ def test_precise_sleep_on_the_timerfd_never_returns_early():
 
     async def sleeps():
         out = []
-        for k in range(5):
+        for _ in range(5):
             t = clock.now_ns() + 2_000_000
             await clock.sleep_until(t, precise=True)
             out.append(clock.now_ns() - t)

@@ -1,4 +1,4 @@
-"""driftd/realtime.py: the loop thread pinned and at SCHED_FIFO, the helpers on its core just below it; the gc policy."""
+"""driftd/realtime.py: the loop thread pinned and at SCHED_FIFO, the helpers on its core just below it, the gc."""
 
 from __future__ import annotations
 

@@ -68,3 +68,21 @@ def test_histogram_summary_and_mean():
     assert h.mean_ns() == pytest.approx(80_150_000)
     h.add(-5)  # a negative duration (clock misuse) counts as 0, never wraps around
     assert h.percentile_ns(0.5) == 10_000
+
+
+def test_next_deadline_is_the_grid_slot_the_next_tick_is_due_at():
+    clock = VirtualClock(start_ns=0)
+    seen = []
+
+    async def main() -> None:
+        t = Ticker(clock, PERIOD, t0_ns=0)
+        for stall_ns in (0, 25_000_000, 0):
+            due = t.next_deadline_ns()
+            tick = await t.next()
+            seen.append((due, tick.deadline_ns, tick.missed_before))
+            clock.advance(stall_ns)
+
+    run(main(), clock)
+    # the 25 ms stall after the 10 ms tick ends at 35 ms: the slot announced (20 ms) is a whole period gone, so the
+    # tick runs on the 30 ms slot and counts one missed
+    assert seen == [(0, 0, 0), (10_000_000, 10_000_000, 0), (20_000_000, 30_000_000, 1)]
