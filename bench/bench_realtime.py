@@ -32,6 +32,7 @@ SCHED_FIFO 50, telemetry off) for ``--minutes`` each, the baseline tree's daemon
 
     python bench/bench_realtime.py --compare --minutes 10            # ~30 min: 2 daemons + 3 rounds of floors
     python bench/bench_realtime.py --compare --minutes 10 --base main --floor-s 60 --json
+    python bench/bench_realtime.py --compare --minutes 2 --no-meter   # the CPU shares without the meter's cost
 
 The baseline is ``git archive`` of ``--base`` (default: the merge-base with main) into a temporary directory,
 imported through ``PYTHONPATH``. Printed: one row per run, then the ratios the issue asks for: the daemon's p99
@@ -460,9 +461,9 @@ def run_bare_ticker(tree: str, label: str, seconds: float, spin_us: float) -> di
             "spin_us": spin_us, "cpu_share": round(r["cpu_ms"] / 1e3 / r["wall_s"], 4) if r.get("cpu_ms") else None}
 
 
-def run_daemon(tree: str, label: str, seconds: float) -> dict[str, Any]:
+def run_daemon(tree: str, label: str, seconds: float, meter: bool = True) -> dict[str, Any]:
     cmd = [sys.executable, os.path.join(HERE, "rt_daemon.py"), "--seconds", str(seconds), "--fifo",
-           str(FIFO_PRIORITY), "--cpu", str(LOOP_CPU)]
+           str(FIFO_PRIORITY), "--cpu", str(LOOP_CPU), *(() if meter else ("--no-meter",))]
     p = subprocess.run(cmd, capture_output=True, text=True, env=_env(tree))
     if p.returncode != 0:
         return {"what": label, "seconds": seconds, "error": p.stderr.strip()[-300:]}
@@ -477,7 +478,7 @@ def compare_row(r: dict[str, Any]) -> str:
     if "error" in r:
         return f"| {r['what']} | {r['seconds']:.0f} | error: {r['error']} |"
     extra = ""
-    if "detail" in r:
+    if "detail" in r and "callbacks" in r["detail"]:
         d = r["detail"]
         extra = (f" callbacks > 0.3 ms (not the tick): {d['callbacks']['over_slow']} of {d['callbacks']['n']}, "
                  f"max {d['callbacks']['max_ms']} ms; late ticks by cause {d['late_ticks']['by_cause']}; "
@@ -487,7 +488,7 @@ def compare_row(r: dict[str, Any]) -> str:
 
 
 def compare(minutes: float, floor_s: float, base_rev: str, spin_us: float, base_spin_us: float,
-            as_json: bool) -> None:
+            as_json: bool, meter: bool) -> None:
     rows: list[dict[str, Any]] = []
 
     def add(r: dict[str, Any]) -> None:
@@ -506,9 +507,9 @@ def compare(minutes: float, floor_s: float, base_rev: str, spin_us: float, base_
         print(f"baseline {base_rev} = {commit[:12]} in {base}; this tree {TREE}", flush=True)
         print("| what | s | p50 ms | p99 ms | max ms | misses | cpu share |", flush=True)
         floors()
-        add(run_daemon(base, "daemon (base)", minutes * 60))
+        add(run_daemon(base, "daemon (base)", minutes * 60, meter))
         floors()
-        add(run_daemon(TREE, "daemon", minutes * 60))
+        add(run_daemon(TREE, "daemon", minutes * 60, meter))
         floors()
     tick = [r for r in rows if r["what"] == "ticker+fifo" and "error" not in r]
     mine = next((r for r in rows if r["what"] == "daemon" and "error" not in r), None)
@@ -539,6 +540,8 @@ def main() -> None:
     ap.add_argument("--floor-s", type=float, default=60.0, help="--compare: each floor run (3 rounds)")
     ap.add_argument("--base", default="", help="--compare: the baseline revision (default: merge-base with main)")
     ap.add_argument("--base-spin-us", type=float, default=1500.0, help="--compare: the baseline Ticker's spin")
+    ap.add_argument("--no-meter", action="store_true",
+                    help="--compare: the daemons without rt_daemon's callback meter (its cost is in the CPU share)")
     ap.add_argument("--seconds", type=float, default=10.0, help="per variant unless name=SECONDS")
     ap.add_argument("--hog", action="store_true", help=f"a busy process pinned to core {HOG_CPU} meanwhile")
     ap.add_argument("--variants", default=DEFAULT_VARIANTS)
@@ -550,7 +553,7 @@ def main() -> None:
     if args.compare:
         base = args.base or subprocess.run(["git", "-C", TREE, "merge-base", "HEAD", "main"], check=True,
                                            capture_output=True, text=True).stdout.strip()
-        compare(args.minutes, args.floor_s, base, args.spin_us, args.base_spin_us, args.json)
+        compare(args.minutes, args.floor_s, base, args.spin_us, args.base_spin_us, args.json, not args.no_meter)
         return
     if args.worker:
         try:

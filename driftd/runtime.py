@@ -3,7 +3,9 @@
 Shape::
 
     recorder, telemetry + cmd queryable, devices (AsyncExitStack, devices opened in order pose, rgbd, imu,
-    actuator; everything closed in reverse), then the real-time setup (driftd/realtime.py, real time only)
+    actuator; everything closed in reverse; in real time the simulated ones on the simulator's own thread,
+    hal/sim/thread.py), then the real-time setup (driftd/realtime.py, real time only: the loop's policy, its helper
+    threads', the garbage collector's)
     TaskGroup:
       ingest_pose / ingest_rgbd (frames -> anchor fixes) / ingest_imu / ingest_feedback  -> Pipeline.push
       estimator   (Pipeline.fuse_due at the fusion horizon: the pipeline's queue into the EKF core)
@@ -342,7 +344,7 @@ class Daemon:
         virtual = self.clock.virtual
         while True:
             now = self.clock.now_ns()
-            fused = pipeline.fuse_due(now) if virtual else await self._fuse_due_sliced(now)
+            fused = pipeline.fuse_due(now) if virtual else await self._fuse_due_off_ticks(now)
             if fused:  # released in t_ns order: the last is the newest observation of the car in the estimate
                 self._newest_fused_recv_ns = fused[-1].t_recv_ns
                 for tap in on_fuse:
@@ -359,7 +361,7 @@ class Daemon:
                 if timer is not None:
                     timer.cancel()
 
-    async def _fuse_due_sliced(self, now_ns: int) -> list[Any]:
+    async def _fuse_due_off_ticks(self, now_ns: int) -> list[Any]:
         """Real time: :meth:`Pipeline.fuse_due`, but no measurement's fusion (~85 us each, up to ~1 ms on this VM)
         starts within ``loop.tick_guard_s`` of the control tick's deadline: a batch that comes due at once would
         hold the loop past it, so the rest of the batch waits for the tick. (Virtual time fuses the batch in one
