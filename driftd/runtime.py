@@ -3,9 +3,9 @@
 Shape::
 
     recorder, telemetry + cmd queryable, devices (AsyncExitStack, devices opened in order pose, rgbd, imu,
-    actuator; everything closed in reverse; in real time the simulated ones on the simulator's own thread,
-    hal/sim/thread.py), then the real-time setup (driftd/realtime.py, real time only: the loop's policy, its helper
-    threads', the garbage collector's)
+    actuator; everything closed in reverse; in real time with SCHED_FIFO the simulated ones on the simulator's own
+    thread, hal/sim/thread.py), then the real-time setup (driftd/realtime.py, real time only: the loop's policy,
+    its helper threads', the garbage collector's)
     TaskGroup:
       ingest_pose / ingest_rgbd (frames -> anchor fixes) / ingest_imu / ingest_feedback  -> Pipeline.push
       estimator   (Pipeline.fuse_due at the fusion horizon: the pipeline's queue into the EKF core)
@@ -241,7 +241,7 @@ class Daemon:
             from hal.sim.world import SimWorld
 
             self.world = SimWorld(self.cfg.component("sim"), self.clock, self.seed)
-            if not self.clock.virtual:
+            if not self.clock.virtual and self.cfg.loop.realtime_priority > 0:
                 sim_thread, self.world = self._start_sim_thread(stack, self.world)
         ctx = DriverContext(clock=self.clock, world=self.world, seed=self.seed, faults=faults, sim_thread=sim_thread)
         for role in ("pose", "rgbd", "imu", "actuator"):
@@ -256,9 +256,11 @@ class Daemon:
             self.devices[role] = device
 
     def _start_sim_thread(self, stack: contextlib.AsyncExitStack, world: Any) -> tuple[Any, Any]:
-        """Real time: the simulator's own thread (a helper: on ``loop.cpu``, SCHED_FIFO just below the loop; see
-        driftd/realtime.py), stopped after the devices close, and the world behind the lock both threads share
-        (hal/sim/thread.py)."""
+        """Real time with ``loop.realtime_priority``: the simulator's own thread (a helper: on ``loop.cpu``,
+        SCHED_FIFO just below the loop; see driftd/realtime.py), stopped after the devices close, and the world
+        behind the lock both threads share (hal/sim/thread.py). Without a priority the mocks stay on the loop: a
+        helper at the default policy can be descheduled while it holds the GIL, and on a busy machine the loop then
+        waited for it long enough to lose the position fixes (measured: docs/realtime.md, section 0)."""
         from functools import partial
 
         from hal.sim.thread import LockedWorld, SimThread

@@ -137,9 +137,9 @@ class MonotonicClock:
             await asyncio.sleep(0)  # asyncio woke a hair early: yield, do not spin
 
     async def _sleep_precise(self, t_ns: int) -> None:
-        """The control ticker's sleep: the timerfd (asyncio's timer where there is none) to ``t_ns - spin_ns``, then
-        a spin that holds the event loop for the rest. Only the ticker asks for it: every sensor task spinning too
-        would hold the loop most of the time."""
+        """The control ticker's sleep: the timerfd (asyncio's timer where there is none) to ``t_ns - spin_ns`` (at
+        least one loop turn), then a spin that holds the event loop for the rest. Only the ticker asks for it: every
+        sensor task spinning too would hold the loop most of the time."""
         wake_ns = t_ns - self.spin_ns
         if wake_ns > time.monotonic_ns():
             timer = self._timerfd()
@@ -147,6 +147,10 @@ class MonotonicClock:
                 await timer.wait_until(wake_ns)
             else:
                 await asyncio.sleep((wake_ns - time.monotonic_ns()) / NS_PER_S)
+        else:
+            # Overdue (a tick ran longer than a period): still one loop turn, or a ticker that stays overdue would
+            # never let the other tasks run, and their backlog (an estimate predicted ever further) keeps it so.
+            await asyncio.sleep(0)
         while time.monotonic_ns() < t_ns:
             pass
 
