@@ -346,7 +346,10 @@ class Daemon:
         virtual = self.clock.virtual
         while True:
             now = self.clock.now_ns()
-            fused = pipeline.fuse_due(now) if virtual else await self._fuse_due_off_ticks(now)
+            if not virtual and self._tick_due_within(self._tick_guard_ns):
+                await self._tick_ran.wait()  # a batch (up to ~1 ms here) would hold the loop past the tick's deadline
+                now = self.clock.now_ns()
+            fused = pipeline.fuse_due(now)
             if fused:  # released in t_ns order: the last is the newest observation of the car in the estimate
                 self._newest_fused_recv_ns = fused[-1].t_recv_ns
                 for tap in on_fuse:
@@ -363,21 +366,11 @@ class Daemon:
                 if timer is not None:
                     timer.cancel()
 
-    async def _fuse_due_off_ticks(self, now_ns: int) -> list[Any]:
-        """Real time: :meth:`Pipeline.fuse_due`, but no measurement's fusion (~85 us each, up to ~1 ms on this VM)
-        starts within ``loop.tick_guard_s`` of the control tick's deadline: a batch that comes due at once would
-        hold the loop past it, so the rest of the batch waits for the tick. (Virtual time fuses the batch in one
-        turn: the interleaving, hence the summary, stays that of every past run.)"""
-        assert self.pipeline is not None
-        due = self.pipeline.queue.pop_due(now_ns)
-        for m in due:
-            if self._tick_due_within(self._tick_guard_ns):
-                await self._tick_ran.wait()
-            self.pipeline.fuse(m)
-        return due
-
     def _tick_due_within(self, guard_ns: int) -> bool:
-        """The control tick comes due within ``guard_ns`` (a step started now could still run at its deadline)."""
+        """Real time: the control tick comes due within ``guard_ns`` (``loop.tick_guard_s``): a fusion batch started
+        now could still run at its deadline, so the estimator waits for the tick, then fuses what is due then (one
+        ``fuse_due``, as recorded: a recording replays exactly). Virtual time never waits: the interleaving, hence
+        the summary, stays that of every past run."""
         ticker = self.ticker
         return ticker is not None and guard_ns > 0 and ticker.next_deadline_ns() - self.clock.now_ns() < guard_ns
 
