@@ -98,14 +98,18 @@ class RunParams:
 @dataclass(frozen=True, slots=True)
 class LoopParams:
     period_s: float = param(0.01, ge=0.001, le=0.1, doc="control period (100 Hz)")
-    spin_s: float = param(0.0015, ge=0.0, le=0.005,
-                          doc="spin this long before each deadline (asyncio wakes ~1 ms late)")
+    spin_s: float = param(0.0003, ge=0.0, le=0.005,
+                          doc="real time: wake (timerfd) this long before each deadline and spin the rest, so a "
+                              "callback still running then delays the tick by less")
     realtime_priority: int = param(0, ge=0, le=99, doc="SCHED_FIFO priority for the event loop's thread; 0 = leave "
                                    "as is")
     cpu: int = param(-1, ge=-1, le=1023, doc="pin the event loop's thread to this core (-1 = leave); frame "
                      "detection runs on the others")
     mlockall: bool = param(False, doc="mlockall(MCL_CURRENT|MCL_FUTURE) once the devices are open (no page faults "
                            "in the loop)")
+    tick_guard_s: float = param(0.001, ge=0.0, le=0.005,
+                                doc="real time: a fusion step (each up to ~1 ms here) does not start this close "
+                                    "before a tick's deadline: it waits for the tick (0 = off)")
 
 
 @dataclass(frozen=True, slots=True)

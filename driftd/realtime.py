@@ -1,21 +1,31 @@
 """Real-time setup of the daemon's process (real time only, once the devices are open).
 
-``loop.mlockall``, ``loop.cpu`` and ``loop.realtime_priority`` for the event loop's thread, and the frame-detection
-worker on its own executor. Affinity and SCHED_FIFO are per thread on Linux: they are set on the event loop's thread
-*after* the devices and Zenoh started theirs, so those keep the default policy and every core. The detection worker
-goes back to SCHED_OTHER and off ``loop.cpu``: OpenCV at the loop's priority on the loop's core would delay its
-wake-ups by a frame's detection (~1 ms). A refusal (no CAP_SYS_NICE, CAP_IPC_LOCK, a CPU not in the cpuset) is
-logged and the daemon runs on without it. (bench/bench_realtime.py and docs/realtime.md measure each choice.)
+``loop.mlockall``, ``loop.cpu`` and ``loop.realtime_priority`` for the event loop's thread, the policy of the
+daemon's helper threads (the simulator's, frame detection's), and the garbage collector's (:class:`GcPolicy`).
+
+Affinity and SCHED_FIFO are per thread on Linux: they are set on the event loop's thread *after* the devices and
+Zenoh started theirs, so those keep the default policy and every core. The helper threads run Python, so they share
+the GIL with the loop: a helper at the default policy on another (busy) core can be descheduled *while it holds the
+GIL*, and the woken loop then waits for it however high its own priority (a priority inversion: measured, it was
+most of the daemon's late ticks, docs/realtime.md). So every helper runs on the loop's core at SCHED_FIFO just
+below the loop (:func:`helper_thread_setup`): it runs only while the loop waits, nothing else on the core preempts
+it, and when the loop wakes it preempts the helper and gets the GIL at the helper's next release (OpenCV and numpy
+release it for their work). A refusal (no CAP_SYS_NICE, CAP_IPC_LOCK, a CPU not in the cpuset) is logged and the
+daemon runs on without it. (bench/bench_realtime.py and docs/realtime.md measure each choice.)
 """
 
 from __future__ import annotations
 
 import concurrent.futures
 import ctypes
+import gc
 import os
+from collections.abc import Sequence
 from typing import Any
 
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h>
+SIM_BELOW = 1     # the simulator's thread: its deliveries stamp the samples' arrival, it goes first
+DETECT_BELOW = 2  # frame detection: a frame waits its turn (the fusion horizon covers its latency)
 
 
 def setup(loop_cfg: Any, log: Any) -> concurrent.futures.ThreadPoolExecutor:
@@ -25,9 +35,15 @@ def setup(loop_cfg: Any, log: Any) -> concurrent.futures.ThreadPoolExecutor:
         _lock_memory(log)
     cpu = _pin(int(loop_cfg.cpu), log)
     _set_priority(int(loop_cfg.realtime_priority), log)
-    others = set(range(os.cpu_count() or 1)) - {cpu} if cpu >= 0 else set()
+    detect_priority = helper_priority(int(loop_cfg.realtime_priority), DETECT_BELOW)
     return concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="driftd-detect",
-                                                 initializer=worker_thread_setup, initargs=(others,))
+                                                 initializer=helper_thread_setup, initargs=(cpu, detect_priority))
+
+
+def helper_priority(loop_priority: int, below: int) -> int:
+    """A helper thread's SCHED_FIFO priority, ``below`` the loop's; 0 (the default policy) when the loop has none
+    or no priority is left under it."""
+    return max(loop_priority - below, 0) if loop_priority > 0 else 0
 
 
 def _lock_memory(log: Any) -> None:
@@ -62,16 +78,58 @@ def _set_priority(priority: int, log: Any) -> None:
         log.warning("realtime_priority_refused", priority=priority, error=str(exc))
 
 
-def worker_thread_setup(cpus: set[int]) -> None:
-    """A worker thread of a real-time daemon: the default policy (it inherits the loop thread's SCHED_FIFO), and
-    ``cpus`` (every core but the loop's) when the loop is pinned."""
+class GcPolicy:
+    """The garbage collector kept off the tick (real time only).
+
+    :meth:`start` (once start-up is done, before the first tick): a full collection, then ``gc.freeze()`` moves
+    every object alive to the permanent generation (the config, the model, the imported code: never scanned again)
+    and the automatic collector is disabled, so no collection can start inside a tick's allocations.
+    :meth:`after_tick` (the control task, once a tick's command is sent: ~10 ms to the next deadline) runs the
+    collection the automatic collector would have run by then (:func:`due_generation`), so garbage cycles are still
+    reclaimed at the same pace. :meth:`stop` gives the collector back.
+    """
+
+    def __init__(self) -> None:
+        self.collections = [0, 0, 0]
+
+    def start(self) -> None:
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+
+    def after_tick(self) -> None:
+        generation = due_generation(gc.get_count(), gc.get_threshold())
+        if generation is not None:
+            gc.collect(generation)
+            self.collections[generation] += 1
+
+    def stop(self) -> None:
+        gc.unfreeze()
+        gc.enable()
+
+
+def due_generation(counts: Sequence[int], thresholds: Sequence[int]) -> int | None:
+    """The generation CPython's automatic collector would collect now: the oldest whose count (``gc.get_count()``:
+    allocations less deallocations for 0, collections of the younger one for 1 and 2) exceeds its threshold
+    (``gc.get_threshold()``), once generation 0's does; None before that (a threshold of 0 disables it)."""
+    if not thresholds or thresholds[0] == 0 or counts[0] <= thresholds[0]:
+        return None
+    pairs = enumerate(zip(counts, thresholds, strict=False))
+    return max(g for g, (count, threshold) in pairs if count > threshold or g == 0)
+
+
+def helper_thread_setup(loop_cpu: int, priority: int) -> None:
+    """A helper thread of a real-time daemon (run in the thread): pinned to ``loop_cpu`` (< 0: left), SCHED_FIFO at
+    ``priority`` (0: the default policy, also undoing a SCHED_FIFO inherited from the loop's thread)."""
     try:
-        if os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+        if loop_cpu >= 0:
+            os.sched_setaffinity(0, {loop_cpu})
+        if priority > 0:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        elif os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
             os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
-        if cpus:
-            os.sched_setaffinity(0, cpus)
-    except (OSError, AttributeError):  # not permitted or not Linux: the worker runs as it was started
+    except (OSError, AttributeError):  # not permitted or not Linux: the helper runs as it was started
         pass
 
 
-__all__ = ["setup", "worker_thread_setup"]
+__all__ = ["GcPolicy", "due_generation", "helper_priority", "helper_thread_setup", "setup"]

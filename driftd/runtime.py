@@ -3,7 +3,9 @@
 Shape::
 
     recorder, telemetry + cmd queryable, devices (AsyncExitStack, devices opened in order pose, rgbd, imu,
-    actuator; everything closed in reverse), then the real-time setup (driftd/realtime.py, real time only)
+    actuator; everything closed in reverse; in real time with SCHED_FIFO the simulated ones on the simulator's own
+    thread, hal/sim/thread.py), then the real-time setup (driftd/realtime.py, real time only: the loop's policy,
+    its helper threads', the garbage collector's)
     TaskGroup:
       ingest_pose / ingest_rgbd (frames -> anchor fixes) / ingest_imu / ingest_feedback  -> Pipeline.push
       estimator   (Pipeline.fuse_due at the fusion horizon: the pipeline's queue into the EKF core)
@@ -27,6 +29,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import math
 import resource
 import sys
@@ -97,6 +100,9 @@ class Daemon:
         self.sensor_to_command = Histogram(bin_ns=10_000, max_ns=NS_PER_S)
         self._newest_fused_recv_ns = 0
         self._detect_executor: Any = None  # real time only: frame detection off the loop (driftd/realtime.py)
+        self._gc_policy: realtime.GcPolicy | None = None  # real time only: collections between ticks
+        self._tick_ran = asyncio.Event()  # real time: set after each tick (the fusion steps wait for it near one)
+        self._tick_guard_ns = int(cfg.loop.tick_guard_s * NS_PER_S)
         self.ticker: Ticker | None = None
         self.actuation: ActuatorPath | None = None  # once the actuator is open: the one way commands reach it
         self.t_start_ns = 0
@@ -159,8 +165,7 @@ class Daemon:
                                    max_stall_ns=int(5 * self.cfg.loop.period_s * NS_PER_S)))
             self._taps = bind([*taps, *self.observers])
             if not self.clock.virtual:
-                self._detect_executor = realtime.setup(self.cfg.loop, self.log)
-                stack.callback(self._detect_executor.shutdown, wait=False, cancel_futures=True)
+                await self._real_time_setup(stack)
             for on_start in self._taps.on_start:
                 on_start(self)
             self.log.info("started", car=self.cfg.car.id, simulated=self.cfg.simulated, seed=self.seed,
@@ -180,6 +185,17 @@ class Daemon:
         self.log.info("stopped", reason=self.stop_reason, mode=summary["mode_final"],
                       commands_sent=self.commands_sent)
         return summary
+
+    async def _real_time_setup(self, stack: contextlib.AsyncExitStack) -> None:
+        """Real time, once the devices are open: the loop thread's policy and the detection worker
+        (driftd/realtime.py), the worker started before the first tick (its thread, its policy), then the garbage
+        collector's policy: what start-up built is frozen, and collections run between ticks only."""
+        self._detect_executor = realtime.setup(self.cfg.loop, self.log)
+        stack.callback(self._detect_executor.shutdown, wait=False, cancel_futures=True)
+        await asyncio.get_running_loop().run_in_executor(self._detect_executor, int)
+        self._gc_policy = realtime.GcPolicy()
+        self._gc_policy.start()
+        stack.callback(self._gc_policy.stop)
 
     async def _run_tasks(self) -> None:
         """Every task in one TaskGroup until the stop event; then all are cancelled (a task's error ends it too)."""
@@ -235,6 +251,9 @@ class Daemon:
     async def _open_devices(self, stack: contextlib.AsyncExitStack) -> None:
         ctx = driver_context(self.cfg, self.clock, self.seed, self.t_start_ns)
         self.world = ctx.world
+        if self.world is not None and not self.clock.virtual and self.cfg.loop.realtime_priority > 0:
+            sim_thread, self.world = self._start_sim_thread(stack, self.world)
+            ctx = dataclasses.replace(ctx, world=self.world, sim_thread=sim_thread)
         for role in ROLES:
             dc = self.cfg.devices[role]
             device = make_device(dc, ctx)
@@ -245,6 +264,23 @@ class Daemon:
             stack.push_async_callback(self._close_device, role, device)
             self.devices[role] = device
         self.actuation = ActuatorPath(self.devices["actuator"], self.clock, self.log)
+
+    def _start_sim_thread(self, stack: contextlib.AsyncExitStack, world: Any) -> tuple[Any, Any]:
+        """Real time with ``loop.realtime_priority``: the simulator's own thread (a helper: on ``loop.cpu``,
+        SCHED_FIFO just below the loop; see driftd/realtime.py), stopped after the devices close, and the world
+        behind the lock both threads share (hal/sim/thread.py). Without a priority the mocks stay on the loop: a
+        helper at the default policy can be descheduled while it holds the GIL, and on a busy machine the loop then
+        waited for it long enough to lose the position fixes (measured: docs/realtime.md, section 0)."""
+        from functools import partial
+
+        from hal.sim.thread import LockedWorld, SimThread
+
+        loop = self.cfg.loop
+        priority = realtime.helper_priority(int(loop.realtime_priority), realtime.SIM_BELOW)
+        sim_thread = SimThread(setup=partial(realtime.helper_thread_setup, int(loop.cpu), priority))
+        sim_thread.start()
+        stack.callback(sim_thread.stop)
+        return sim_thread, LockedWorld(world)
 
     async def _close_device(self, role: str, device: Any) -> None:
         try:
@@ -307,8 +343,12 @@ class Daemon:
         pipeline = self.pipeline
         on_fuse = self._taps.on_fuse
         loop = asyncio.get_running_loop()
+        virtual = self.clock.virtual
         while True:
             now = self.clock.now_ns()
+            if not virtual and self._tick_due_within(self._tick_guard_ns):
+                await self._tick_ran.wait()  # a batch (up to ~1 ms here) would hold the loop past the tick's deadline
+                now = self.clock.now_ns()
             fused = pipeline.fuse_due(now)
             if fused:  # released in t_ns order: the last is the newest observation of the car in the estimate
                 self._newest_fused_recv_ns = fused[-1].t_recv_ns
@@ -326,6 +366,14 @@ class Daemon:
                 if timer is not None:
                     timer.cancel()
 
+    def _tick_due_within(self, guard_ns: int) -> bool:
+        """Real time: the control tick comes due within ``guard_ns`` (``loop.tick_guard_s``): a fusion batch started
+        now could still run at its deadline, so the estimator waits for the tick, then fuses what is due then (one
+        ``fuse_due``, as recorded: a recording replays exactly). Virtual time never waits: the interleaving, hence
+        the summary, stays that of every past run."""
+        ticker = self.ticker
+        return ticker is not None and guard_ns > 0 and ticker.next_deadline_ns() - self.clock.now_ns() < guard_ns
+
     async def _control(self) -> None:
         assert self.pipeline is not None
         control = self.pipeline.control
@@ -334,6 +382,7 @@ class Daemon:
         assert self.actuation is not None
         actuation = self.actuation
         script = CommandScript(self.cfg.run.commands, self.t_start_ns)
+        gc_policy = self._gc_policy
         while True:
             tick = await ticker.next()
             for scripted in script.due(tick.woke_ns):  # before the tick: it sees the command, as a Zenoh one's next
@@ -348,6 +397,10 @@ class Daemon:
             await self._send(actuation, step.command, newest_recv_ns)
             for tap in on_tick:
                 tap(step, missed)
+            if gc_policy is not None:  # real time only
+                gc_policy.after_tick()
+                self._tick_ran.set()
+                self._tick_ran.clear()
 
     def _scripted(self, scripted: ScriptedCommand, now_ns: int) -> None:
         """A ``[[run.commands]]`` entry in through :meth:`command`, logged with its result (a refusal is not fatal)."""
