@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+from test_models import numeric_jacobian
 
 from driftd.estimation.core import EstimatorCore
 from driftd.estimation.models import AF, AL, BR, PSI, VX, VY, DriftModel, W
@@ -31,16 +32,6 @@ def _centripetal_body(x: np.ndarray, extra_m_s2: float = 0.0) -> tuple[float, fl
     gx, gy = -(V * V / R_M + extra_m_s2), 0.0  # at (1, 0) the centre is to the west
     c, s = math.cos(x[PSI]), math.sin(x[PSI])
     return c * gx + s * gy + x[AF], -s * gx + c * gy + x[AL]
-
-
-def numeric_jacobian(f, x, eps=1e-7):
-    y0 = np.asarray(f(x))
-    J = np.zeros((y0.size, x.size))
-    for i in range(x.size):
-        d = np.zeros_like(x)
-        d[i] = eps
-        J[:, i] = (np.asarray(f(x + d)) - np.asarray(f(x - d))) / (2 * eps)
-    return J
 
 
 def test_the_true_circle_has_no_innovation_and_a_force_error_shows_as_br():
