@@ -147,7 +147,7 @@ class DriftModel:
     """The default model (an :class:`EkfModel`)."""
 
     name = "drift"
-    n = 12  # 14 with ``use_accel``: the accelerometer's bias (forward, left)
+    n: int  # 12; 14 with ``use_accel`` (the accelerometer's bias, forward and left): set per instance
     fuses_imu = True  # gyro and heading are EKF measurements
     takes_vehicle_input = True  # with ``vehicle_model``: the tyre forces at the actuator input
 

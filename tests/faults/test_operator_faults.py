@@ -19,7 +19,7 @@ import zenoh
 from fault_matrix import Row
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "telemetry"))  # the live-bus helpers of tests/telemetry
-from zenoh_live import DaemonThread, client_session, free_port
+from zenoh_live import DaemonThread, client_session, fold_until, free_port
 
 from driftd.bus import cmdclient
 
@@ -164,16 +164,6 @@ def test_limits_that_could_exhaust_the_file_descriptors_are_refused():
     problem = fd_budget_problem(params, 1, 1024)
     assert "1092 file descriptors" in problem and "LimitNOFILE" in problem
     assert fd_budget_problem(load(None, {}).telemetry, 2, 1024) == ""  # the defaults fit twice in 1024
-
-
-def fold_until(feed: object, fleet: object, done: object, timeout_s: float = 30.0) -> bool:
-    end = time.monotonic() + timeout_s  # a time-out only: the wait itself is on the feed's event
-    while not done():
-        if not feed.arrived.wait(max(end - time.monotonic(), 0)):
-            return False
-        feed.arrived.clear()
-        feed.drain(fleet)
-    return True
 
 
 N_SPOOFED = 3000

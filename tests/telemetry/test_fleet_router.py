@@ -7,11 +7,10 @@ import re
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
-from zenoh_live import client_session, free_port
+from zenoh_live import client_session, fold_until, free_port
 
 from driftd.bus import cmdclient
 from driftd.bus.watch import Feed, Fleet
@@ -43,16 +42,6 @@ def car_config(tmp: Path, car: str, router: str) -> Path:
     path = tmp / f"{car}.toml"
     path.write_text(text, encoding="utf-8")
     return path
-
-
-def fold_until(feed: Feed, fleet: Fleet, done, timeout_s: float = 30.0) -> bool:
-    end = time.monotonic() + timeout_s  # a time-out only: the wait itself is on the feed's event
-    while not done():
-        if not feed.arrived.wait(max(end - time.monotonic(), 0)):
-            return False
-        feed.arrived.clear()
-        feed.drain(fleet)
-    return True
 
 
 def test_three_cars_through_one_router(tmp_path):

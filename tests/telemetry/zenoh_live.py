@@ -9,6 +9,8 @@ import asyncio
 import json
 import socket
 import threading
+import time
+from collections.abc import Callable
 from typing import Any
 
 import zenoh
@@ -82,3 +84,14 @@ class DaemonThread:
         self._thread.join(timeout_s)
         assert not self._thread.is_alive(), "daemon thread did not stop"
         return self.summary
+
+
+def fold_until(feed: Any, fleet: Any, done: Callable[[], bool], timeout_s: float = 30.0) -> bool:
+    """Fold a watch Feed's samples into ``fleet`` until ``done()``; False after ``timeout_s`` without it."""
+    end = time.monotonic() + timeout_s  # a time-out only: the wait itself is on the feed's event
+    while not done():
+        if not feed.arrived.wait(max(end - time.monotonic(), 0)):
+            return False
+        feed.arrived.clear()
+        feed.drain(fleet)
+    return True
