@@ -1,7 +1,9 @@
 """Issue 16's `driftd identify` validation: record the identification manoeuvre on simulated cars that differ from
 the nominal one, identify each, compare with the true car (docs/identify.md holds the output).
 
-    python bench/identify.py --cars 8 --seed 1        # ~35 s of CPU per car
+    python bench/identify.py --cars 8 --seed 1        # ~45 s of CPU per car
+    python bench/identify.py --cars 8 --seed 1 --keep DIR         # and keep the recordings in DIR
+    python bench/identify.py --cars 8 --seed 1 --reuse DIR        # fit the recordings kept in DIR again (no runs)
 
 Car ``i`` is bench/robust.py's car ``i`` of ``--seed`` (grip, B, C, lags, trim, ESC gain drawn there) started in the
 drift, with its drawn mass, inertia and CG (x0.85-1.15, x0.8-1.2, lf x0.95-1.05) also given to the `[vehicle]` table
@@ -36,13 +38,11 @@ def true_car(car) -> dict[str, float]:
 MEASURED_KEYS = ("mass_kg", "yaw_inertia_kg_m2", "lf_m", "lr_m")
 
 
-def one(seed: int, index: int, duration_s: float, tmp: Path) -> dict[str, float]:
-    car = dataclasses.replace(draw_car(seed, index), start="drift", patches=False)
-    path = tmp / f"{car.name}.mcap"
+def record(car, duration_s: float, path: Path) -> None:
+    """Car ``car``'s run with the manoeuvre, recorded to ``path``."""
     over = car.overrides()
     over["identify"] = {"excite": True}
-    measured = {k: over["sim"]["vehicle"][k] for k in MEASURED_KEYS}
-    over["vehicle"] = dict(measured)  # the user weighs and measures the car; its tyres and lags stay nominal
+    over["vehicle"] = measured(car)  # the user weighs and measures the car; its tyres and lags stay nominal
     import eval_control
 
     orig = eval_control.Daemon
@@ -55,15 +55,29 @@ def one(seed: int, index: int, duration_s: float, tmp: Path) -> dict[str, float]
         run_daemon(over, car.run_seed, duration_s)
     finally:
         eval_control.Daemon = orig
-    got = identify(read_recording(path))["vehicle"]
+
+
+def measured(car) -> dict[str, float]:
+    """What identify takes as known: the drawn car's mass, inertia and CG."""
+    return {k: car.overrides()["sim"]["vehicle"][k] for k in MEASURED_KEYS}
+
+
+def one(seed: int, index: int, duration_s: float, tmp: Path, reuse: bool) -> dict[str, float]:
+    car = dataclasses.replace(draw_car(seed, index), start="drift", patches=False)
+    path = tmp / f"{car.name}.mcap"
+    if not reuse:
+        record(car, duration_s, path)
+    result = identify(read_recording(path))
+    got = result["vehicle"]
     true = true_car(car)
-    car_m = dataclasses.replace(VehicleParams(), **measured)
+    car_m = dataclasses.replace(VehicleParams(), **measured(car))
     eq_t = solve_equilibrium(dataclasses.replace(car_m, **{k: true[k] for k in ("tyre_d", "tyre_b", "tyre_c")}))
     eq_i = solve_equilibrium(dataclasses.replace(car_m, **{k: got[k] for k in ("tyre_d", "tyre_b", "tyre_c")}))
     return {"car": car.name, **{f"{k}_true": true[k] for k in true}, **{f"{k}_fit": got[k] for k in got},
             "delta_eq_err_rad": eq_i.delta_ff_rad - eq_t.delta_ff_rad,
             "omega_eq_err": eq_i.omega_ff_rad_s / eq_t.omega_ff_rad_s - 1.0, "esc_gain": car.esc_gain_error,
-            "mass": car.mass, "yaw_inertia": car.yaw_inertia, "lf": car.lf}
+            "mass": car.mass, "yaw_inertia": car.yaw_inertia, "lf": car.lf,
+            "velocity_source": result["fit"]["velocity_source"]}
 
 
 def markdown(rows: list[dict[str, float]]) -> str:
@@ -88,6 +102,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--only", type=int, nargs="+", metavar="I")
     ap.add_argument("--duration", type=float, default=65.0)
     ap.add_argument("--keep", type=Path, metavar="DIR", help="keep the recordings in DIR (default: a temporary one)")
+    ap.add_argument("--reuse", type=Path, metavar="DIR", help="fit the recordings a --keep left in DIR, run nothing")
     a = ap.parse_args(argv)
     import logging
 
@@ -96,10 +111,10 @@ def main(argv: list[str] | None = None) -> int:
     structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
-        out = a.keep or Path(tmp)
+        out = a.reuse or a.keep or Path(tmp)
         out.mkdir(parents=True, exist_ok=True)
         for i in a.only if a.only is not None else range(a.cars):
-            rows.append(one(a.seed, i, a.duration, out))
+            rows.append(one(a.seed, i, a.duration, out, a.reuse is not None))
             print(rows[-1], file=sys.stderr, flush=True)
     print(markdown(rows))
     return 0

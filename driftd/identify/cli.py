@@ -28,7 +28,7 @@ def identify(rec: Any) -> dict[str, Any]:
     chassis = fit_chassis(series, nominal)
     vehicle = {**chassis.values, "esc_tau_s": esc.tau_s}
     fit = {"drift_s": round(float(len(series) * (series.t_s[1] - series.t_s[0])), 2),
-           "segments": int(series.segment[-1]) + 1, "windows": chassis.windows, "iterations": chassis.iterations,
+           "segments": int(series.segment[-1]) + 1, "velocity_source": series.velocity_source, "windows": chassis.windows, "iterations": chassis.iterations,
            "sigma": {k: float(v) for k, v in chassis.sigma.items()},
            "residual_rms": {"v_fwd_m_s": chassis.rms[0], "v_left_m_s": chassis.rms[1],
                             "yaw_rate_rad_s": chassis.rms[2]},

@@ -1,8 +1,10 @@
 """What the fit reads from a recording: the onboard signals on the control ticks, never the simulator's truth.
 
 :func:`drift_series` turns a :class:`~driftd.recording.reader.Recording` into a :class:`DriftSeries`: per control
-tick of the ``drift`` mode, the estimator's body velocities and yaw rate, the measured wheel speed (the actuator
-feedback, interpolated to the tick) and the commands sent. Pure: arrays in, arrays out.
+tick of the ``drift`` mode, the body velocities (smoothed after the fact from the ZED's positions and the
+accelerometer, :mod:`driftd.identify.velocity`; the estimator's when the recording has neither), the gyro's yaw
+rate, the measured wheel speed (the actuator feedback, interpolated to the tick) and the commands sent. Pure: arrays
+in, arrays out.
 """
 
 from __future__ import annotations
@@ -13,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from driftd.identify.velocity import SmootherNoise, Track, body_velocity, zed_centre
 from hal.units import NS_PER_S
 
 
@@ -24,7 +27,8 @@ class IdentifyError(ValueError):
 class DriftSeries:
     """Control ticks in time order. ``t_s`` from the first tick; ``segment`` numbers the runs of consecutive drift
     ticks (a gap, a mode change or an invalid estimate starts a new one). Velocities in body axes, x forward / y
-    left (the tyre formulas' convention), yaw rate from the estimate, wheel speed measured, commands as sent."""
+    left (the tyre formulas' convention), from ``velocity_source`` (``"zed+accel"``: smoothed, ``"estimate"``: the
+    estimator's); yaw rate from the gyro (else the estimate), wheel speed measured, commands as sent."""
 
     t_s: np.ndarray
     segment: np.ndarray
@@ -34,6 +38,7 @@ class DriftSeries:
     wheel_speed_rad_s: np.ndarray
     steering_cmd_rad: np.ndarray
     wheel_cmd_rad_s: np.ndarray
+    velocity_source: str = "estimate"
 
     def __len__(self) -> int:
         return len(self.t_s)
@@ -83,10 +88,12 @@ def _gyro_bias(tick_ns: np.ndarray, psi_rad: np.ndarray, gyro_rad_s: np.ndarray,
 
 def drift_series(estimates: list[dict[str, Any]], commands: list[dict[str, Any]],
                  diagnostics: list[dict[str, Any]], feedback: list[dict[str, Any]],
-                 period_s: float, gyro: list[dict[str, Any]] = ()) -> DriftSeries:
+                 period_s: float, gyro: list[dict[str, Any]] = (), zed: list[dict[str, Any]] = (),
+                 accel: list[dict[str, Any]] = (), zed_lever_m: tuple[float, float] = (0.0, -0.10)) -> DriftSeries:
     """The drift ticks of one recording's ``/estimate``, ``/command``, ``/control/diagnostics`` and
-    ``/actuator/feedback`` messages. A tick counts when its mode is ``drift``, the estimate is valid and the wheel
-    speed is not released (brake or 0). IdentifyError when fewer than 5 s of drift remain."""
+    ``/actuator/feedback`` messages (with ``/imu/gyro``, ``/zed/pose`` and ``/imu/accel`` when there are: module
+    docstring). A tick counts when its mode is ``drift``, the estimate is valid and the wheel speed is not released
+    (brake or 0). IdentifyError when fewer than 5 s of drift remain."""
     cmd, diag = _by_tick(commands), _by_tick(diagnostics)
     fb_t, fb_w = _feedback_wheel(feedback)
     rows = []
@@ -115,9 +122,38 @@ def drift_series(estimates: list[dict[str, Any]], commands: list[dict[str, Any]]
     if g is not None:  # the gyro, de-biased, is a better yaw rate than the estimate's (which the model predicts)
         rate = np.interp(tick_ns, *g)
         yaw_rate = rate - _gyro_bias(tick_ns, a[:, 6], rate, segment)
-    return DriftSeries(t_s=t_s, segment=segment, v_fwd_m_s=_smooth(a[:, 1], segment),
-                       v_left_m_s=_smooth(a[:, 2], segment), yaw_rate_rad_s=yaw_rate,
-                       wheel_speed_rad_s=wheel, steering_cmd_rad=a[:, 4], wheel_cmd_rad_s=a[:, 5])
+    smoothed = _smoothed_velocity(tick_ns, list(zed), list(accel), zed_lever_m)
+    if smoothed is None:
+        v_fwd, v_left, source = _smooth(a[:, 1], segment), _smooth(a[:, 2], segment), "estimate"
+    else:
+        (v_fwd, v_left), source = smoothed, "zed+accel"
+    return DriftSeries(t_s=t_s, segment=segment, v_fwd_m_s=v_fwd, v_left_m_s=v_left, yaw_rate_rad_s=yaw_rate,
+                       wheel_speed_rad_s=wheel, steering_cmd_rad=a[:, 4], wheel_cmd_rad_s=a[:, 5],
+                       velocity_source=source)
+
+
+def _rows(messages: list[dict[str, Any]], keys: tuple[str, ...], t0_ns: float, t1_ns: float) -> np.ndarray:
+    """(t_ns, *keys) of the messages inside [t0_ns, t1_ns] with finite values, in time order."""
+    rows = sorted((m["t_ns"], *(m[k] for k in keys)) for m in messages
+                  if isinstance(m.get("t_ns"), int) and t0_ns <= m["t_ns"] <= t1_ns
+                  and all(isinstance(m.get(k), int | float) and math.isfinite(m[k]) for k in keys)
+                  and m.get("tracking_ok", True))
+    return np.array(rows, dtype=float).reshape(-1, 1 + len(keys))
+
+
+def _smoothed_velocity(tick_ns: np.ndarray, zed: list[dict[str, Any]], accel: list[dict[str, Any]],
+                       lever_m: tuple[float, float]) -> tuple[np.ndarray, np.ndarray] | None:
+    """The ZED and accelerometer smoother's body velocities at the ticks (None when the recording lacks either
+    around the drift ticks: the estimator's are used then). Only the drift's span, plus a second on each side so
+    that the smoother has settled at its first tick."""
+    t0, t1 = tick_ns[0] - NS_PER_S, tick_ns[-1] + NS_PER_S
+    z = _rows(zed, ("x_m", "y_m", "yaw_rad"), t0, t1)
+    acc = _rows(accel, ("fwd_m_s2", "left_m_s2"), t0, t1)
+    if len(z) < 10 or len(acc) < 10 or not (max(z[0, 0], acc[0, 0]) <= tick_ns[0] and tick_ns[-1] <= z[-1, 0]):
+        return None
+    track = zed_centre(z[:, 0], z[:, 1], z[:, 2], z[:, 3], (float(lever_m[0]), float(lever_m[1])))
+    v_fwd, v_left, _ = body_velocity(track, Track(acc[:, 0], acc[:, 1], acc[:, 2]), tick_ns, SmootherNoise())
+    return v_fwd, v_left
 
 
 SMOOTH_TICKS = 21
@@ -139,6 +175,9 @@ def _smooth(x: np.ndarray, segment: np.ndarray, n: int = SMOOTH_TICKS) -> np.nda
 
 def recording_series(rec: Any) -> DriftSeries:
     """:func:`drift_series` of a :class:`~driftd.recording.reader.Recording` (its configured control period)."""
-    period_s = float(rec.config_table().get("loop", {}).get("period_s", 0.01))
+    table = rec.config_table()
+    period_s = float(table.get("loop", {}).get("period_s", 0.01))
+    lever_m = tuple(table.get("vehicle", {}).get("zed_lever_m", (0.0, -0.10)))
     return drift_series(rec.topic("/estimate"), rec.topic("/command"), rec.topic("/control/diagnostics"),
-                        rec.topic("/actuator/feedback"), period_s, rec.topic("/imu/gyro"))
+                        rec.topic("/actuator/feedback"), period_s, rec.topic("/imu/gyro"), rec.topic("/zed/pose"),
+                        rec.topic("/imu/accel"), lever_m)

@@ -1,0 +1,154 @@
+"""The car's body velocity over a recording, after the fact: the ZED's positions and the accelerometer, smoothed
+forward and backward (a Rauch-Tung-Striebel smoother), for the fit.
+
+Why not the estimator's velocity: the estimator is causal and predicts with the nominal car's tyres, so through a
+throttle lift (a change of force the nominal model does not predict) its velocity lags the car's by 2-5 cm/s, in one
+sense, for the 0.3 s in which the tyres pass their peak: on bench/identify.py's car03 that alone moved the fitted D
+by +13 % (on the true velocities: +0.7 %). After the fact nothing needs to be causal: a velocity smoothed from both
+sides has no lag, and the accelerometer (the tyres' force at 100 Hz) carries it through the lift between the ZED's
+noisy positions. Measured on bench/identify.py's cars: ~1.2 cm/s RMS against the truth, no bias at the lifts.
+
+The model, in the ZED's own world frame (no ground frame needed: its slow drift moves a body velocity by ~1 mm/s):
+the state is the centre's position ``p`` and velocity ``v`` and the accelerometer's scale ``k`` and bias ``b``
+(body forward, left), and
+
+    p' = v,    v' = R(h) (k a - b) + w,    k' = 0,    b' = w_b
+
+with ``h`` the car's heading in that frame (the ZED's yaw + pi/2: the camera looks along body forward) and ``a`` the
+measured specific force (body forward, left), held from one sample to the next: linear in the state, so the forward
+pass is an exact Kalman filter. The measurements are the ZED's camera positions moved to the centre through the
+lever arm. The accelerometer is taken to sit at the centre of gravity with the body's axes (docs/identify.md).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hal.units import NS_PER_S
+
+_N = 7  # px, py, vx, vy, k, b_fwd, b_left
+
+
+@dataclass(frozen=True, slots=True)
+class SmootherNoise:
+    """The smoother's noise model: the ZED's position noise (m per axis), the accelerometer's white noise (m/s^2
+    per sample at ``accel_rate_hz``), the bias's walk (m/s^2 per sqrt(s), which also takes a slow scale change), the
+    priors on the scale (about 1) and the bias (about 0), and the gate on a ZED position's innovation (sigmas)."""
+
+    zed_m: float = 0.01
+    accel_m_s2: float = 0.4
+    accel_rate_hz: float = 100.0
+    bias_walk_m_s2: float = 0.02
+    scale_prior: float = 0.05
+    bias_prior_m_s2: float = 0.3
+    gate_sigma: float = 6.0
+
+
+@dataclass(frozen=True, slots=True)
+class Track:
+    """Time series in time order: ``t_ns`` and two components (ZED: the centre's x, y in its frame, plus the
+    heading; accelerometer: forward, left)."""
+
+    t_ns: np.ndarray
+    a: np.ndarray
+    b: np.ndarray
+    heading_rad: np.ndarray | None = None
+
+
+def zed_centre(t_ns: np.ndarray, x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray,
+               lever_m: tuple[float, float]) -> Track:
+    """The car's centre and heading in the ZED frame from its camera poses and the camera's lever arm (body right,
+    forward): ``h = yaw + pi/2`` (unwrapped), the centre the camera's position minus the lever in that frame."""
+    h = np.unwrap(yaw_rad) + 0.5 * math.pi
+    c, s = np.cos(h), np.sin(h)
+    right, fwd = lever_m
+    return Track(t_ns, x_m - (fwd * c + right * s), y_m - (fwd * s - right * c), h)
+
+
+def body_velocity(zed: Track, accel: Track, query_t_ns: np.ndarray, noise: SmootherNoise = SmootherNoise()
+                  ) -> tuple[np.ndarray, np.ndarray, int]:
+    """The smoothed centre velocity in body axes (forward, left), m/s, at each of ``query_t_ns`` (which must lie
+    inside the ZED's and the accelerometer's spans), and how many ZED positions the gate refused."""
+    events = np.union1d(np.union1d(zed.t_ns, accel.t_ns), query_t_ns)
+    events = events[(events >= max(zed.t_ns[0], accel.t_ns[0])) & (events <= zed.t_ns[-1])]
+    passes, refused = _forward(events, zed, accel, noise)
+    v = _backward(*passes)[:, 2:4]
+    vx, vy = np.interp(query_t_ns, events, v[:, 0]), np.interp(query_t_ns, events, v[:, 1])
+    h = np.interp(query_t_ns, zed.t_ns, zed.heading_rad)
+    c, s = np.cos(h), np.sin(h)
+    return vx * c + vy * s, -vx * s + vy * c, refused
+
+
+def _prior(zed: Track, at: int, noise: SmootherNoise) -> tuple[np.ndarray, np.ndarray]:
+    x = np.zeros(_N)
+    x[0], x[1], x[4] = zed.a[at], zed.b[at], 1.0
+    p = np.diag([noise.zed_m ** 2, noise.zed_m ** 2, 4.0, 4.0, noise.scale_prior ** 2, noise.bias_prior_m_s2 ** 2,
+                 noise.bias_prior_m_s2 ** 2])
+    return x, p
+
+
+def _forward(events: np.ndarray, zed: Track, accel: Track, noise: SmootherNoise
+             ) -> tuple[tuple[np.ndarray, ...], int]:
+    """The Kalman filter over ``events``: (filtered states, their covariances, predicted states, their
+    covariances, transitions) and the number of ZED positions refused by the gate."""
+    n = len(events)
+    x, p = _prior(zed, int(np.searchsorted(zed.t_ns, events[0])), noise)
+    xs, ps, xp, pp = np.empty((n, _N)), np.empty((n, _N, _N)), np.empty((n, _N)), np.empty((n, _N, _N))
+    fs = np.empty((n, _N, _N))
+    fs[0] = np.eye(_N)
+    zed_at = {int(t): k for k, t in enumerate(zed.t_ns)}
+    heading = np.interp(events, zed.t_ns, zed.heading_rad)
+    held = np.searchsorted(accel.t_ns, events, side="right") - 1
+    r = noise.zed_m ** 2 * np.eye(2)
+    refused = 0
+    for j in range(n):
+        if j > 0:
+            i = held[j - 1]
+            f, q = _transition((events[j] - events[j - 1]) / NS_PER_S, heading[j - 1], accel.a[i], accel.b[i], noise)
+            x, p, fs[j] = f @ x, f @ p @ f.T + q, f
+        xp[j], pp[j] = x, p
+        k = zed_at.get(int(events[j]))
+        if k is not None:
+            y = np.array([zed.a[k] - x[0], zed.b[k] - x[1]])
+            s = p[:2, :2] + r
+            if float(y @ np.linalg.solve(s, y)) < noise.gate_sigma ** 2:
+                gain = p[:, :2] @ np.linalg.inv(s)
+                x, p = x + gain @ y, p - gain @ p[:2, :]
+            else:
+                refused += 1
+        xs[j], ps[j] = x, p
+    return (xs, ps, xp, pp, fs), refused
+
+
+def _transition(dt_s: float, h_rad: float, a_fwd: float, a_left: float, noise: SmootherNoise
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """The state transition over ``dt_s`` at heading ``h_rad`` with the specific force (a_fwd, a_left) held, and
+    its process noise. The ground acceleration is ``R(h) (k a - b)``: ``R a`` on k, ``-R`` on b."""
+    c, s = math.cos(h_rad), math.sin(h_rad)
+    on_k = (a_fwd * c - a_left * s, a_fwd * s + a_left * c)
+    on_b = ((-c, s), (-s, -c))
+    f = np.eye(_N)
+    f[0, 2] = f[1, 3] = dt_s
+    q = np.zeros((_N, _N))
+    qa = noise.accel_m_s2 ** 2 * dt_s / noise.accel_rate_hz  # the per-sample noise as a density
+    for axis in range(2):
+        for row, g in ((axis, 0.5 * dt_s * dt_s), (2 + axis, dt_s)):
+            f[row, 4] = g * on_k[axis]
+            f[row, 5:7] = (g * on_b[axis][0], g * on_b[axis][1])
+        q[axis, axis] = qa * dt_s * dt_s / 4.0
+        q[axis, 2 + axis] = q[2 + axis, axis] = qa * dt_s / 2.0
+        q[2 + axis, 2 + axis] = qa
+    q[5, 5] = q[6, 6] = noise.bias_walk_m_s2 ** 2 * dt_s
+    return f, q
+
+
+def _backward(xs: np.ndarray, ps: np.ndarray, xp: np.ndarray, pp: np.ndarray, fs: np.ndarray) -> np.ndarray:
+    """The Rauch-Tung-Striebel pass: the smoothed states."""
+    out = xs.copy()
+    for j in range(len(xs) - 2, -1, -1):
+        c = ps[j] @ fs[j + 1].T @ np.linalg.inv(pp[j + 1])
+        out[j] = xs[j] + c @ (out[j + 1] - xp[j + 1])
+    return out
