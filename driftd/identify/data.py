@@ -10,12 +10,13 @@ in, arrays out.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from driftd.identify.velocity import SmootherNoise, Track, body_velocity, zed_centre
+from driftd.identify.velocity import AccelTrack, SmootherNoise, body_velocity, zed_centre
 from hal.units import NS_PER_S
 
 
@@ -88,8 +89,8 @@ def _gyro_bias(tick_ns: np.ndarray, psi_rad: np.ndarray, gyro_rad_s: np.ndarray,
 
 def drift_series(estimates: list[dict[str, Any]], commands: list[dict[str, Any]],
                  diagnostics: list[dict[str, Any]], feedback: list[dict[str, Any]],
-                 period_s: float, gyro: list[dict[str, Any]] = (), zed: list[dict[str, Any]] = (),
-                 accel: list[dict[str, Any]] = (), zed_lever_m: tuple[float, float] = (0.0, -0.10)) -> DriftSeries:
+                 period_s: float, gyro: Sequence[dict[str, Any]] = (), zed: Sequence[dict[str, Any]] = (),
+                 accel: Sequence[dict[str, Any]] = (), zed_lever_m: tuple[float, float] = (0.0, -0.10)) -> DriftSeries:
     """The drift ticks of one recording's ``/estimate``, ``/command``, ``/control/diagnostics`` and
     ``/actuator/feedback`` messages (with ``/imu/gyro``, ``/zed/pose`` and ``/imu/accel`` when there are: module
     docstring). A tick counts when its mode is ``drift``, the estimate is valid and the wheel speed is not released
@@ -152,7 +153,7 @@ def _smoothed_velocity(tick_ns: np.ndarray, zed: list[dict[str, Any]], accel: li
     if len(z) < 10 or len(acc) < 10 or not (max(z[0, 0], acc[0, 0]) <= tick_ns[0] and tick_ns[-1] <= z[-1, 0]):
         return None
     track = zed_centre(z[:, 0], z[:, 1], z[:, 2], z[:, 3], (float(lever_m[0]), float(lever_m[1])))
-    v_fwd, v_left, _ = body_velocity(track, Track(acc[:, 0], acc[:, 1], acc[:, 2]), tick_ns, SmootherNoise())
+    v_fwd, v_left, _ = body_velocity(track, AccelTrack(acc[:, 0], acc[:, 1], acc[:, 2]), tick_ns, SmootherNoise())
     return v_fwd, v_left
 
 

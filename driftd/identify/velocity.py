@@ -48,27 +48,35 @@ class SmootherNoise:
 
 
 @dataclass(frozen=True, slots=True)
-class Track:
-    """Time series in time order: ``t_ns`` and two components (ZED: the centre's x, y in its frame, plus the
-    heading; accelerometer: forward, left)."""
+class CentreTrack:
+    """The car's centre and heading in the ZED frame (:func:`zed_centre`), in time order."""
 
     t_ns: np.ndarray
-    a: np.ndarray
-    b: np.ndarray
-    heading_rad: np.ndarray | None = None
+    x_m: np.ndarray
+    y_m: np.ndarray
+    heading_rad: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class AccelTrack:
+    """The accelerometer's specific force in body axes, in time order."""
+
+    t_ns: np.ndarray
+    fwd_m_s2: np.ndarray
+    left_m_s2: np.ndarray
 
 
 def zed_centre(t_ns: np.ndarray, x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.ndarray,
-               lever_m: tuple[float, float]) -> Track:
+               lever_m: tuple[float, float]) -> CentreTrack:
     """The car's centre and heading in the ZED frame from its camera poses and the camera's lever arm (body right,
     forward): ``h = yaw + pi/2`` (unwrapped), the centre the camera's position minus the lever in that frame."""
     h = np.unwrap(yaw_rad) + 0.5 * math.pi
     c, s = np.cos(h), np.sin(h)
     right, fwd = lever_m
-    return Track(t_ns, x_m - (fwd * c + right * s), y_m - (fwd * s - right * c), h)
+    return CentreTrack(t_ns, x_m - (fwd * c + right * s), y_m - (fwd * s - right * c), h)
 
 
-def body_velocity(zed: Track, accel: Track, query_t_ns: np.ndarray, noise: SmootherNoise = SmootherNoise()
+def body_velocity(zed: CentreTrack, accel: AccelTrack, query_t_ns: np.ndarray, noise: SmootherNoise = SmootherNoise()
                   ) -> tuple[np.ndarray, np.ndarray, int]:
     """The smoothed centre velocity in body axes (forward, left), m/s, at each of ``query_t_ns`` (which must lie
     inside the ZED's and the accelerometer's spans), and how many ZED positions the gate refused."""
@@ -82,15 +90,15 @@ def body_velocity(zed: Track, accel: Track, query_t_ns: np.ndarray, noise: Smoot
     return vx * c + vy * s, -vx * s + vy * c, refused
 
 
-def _prior(zed: Track, at: int, noise: SmootherNoise) -> tuple[np.ndarray, np.ndarray]:
+def _prior(zed: CentreTrack, at: int, noise: SmootherNoise) -> tuple[np.ndarray, np.ndarray]:
     x = np.zeros(_N)
-    x[0], x[1], x[4] = zed.a[at], zed.b[at], 1.0
+    x[0], x[1], x[4] = zed.x_m[at], zed.y_m[at], 1.0
     p = np.diag([noise.zed_m ** 2, noise.zed_m ** 2, 4.0, 4.0, noise.scale_prior ** 2, noise.bias_prior_m_s2 ** 2,
                  noise.bias_prior_m_s2 ** 2])
     return x, p
 
 
-def _forward(events: np.ndarray, zed: Track, accel: Track, noise: SmootherNoise
+def _forward(events: np.ndarray, zed: CentreTrack, accel: AccelTrack, noise: SmootherNoise
              ) -> tuple[tuple[np.ndarray, ...], int]:
     """The Kalman filter over ``events``: (filtered states, their covariances, predicted states, their
     covariances, transitions) and the number of ZED positions refused by the gate."""
@@ -106,13 +114,13 @@ def _forward(events: np.ndarray, zed: Track, accel: Track, noise: SmootherNoise
     refused = 0
     for j in range(n):
         if j > 0:
-            i = held[j - 1]
-            f, q = _transition((events[j] - events[j - 1]) / NS_PER_S, heading[j - 1], accel.a[i], accel.b[i], noise)
+            i, dt_s = held[j - 1], (events[j] - events[j - 1]) / NS_PER_S
+            f, q = _transition(dt_s, heading[j - 1], accel.fwd_m_s2[i], accel.left_m_s2[i], noise)
             x, p, fs[j] = f @ x, f @ p @ f.T + q, f
         xp[j], pp[j] = x, p
         k = zed_at.get(int(events[j]))
         if k is not None:
-            y = np.array([zed.a[k] - x[0], zed.b[k] - x[1]])
+            y = np.array([zed.x_m[k] - x[0], zed.y_m[k] - x[1]])
             s = p[:2, :2] + r
             if float(y @ np.linalg.solve(s, y)) < noise.gate_sigma ** 2:
                 gain = p[:, :2] @ np.linalg.inv(s)

@@ -7,7 +7,7 @@ import math
 
 import numpy as np
 
-from driftd.identify.velocity import Track, body_velocity, zed_centre
+from driftd.identify.velocity import AccelTrack, body_velocity, zed_centre
 
 LEVER_M = (0.0, -0.10)
 BETA_RAD = -1.4
@@ -41,7 +41,7 @@ def test_the_smoothed_velocity_follows_a_lift_without_lag_through_accelerometer_
     noisy = cam + rng.normal(0.0, 0.01, cam.shape)
     zed = zed_centre(ts, noisy[:, 0], noisy[:, 1], hs - 0.5 * math.pi, LEVER_M)
     a_fwd, a_left = _body(acc[every], hs)
-    accel = Track(ts, 1.03 * a_fwd + 0.15 + rng.normal(0.0, 0.3, len(ts)),
+    accel = AccelTrack(ts, 1.03 * a_fwd + 0.15 + rng.normal(0.0, 0.3, len(ts)),
                   1.03 * a_left - 0.12 + rng.normal(0.0, 0.3, len(ts)))
     ticks = t_ns[2000:-1000:10] + 1
     v_fwd, v_left, refused = body_velocity(zed, accel, ticks)
