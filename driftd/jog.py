@@ -202,7 +202,8 @@ async def jog(cfg: Any, request: JogRequest, clock: Any, *, stops: StopSignals |
     except (HalError, OSError) as exc:
         raise JogStartError(f"actuator {dc.driver!r} did not open: {exc}") from exc
     try:
-        job = Jog(request, ActuatorPath(device, clock, log), clock, cfg.loop.period_s, log)
+        path = ActuatorPath(device, clock, log, cfg.vehicle.steering_trim_rad)
+        job = Jog(request, path, clock, cfg.loop.period_s, log)
         server = _open_commands(cfg, job, clock) if cfg.telemetry.enabled else None
         try:
             if stops is not None:

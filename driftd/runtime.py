@@ -200,12 +200,13 @@ class Daemon:
     async def _run_tasks(self) -> None:
         """Every task in one TaskGroup until the stop event; then all are cancelled (a task's error ends it too)."""
         tasks: list[asyncio.Task[Any]] = []
+        assert self.actuation is not None  # the devices are open
         async with TaskGroup() as tg:
             spawn = tasks.append
             spawn(tg.create_task(self._ingest("pose", self.devices["pose"].poses()), name="ingest_pose"))
             spawn(tg.create_task(self._ingest_rgbd(), name="ingest_rgbd"))
             spawn(tg.create_task(self._ingest("imu", self.devices["imu"].samples()), name="ingest_imu"))
-            spawn(tg.create_task(self._ingest("actuator", self.devices["actuator"].feedback()), name="ingest_feedback"))
+            spawn(tg.create_task(self._ingest("actuator", self.actuation.feedback()), name="ingest_feedback"))
             spawn(tg.create_task(self._estimator(), name="estimator"))
             spawn(tg.create_task(self._control(), name="control"))
             spawn(tg.create_task(self._status(), name="status"))
@@ -263,7 +264,8 @@ class Daemon:
                 raise StartupError(f"{role} device {dc.driver!r} did not open: {exc}") from exc
             stack.push_async_callback(self._close_device, role, device)
             self.devices[role] = device
-        self.actuation = ActuatorPath(self.devices["actuator"], self.clock, self.log)
+        self.actuation = ActuatorPath(self.devices["actuator"], self.clock, self.log,
+                                      self.cfg.vehicle.steering_trim_rad)
 
     def _start_sim_thread(self, stack: contextlib.AsyncExitStack, world: Any) -> tuple[Any, Any]:
         """Real time with ``loop.realtime_priority``: the simulator's own thread (a helper: on ``loop.cpu``,

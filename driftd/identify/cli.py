@@ -22,28 +22,30 @@ VEHICLE_KEYS = ("tyre_d", "tyre_b", "tyre_c", "servo_tau_s", "esc_tau_s", "steer
 def identify(rec: Any) -> dict[str, Any]:
     """``{"vehicle": {...}, "fit": {...}}`` of a :class:`~driftd.recording.reader.Recording` (IdentifyError when
     it holds too little drift)."""
-    nominal = rec.config().vehicle.physics()
+    believed = rec.config().vehicle
+    nominal = believed.physics()
     series = recording_series(rec)
     esc = fit_esc(series)
     chassis = fit_chassis(series, nominal)
-    vehicle = {**chassis.values, "esc_tau_s": esc.tau_s}
+    # The recorded commands had the configured trim taken out on their way to the servo: the fit sees the rest.
+    trim_rad = chassis.values["steering_trim_rad"] + believed.steering_trim_rad
+    vehicle = {**chassis.values, "esc_tau_s": esc.tau_s, "steering_trim_rad": trim_rad}
     fit = {"drift_s": round(float(len(series) * (series.t_s[1] - series.t_s[0])), 2),
-           "segments": int(series.segment[-1]) + 1, "velocity_source": series.velocity_source, "windows": chassis.windows, "iterations": chassis.iterations,
+           "segments": int(series.segment[-1]) + 1, "velocity_source": series.velocity_source,
+           "windows": chassis.windows, "iterations": chassis.iterations,
            "sigma": {k: float(v) for k, v in chassis.sigma.items()},
            "residual_rms": {"v_fwd_m_s": chassis.rms[0], "v_left_m_s": chassis.rms[1],
                             "yaw_rate_rad_s": chassis.rms[2]},
            "esc_gain": esc.gain, "esc_rms_rad_s": esc.rms_rad_s,
-           "nominal": {k: getattr(nominal, k) for k in VEHICLE_KEYS if hasattr(nominal, k)}}
+           "nominal": {k: getattr(believed, k) for k in VEHICLE_KEYS}}
     return {"vehicle": {k: float(vehicle[k]) for k in VEHICLE_KEYS}, "fit": fit}
 
 
 def vehicle_toml(result: dict[str, Any], source: str) -> str:
-    """The ``[vehicle]`` table of ``result``: the keys the config has, the trim as a comment (no key takes it)."""
+    """The ``[vehicle]`` table of ``result``, to paste into the car's config."""
     v = result["vehicle"]
     lines = [f"# driftd identify {source}: paste into the car's config (docs/identify.md)", "[vehicle]"]
-    lines += [f"{k} = {v[k]:.6g}" for k in VEHICLE_KEYS if k != "steering_trim_rad"]
-    lines.append(f"# steering_trim_rad = {v['steering_trim_rad']:.4f}: the servo centres this far left of the "
-                 "command; no [vehicle] key takes it: re-centre the servo horn / its trim by this much")
+    lines += [f"{k} = {v[k]:.6g}" for k in VEHICLE_KEYS]
     return "\n".join(lines) + "\n"
 
 

@@ -22,10 +22,16 @@ _PHYSICS = tuple(f.name for f in dataclasses.fields(VehicleParams))
 
 @dataclass(frozen=True, slots=True)
 class VehicleDescription(VehicleParams):
-    """``[vehicle]``: the model's parameters (inherited, so the keys are the same as ``[sim.vehicle]``'s) and the
-    sensors' placement. Lever arms are body (right, forward) metres from the car's centre."""
+    """``[vehicle]``: the model's parameters (inherited, so the keys are the same as ``[sim.vehicle]``'s), the
+    sensors' placement and the servo's trim. Lever arms are body (right, forward) metres from the car's centre. The
+    trim is not the model's (:meth:`physics` leaves it out): :class:`driftd.actuation.ActuatorPath` takes it out of
+    the commands and puts it back into the feedback, so the controller and the estimator see an untrimmed servo;
+    the simulated servo's own trim is ``[sim.vehicle] steering_trim_rad``, not taken from here."""
 
     zed_lever_m: tuple[float, float] = param((0.0, -0.10), doc="ZED camera on the car, body (right, forward) m")
+    steering_trim_rad: float = param(0.0, ge=-0.2, le=0.2,
+                                     doc="the servo centres this far left of the command (driftd identify fits "
+                                         "it): the daemon takes it out of every steering command it sends")
     d435_mount: CameraMount = field(default_factory=CameraMount,
                                     metadata={"doc": "D435i colour camera pose on the car (its lever arm: right_m, "
                                                      "fwd_m)"})

@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from driftd.config import from_table
 from driftd.identify.cli import vehicle_toml
 from driftd.identify.data import DriftSeries, IdentifyError, drift_series
 from driftd.identify.excitation import Excitation, IdentifyParams
@@ -124,7 +125,7 @@ def test_a_recording_without_drift_is_refused_in_one_line():
         drift_series([], [], [], [], 0.01)
 
 
-def test_vehicle_snippet_is_a_vehicle_table_with_the_trim_as_a_comment():
+def test_vehicle_snippet_is_a_vehicle_table_the_config_takes():
     try:
         import tomllib
     except ModuleNotFoundError:  # Python 3.10
@@ -132,4 +133,6 @@ def test_vehicle_snippet_is_a_vehicle_table_with_the_trim_as_a_comment():
     values = {"tyre_d": 0.21, "tyre_b": 0.9, "tyre_c": 2.1, "servo_tau_s": 0.06, "esc_tau_s": 0.04,
               "steering_trim_rad": -0.012}
     table = tomllib.loads(vehicle_toml({"vehicle": values}, "r.mcap"))["vehicle"]
-    assert table == {k: v for k, v in values.items() if k != "steering_trim_rad"}
+    assert table == values
+    cfg = from_table({"commands": {"allow_unauthenticated": True}, "vehicle": table})
+    assert cfg.vehicle.steering_trim_rad == -0.012 and cfg.vehicle.tyre_d == 0.21
