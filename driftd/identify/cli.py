@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from driftd.identify.data import IdentifyError, recording_series
+from driftd.identify.data import DriftSeries, IdentifyError, recording_series
 from driftd.identify.fit import fit_chassis, fit_esc
 
 VEHICLE_KEYS = ("tyre_d", "tyre_b", "tyre_c", "servo_tau_s", "esc_tau_s", "steering_trim_rad")
@@ -32,6 +32,7 @@ def identify(rec: Any) -> dict[str, Any]:
     vehicle = {**chassis.values, "esc_tau_s": esc.tau_s, "steering_trim_rad": trim_rad}
     fit = {"drift_s": round(float(len(series) * (series.t_s[1] - series.t_s[0])), 2),
            "segments": int(series.segment[-1]) + 1, "velocity_source": series.velocity_source,
+           "notes": list(series.notes), **_smoother_block(series),
            "windows": chassis.windows, "iterations": chassis.iterations,
            "sigma": {k: float(v) for k, v in chassis.sigma.items()},
            "residual_rms": {"v_fwd_m_s": chassis.rms[0], "v_left_m_s": chassis.rms[1],
@@ -39,6 +40,17 @@ def identify(rec: Any) -> dict[str, Any]:
            "esc_gain": esc.gain, "esc_rms_rad_s": esc.rms_rad_s,
            "nominal": {k: getattr(believed, k) for k in VEHICLE_KEYS}}
     return {"vehicle": {k: float(vehicle[k]) for k in VEHICLE_KEYS}, "fit": fit}
+
+
+def _smoother_block(series: DriftSeries) -> dict[str, Any]:
+    """The velocity smoother's diagnostics (none when the estimator's velocities were used)."""
+    sm = series.smoother
+    if sm is None:
+        return {}
+    out: dict[str, Any] = {"zed_refused": sm.zed_refused}
+    if series.velocity_source == "zed+accel":
+        out.update(accel_scale=sm.accel_scale, accel_bias_m_s2=list(sm.accel_bias_m_s2))
+    return out
 
 
 def vehicle_toml(result: dict[str, Any], source: str) -> str:
@@ -71,4 +83,6 @@ def main(argv: list[str] | None = None) -> int:
     else:
         for k, v in result["vehicle"].items():
             print(f"{k:20s} {v:.5g}  (+/- {result['fit']['sigma'].get(k, float('nan')):.2g})")
+        for note in result["fit"]["notes"]:
+            print(f"note: {note}")
     return 0

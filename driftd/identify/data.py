@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from driftd.identify.velocity import AccelTrack, SmootherNoise, body_velocity, zed_centre
+from driftd.identify.velocity import AccelTrack, SmoothedVelocity, body_velocity, zed_centre
 from hal.units import NS_PER_S
 
 
@@ -28,8 +28,9 @@ class IdentifyError(ValueError):
 class DriftSeries:
     """Control ticks in time order. ``t_s`` from the first tick; ``segment`` numbers the runs of consecutive drift
     ticks (a gap, a mode change or an invalid estimate starts a new one). Velocities in body axes, x forward / y
-    left (the tyre formulas' convention), from ``velocity_source`` (``"zed+accel"``: smoothed, ``"estimate"``: the
-    estimator's); yaw rate from the gyro (else the estimate), wheel speed measured, commands as sent."""
+    left (the tyre formulas' convention), from ``velocity_source`` (``"zed+accel"`` or ``"zed"``: ``smoother``'s,
+    ``"estimate"``: the estimator's); yaw rate from the gyro (else the estimate), wheel speed measured, commands as
+    sent. ``notes``: what the user should know about the data (printed by ``driftd identify``)."""
 
     t_s: np.ndarray
     segment: np.ndarray
@@ -40,6 +41,8 @@ class DriftSeries:
     steering_cmd_rad: np.ndarray
     wheel_cmd_rad_s: np.ndarray
     velocity_source: str = "estimate"
+    smoother: SmoothedVelocity | None = None
+    notes: tuple[str, ...] = ()
 
     def __len__(self) -> int:
         return len(self.t_s)
@@ -125,12 +128,15 @@ def drift_series(estimates: list[dict[str, Any]], commands: list[dict[str, Any]]
         yaw_rate = rate - _gyro_bias(tick_ns, a[:, 6], rate, segment)
     smoothed = _smoothed_velocity(tick_ns, list(zed), list(accel), zed_lever_m)
     if smoothed is None:
-        v_fwd, v_left, source = _smooth(a[:, 1], segment), _smooth(a[:, 2], segment), "estimate"
+        v_fwd, v_left, source, smoother = _smooth(a[:, 1], segment), _smooth(a[:, 2], segment), "estimate", None
+        notes: tuple[str, ...] = ("no ZED positions over the drift: the estimator's velocities were used (they lag "
+                                  "through the lifts: D may be off by 10 % or more)",)
     else:
-        (v_fwd, v_left), source = smoothed, "zed+accel"
+        smoother, source, notes = smoothed
+        v_fwd, v_left = smoother.v_fwd_m_s, smoother.v_left_m_s
     return DriftSeries(t_s=t_s, segment=segment, v_fwd_m_s=v_fwd, v_left_m_s=v_left, yaw_rate_rad_s=yaw_rate,
                        wheel_speed_rad_s=wheel, steering_cmd_rad=a[:, 4], wheel_cmd_rad_s=a[:, 5],
-                       velocity_source=source)
+                       velocity_source=source, smoother=smoother, notes=notes)
 
 
 def _rows(messages: list[dict[str, Any]], keys: tuple[str, ...], t0_ns: float, t1_ns: float) -> np.ndarray:
@@ -142,19 +148,32 @@ def _rows(messages: list[dict[str, Any]], keys: tuple[str, ...], t0_ns: float, t
     return np.array(rows, dtype=float).reshape(-1, 1 + len(keys))
 
 
+ACCEL_SCALE_TOLERANCE = 0.25
+"""An accelerometer whose scale the smoother finds further than this from 1 is refused (an axis swapped or a sign
+flipped gave 0.1-0.6 on synthetic data, tests/identify/test_velocity.py; a real scale error is a few %): the ZED
+alone is used then."""
+
+
 def _smoothed_velocity(tick_ns: np.ndarray, zed: list[dict[str, Any]], accel: list[dict[str, Any]],
-                       lever_m: tuple[float, float]) -> tuple[np.ndarray, np.ndarray] | None:
-    """The ZED and accelerometer smoother's body velocities at the ticks (None when the recording lacks either
-    around the drift ticks: the estimator's are used then). Only the drift's span, plus a second on each side so
-    that the smoother has settled at its first tick."""
+                       lever_m: tuple[float, float]) -> tuple[SmoothedVelocity, str, tuple[str, ...]] | None:
+    """The smoother's body velocities at the ticks, their source (``"zed+accel"``, or ``"zed"`` when the recording
+    has no usable accelerometer around the drift) and notes; None without ZED positions over the drift (the
+    estimator's are used then). Only the drift's span, plus a second on each side so that the smoother has settled
+    at its first tick."""
     t0, t1 = tick_ns[0] - NS_PER_S, tick_ns[-1] + NS_PER_S
     z = _rows(zed, ("x_m", "y_m", "yaw_rad"), t0, t1)
-    acc = _rows(accel, ("fwd_m_s2", "left_m_s2"), t0, t1)
-    if len(z) < 10 or len(acc) < 10 or not (max(z[0, 0], acc[0, 0]) <= tick_ns[0] and tick_ns[-1] <= z[-1, 0]):
+    if len(z) < 10 or not (z[0, 0] <= tick_ns[0] and tick_ns[-1] <= z[-1, 0]):
         return None
-    track = zed_centre(z[:, 0], z[:, 1], z[:, 2], z[:, 3], (float(lever_m[0]), float(lever_m[1])))
-    v_fwd, v_left, _ = body_velocity(track, AccelTrack(acc[:, 0], acc[:, 1], acc[:, 2]), tick_ns, SmootherNoise())
-    return v_fwd, v_left
+    centre = zed_centre(z[:, 0], z[:, 1], z[:, 2], z[:, 3], (float(lever_m[0]), float(lever_m[1])))
+    acc = _rows(accel, ("fwd_m_s2", "left_m_s2"), t0, t1)
+    if len(acc) < 10 or acc[0, 0] > tick_ns[0]:
+        return body_velocity(centre, None, tick_ns), "zed", ()
+    smoothed = body_velocity(centre, AccelTrack(acc[:, 0], acc[:, 1], acc[:, 2]), tick_ns)
+    if abs(smoothed.accel_scale - 1.0) <= ACCEL_SCALE_TOLERANCE:
+        return smoothed, "zed+accel", ()
+    note = (f"accelerometer refused: its scale came out {smoothed.accel_scale:.2f}, not about 1 (an axis swapped "
+            "or a sign flipped? docs/bringup.md step 5); the ZED's positions alone were used")
+    return body_velocity(centre, None, tick_ns), "zed", (note,)
 
 
 SMOOTH_TICKS = 21

@@ -18,12 +18,16 @@ with ``h`` the car's heading in that frame (the ZED's yaw + pi/2: the camera loo
 measured specific force (body forward, left), held from one sample to the next: linear in the state, so the forward
 pass is an exact Kalman filter. The measurements are the ZED's camera positions moved to the centre through the
 lever arm. The accelerometer is taken to sit at the centre of gravity with the body's axes (docs/identify.md).
+
+Without an accelerometer the same smoother runs on ``a = 0`` with a larger white acceleration
+(``SmootherNoise.unmeasured_accel_m_s2``): ``b`` then is the drift's own force, steady in body axes, and the lifts
+are white noise on it; on bench/identify.py's cars that gave ~1.5 cm/s RMS and D within 1 % too.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -34,12 +38,14 @@ _N = 7  # px, py, vx, vy, k, b_fwd, b_left
 
 @dataclass(frozen=True, slots=True)
 class SmootherNoise:
-    """The smoother's noise model: the ZED's position noise (m per axis), the accelerometer's white noise (m/s^2
-    per sample at ``accel_rate_hz``), the bias's walk (m/s^2 per sqrt(s), which also takes a slow scale change), the
-    priors on the scale (about 1) and the bias (about 0), and the gate on a ZED position's innovation (sigmas)."""
+    """The smoother's noise model: the ZED's position noise (m per axis); the accelerometer's white noise (m/s^2
+    per sample at ``accel_rate_hz``; ``unmeasured_accel_m_s2`` without an accelerometer); the bias's walk (m/s^2
+    per sqrt(s), which also takes a slow scale change); the priors on the scale (about 1) and the bias (about 0);
+    the gate on a ZED position's innovation (sigmas)."""
 
     zed_m: float = 0.01
     accel_m_s2: float = 0.4
+    unmeasured_accel_m_s2: float = 1.0
     accel_rate_hz: float = 100.0
     bias_walk_m_s2: float = 0.02
     scale_prior: float = 0.05
@@ -76,18 +82,35 @@ def zed_centre(t_ns: np.ndarray, x_m: np.ndarray, y_m: np.ndarray, yaw_rad: np.n
     return CentreTrack(t_ns, x_m - (fwd * c + right * s), y_m - (fwd * s - right * c), h)
 
 
-def body_velocity(zed: CentreTrack, accel: AccelTrack, query_t_ns: np.ndarray, noise: SmootherNoise = SmootherNoise()
-                  ) -> tuple[np.ndarray, np.ndarray, int]:
-    """The smoothed centre velocity in body axes (forward, left), m/s, at each of ``query_t_ns`` (which must lie
-    inside the ZED's and the accelerometer's spans), and how many ZED positions the gate refused."""
+@dataclass(frozen=True, slots=True)
+class SmoothedVelocity:
+    """:func:`body_velocity`'s result: the centre's velocity in body axes at the query times, the accelerometer's
+    scale and bias at the end (a scale far from 1 says its axes or sign are wrong: docs/bringup.md step 5) and the
+    number of ZED positions the gate refused (many: the ZED's frame jumped, e.g. a relocalisation)."""
+
+    v_fwd_m_s: np.ndarray
+    v_left_m_s: np.ndarray
+    accel_scale: float
+    accel_bias_m_s2: tuple[float, float]
+    zed_refused: int
+
+
+def body_velocity(zed: CentreTrack, accel: AccelTrack | None, query_t_ns: np.ndarray,
+                  noise: SmootherNoise = SmootherNoise()) -> SmoothedVelocity:
+    """The smoothed centre velocity at each of ``query_t_ns`` (which must lie inside the ZED's span and the
+    accelerometer's; ``accel`` None: there is none, module docstring)."""
+    if accel is None:
+        zero = np.zeros(len(zed.t_ns))
+        accel, noise = AccelTrack(zed.t_ns, zero, zero), replace(noise, accel_m_s2=noise.unmeasured_accel_m_s2)
     events = np.union1d(np.union1d(zed.t_ns, accel.t_ns), query_t_ns)
     events = events[(events >= max(zed.t_ns[0], accel.t_ns[0])) & (events <= zed.t_ns[-1])]
     passes, refused = _forward(events, zed, accel, noise)
-    v = _backward(*passes)[:, 2:4]
-    vx, vy = np.interp(query_t_ns, events, v[:, 0]), np.interp(query_t_ns, events, v[:, 1])
+    x = _backward(*passes)
+    vx, vy = np.interp(query_t_ns, events, x[:, 2]), np.interp(query_t_ns, events, x[:, 3])
     h = np.interp(query_t_ns, zed.t_ns, zed.heading_rad)
     c, s = np.cos(h), np.sin(h)
-    return vx * c + vy * s, -vx * s + vy * c, refused
+    return SmoothedVelocity(vx * c + vy * s, -vx * s + vy * c, float(x[-1, 4]), (float(x[-1, 5]), float(x[-1, 6])),
+                            refused)
 
 
 def _prior(zed: CentreTrack, at: int, noise: SmootherNoise) -> tuple[np.ndarray, np.ndarray]:
