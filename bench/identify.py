@@ -4,6 +4,7 @@ the nominal one, identify each, compare with the true car (docs/identify.md hold
     python bench/identify.py --cars 8 --seed 1        # ~45 s of CPU per car
     python bench/identify.py --cars 8 --seed 1 --keep DIR         # and keep the recordings in DIR
     python bench/identify.py --cars 8 --seed 1 --reuse DIR        # fit the recordings kept in DIR again (no runs)
+    python bench/identify.py --cars 8 --seed 1 --reuse DIR --drop /imu/accel      # as on a car without one
 
 Car ``i`` is bench/robust.py's car ``i`` of ``--seed`` (grip, B, C, lags, trim, ESC gain drawn there) started in the
 drift, with its drawn mass, inertia and CG (x0.85-1.15, x0.8-1.2, lf x0.95-1.05) also given to the `[vehicle]` table
@@ -62,12 +63,16 @@ def measured(car) -> dict[str, float]:
     return {k: car.overrides()["sim"]["vehicle"][k] for k in MEASURED_KEYS}
 
 
-def one(seed: int, index: int, duration_s: float, tmp: Path, reuse: bool) -> dict[str, float]:
+def one(seed: int, index: int, duration_s: float, tmp: Path, reuse: bool, drop: tuple[str, ...] = ()
+        ) -> dict[str, float]:
     car = dataclasses.replace(draw_car(seed, index), start="drift", patches=False)
     path = tmp / f"{car.name}.mcap"
     if not reuse:
         record(car, duration_s, path)
-    result = identify(read_recording(path))
+    rec = read_recording(path)
+    for topic in drop:  # the fit as on a car without that sensor
+        rec.messages.pop(topic, None)
+    result = identify(rec)
     got = result["vehicle"]
     true = true_car(car)
     car_m = dataclasses.replace(VehicleParams(), **measured(car))
@@ -103,6 +108,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=65.0)
     ap.add_argument("--keep", type=Path, metavar="DIR", help="keep the recordings in DIR (default: a temporary one)")
     ap.add_argument("--reuse", type=Path, metavar="DIR", help="fit the recordings a --keep left in DIR, run nothing")
+    ap.add_argument("--drop", nargs="+", default=(), metavar="TOPIC",
+                    help="fit without these recorded topics (e.g. /imu/accel: a car without an accelerometer)")
     a = ap.parse_args(argv)
     import logging
 
@@ -114,7 +121,7 @@ def main(argv: list[str] | None = None) -> int:
         out = a.reuse or a.keep or Path(tmp)
         out.mkdir(parents=True, exist_ok=True)
         for i in a.only if a.only is not None else range(a.cars):
-            rows.append(one(a.seed, i, a.duration, out, a.reuse is not None))
+            rows.append(one(a.seed, i, a.duration, out, a.reuse is not None, tuple(a.drop)))
             print(rows[-1], file=sys.stderr, flush=True)
     print(markdown(rows))
     return 0

@@ -1,10 +1,12 @@
 """``driftd jog`` against the VESC emulator: it drives at the control rate through the daemon's actuator path, and
-every ending (duration, stop signal, e-stop, lost link, exception) leaves the VESC in neutral."""
+every ending (duration, stop signal, e-stop in the process or over Zenoh, lost link, exception) leaves the VESC in
+neutral."""
 
 from __future__ import annotations
 
 import asyncio
 import signal
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +20,9 @@ from drivers.vesc.emulator import ModelConfig, PtyVescEmulator, VescModel
 from drivers.vesc.units import VescUnits
 from hal.clock import MonotonicClock
 
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "telemetry"))  # the live-bus helpers of tests/telemetry
+from zenoh_live import client_session, free_port
+
 
 @pytest_asyncio.fixture
 async def emu(tmp_path: Path) -> Any:
@@ -27,8 +32,10 @@ async def emu(tmp_path: Path) -> Any:
     e.close()
 
 
-def config(emu: PtyVescEmulator) -> Any:
-    return from_table({"commands": {"allow_unauthenticated": True}, "telemetry": {"enabled": False},
+def config(emu: PtyVescEmulator, telemetry: dict[str, Any] | None = None) -> Any:
+    """The jog's config: the emulator's VESC, telemetry off unless ``telemetry`` (the [telemetry] table)."""
+    return from_table({"commands": {"allow_unauthenticated": True}, "car": {"id": "j1"},
+                       "telemetry": telemetry or {"enabled": False},
                        "devices": {"actuator": {"driver": "vesc-serial",
                                                 "options": {"port": emu.path, "link_timeout_ms": 400.0}}}})
 
@@ -47,7 +54,8 @@ async def wait_until(cond: Any, what: str, timeout_s: float = 5.0) -> None:
         await asyncio.sleep(0.001)
 
 
-async def run_jog(emu: PtyVescEmulator, duration_s: float = 5.0, during: Any = None, **kw: Any) -> str:
+async def run_jog(emu: PtyVescEmulator, duration_s: float = 5.0, during: Any = None, telemetry: Any = None,
+                  **kw: Any) -> str:
     """The jog (0.1 rad, 50 rad/s); ``during(job)`` runs beside it once it drives."""
     tasks = []
 
@@ -57,7 +65,7 @@ async def run_jog(emu: PtyVescEmulator, duration_s: float = 5.0, during: Any = N
 
     request = jogmod.JogRequest(steering_rad=0.1, wheel_speed_rad_s=50.0, duration_s=duration_s)
     try:
-        return await jogmod.jog(config(emu), request, MonotonicClock(spin_ns=0), started=started, **kw)
+        return await jogmod.jog(config(emu, telemetry), request, MonotonicClock(spin_ns=0), started=started, **kw)
     finally:
         for t in tasks:
             await t
@@ -90,6 +98,29 @@ async def test_estop_brakes_then_neutral_and_other_verbs_are_refused(emu):
         assert job.command("estop", 0).ok
 
     assert await run_jog(emu, during=estop) == "estop"
+    await wait_until(lambda: emu.model.counts["SET_CURRENT_BRAKE"] >= 1, "brake")  # an e-stop brakes last ...
+    await wait_until(lambda: in_neutral(emu.model), "neutral")  # ... and the driver's close releases
+
+
+@pytest.mark.asyncio
+async def test_an_estop_over_zenoh_brakes_then_neutral(emu):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    telemetry = {"listen": [endpoint], "connect": [], "multicast_scouting": False}
+    replies: list[Any] = []
+
+    def estop_over_the_bus() -> None:  # a plain client, as `driftd cmd estop` is; blocking: on a thread
+        session = client_session(endpoint)
+        try:
+            replies.extend(r for r in session.get("driftd/j1/cmd/estop", payload=b"", timeout=5.0) if r.ok)
+        finally:
+            session.close()
+
+    async def estop(job: jogmod.Jog) -> None:
+        await wait_until(lambda: emu.model.counts["SET_RPM"] >= 5, "driving")
+        await asyncio.to_thread(estop_over_the_bus)
+
+    assert await run_jog(emu, during=estop, telemetry=telemetry) == "estop"
+    assert len(replies) == 1
     await wait_until(lambda: emu.model.counts["SET_CURRENT_BRAKE"] >= 1, "brake")  # an e-stop brakes last ...
     await wait_until(lambda: in_neutral(emu.model), "neutral")  # ... and the driver's close releases
 
