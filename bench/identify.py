@@ -1,7 +1,7 @@
 """Issue 16's `driftd identify` validation: record the identification manoeuvre on simulated cars that differ from
 the nominal one, identify each, compare with the true car (docs/identify.md holds the output).
 
-    python bench/identify.py --cars 8 --seed 1        # ~45 s of CPU per car
+    python bench/identify.py --cars 8 --seed 1        # ~40 s of CPU per car
     python bench/identify.py --cars 8 --seed 1 --keep DIR         # and keep the recordings in DIR
     python bench/identify.py --cars 8 --seed 1 --reuse DIR        # fit the recordings kept in DIR again (no runs)
     python bench/identify.py --cars 8 --seed 1 --reuse DIR --drop /imu/accel      # as on a car without one

@@ -4,9 +4,9 @@ What it adds to the driver's own safety (the driver replaces a driving command o
 ``command_max_age_ms`` with neutral, and sends neutral when it closes): a lost link is logged once and kept in
 ``link_ok`` for the next tick (the daemon's supervisor turns it into the ``actuator_link_lost`` failsafe),
 :meth:`ActuatorPath.final` sends the last command of a run: neutral, or brake after an e-stop or a brake failsafe,
-and the servo's trim (``[vehicle] steering_trim_rad``) is taken out of every driving command and put back into the
-feedback's steering, so everything upstream (controller, estimator, recording) works in the steering angle the
-wheels take.
+and the servo's trim (``[vehicle] steering_trim_rad``) is taken out of every command :meth:`ActuatorPath.send`
+sends (not the final neutral or brake: the driver's own, servo centred) and put back into the feedback's steering,
+so everything upstream (controller, estimator, recording) works in the steering angle the wheels take.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ class ActuatorPath:
     async def send(self, command: ActuatorCommand) -> bool:
         """One tick's command (the steering angle the wheels should take); False (logged once per loss) when the
         link is lost."""
-        command = self.untrimmed(command)
+        command = self.servo_command(command)
         try:
             await self.device.send(command)
         except DeviceLostError as exc:
@@ -50,7 +50,7 @@ class ActuatorPath:
         self.link_ok = True
         return True
 
-    def untrimmed(self, command: ActuatorCommand) -> ActuatorCommand:
+    def servo_command(self, command: ActuatorCommand) -> ActuatorCommand:
         """What the servo is sent for ``command``'s steering angle: the trim taken out (the same object when the
         trim is 0)."""
         if self.steering_trim_rad == 0.0:

@@ -114,6 +114,7 @@ def body_velocity(zed: CentreTrack, accel: AccelTrack | None, query_t_ns: np.nda
 
 
 def _prior(zed: CentreTrack, at: int, noise: SmootherNoise) -> tuple[np.ndarray, np.ndarray]:
+    """The state at the ZED's position ``at`` (velocity unknown, scale 1, no bias) and its covariance."""
     x = np.zeros(_N)
     x[0], x[1], x[4] = zed.x_m[at], zed.y_m[at], 1.0
     p = np.diag([noise.zed_m ** 2, noise.zed_m ** 2, 4.0, 4.0, noise.scale_prior ** 2, noise.bias_prior_m_s2 ** 2,
