@@ -11,7 +11,7 @@ Contract:
   and wheel speed rad/s, through the car's one model (``hal.vehicle.model``: ``accel_forward_left``, the function
   behind ``body_accelerations``, called directly for speed) with the nominal :class:`~hal.vehicle.model.VehicleParams`
   (the config's ``[vehicle]``; the simulator integrates the same model with ``[sim.vehicle]``).
-- :func:`ground_accel_jacobian` adds the 3 x 4 Jacobian on (vx, vy, psi, w) by forward differences.
+- :func:`ground_accel_jacobian` adds the 3 x 4 Jacobian on (vx, vy, psi, w), analytic (the tyre model's own).
 - :class:`ActuatorInput` holds the last steering command and wheel speed and the servo's first-order lag
   (``servo_tau_s``): the feedback reports the *command*, the tyres see the lagged angle.
 """
@@ -22,10 +22,7 @@ import math
 
 import numpy as np
 
-from hal.vehicle.model import Constants, VehicleParams, accel_forward_left, constants
-
-_EPS = (1e-4, 1e-4, 1e-5, 1e-5)  # forward-difference steps on vx, vy (m/s), psi (rad), w (rad/s)
-
+from hal.vehicle.model import Constants, VehicleParams, accel_forward_left, accel_forward_left_jacobian, constants
 
 def ground_accel(
     vx: float, vy: float, psi: float, w: float, steer_rad: float, wheel_rad_s: float, vp: VehicleParams
@@ -40,7 +37,7 @@ def _ground_accel(
     """:func:`ground_accel` on the model's constants ``k`` (``hal.vehicle.model.constants``).
 
     Why not ``body_accelerations``: it only swaps axes around ``accel_forward_left`` and looks the constants up on
-    every call; the estimator makes 5 of these calls per prediction step (the Jacobian), ~1000 steps a second. The
+    every call; the estimator makes one per prediction step, ~1000 steps a second. The
     arithmetic is the same operations in the same order, so the result is bit-identical."""
     c, s = math.cos(psi), math.sin(psi)
     v_fwd = vx * c + vy * s
@@ -82,21 +79,40 @@ def ground_accel_jacobian_rows(
 ) -> tuple[tuple[float, float, float], tuple[tuple[float, ...], tuple[float, ...], tuple[float, ...]]]:
     """:func:`ground_accel_jacobian` with the Jacobian as three row tuples of floats (no numpy: the prediction step
     writes them straight into F, and a 3 x 4 array costs more to build and index than the arithmetic). ``k``:
-    :func:`model_constants` of ``vp``, looked up when None."""
+    :func:`model_constants` of ``vp``, looked up when None.
+
+    Analytic: the tyre model's own Jacobian (``accel_forward_left_jacobian``, one call) through the body <-> ground
+    rotation, instead of four more model calls for forward differences; the values are :func:`ground_accel`'s,
+    bit for bit."""
     if k is None:
         k = constants(vp)
-    g0 = _ground_accel(k, vx, vy, psi, w, steer_rad, wheel_rad_s)
-    e0, e1, e2, e3 = _EPS
-    a0, a1, a2 = g0
-    g = _ground_accel(k, vx + e0, vy, psi, w, steer_rad, wheel_rad_s)
-    j00, j10, j20 = (g[0] - a0) / e0, (g[1] - a1) / e0, (g[2] - a2) / e0
-    g = _ground_accel(k, vx, vy + e1, psi, w, steer_rad, wheel_rad_s)
-    j01, j11, j21 = (g[0] - a0) / e1, (g[1] - a1) / e1, (g[2] - a2) / e1
-    g = _ground_accel(k, vx, vy, psi + e2, w, steer_rad, wheel_rad_s)
-    j02, j12, j22 = (g[0] - a0) / e2, (g[1] - a1) / e2, (g[2] - a2) / e2
-    g = _ground_accel(k, vx, vy, psi, w + e3, steer_rad, wheel_rad_s)
-    j03, j13, j23 = (g[0] - a0) / e3, (g[1] - a1) / e3, (g[2] - a2) / e3
-    return g0, ((j00, j01, j02, j03), (j10, j11, j12, j13), (j20, j21, j22, j23))
+    c, s = math.cos(psi), math.sin(psi)
+    v_fwd = vx * c + vy * s
+    v_right = vx * s - vy * c
+    (dvf, dvl, dr), (jf, jl, jr) = accel_forward_left_jacobian(k, v_fwd, -v_right, w, steer_rad, wheel_rad_s)
+    dvr = -dvl
+    a_fwd = dvf + w * v_right
+    a_right = dvr - w * v_fwd
+    g0 = (a_fwd * c + a_right * s, a_fwd * s - a_right * c, dr)
+    # The model's inputs on the state: d(v_fwd, v_left, w) / d(vx, vy, psi, w) = (c, s, -v_right, 0),
+    # (-s, c, -v_fwd, 0), (0, 0, 0, 1); then a_fwd = dvf + w v_right and a_right = -dvl - w v_fwd (v_right = -v_left).
+    f0, f1, f2 = jf
+    l0, l1, l2 = jl
+    af_x = f0 * c - f1 * s + w * s
+    af_y = f0 * s + f1 * c - w * c
+    af_p = -f0 * v_right - f1 * v_fwd + w * v_fwd
+    af_w = f2 + v_right
+    ar_x = -(l0 * c - l1 * s) - w * c
+    ar_y = -(l0 * s + l1 * c) - w * s
+    ar_p = l0 * v_right + l1 * v_fwd + w * v_right
+    ar_w = -l2 - v_fwd
+    row_x = (af_x * c + ar_x * s, af_y * c + ar_y * s, af_p * c + ar_p * s - a_fwd * s + a_right * c,
+             af_w * c + ar_w * s)
+    row_y = (af_x * s - ar_x * c, af_y * s - ar_y * c, af_p * s - ar_p * c + a_fwd * c + a_right * s,
+             af_w * s - ar_w * c)
+    r0, r1, r2 = jr
+    row_w = (r0 * c - r1 * s, r0 * s + r1 * c, -r0 * v_right - r1 * v_fwd, r2)
+    return g0, (row_x, row_y, row_w)
 
 
 class ActuatorInput:

@@ -192,6 +192,86 @@ def accel_forward_left(k: Constants, vx: float, vy: float, r: float, delta: floa
             (k.lf * fyf - k.lr * fyr) / k.iz)
 
 
+def _tyre_jacobian(k: Constants, sx: float, sy: float, ax: float, ay: float, ar: float, bx: float, by: float,
+                   br: float) -> tuple[float, float, float, float, float, float, float, float]:
+    """One tyre's force per unit load ``(fx, fy) = -mu(s) (sx, sy) / s`` and its derivatives on (vx, vy, r), given the
+    slips' derivatives (ax, ay, ar) of ``sx`` and (bx, by, br) of ``sy``: (fx, fy, dfx/dvx, dfx/dvy, dfx/dr, dfy/dvx,
+    dfy/dvy, dfy/dr). The value is :func:`accel_forward_left`'s, the same operations; scalars throughout (tuples
+    and generators cost more than the arithmetic)."""
+    s = math.sqrt(sx * sx + sy * sy)
+    if not s > 1e-12:
+        return 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0
+    b, c, d, e = k.b, k.c, k.d, k.e
+    bs = b * s
+    g = bs - e * (bs - math.atan(bs))
+    cg = c * math.atan(g)
+    f = -d * math.sin(cg) / s
+    dmu_ds = d * math.cos(cg) * c / (1.0 + g * g) * (b - e * (b - b / (1.0 + bs * bs)))
+    q = (-dmu_ds - f) / (s * s)  # df/ds / s, with f = -mu / s; ds = (sx dsx + sy dsy) / s
+    fx, fy = q * sx, q * sy
+    gx, gy, gr = fx * ax + fy * bx, fx * ay + fy * by, fx * ar + fy * br  # s * ds along (vx, vy, r), times q
+    return (f * sx, f * sy, gx * sx + f * ax, gy * sx + f * ay, gr * sx + f * ar, gx * sy + f * bx,
+            gy * sy + f * by, gr * sy + f * br)
+
+
+def accel_forward_left_jacobian(k: Constants, vx: float, vy: float, r: float, delta: float, omega: float
+                                ) -> tuple[tuple[float, float, float], tuple[tuple[float, float, float], ...]]:
+    """:func:`accel_forward_left` (bit-identical values) and its analytic Jacobian on (vx, vy, r): three rows
+    (dvx, dvy, dr). For the estimator's prediction: one call instead of four more for forward differences. At the
+    kinks (a slip floor, the wheelie clamp) it is the derivative of the side the point is on."""
+    eps, lf, lr = k.eps, k.lf, k.lr
+    cd, sd = math.cos(delta), math.sin(delta)
+    vyf = vy + lf * r
+    vxw = vx * cd + vyf * sd
+    vyw = vyf * cd - vx * sd
+    surf = omega * k.rw
+    if k.rwd:
+        den = max(abs(vxw), eps)
+        sy = vyw / den
+        ds = (1.0 if vxw > 0.0 else -1.0) * sy / den if abs(vxw) > eps else 0.0  # d(1/den) on d vxw, times vyw
+        front = _tyre_jacobian(k, 0.0, sy, 0.0, 0.0, 0.0, -sd / den - ds * cd, cd / den - ds * sd,
+                               lf * cd / den - ds * lf * sd)
+    else:
+        den = max(abs(surf), eps)
+        front = _tyre_jacobian(k, (vxw - surf) / den, vyw / den, cd / den, sd / den, lf * sd / den, -sd / den,
+                               cd / den, lf * cd / den)
+    fxw, fyw, fxa, fxb, fxr, fya, fyb, fyr_ = front
+    kfx, kfy = fxw * cd - fyw * sd, fxw * sd + fyw * cd
+    kfx_a, kfx_b, kfx_r = fxa * cd - fya * sd, fxb * cd - fyb * sd, fxr * cd - fyr_ * sd
+    kfy_a, kfy_b, kfy_r = fxa * sd + fya * cd, fxb * sd + fyb * cd, fxr * sd + fyr_ * cd
+    den = max(abs(surf), eps)
+    krx, kry, krx_a, krx_b, krx_r, kry_a, kry_b, kry_r = _tyre_jacobian(
+        k, (vx - surf) / den, (vy - lr * r) / den, 1.0 / den, 0.0, 0.0, 0.0, 1.0 / den, -lr / den)
+    span, h, mg = k.span, k.h, k.mg
+    den_fx = span + h * (kfx - krx)
+    fx_total = mg * (kfx * lr + krx * lf) / den_fx
+    fzf = (mg * lr - h * fx_total) / span
+    fzr = (mg * lf + h * fx_total) / span
+    # d fzf = -h d fx_total / span, d fx_total = (mg (lr d kfx + lf d krx) - fx_total h (d kfx - d krx)) / den_fx
+    kz = -h / (span * den_fx)
+    z_a = kz * (mg * (kfx_a * lr + krx_a * lf) - fx_total * h * (kfx_a - krx_a))
+    z_b = kz * (mg * (kfx_b * lr + krx_b * lf) - fx_total * h * (kfx_b - krx_b))
+    z_r = kz * (mg * (kfx_r * lr + krx_r * lf) - fx_total * h * (kfx_r - krx_r))
+    if fzf < 0.0:
+        fzf, fzr, z_a, z_b, z_r = 0.0, mg, 0.0, 0.0, 0.0
+    elif fzr < 0.0:
+        fzf, fzr, z_a, z_b, z_r = mg, 0.0, 0.0, 0.0, 0.0
+    # fzr = mg - fzf in the derivatives
+    fyf, fyr = fzf * kfy, fzr * kry
+    yf_a, yf_b, yf_r = z_a * kfy + fzf * kfy_a, z_b * kfy + fzf * kfy_b, z_r * kfy + fzf * kfy_r
+    yr_a, yr_b, yr_r = fzr * kry_a - z_a * kry, fzr * kry_b - z_b * kry, fzr * kry_r - z_r * kry
+    m, iz = k.m, k.iz
+    dk = kfx - krx
+    values = ((fzf * kfx + fzr * krx) / m + r * vy, (fyf + fyr) / m - r * vx, (lf * fyf - lr * fyr) / iz)
+    rows = (
+        ((z_a * dk + fzf * kfx_a + fzr * krx_a) / m, (z_b * dk + fzf * kfx_b + fzr * krx_b) / m + r,
+         (z_r * dk + fzf * kfx_r + fzr * krx_r) / m + vy),
+        ((yf_a + yr_a) / m - r, (yf_b + yr_b) / m, (yf_r + yr_r) / m - vx),
+        ((lf * yf_a - lr * yr_a) / iz, (lf * yf_b - lr * yr_b) / iz, (lf * yf_r - lr * yr_r) / iz),
+    )
+    return values, rows
+
+
 def body_accelerations(v_right_m_s: float, v_fwd_m_s: float, yaw_rate_rad_s: float, steering_rad: float,
                        wheel_speed_rad_s: float, params: VehicleParams) -> tuple[float, float, float]:
     """Time derivatives of (v_right, v_fwd, yaw rate) in body axes at the given actual steering and wheel speed.

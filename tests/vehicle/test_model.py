@@ -4,12 +4,23 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import random
 
 import pytest
 
 from hal.units import wrap_angle
 from hal.vehicle.equilibrium import equilibrium_state, solve_equilibrium
-from hal.vehicle.model import VehicleParams, VehicleState, beta_rad, ground_velocity, step
+from hal.vehicle.model import (
+    DRIVES,
+    VehicleParams,
+    VehicleState,
+    accel_forward_left,
+    accel_forward_left_jacobian,
+    beta_rad,
+    constants,
+    ground_velocity,
+    step,
+)
 
 P = VehicleParams()
 
@@ -113,3 +124,27 @@ def test_bad_input_names_the_argument(bad: dict) -> None:
     kwargs.update(bad)
     with pytest.raises(ValueError, match=next(iter(bad))):
         step(**kwargs)
+
+
+@pytest.mark.parametrize("drive", DRIVES)
+def test_analytic_jacobian_matches_the_model_and_its_central_differences(drive):
+    """``accel_forward_left_jacobian``: the model's values bit for bit, and its derivatives on (vx, vy, r) those of
+    central differences, away from the kinks (the slip floors) where a difference straddles two branches."""
+    k = constants(VehicleParams(drive=drive))
+    rng = random.Random(7)
+    checked = 0
+    while checked < 300:
+        a = [rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-6, 6), rng.uniform(-0.4, 0.4), rng.uniform(-50, 300)]
+        vxw = a[0] * math.cos(a[3]) + (a[1] + k.lf * a[2]) * math.sin(a[3])
+        if min(abs(abs(vxw) - k.eps), abs(abs(a[4] * k.rw) - k.eps)) < 0.01:
+            continue
+        values, rows = accel_forward_left_jacobian(k, *a)
+        assert values == accel_forward_left(k, *a)
+        for j in range(3):
+            hi, lo = list(a), list(a)
+            hi[j] += 1e-6
+            lo[j] -= 1e-6
+            fh, fl = accel_forward_left(k, *hi), accel_forward_left(k, *lo)
+            for i in range(3):
+                assert rows[i][j] == pytest.approx((fh[i] - fl[i]) / 2e-6, rel=1e-6, abs=1e-6)
+        checked += 1
