@@ -9,7 +9,8 @@ noise ``Q`` for a step ``dt`` and returns the predicted state; for each measurem
   the chi-square quantile of the measurement's dimension (:func:`chi2_quantile`);
 - the update in Joseph form ``P = (I - K H) P (I - K H)^T + K R K^T``, then symmetrised, so P stays symmetric
   positive semi-definite under rounding and under the sub-optimal gains that gating and floors produce. It is
-  evaluated in an expanded but algebraically identical form that needs only n x m products (see ``update``).
+  evaluated in an expanded but algebraically identical form that needs only n x m products (see ``update``); a
+  scalar measurement (most of them) as the exactly symmetric rank-1 downdate ``P - v v^T`` it reduces to.
 
 Matrices are small (n <= 10, m <= 3): the costs are numpy call overheads, so S is inverted in closed form and the
 fixed-size work arrays are allocated once.
@@ -150,10 +151,10 @@ def kalman_update(x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, R:
     """One gated EKF update of (x, P), which it does not change: (x+, P+, nis), or (None, P, nis) when the NIS
     is above ``gate`` or S is singular (nis inf). The filter's and the output predictor's (the fast sensors across
     the fusion horizon) update."""
+    if H.shape[0] == 1:
+        return _update_scalar(x, P, y, H[0], float(R[0, 0]), gate)
     PHt = P @ H.T
     S = H @ PHt
-    if S.shape[0] == 1:
-        return _update_scalar(x, P, y, PHt, float(S[0, 0]), float(R[0, 0]), gate)
     S += R
     Si = _inv_small(S)
     if Si is None:
@@ -175,25 +176,20 @@ def kalman_update(x: np.ndarray, P: np.ndarray, y: np.ndarray, H: np.ndarray, R:
     return x, A, nis
 
 
-def _update_scalar(x: np.ndarray, P: np.ndarray, y: np.ndarray, PHt: np.ndarray, hph: float, r: float, gate: float
+def _update_scalar(x: np.ndarray, P: np.ndarray, y: np.ndarray, h: np.ndarray, r: float, gate: float
                    ) -> tuple[np.ndarray | None, np.ndarray, float]:
-    """``kalman_update`` of a scalar measurement (m = 1) given ``PHt`` = P H^T and ``hph`` = H P H^T: the same float
-    operations as the matrix path (every product there has one term when m = 1), so bit-identical, on vectors
-    and floats instead of 1 x 1 matrices (half the numpy calls: the gyro and the heading are most updates)."""
-    s = hph + r
+    """``kalman_update`` of a scalar measurement (m = 1, ``h`` the one row of H): with the gain k = P h / s it is
+    gated, never scaled, so the Joseph form equals P - (P h)(P h)^T / s exactly in algebra. That is evaluated as
+    P - v v^T with v = P h / sqrt(s): symmetric bit for bit (v_i v_j = v_j v_i) and 6 numpy calls instead of 15 (the
+    gyro, heading, wheel and accelerometer are most updates, and the output predictor runs 8 a tick)."""
+    ph = P @ h
+    s = float(h @ ph) + r
     if not (s > 0.0 and math.isfinite(s)):
         return None, P, math.inf
-    si = 1.0 / s
     yv = float(y[0])
-    siy = si * yv
+    siy = yv / s
     nis = yv * siy
     if not nis <= gate:
         return None, P, nis
-    ph = PHt[:, 0]
-    k = ph * si
-    x = x + ph * siy
-    A = P - np.multiply.outer(k, ph)  # the Joseph form as in the matrix path, with K R = k r and S - R = s - r
-    A += np.multiply.outer(k * r - (ph - k * (s - r)), k)
-    A += A.T
-    A *= 0.5
-    return x, A, nis
+    v = ph * (1.0 / math.sqrt(s))
+    return x + ph * siy, P - np.multiply.outer(v, v), nis

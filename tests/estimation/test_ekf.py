@@ -71,9 +71,9 @@ def test_gated_measurement_leaves_the_state_untouched():
     assert ekf.x.tolist() == [1.0, 2.0] and ekf.P.tolist() == [[0.01, 0.0], [0.0, 0.01]]
 
 
-def test_scalar_update_is_the_matrix_update_bit_for_bit() -> None:
-    """m = 1 takes a vector path: it must give exactly the matrix path's floats (the replay and the summaries
-    depend on it)."""
+def test_scalar_update_is_the_joseph_form_and_exactly_symmetric() -> None:
+    """m = 1 takes the rank-1 path P - v v^T: the Joseph form's result to rounding, nis the same, and P symmetric
+    bit for bit (no symmetrising pass)."""
     from driftd.estimation.ekf import _inv_small
 
     rng = np.random.default_rng(3)
@@ -93,7 +93,7 @@ def test_scalar_update_is_the_matrix_update_bit_for_bit() -> None:
         K = PHt @ _inv_small(S)
         A = P0 - K @ PHt.T
         A += (K @ R - (PHt - K @ (S - R))) @ K.T
-        A += A.T
-        A *= 0.5
-        assert nis == float(y @ _inv_small(S) @ y)
-        assert np.array_equal(ekf.x, x + PHt @ (_inv_small(S) @ y)) and np.array_equal(ekf.P, A)
+        assert nis == pytest.approx(float(y @ _inv_small(S) @ y), rel=1e-12)
+        np.testing.assert_allclose(ekf.x, x + PHt @ (_inv_small(S) @ y), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(ekf.P, 0.5 * (A + A.T), rtol=0, atol=1e-12 * np.abs(P0).max())
+        assert np.array_equal(ekf.P, ekf.P.T)
