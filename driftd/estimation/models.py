@@ -50,7 +50,6 @@ from hal.units import wrap_angle
 
 X, Y, VX, VY, PSI, W, BG, DX, DY, DA, BR, BA, AF, AL = range(14)
 _EYE6 = np.eye(W + 1)
-_EYE6x2 = _EYE6[:, X:VX]  # columns x, y of the identity on the rows x..w
 
 
 @dataclass(slots=True)
@@ -155,7 +154,9 @@ class DriftModel:
         self.p = p
         self.n = AL + 1 if p.use_accel else BA + 1
         walks = (BG, DX, DY, DA, BR, BA, AF, AL) if p.use_accel else (BG, DX, DY, DA, BR, BA)
-        self._q_diag = tuple(i * (self.n + 1) for i in walks)  # flat indices of Q's random-walk diagonal
+        n = self.n  # flat indices of the Q entries noise() writes: the (x, y, vx, vy) block, (psi, w), the walks
+        self._q_idx = np.array([r * n + col for r in range(X, VY + 1) for col in range(X, VY + 1)]
+                               + [r * n + col for r in (PSI, W) for col in (PSI, W)] + [i * (n + 1) for i in walks])
         self.zed_lever = (float(p.zed_lever_m[0]), float(p.zed_lever_m[1]))
         self.cam_lever = (float(p.d435_lever_m[0]), float(p.d435_lever_m[1]))
         self._H_gyro = np.zeros((1, self.n))
@@ -176,6 +177,9 @@ class DriftModel:
         self.u: ActuatorInput | None = None
         self._vk = model_constants(p.vehicle) if p.vehicle_model else None
         self._last_jac: tuple[tuple[float, ...], ...] | None = None  # the tyre model's last Jacobian rows
+        n = self.n  # flat indices of F's entries the vehicle branch writes: rows x..w by columns vx..w, then br
+        self._f_vehicle_idx = np.array([r * n + col for r in range(X, W + 1) for col in range(VX, W + 1)]
+                                       + [r * n + BR for r in range(X, VY + 1)])
 
     # -- process ---------------------------------------------------------------------------------------------
     def transition(self, x: np.ndarray, dt: float, F: np.ndarray, reuse_jacobian: bool = False) -> np.ndarray:
@@ -185,15 +189,16 @@ class DriftModel:
         instead of 4 more model calls (F's kinematic terms are still exact for this step). Only the output
         predictor uses it, for the covariance it reports: the predicted state is the same either way."""
         u = self.u
-        if u is not None and u.ready and math.hypot(x[VX], x[VY]) > 0.3:
-            return self._transition_vehicle(x, dt, F, u, reuse_jacobian)
-        vx, vy, w = x[VX], x[VY], x[W] + x[BR]  # w here: the velocity's turn rate theta'
+        xs = x.tolist()  # plain floats: numpy scalars cost ~3x as much per operation, with the same IEEE results
+        if u is not None and u.ready and math.hypot(xs[VX], xs[VY]) > 0.3:
+            return self._transition_vehicle(x, xs, dt, F, u, reuse_jacobian)
+        vx, vy, w = xs[VX], xs[VY], xs[W] + xs[BR]  # w here: the velocity's turn rate theta'
         wdt = w * dt
         c, s = math.cos(wdt), math.sin(wdt)
         h = 0.5 * dt * dt
         out = x.copy()
-        out[X] = x[X] + vx * dt - h * w * vy
-        out[Y] = x[Y] + vy * dt + h * w * vx
+        out[X] = xs[X] + vx * dt - h * w * vy
+        out[Y] = xs[Y] + vy * dt + h * w * vx
         out[VX] = c * vx - s * vy
         out[VY] = s * vx + c * vy
         F[X : W + 1, X : W + 1] = _EYE6  # the vehicle branch writes more of this block
@@ -210,18 +215,19 @@ class DriftModel:
         F[VY, VY] = c
         F[VY, W] = dt * (c * vx - s * vy)
         F[X, BR], F[Y, BR], F[VX, BR], F[VY, BR] = F[X, W], F[Y, W], F[VX, W], F[VY, W]
-        out[PSI] = wrap_angle(x[PSI] + x[W] * dt)
+        out[PSI] = wrap_angle(xs[PSI] + xs[W] * dt)
         F[PSI, W] = dt
         return out
 
     def _transition_vehicle(
-        self, x: np.ndarray, dt: float, F: np.ndarray, u: ActuatorInput, reuse_jacobian: bool = False
+        self, x: np.ndarray, xs: list[float], dt: float, F: np.ndarray, u: ActuatorInput, reuse_jacobian: bool = False
     ) -> np.ndarray:
         """The tyre forces at the actuator input accelerate the car; br stays as the model's turn-rate error::
 
             v+ = R(br dt) v + a dt,  p+ = p + v dt + dt^2/2 (a + br (-vy, vx)),  w+ = w + w' dt,  psi+ = psi + w dt
-        """
-        vx, vy, psi, w, br = x[VX], x[VY], x[PSI], x[W], x[BR]
+
+        ``xs``: ``x`` as a list of floats."""
+        vx, vy, psi, w, br = xs[VX], xs[VY], xs[PSI], xs[W], xs[BR]
         if reuse_jacobian and self._last_jac is not None:
             ax, ay, dw = ground_accel_at(vx, vy, psi, w, u.servo_rad, u.wheel_rad_s, self.p.vehicle, self._vk)
             J0, J1, J2 = self._last_jac
@@ -234,33 +240,29 @@ class DriftModel:
         c, s = math.cos(bdt), math.sin(bdt)
         h = 0.5 * dt * dt
         out = x.copy()
-        out[X] = x[X] + vx * dt + h * (ax - br * vy)
-        out[Y] = x[Y] + vy * dt + h * (ay + br * vx)
+        out[X] = xs[X] + vx * dt + h * (ax - br * vy)
+        out[Y] = xs[Y] + vy * dt + h * (ay + br * vx)
         out[VX] = c * vx - s * vy + ax * dt
         out[VY] = s * vx + c * vy + ay * dt
         out[PSI] = wrap_angle(psi + w * dt + h * dw)
         out[W] = w + dw * dt
-        # F rows X..W: the identity on (x, y), then the model's Jacobian on (vx, vy, psi, w) scaled by h or dt plus
-        # the kinematic terms; one block write (the same float operations as entry by entry, so bit-identical)
+        # F rows X..W: the identity on (x, y) (both branches leave it so), then the model's Jacobian on (vx, vy, psi,
+        # w) scaled by h or dt plus the kinematic terms, and the br column: one put of 28 floats
         hbr = h * br
-        F[X : W + 1, X:VX] = _EYE6x2
-        F[X : W + 1, VX : W + 1] = (
-            (h * J0[0] + dt, h * J0[1] - hbr, h * J0[2], h * J0[3]),
-            (h * J1[0] + hbr, h * J1[1] + dt, h * J1[2], h * J1[3]),
-            (dt * J0[0] + c, dt * J0[1] - s, dt * J0[2], dt * J0[3]),
-            (dt * J1[0] + s, dt * J1[1] + c, dt * J1[2], dt * J1[3]),
-            (h * J2[0], h * J2[1], h * J2[2] + 1.0, h * J2[3] + dt),
-            (dt * J2[0], dt * J2[1], dt * J2[2], dt * J2[3] + 1.0),
-        )
-        F[X, BR] = -h * vy
-        F[Y, BR] = h * vx
-        F[VX, BR] = dt * (-s * vx - c * vy)
-        F[VY, BR] = dt * (c * vx - s * vy)
+        F.put(self._f_vehicle_idx, (
+            h * J0[0] + dt, h * J0[1] - hbr, h * J0[2], h * J0[3],
+            h * J1[0] + hbr, h * J1[1] + dt, h * J1[2], h * J1[3],
+            dt * J0[0] + c, dt * J0[1] - s, dt * J0[2], dt * J0[3],
+            dt * J1[0] + s, dt * J1[1] + c, dt * J1[2], dt * J1[3],
+            h * J2[0], h * J2[1], h * J2[2] + 1.0, h * J2[3] + dt,
+            dt * J2[0], dt * J2[1], dt * J2[2], dt * J2[3] + 1.0,
+            -h * vy, h * vx, dt * (-s * vx - c * vy), dt * (c * vx - s * vy),
+        ))
         return out
 
     def noise(self, x: np.ndarray, dt: float, Q: np.ndarray) -> None:
         p = self.p
-        vx, vy = x[VX], x[VY]
+        vx, vy = float(x[VX]), float(x[VY])
         v = math.hypot(vx, vy)
         if v > 0.2:
             ux, uy = vx / v, vy / v
@@ -279,28 +281,19 @@ class DriftModel:
         qyy = qa * uy * uy + qc * ux * ux
         qxy = (qa - qc) * ux * uy
         d1, d2, d3 = dt, 0.5 * dt * dt, dt * dt * dt / 3.0
-        # block writes instead of ~45 element writes (numpy's per-element cost dominates at this size)
+        # one put of every entry instead of ~45 element writes (numpy's per-call cost dominates at this size)
         a, b, e = qxx * d2, qxy * d2, qyy * d2
-        Q[X : VY + 1, X : VY + 1] = (
-            (qxx * d3, qxy * d3, a, b),
-            (qxy * d3, qyy * d3, b, e),
-            (a, b, qxx * d1, qxy * d1),
-            (b, e, qxy * d1, qyy * d1),
-        )
-        Q[PSI : W + 1, PSI : W + 1] = ((qw * d3, qw * d2), (qw * d2, qw * d1))
         zq = p.q_zed_xy_m2_s * dt
-        walks = (
-            p.q_gyro_bias_rad2_s * dt,
-            zq,
-            zq,
-            p.q_zed_yaw_rad2_s * dt,
-            p.q_beta_rate_rad2_s3 * dt,
-            p.q_anchor_range_bias_m2_s * dt,
-        )
-        if p.use_accel:
-            qb = p.q_accel_bias_m2_s5 * dt
-            walks = (*walks, qb, qb)
-        Q.put(self._q_diag, walks)
+        qb = p.q_accel_bias_m2_s5 * dt  # the last two walks, with use_accel only (_q_idx stops short without)
+        Q.put(self._q_idx, (
+            qxx * d3, qxy * d3, a, b,
+            qxy * d3, qyy * d3, b, e,
+            a, b, qxx * d1, qxy * d1,
+            b, e, qxy * d1, qyy * d1,
+            qw * d3, qw * d2, qw * d2, qw * d1,
+            p.q_gyro_bias_rad2_s * dt, zq, zq, p.q_zed_yaw_rad2_s * dt, p.q_beta_rate_rad2_s3 * dt,
+            p.q_anchor_range_bias_m2_s * dt, qb, qb,
+        )[: len(self._q_idx)])
 
     # -- initialisation --------------------------------------------------------------------------------------
     def initial(self, f: InitFix) -> tuple[np.ndarray, np.ndarray]:
@@ -339,10 +332,10 @@ class DriftModel:
 
     # -- measurements ----------------------------------------------------------------------------------------
     def gyro(self, x: np.ndarray, rate_rad_s: float) -> Meas:
-        return np.array([rate_rad_s - x[W] - x[BG]]), self._H_gyro, self._R_gyro
+        return np.array([rate_rad_s - float(x[W]) - float(x[BG])]), self._H_gyro, self._R_gyro
 
     def heading(self, x: np.ndarray, heading_rad: float) -> Meas:
-        return np.array([wrap_angle(heading_rad - x[PSI])]), self._H_heading, self._R_heading
+        return np.array([wrap_angle(heading_rad - float(x[PSI]))]), self._H_heading, self._R_heading
 
     def accel(self, x: np.ndarray, fwd_m_s2: float, left_m_s2: float) -> Meas | None:
         """The specific force across the velocity, less the accelerometer's bias: the velocity's turn rate times
@@ -350,7 +343,8 @@ class DriftModel:
         (the model's turn-rate error): h = a_model . n + br v + b . n_body; without it, h = (w + br) v + b . n_body.
         Along the velocity it would say how the speed changes, which beta does not need: left out, so an
         along-track force error cannot pull the velocity. None below 0.3 m/s (no direction)."""
-        vx, vy, psi = x[VX], x[VY], x[PSI]
+        xs = x.tolist()  # plain floats (numpy scalars cost ~3x per operation, same results)
+        vx, vy, psi = xs[VX], xs[VY], xs[PSI]
         v = math.hypot(vx, vy)
         if v <= 0.3:
             return None
@@ -362,26 +356,27 @@ class DriftModel:
         H[0, AF], H[0, AL] = nf, nl
         u = self.u
         if u is not None and u.ready:
-            ax, ay, _ = ground_accel_at(vx, vy, psi, x[W], u.servo_rad, u.wheel_rad_s, self.p.vehicle, self._vk)
-            h = ax * nx + ay * ny + x[BR] * v
+            ax, ay, _ = ground_accel_at(vx, vy, psi, xs[W], u.servo_rad, u.wheel_rad_s, self.p.vehicle, self._vk)
+            h = ax * nx + ay * ny + xs[BR] * v
             H[0, W] = 0.0
         else:
-            h = (x[W] + x[BR]) * v
+            h = (xs[W] + xs[BR]) * v
             H[0, W] = v
-        h += x[AF] * nf + x[AL] * nl
+        h += xs[AF] * nf + xs[AL] * nl
         return np.array([fwd_m_s2 * nf + left_m_s2 * nl - h]), H, self._R_accel
 
     def zed(self, x: np.ndarray, pose: PoseSample, mem: SensorMemory) -> Meas | None:
         frame = mem.zed_frame
         if frame is None:
             return None
-        psi = x[PSI]
+        xs = x.tolist()
+        psi = xs[PSI]
         lr, lf = self.zed_lever
         lx, ly = body_to_ground(lr, lf, psi)
         sx, sy = body_to_ground_dpsi(lr, lf, psi)
-        qx = x[X] + lx - frame.ox_m - x[DX]
-        qy = x[Y] + ly - frame.oy_m - x[DY]
-        a = frame.a_rad + x[DA]
+        qx = xs[X] + lx - frame.ox_m - xs[DX]
+        qy = xs[Y] + ly - frame.oy_m - xs[DY]
+        a = frame.a_rad + xs[DA]
         c, s = math.cos(a), math.sin(a)
         zx = c * qx + s * qy
         zy = -s * qx + c * qy
@@ -399,15 +394,16 @@ class DriftModel:
             H[2, PSI] = 1.0
             H[2, DA] = -1.0
             R[2, 2] = self.p.zed_yaw_std_rad**2
-            y = np.array([pose.x_m - zx, pose.y_m - zy, wrap_angle(pose.yaw_rad - (psi - frame.psi0_rad - x[DA]))])
+            y = np.array([pose.x_m - zx, pose.y_m - zy, wrap_angle(pose.yaw_rad - (psi - frame.psi0_rad - xs[DA]))])
         else:
             y = np.array([pose.x_m - zx, pose.y_m - zy])
         return y, H, R
 
     def anchor(self, x: np.ndarray, fix: AnchorFix, anchor_xy: tuple[float, float], mem: SensorMemory
                ) -> Meas | None:
-        psi = x[PSI]
-        rng, brg, dx, dy, sx, sy = anchor_range_bearing(x[X], x[Y], psi, self.cam_lever, anchor_xy[0], anchor_xy[1])
+        xs = x.tolist()
+        psi = xs[PSI]
+        rng, brg, dx, dy, sx, sy = anchor_range_bearing(xs[X], xs[Y], psi, self.cam_lever, anchor_xy[0], anchor_xy[1])
         if rng < 1e-3:
             return None
         c, s = math.cos(psi), math.sin(psi)
@@ -428,36 +424,38 @@ class DriftModel:
         R = self._R_anchor
         R[0, 0] = max(fix.range_var_m2, self.p.anchor_range_std_min_m**2)
         R[1, 1] = max(fix.bearing_var_rad2, self.p.anchor_bearing_std_min_rad**2)
-        return np.array([fix.range_m - rng - x[BA], wrap_angle(fix.bearing_rad - brg)]), H, R
+        return np.array([fix.range_m - rng - xs[BA], wrap_angle(fix.bearing_rad - brg)]), H, R
 
     # -- outputs ---------------------------------------------------------------------------------------------
     def outputs(self, x: np.ndarray, P: np.ndarray, mem: SensorMemory, t_ns: int) -> Estimate:
-        vx, vy, psi = x[VX], x[VY], x[PSI]
+        xs = x.tolist()  # plain floats (numpy scalars cost ~3x per operation, same results)
+        vx, vy, psi = xs[VX], xs[VY], xs[PSI]
         v2 = vx * vx + vy * vy
         theta = math.atan2(vy, vx)
+        pe = P.item
         if v2 > 1e-6:
             jx, jy = -vy / v2, vx / v2
             # J = (jx, jy, -1) on (vx, vy, psi)
             beta_var = (
-                jx * jx * P[VX, VX]
-                + 2 * jx * jy * P[VX, VY]
-                + jy * jy * P[VY, VY]
-                - 2 * (jx * P[VX, PSI] + jy * P[VY, PSI])
-                + P[PSI, PSI]
+                jx * jx * pe(VX, VX)
+                + 2 * jx * jy * pe(VX, VY)
+                + jy * jy * pe(VY, VY)
+                - 2 * (jx * pe(VX, PSI) + jy * pe(VY, PSI))
+                + pe(PSI, PSI)
             )
         else:
             beta_var = math.pi**2
         return Estimate(
             t_ns,
-            float(x[X]),
-            float(x[Y]),
-            float(vx),
-            float(vy),
+            xs[X],
+            xs[Y],
+            vx,
+            vy,
             math.sqrt(v2),
             theta,
-            float(psi),
-            float(x[W]),
+            psi,
+            xs[W],
             wrap_angle(theta - psi),
-            float(beta_var),
-            0.5 * float(P[X, X] + P[Y, Y]),
+            beta_var,
+            0.5 * (pe(X, X) + pe(Y, Y)),
         )
