@@ -82,6 +82,15 @@ def _solve(ata: np.ndarray, atb: np.ndarray) -> np.ndarray | None:
     return np.array([x0, y0, z0])
 
 
+def _converged(p_new: np.ndarray, p: np.ndarray, tol: float) -> bool:
+    """Whether an IRLS step moved the 3 parameters less than ``tol`` relative to their size, on Python floats (the
+    same comparison as numpy's max of abs, without four array calls per iteration)."""
+    (a, b, c), (d, e, f) = p_new.tolist(), p.tolist()
+    if not math.isfinite(a + b + c + d + e + f):  # numpy's nan comparisons are False; Python's max would hide one
+        return False
+    return max(abs(a - d), abs(b - e), abs(c - f)) <= tol * (1.0 + max(abs(a), abs(b), abs(c)))
+
+
 def kasa_fit(points: np.ndarray) -> CircleFit:
     """Kasa's algebraic circle fit: ordinary least squares on b_t = A_t (x0, y0, c)."""
     a, b = _design(points)
@@ -123,9 +132,8 @@ def irls(
         p_new = _solve(G[:3, :3], G[:3, 3])
         if p_new is None:
             return None, it, 0
-        step = float(np.abs(p_new - p).max())
-        p = p_new
-        if step <= tol * (1.0 + float(np.abs(p).max())):
+        p, done = p_new, _converged(p_new, p, tol)
+        if done:
             inliers = int(np.count_nonzero(e <= delta))
             return p, it, inliers
     inliers = int(np.count_nonzero(np.abs(b - a @ p) <= delta))
@@ -154,9 +162,8 @@ def polish(
         p_new = _solve(G[:3, :3], G[:3, 3])
         if p_new is None:
             return p, it, inliers
-        step = float(np.abs(p_new - p).max())
-        p = p_new
-        if step <= tol * (1.0 + float(np.abs(p).max())):
+        p, done = p_new, _converged(p_new, p, tol)
+        if done:
             return p, it, inliers
     return p, max_iter, inliers
 

@@ -164,7 +164,9 @@ class EstimatorCore:
     def after(self, t_ns: int) -> None:
         """Health check, then the fixed-rate radius and sideslip taps on the fused timeline."""
         x = self.ekf.x
-        if not (np.isfinite(x).all() and np.isfinite(self.ekf.P).all()):
+        # One sum each instead of isfinite + all: a nan or inf anywhere makes the sum non-finite (finite entries
+        # could overflow it only beyond 1e307, a diverged filter either way).
+        if not math.isfinite(x.sum() + self.ekf.P.sum()):
             self.reset("non_finite_state")
             return
         if t_ns < self._next_tick_ns:
