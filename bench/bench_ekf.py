@@ -10,7 +10,8 @@ bookkeeping, gating, the 100 Hz radius and sideslip taps) and the resilient circ
 
 The daemon's configuration (``vehicle_model = true``: 5 tyre-model calls per prediction step) is measured apart:
 ``EstimatorCore.fuse`` and ``estimate`` on the same synthetic drift plus 50 Hz actuator feedback at the drift
-equilibrium, with the sim.toml ``[estimator]`` table. ``--baseline DIR`` runs that part also on another checkout
+equilibrium, with the sim.toml ``[estimator]`` table; ``estimate`` also with 8 accelerometer samples inside the
+horizon, as the daemon's tick passes them. ``--baseline DIR`` runs that part also on another checkout
 (``git worktree add DIR <commit>``; DIR holds ``driftd/`` and ``hal/``), alternating the two in subprocesses so that
 both are measured in the same minute, and prints the ratios::
 
@@ -36,7 +37,7 @@ from estim_synth import SynthConfig, generate
 
 from driftd.estimation.circle import RadiusEstimator, kasa_fit, resilient_fit
 from driftd.estimation.core import EstimatorCore
-from hal.samples import AnchorFix, GyroSample, HeadingSample, PoseSample
+from hal.samples import AccelSample, AnchorFix, GyroSample, HeadingSample, PoseSample
 
 structlog.configure(wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING))
 
@@ -108,7 +109,7 @@ def vehicle_model_costs(repeats: int = 3) -> dict[str, float]:
     run = generate(SynthConfig(duration_s=10.0, seed=1, speed_m_s=eq.speed_m_s))
     fb = [ActuatorFeedback(t, t, eq.omega_ff_rad_s, eq.delta_ff_rad) for t in range(0, 10_000_000_000, 20_000_000)]
     meas = sorted([*run.measurements, *fb], key=lambda m: m.t_ns)
-    best_fuse = best_est = np.inf
+    best_fuse = best_est = best_acc = np.inf
     for _ in range(repeats):
         c = EstimatorCore(params)
         start = time.process_time()
@@ -119,8 +120,15 @@ def vehicle_model_costs(repeats: int = 3) -> dict[str, float]:
         for k in range(500):
             c.estimate(c.t_ns + 80_000_000 + k)
         best_est = min(best_est, (time.process_time() - start) / 500)
+        # The daemon's tick: the accelerometer's samples still in the queue (100 Hz over the 80 ms horizon) update
+        # the prediction at their times. Specific force at the drift's centripetal level, body left.
+        fresh = [AccelSample(c.t_ns + 5_000_000 + 10_000_000 * i, 0, 0.0, eq.speed_m_s**2) for i in range(8)]
+        start = time.process_time()
+        for k in range(500):
+            c.estimate(c.t_ns + 80_000_000 + k, fresh)
+        best_acc = min(best_acc, (time.process_time() - start) / 500)
     assert c.actuator is not None and c.actuator.ready and c.initialised
-    return {"fuse_us": best_fuse * 1e6, "estimate_us": best_est * 1e6}
+    return {"fuse_us": best_fuse * 1e6, "estimate_us": best_est * 1e6, "estimate_accel_us": best_acc * 1e6}
 
 
 def compare_vehicle(baseline: str | None, rounds: int = 3) -> None:
@@ -141,11 +149,13 @@ def compare_vehicle(baseline: str | None, rounds: int = 3) -> None:
                 b[k] = min(b[k], v)
     for name, r in best.items():
         print(f"vehicle model ({name}): EstimatorCore.fuse {r['fuse_us']:.1f} us per measurement, "
-              f"estimate() 80 ms ahead {r['estimate_us']:.1f} us")
+              f"estimate() 80 ms ahead {r['estimate_us']:.1f} us, with 8 fresh accelerometer samples (the "
+              f"daemon's tick) {r['estimate_accel_us']:.1f} us")
     if baseline:
         a, b = best["baseline"], best["this tree"]
         print(f"  ratio baseline/this tree: fuse {a['fuse_us'] / b['fuse_us']:.2f}x, "
-              f"estimate {a['estimate_us'] / b['estimate_us']:.2f}x")
+              f"estimate {a['estimate_us'] / b['estimate_us']:.2f}x, "
+              f"with the accelerometer {a['estimate_accel_us'] / b['estimate_accel_us']:.2f}x")
 
 
 def main() -> None:
