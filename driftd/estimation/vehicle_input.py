@@ -24,6 +24,7 @@ import numpy as np
 
 from hal.vehicle.model import Constants, VehicleParams, accel_forward_left, accel_forward_left_jacobian, constants
 
+
 def ground_accel(
     vx: float, vy: float, psi: float, w: float, steer_rad: float, wheel_rad_s: float, vp: VehicleParams
 ) -> tuple[float, float, float]:
