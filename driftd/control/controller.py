@@ -35,6 +35,7 @@ from typing import Any
 
 from driftd.control.entry import EntryManeuver, EntryParams
 from driftd.control.feedforward import FeedForward, FeedForwardFn, constant_feedforward
+from driftd.control.lap_learning import LapLearner, LapLearningParams
 from driftd.control.modes import MOVING, CommandResult, Mode, ModeEvent
 from driftd.control.pid import Pid, PidParams
 from driftd.control.planner import CirclePlanner, Plan, PlannerParams, Reference
@@ -72,6 +73,7 @@ class ControllerParams:
     supervisor: SupervisorParams = field(default_factory=SupervisorParams)
     entry: EntryParams = field(default_factory=EntryParams)
     state_feedback: StateFeedbackParams = field(default_factory=StateFeedbackParams)
+    lap_learning: LapLearningParams = field(default_factory=LapLearningParams)
 
 
 @dataclass(frozen=True, slots=True)
@@ -132,6 +134,7 @@ class DriftController:
         self.ff = FeedForward(feedforward or constant_feedforward(p.delta_ff_rad, p.omega_ff_rad_s),
                               self.planner.target)
         self._gains_fn = gains
+        self.lap = LapLearner(p.lap_learning) if p.lap_learning.enabled else None
         self.state_feedback: StateFeedback | None = None
         if p.law == "state_feedback":
             if gains is None:
@@ -334,7 +337,12 @@ class DriftController:
         # with the model's slope at once instead of leaving it to the slow steering integral (the two integrals
         # otherwise swing against each other for tens of seconds after an entry: +/-0.02 rad of sideslip).
         decouple = sf.gains.steer_per_wheel * self.radius.integral
-        delta = self.steering.update(e_beta, dt, feedforward=delta_ff + d_steer + decouple)
+        learned = 0.0
+        if self.lap is not None:
+            c = self.planner.active
+            phase = sign * math.atan2(est.y_m - c.centre_y_m, est.x_m - c.centre_x_m)
+            learned = self.lap.step(phase, abs(est.yaw_rate_rad_s), e_beta, dt)
+        delta = self.steering.update(e_beta, dt, feedforward=delta_ff + d_steer + decouple + learned)
         ready = est.radius_ready and math.isfinite(est.radius_m)
         if ready:
             e_r = est.radius_m - plan.r_ref_m
