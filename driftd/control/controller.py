@@ -135,6 +135,7 @@ class DriftController:
                               self.planner.target)
         self._gains_fn = gains
         self.lap = LapLearner(p.lap_learning) if p.lap_learning.enabled else None
+        self._lap_circle: Reference | None = None
         self.state_feedback: StateFeedback | None = None
         if p.law == "state_feedback":
             if gains is None:
@@ -337,11 +338,7 @@ class DriftController:
         # with the model's slope at once instead of leaving it to the slow steering integral (the two integrals
         # otherwise swing against each other for tens of seconds after an entry: +/-0.02 rad of sideslip).
         decouple = sf.gains.steer_per_wheel * self.radius.integral
-        learned = 0.0
-        if self.lap is not None:
-            c = self.planner.active
-            phase = sign * math.atan2(est.y_m - c.centre_y_m, est.x_m - c.centre_x_m)
-            learned = self.lap.step(phase, abs(est.yaw_rate_rad_s), e_beta, dt)
+        learned = self._lap_correction(est, sign, e_beta, dt)
         delta = self.steering.update(e_beta, dt, feedforward=delta_ff + d_steer + decouple + learned)
         ready = est.radius_ready and math.isfinite(est.radius_m)
         if ready:
@@ -355,6 +352,21 @@ class DriftController:
         diag.update(steer_p=t.p, steer_i=t.i, steer_d=t.d, radius_i=self.radius.integral, radius_loop_active=ready,
                     delta_ff_rad=delta_ff, omega_ff_rad_s=omega_ff)
         return sign * delta, omega
+
+    def _lap_correction(self, est: Estimate, sign: int, e_beta: float, dt: float) -> float:
+        """The repetitive correction (driftd/control/lap_learning.py); 0 without it. What it learned belongs to
+        one target circle: a new reference starts it again. While the active circle still moves towards the
+        target (after an entry: ~0.03 m/s) it learns about the active centre; the patches shift slowly under
+        that phase and the learning follows them."""
+        lap = self.lap
+        if lap is None:
+            return 0.0
+        if self.planner.target != self._lap_circle:
+            lap.reset()
+            self._lap_circle = self.planner.target
+        circle = self.planner.active
+        phase = sign * math.atan2(est.y_m - circle.centre_y_m, est.x_m - circle.centre_x_m)
+        return lap.step(phase, est.yaw_rate_rad_s, e_beta, dt)
 
     def _entry(self, est: Estimate, plan: Plan, e_beta: float, dt: float, now_ns: int,
                diag: dict[str, Any]) -> tuple[float, float]:
@@ -425,6 +437,7 @@ class DriftController:
         if self.state_feedback is not None:
             self.state_feedback.reset(plan.sign * steer, wheel, _velocity(est, plan.sign))
         self._start_planner_from_fit(est)
+        self._lap_circle = None
         self._mode_seen = Mode.DRIFT
 
     def _start_planner_from_fit(self, est: Estimate) -> None:

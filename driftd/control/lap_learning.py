@@ -1,9 +1,24 @@
-"""Repetitive (lap-indexed) learning of the steering: the floor's grip patches are fixed and the car passes them at
-the same phase of every lap, so the sideslip error they cause repeats lap after lap; a correction learned per phase
-bin of the circle cancels it ahead of time, which no feedback with the servo's and the estimate's lags can."""
+"""Repetitive control of the sideslip: a steering correction learned per harmonic of the lap.
+
+A floor's grip patches are fixed to the floor and the car passes them at the same phase of every lap, so the
+sideslip error they cause repeats lap after lap (traced on bench/robust.py's patch cars: the error's lap-to-lap
+correlation is 0.92-0.98, 90 % of its variance at the lap's harmonics 2-4, i.e. 0.5-1 Hz). Feedback cannot
+cancel it: the drift's own mode is at the lap rate and the servo and the estimate lag. A correction that knows the
+phase acts ahead of the patch.
+
+The correction is ``u(phi) = sum_n Re(c_n exp(i n phi))`` over harmonics ``n = 1..N`` of the lap phase ``phi``
+(the angle of the car about the circle's centre, increasing along the direction of travel). Each tick the
+sideslip error's harmonics are demodulated, ``e_n = 2 <e exp(-i n phi)>`` over the lap, and every ``c_n`` moves
+by ``-gain_per_lap * e_n / G_n`` per lap, where ``G_n`` (``response_gain``, ``response_phase_deg``) is the closed
+loop's response of the sideslip error to a steering correction at that harmonic: the error's change per unit of
+``c_n``. The table is measured on the nominal car (the model) on a patched floor by injecting a known correction
+(docs/control.md, "Repetitive control"); the update converges while the true car's response is within 90 deg of
+the table's, which the random cars are (measured: +/-25 deg). The mean (n = 0) is the steering integral's.
+"""
 
 from __future__ import annotations
 
+import cmath
 import math
 from dataclasses import dataclass
 
@@ -12,39 +27,72 @@ from hal.params import param
 
 @dataclass(frozen=True, slots=True)
 class LapLearningParams:
-    enabled: bool = param(False, doc="learn a steering correction per phase of the circle (grip patches)")
-    bins: int = param(72, ge=8, le=1000, doc="phase bins per lap")
-    gain: float = param(0.02, ge=0.0, le=1.0, doc="steering rad per rad of sideslip error, per tick in a bin")
-    lead_s: float = param(0.3, ge=0.0, le=5.0, doc="a correction acts this much later than it is applied")
-    leak_per_s: float = param(0.02, ge=0.0, le=10.0, doc="forgetting, per second")
-    limit_rad: float = param(0.08, gt=0.0, le=0.5, doc="bound of each bin's correction")
-    smooth: float = param(0.25, ge=0.0, le=0.5, doc="share each update gives to the neighbouring bins")
+    """The harmonics learned, the learning rate, the closed loop's response per harmonic and the bounds."""
+
+    enabled: bool = param(False, doc="learn a steering correction per harmonic of the lap (grip patches; "
+                                      "docs/control.md 'Repetitive control')")
+    gain_per_lap: float = param(0.5, ge=0.0, le=1.0, doc="share of each harmonic's error taken out per lap "
+                                                          "(1: all of it at once if the response table were exact)")
+    response_gain: tuple[float, ...] = param((0.35, 0.15, 0.26, 0.15),
+                                             doc="|G_n|: rad of sideslip error per rad of steering correction at "
+                                                 "harmonic n = 1, 2, ... of the lap (its length is the number of "
+                                                 "harmonics learned)")
+    response_phase_deg: tuple[float, ...] = param((135.0, 147.0, 107.0, 86.0),
+                                                  doc="arg G_n, degrees, one per harmonic in response_gain")
+    limit_rad: float = param(0.2, gt=0.0, le=0.5, doc="bound of the correction (and of each harmonic's amplitude)")
+    leak_per_s: float = param(0.002, ge=0.0, le=10.0, doc="forgetting, per second (a patch that moves or wears)")
+    deadzone_rad: float = param(0.004, ge=0.0, le=0.1, doc="a harmonic is learned only by what its lap-averaged "
+                                                            "error exceeds this (a car without patches has no "
+                                                            "repeating error to learn: its settling and noise "
+                                                            "stay out)")
+    settle_s: float = param(3.0, ge=0.0, le=600.0, doc="learning starts this long after the circle settled (the "
+                                                       "drift's first transient does not repeat)")
+
+    def problems(self) -> list[str]:
+        """Checks the field bounds cannot express (reported under ``controller.lap_learning.``)."""
+        out = []
+        if len(self.response_gain) != len(self.response_phase_deg):
+            out.append(f"response_gain has {len(self.response_gain)} harmonics and response_phase_deg "
+                       f"{len(self.response_phase_deg)}: give one phase per gain")
+        if not self.response_gain or any(not (0.0 < g <= 100.0) for g in self.response_gain):
+            out.append(f"response_gain {self.response_gain}: each must be in (0, 100] rad/rad, at least one")
+        return out
 
 
 class LapLearner:
+    """The learned harmonics. ``reset`` for a new circle; ``step`` every drift tick."""
+
     def __init__(self, p: LapLearningParams) -> None:
         self.p = p
-        self.u = [0.0] * p.bins
+        # -gain / G_n per harmonic: what each demodulated lap's error moves c_n by
+        self._k = [-p.gain_per_lap / cmath.rect(g, math.radians(ph))
+                   for g, ph in zip(p.response_gain, p.response_phase_deg)]
+        self.reset()
 
     def reset(self) -> None:
-        self.u = [0.0] * self.p.bins
+        self.c = [0j] * len(self._k)
+        self.e = [0j] * len(self._k)  # each harmonic's error, averaged over the last lap
+        self._wait_s = self.p.settle_s
 
-    def _bin(self, phase_rad: float) -> int:
-        n = self.p.bins
-        return int(((phase_rad % (2 * math.pi)) / (2 * math.pi)) * n) % n
+    def correction(self, phase_rad: float) -> float:
+        """The steering correction at ``phase_rad`` (rad, anticlockwise frame)."""
+        return sum((c * cmath.exp(1j * n * phase_rad)).real for n, c in enumerate(self.c, start=1))
 
     def step(self, phase_rad: float, rate_rad_s: float, e_beta_rad: float, dt_s: float) -> float:
-        """The correction for now; learns from ``e_beta_rad`` into the bin that acts now (applied lead_s ago)."""
+        """Learn from the sideslip error ``e_beta_rad`` at ``phase_rad`` (the lap advancing at ``rate_rad_s``)
+        over ``dt_s``; the correction for now."""
         p = self.p
-        n = p.bins
-        u = self.u
-        now = self._bin(phase_rad)
-        past = self._bin(phase_rad - rate_rad_s * p.lead_s)
-        g = p.gain * e_beta_rad
-        for j, w in ((past, 1.0 - 2 * p.smooth), ((past - 1) % n, p.smooth), ((past + 1) % n, p.smooth)):
-            u[j] = min(max(u[j] + w * g, -p.limit_rad), p.limit_rad)
-        leak = 1.0 - p.leak_per_s * dt_s
-        mean = sum(u) / n
-        for j in range(n):
-            u[j] = (u[j] - mean) * leak
-        return u[now]
+        if self._wait_s > 0.0:
+            self._wait_s -= dt_s
+            return self.correction(phase_rad)
+        lap_share = abs(rate_rad_s) * dt_s / (2.0 * math.pi)
+        blend = min(lap_share, 1.0)
+        leak = max(0.0, 1.0 - p.leak_per_s * dt_s)
+        for i, k in enumerate(self._k):
+            e = self.e[i] = self.e[i] + (2.0 * e_beta_rad * cmath.exp(-1j * (i + 1) * phase_rad) - self.e[i]) * blend
+            size = abs(e)
+            excess = (size - p.deadzone_rad) / size if size > p.deadzone_rad else 0.0
+            c = (self.c[i] + k * e * excess * lap_share) * leak
+            self.c[i] = c if abs(c) <= p.limit_rad else c * (p.limit_rad / abs(c))
+        u = self.correction(phase_rad)
+        return min(max(u, -p.limit_rad), p.limit_rad)

@@ -1,9 +1,13 @@
-"""The lap-indexed steering correction (driftd/control/lap_learning.py): it learns a disturbance that repeats at
-the same phase of every lap, keeps a zero mean (the steady offset is the PID integral's) and stays bounded."""
+"""The repetitive steering correction (driftd/control/lap_learning.py): it learns away a sideslip error that repeats
+every lap through a plant whose response is the table's (or within 60 deg of it), leaves an error below its dead
+zone alone, stays bounded, and the controller starts it again on every new circle."""
 
 from __future__ import annotations
 
+import cmath
 import math
+
+import pytest
 
 from driftd.control.lap_learning import LapLearner, LapLearningParams
 
@@ -11,43 +15,84 @@ RATE = 1.38  # rad/s: the drift's lap rate at r 1 m
 DT = 0.01
 
 
-def _laps(learner: LapLearner, laps: int, disturbance, gain_rad_per_rad: float = -1.0) -> list[float]:
-    """A plant whose sideslip error is ``disturbance(phase)`` plus the correction applied ``lead_s`` earlier times
-    ``gain``; the median |error| of each lap."""
-    lead = learner.p.lead_s
-    applied: list[tuple[float, float]] = []  # (t, correction)
+def _laps(learner: LapLearner, laps: int, disturbance, skew_deg: float = 0.0) -> list[float]:
+    """A quasi-static plant: the sideslip error is ``disturbance(phase)`` plus each learned harmonic through the
+    table's response turned by ``skew_deg`` (a car that is not the model). The median |error| of each lap."""
+    p = learner.p
+    g = [cmath.rect(m, math.radians(ph + skew_deg)) for m, ph in zip(p.response_gain, p.response_phase_deg)]
     out, t = [], 0.0
     for _ in range(laps):
         errs = []
         for _ in range(round(2 * math.pi / RATE / DT)):
             phase = RATE * t
-            past = [u for ts, u in applied if ts <= t - lead]
-            e = disturbance(phase) + gain_rad_per_rad * (past[-1] if past else 0.0)
-            applied.append((t, learner.step(phase, RATE, e, DT)))
-            applied = applied[-200:]
+            e = disturbance(phase) + sum((gn * c * cmath.exp(1j * n * phase)).real
+                                         for n, (gn, c) in enumerate(zip(g, learner.c), start=1))
+            learner.step(phase, RATE, e, DT)
             errs.append(abs(e))
             t += DT
         out.append(sorted(errs)[len(errs) // 2])
     return out
 
 
-def test_a_disturbance_that_repeats_every_lap_is_learned_away() -> None:
-    learner = LapLearner(LapLearningParams(enabled=True, gain=0.5, lead_s=0.3))
-    per_lap = _laps(learner, 12, lambda ph: 0.03 * math.sin(3 * ph))
-    print("median |error| per lap:", [round(v, 4) for v in per_lap])
-    assert per_lap[0] > 0.015
-    assert per_lap[-1] < 0.3 * per_lap[0]
+def _patches(phase: float) -> float:
+    return 0.02 * math.sin(2 * phase + 0.3) + 0.015 * math.sin(4 * phase - 1.0)
 
 
-def test_the_learned_correction_has_no_mean_and_stays_bounded() -> None:
-    p = LapLearningParams(enabled=True, gain=0.5, limit_rad=0.02)
+@pytest.mark.parametrize("skew_deg", [0.0, -60.0, 60.0])
+def test_an_error_that_repeats_every_lap_is_learned_away(skew_deg: float) -> None:
+    learner = LapLearner(LapLearningParams(enabled=True, settle_s=0.0))
+    per_lap = _laps(learner, 10, _patches, skew_deg)
+    print(f"skew {skew_deg:+.0f} deg, median |error| per lap:", [round(v, 4) for v in per_lap])
+    assert per_lap[0] > 0.01
+    assert per_lap[-1] < 0.5 * per_lap[0]
+    if skew_deg == 0.0:
+        assert per_lap[-1] < 0.004  # each harmonic learned down to the dead zone
+
+
+def test_an_error_below_the_dead_zone_is_left_to_the_feedback() -> None:
+    learner = LapLearner(LapLearningParams(enabled=True, settle_s=0.0, deadzone_rad=0.004))
+    _laps(learner, 6, lambda ph: 0.003 * math.sin(2 * ph))
+    assert all(c == 0j for c in learner.c)
+
+
+def test_nothing_is_learned_while_the_drift_settles() -> None:
+    learner = LapLearner(LapLearningParams(enabled=True, settle_s=3.0))
+    for i in range(290):
+        assert learner.step(RATE * i * DT, RATE, 0.05, DT) == 0.0
+    assert all(c == 0j for c in learner.c)
+
+
+def test_the_correction_stays_bounded() -> None:
+    p = LapLearningParams(enabled=True, settle_s=0.0, limit_rad=0.02)
     learner = LapLearner(p)
-    _laps(learner, 6, lambda ph: 0.05 + 0.2 * math.sin(ph))  # a steady offset and a disturbance beyond the limit
-    assert abs(sum(learner.u) / len(learner.u)) < 1e-9
-    assert max(abs(u) for u in learner.u) <= p.limit_rad
+    _laps(learner, 6, lambda ph: 0.3 * math.sin(2 * ph))  # beyond what the bound can cancel
+    assert max(abs(c) for c in learner.c) <= p.limit_rad + 1e-12
+    assert max(abs(learner.correction(k * 0.01)) for k in range(629)) <= 4 * p.limit_rad
 
 
-def test_it_is_off_unless_enabled() -> None:
+def test_a_response_table_of_two_lengths_is_refused() -> None:
+    problems = LapLearningParams(response_gain=(0.3, 0.2), response_phase_deg=(90.0,)).problems()
+    assert problems and "one phase per gain" in problems[0]
+
+
+def test_it_is_off_unless_enabled_and_starts_again_on_a_new_circle() -> None:
+    from dataclasses import replace
+
     from driftd.control.controller import ControllerParams, DriftController
 
     assert DriftController(ControllerParams()).lap is None
+    ctl = DriftController(ControllerParams(lap_learning=LapLearningParams(enabled=True)))
+    ctl._lap_correction(_estimate(), 1, 0.0, DT)
+    ctl.lap.c = [0.01 + 0j] * len(ctl.lap.c)
+    ctl._lap_correction(_estimate(), 1, 0.0, DT)
+    assert ctl.lap.c[0] != 0j  # the same circle: what it learned stays
+    ctl.planner.set_reference(replace(ctl.planner.active, radius_m=1.2))
+    assert ctl._lap_correction(_estimate(), 1, 0.0, DT) == 0.0
+    assert all(c == 0j for c in ctl.lap.c)
+
+
+def _estimate():
+    from driftd.estimation.estimate import Estimate
+
+    return Estimate(t_ns=0, x_m=1.0, y_m=0.0, vx_m_s=0.0, vy_m_s=1.4, speed_m_s=1.4, theta_rad=math.pi / 2,
+                    psi_rad=0.0, yaw_rate_rad_s=1.4, beta_rad=-1.4, beta_var_rad2=1e-4, pos_var_m2=1e-4)
