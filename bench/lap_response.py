@@ -21,8 +21,8 @@ from typing import Any
 
 sys.path.insert(0, str(pathlib.Path(__file__).resolve().parent))
 
-from eval_control import _merge, run_daemon  # noqa: E402
-from robust import Car, draw_car  # noqa: E402
+from eval_control import _merge, run_daemon
+from robust import Car, draw_car
 
 T0_S = 15.0
 

@@ -66,7 +66,7 @@ class LapLearner:
         self.p = p
         # -gain / G_n per harmonic: what each demodulated lap's error moves c_n by
         self._k = [-p.gain_per_lap / cmath.rect(g, math.radians(ph))
-                   for g, ph in zip(p.response_gain, p.response_phase_deg)]
+                   for g, ph in zip(p.response_gain, p.response_phase_deg, strict=True)]
         self.reset()
 
     def reset(self) -> None:

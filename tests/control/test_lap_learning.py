@@ -19,14 +19,15 @@ def _laps(learner: LapLearner, laps: int, disturbance, skew_deg: float = 0.0) ->
     """A quasi-static plant: the sideslip error is ``disturbance(phase)`` plus each learned harmonic through the
     table's response turned by ``skew_deg`` (a car that is not the model). The median |error| of each lap."""
     p = learner.p
-    g = [cmath.rect(m, math.radians(ph + skew_deg)) for m, ph in zip(p.response_gain, p.response_phase_deg)]
+    table = zip(p.response_gain, p.response_phase_deg, strict=True)
+    g = [cmath.rect(m, math.radians(ph + skew_deg)) for m, ph in table]
     out, t = [], 0.0
     for _ in range(laps):
         errs = []
         for _ in range(round(2 * math.pi / RATE / DT)):
             phase = RATE * t
             e = disturbance(phase) + sum((gn * c * cmath.exp(1j * n * phase)).real
-                                         for n, (gn, c) in enumerate(zip(g, learner.c), start=1))
+                                         for n, (gn, c) in enumerate(zip(g, learner.c, strict=True), start=1))
             learner.step(phase, RATE, e, DT)
             errs.append(abs(e))
             t += DT
