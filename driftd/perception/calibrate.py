@@ -14,6 +14,9 @@ barrel's depth blob, :func:`depth_blob_centre`); records with them fit the colou
 Fit (linear least squares, the paper's forms): ``range = k1' / w + k1_offset``, ``bearing = k2 (u - c_x)``,
 ``u_d = a_u u + b_u``, ``v_d = a_v v + b_v``. Output: a ``[detector]`` TOML snippet (with ``range_model =
 "paper"``) and the residuals as comments.
+
+``--frames DIR`` makes these records from captured images and a tape measure, and suggests the HSV thresholds too
+(:mod:`driftd.perception.calibrate_frames`).
 """
 
 from __future__ import annotations
@@ -24,6 +27,7 @@ import math
 import sys
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import cv2
@@ -183,28 +187,67 @@ def read_records(lines: Iterable[str], source: str = "<input>") -> list[dict[str
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``driftd calibrate FILE [--cx-px C] [--no-offset]``: TOML on stdout; exit 2 with a message on bad input."""
+    """``driftd calibrate FILE | --frames DIR [--config F] [--cx-px C] [--no-offset]``: TOML on stdout; exit 2 with
+    a message on bad input (``--frames``: see :mod:`driftd.perception.calibrate_frames`)."""
     from driftd.cli import plain
 
     ap = argparse.ArgumentParser(prog="driftd calibrate", description=plain(__doc__.split("\n\n")[0]))
-    ap.add_argument("file", help="JSON lines of records ('-' for stdin)")
-    ap.add_argument("--cx-px", type=float, default=320.0, help="colour principal point column (default 320)")
+    src = ap.add_mutually_exclusive_group(required=True)
+    src.add_argument("file", nargs="?", help="JSON lines of records ('-' for stdin)")
+    src.add_argument("--frames", type=Path, metavar="DIR",
+                     help="captured colour images (+ depth PNGs) and measurements.csv (file,range_m,bearing_rad): "
+                          "detect, write DIR/detections.jsonl, fit, and suggest the HSV thresholds")
+    ap.add_argument("--config", type=Path, help="--frames: the config whose [detector] runs (default: sim.toml)")
+    ap.add_argument("--cx-px", type=float, default=None,
+                    help="colour principal point column (default 320; --frames: the config's colour camera)")
     ap.add_argument("--no-offset", action="store_true", help="fit range = k1'/w only (the paper's exact form)")
     args = ap.parse_args(argv)
     try:
-        if args.file == "-":
-            records = read_records(sys.stdin, "<stdin>")
-        else:
-            try:
-                with open(args.file, encoding="utf-8") as fh:
-                    records = read_records(fh, args.file)
-            except OSError as exc:
-                raise ValueError(f"{args.file}: cannot read: {exc.strerror or exc}") from exc
-        cal = fit_calibration(records, cx_px=args.cx_px, fit_offset=not args.no_offset)
+        if args.frames is not None:
+            return _main_frames(args)
+        if args.config is not None:
+            raise ValueError("--config applies to --frames only (FILE holds detections already)")
+        cal = fit_calibration(_read_file(args.file), cx_px=320.0 if args.cx_px is None else args.cx_px,
+                              fit_offset=not args.no_offset)
     except ValueError as exc:
         print(f"driftd calibrate: error: {exc}", file=sys.stderr)
         return 2
     sys.stdout.write(cal.to_toml())
+    return 0
+
+
+def _read_file(name: str) -> list[dict[str, Any]]:
+    if name == "-":
+        return read_records(sys.stdin, "<stdin>")
+    try:
+        with open(name, encoding="utf-8") as fh:
+            return read_records(fh, name)
+    except OSError as exc:
+        raise ValueError(f"{name}: cannot read: {exc.strerror or exc}") from exc
+
+
+def _main_frames(args: argparse.Namespace) -> int:
+    """``--frames DIR``: the snippet on stdout, the skipped frames on stderr; ValueError for bad input."""
+    from driftd.config import ConfigError, load
+    from driftd.perception.anchor import AnchorDetector
+    from driftd.perception.calibrate_frames import RECORDS, calibrate_frames, write_records
+
+    try:
+        detector = AnchorDetector(load(args.config).component("detector"))
+    except ConfigError as exc:
+        raise ValueError("; ".join(exc.problems)) from exc
+    result = calibrate_frames(args.frames, detector, cx_px=args.cx_px, fit_offset=not args.no_offset)
+    records_path = args.frames / RECORDS
+    write_records(result.records, records_path)
+    for what, names in (("no detection", result.no_detection), ("more than one detection",
+                                                                 result.several_detections)):
+        if names:
+            print(f"driftd calibrate: {len(names)} frame(s) with {what}, skipped: {', '.join(names)}",
+                  file=sys.stderr)
+    cx_px = detector.params.rig.color.cx_px if args.cx_px is None else args.cx_px
+    print(f"driftd calibrate: {len(result.records)} records in {records_path} (the same fit: driftd calibrate "
+          f"{records_path} --cx-px {cx_px:g}{' --no-offset' if args.no_offset else ''})", file=sys.stderr)
+    sys.stdout.write(result.to_toml())
     return 0
 
 
