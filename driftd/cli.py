@@ -38,7 +38,7 @@ if TYPE_CHECKING:
 # Sub-commands that live with their component, imported only when used: "name": ("module:function", help).
 TOOLS: dict[str, tuple[str, str]] = {
     "vesc-emulator": ("drivers.vesc.emulator:main", "an emulated VESC on a pty or CAN bus (bench and tests)"),
-    "calibrate": ("driftd.perception.calibrate:main", "fit k1', k2 and the depth correspondence from detections"),
+    "calibrate": ("driftd.perception.calibrate:main", "fit the detector's constants from detections or frames (+ HSV)"),
     "config-doc": ("driftd.configdoc:main", "print the configuration reference (every key, default, bounds)"),
     "cmd": ("driftd.bus.cmdclient:main", "send a command (arm, start, estop, set_reference ...) to a car"),
     "router": ("driftd.bus.router:main", "a Zenoh router where cars and dashboards meet (default tcp/127.0.0.1:7448)"),

@@ -1,4 +1,4 @@
-"""``driftd calibrate FILE``: fit the anchor detector's paper-model constants from recorded detections.
+"""``driftd calibrate FILE | --frames DIR``: fit the anchor detector's paper-model constants from recorded detections.
 
 Input: JSON lines, one record per detection of the barrel at a known position (motion capture, a tape measure, or
 the simulator's truth)::

@@ -13,7 +13,10 @@ record of :mod:`driftd.perception.calibrate` (written to ``detections.jsonl``, f
 :func:`~driftd.perception.calibrate.fit_calibration`); frames with none or several are named and skipped (the tape
 measure cannot say which box is the barrel). The barrel's own pixels (the detector's mask inside each box) give the
 suggested HSV thresholds: their hue between the 1st and 99th percentiles, saturation and value above the 1st, each
-widened by a margin, so the thresholds fit the barrel under this light, not a colour chosen by eye.
+widened by a margin, so the thresholds fit the barrel under this light, not a colour chosen by eye; their median
+is the anchors' ``color_bgr`` (which check-config requires inside the thresholds). The pixels are those the
+configured thresholds admit: they re-centre and tighten them; a barrel they miss entirely is not detected at all
+(widen them first).
 """
 
 from __future__ import annotations
@@ -76,12 +79,16 @@ class FramesResult:
     records: list[dict[str, float]]
     calibration: Calibration
     hsv: HsvSuggestion
+    median_bgr: tuple[int, int, int]
     no_detection: list[str]
     several_detections: list[str]
 
     def to_toml(self) -> str:
-        """One ``[detector]`` snippet: the fitted constants, then the suggested thresholds."""
-        return self.calibration.to_toml() + self.hsv.to_toml()
+        """One ``[detector]`` snippet: the fitted constants, then the suggested thresholds and, as a comment (it is
+        set per anchor), the barrel's median colour for ``[[anchors]] color_bgr``."""
+        b, g, r = self.median_bgr
+        return (self.calibration.to_toml() + self.hsv.to_toml()
+                + f"# the barrel's median colour, for each [[anchors]]: color_bgr = [{b}, {g}, {r}]\n")
 
 
 def read_measurements(frames_dir: Path) -> list[Measurement]:
@@ -139,13 +146,18 @@ def load_frame(m: Measurement, detector: AnchorDetector) -> RgbdFrame:
     return RgbdFrame(t_ns=0, t_recv_ns=0, frame_number=0, color_bgr=color, depth_z16=depth)
 
 
-def barrel_hsv_pixels(color_bgr: np.ndarray, det: Detection, detector: AnchorDetector) -> np.ndarray:
-    """The HSV pixels (N x 3) of the barrel's blob: the detector's mask inside the detection's box."""
+def barrel_pixels_bgr(color_bgr: np.ndarray, det: Detection, detector: AnchorDetector) -> np.ndarray:
+    """The BGR pixels (N x 3) of the barrel's blob: the detector's mask inside the detection's box."""
     u0 = max(round(det.box_u_px - 0.5 * det.box_w_px + 0.5), 0)
     v0 = max(round(det.box_v_px - 0.5 * (det.box_h_px - 1)), 0)
     box = color_bgr[v0:v0 + round(det.box_h_px), u0:u0 + round(det.box_w_px)]
     mask = detector._mask(box)  # the detector's own threshold and opening: exactly the pixels it boxed
-    return cv2.cvtColor(box, cv2.COLOR_BGR2HSV)[mask > 0]
+    return box[mask > 0]
+
+
+def to_hsv(pixels_bgr: np.ndarray) -> np.ndarray:
+    """N x 3 BGR pixels as N x 3 OpenCV HSV."""
+    return cv2.cvtColor(pixels_bgr.reshape(-1, 1, 3), cv2.COLOR_BGR2HSV).reshape(-1, 3)
 
 
 def suggest_hsv(pixels_hsv: np.ndarray) -> HsvSuggestion:
@@ -176,7 +188,7 @@ def calibrate_frames(frames_dir: Path, detector: AnchorDetector, cx_px: float | 
             continue
         uv = depth_blob_centre(frame.depth_z16, m.range_m - near_m, m.range_m + far_m, frame.depth_scale_m)
         records.append(record_from_detection(dets[0], m.range_m, m.bearing_rad, uv))
-        pixels.append(barrel_hsv_pixels(frame.color_bgr, dets[0], detector))
+        pixels.append(barrel_pixels_bgr(frame.color_bgr, dets[0], detector))
     if not records:
         raise ValueError(f"{frames_dir}: no frame has exactly one detection ({len(none)} none, {len(several)} "
                          "several): check the barrel is in view and its colour inside hue_lo..hue_hi, sat_min, "
@@ -184,7 +196,9 @@ def calibrate_frames(frames_dir: Path, detector: AnchorDetector, cx_px: float | 
     if cx_px is None:
         cx_px = detector.params.rig.color.cx_px
     cal = fit_calibration(records, cx_px=cx_px, fit_offset=fit_offset)
-    return FramesResult(records, cal, suggest_hsv(np.concatenate(pixels)), none, several)
+    bgr = np.concatenate(pixels)
+    median = tuple(int(c) for c in np.median(bgr, axis=0).round())
+    return FramesResult(records, cal, suggest_hsv(to_hsv(bgr)), (median[0], median[1], median[2]), none, several)
 
 
 def write_records(records: Sequence[dict[str, float]], path: Path) -> None:

@@ -5,6 +5,7 @@ and HSV thresholds that admit the barrel and that check-config accepts."""
 from __future__ import annotations
 
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -89,6 +90,11 @@ def test_the_suggested_hsv_admits_the_anchor_and_check_config_accepts_it(tmp_pat
     assert anchor_hsv[1] >= hsv["sat_min"] and anchor_hsv[2] >= hsv["val_min"]
     # Fitted to the barrel under this light: no wider than the defaults chosen by eye.
     assert hsv["hue_hi"] - hsv["hue_lo"] < 130 - 95 and hsv["sat_min"] >= 100
+    # The barrel's median colour (printed for [[anchors]] color_bgr) is inside them too.
+    median = re.search(r"color_bgr = \[(\d+), (\d+), (\d+)\]", snippet)
+    assert median is not None
+    median_hsv = cv2.cvtColor(np.uint8([[[int(c) for c in median.groups()]]]), cv2.COLOR_BGR2HSV)[0, 0]
+    assert hsv["hue_lo"] <= median_hsv[0] <= hsv["hue_hi"] and median_hsv[1] >= hsv["sat_min"]
     car = tmp_path / "car.toml"
     car.write_text(f'extends = "{default_config_path()}"\n{snippet}')
     assert cli.main(["check-config", str(car)]) == 0
