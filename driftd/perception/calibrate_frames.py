@@ -95,12 +95,13 @@ def read_measurements(frames_dir: Path) -> list[Measurement]:
     """The rows of ``DIR/measurements.csv``; ValueError names the file, line and what is wrong."""
     path = frames_dir / MEASUREMENTS
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_text(encoding="utf-8-sig")  # a spreadsheet's export may start with a byte-order mark
     except OSError as exc:
         raise ValueError(f"{path}: cannot read: {exc.strerror or exc} (one row per image: "
                          f"{','.join(COLUMNS)})") from exc
     reader = csv.DictReader(text.splitlines())
-    missing = [c for c in COLUMNS if c not in (reader.fieldnames or ())]
+    reader.fieldnames = [name.strip() for name in reader.fieldnames or ()]
+    missing = [c for c in COLUMNS if c not in reader.fieldnames]
     if missing:
         raise ValueError(f"{path}: the header must name {','.join(COLUMNS)} (missing {', '.join(missing)})")
     out = []

@@ -49,7 +49,8 @@ def _capture(root: Path) -> list[tuple[np.ndarray, np.ndarray, float, float]]:
         assert cv2.imwrite(str(root / f"color_{n:04d}.png"), color)
         assert cv2.imwrite(str(root / f"depth_{n:04d}.png"), depth)
         rows.append(f"color_{n:04d}.png,{r},{b}")
-    (root / "measurements.csv").write_text("\n".join(rows) + "\n")
+    # As a spreadsheet exports it: a byte-order mark, spaces after the commas.
+    (root / "measurements.csv").write_text("\ufeff" + "\n".join(rows).replace(",", ", ") + "\n", encoding="utf-8")
     return [(c, d, r, b) for (c, d), r, b in shots]
 
 
