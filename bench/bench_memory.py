@@ -71,7 +71,7 @@ class SimMeter:
 
         for cls, names in ((SimWorld, ("state_at", "now", "apply_command", "truth_at")),
                            (SampleScheduler, ("_sample",)),
-                           (MockActuator, ("_apply", "_feedback")), (MockImuSource, ("_gyro", "_heading")),
+                           (MockActuator, ("apply", "_feedback")), (MockImuSource, ("_gyro", "_heading")),
                            (MockPoseSource, ("_produce",)), (MockRgbdSource, ("_produce",))):
             for name in names:
                 self.wrap(cls, name)

@@ -1,7 +1,8 @@
 """Real-time setup of the daemon's process (real time only, once the devices are open).
 
 ``loop.mlockall``, ``loop.cpu`` and ``loop.realtime_priority`` for the event loop's thread, the policy of the
-daemon's helper threads (the simulator's, frame detection's), and the garbage collector's (:class:`GcPolicy`).
+daemon's helpers (frame detection's thread, the simulator's process), and the garbage collector's
+(:class:`GcPolicy`).
 
 Affinity and SCHED_FIFO are per thread on Linux: they are set on the event loop's thread *after* the devices and
 Zenoh started theirs, so those keep the default policy and every core. The helper threads run Python, so they share
@@ -24,7 +25,7 @@ from collections.abc import Sequence
 from typing import Any
 
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h>
-SIM_BELOW = 1     # the simulator's thread: its deliveries stamp the samples' arrival, it goes first
+SIM_BELOW = 1     # the simulator's process: its deliveries stamp the samples' arrival, it goes first
 DETECT_BELOW = 2  # frame detection: a frame waits its turn (the fusion horizon covers its latency)
 
 
@@ -121,15 +122,21 @@ def due_generation(counts: Sequence[int], thresholds: Sequence[int]) -> int | No
 def helper_thread_setup(loop_cpu: int, priority: int) -> None:
     """A helper thread of a real-time daemon (run in the thread): pinned to ``loop_cpu`` (< 0: left), SCHED_FIFO at
     ``priority`` (0: the default policy, also undoing a SCHED_FIFO inherited from the loop's thread)."""
+    helper_process_setup(loop_cpu, priority, 0)
+
+
+def helper_process_setup(loop_cpu: int, priority: int, pid: int) -> None:
+    """:func:`helper_thread_setup` for the task ``pid`` (0: the calling thread; the simulator's process: its main
+    thread, which its later threads inherit it from)."""
     try:
         if loop_cpu >= 0:
-            os.sched_setaffinity(0, {loop_cpu})
+            os.sched_setaffinity(pid, {loop_cpu})
         if priority > 0:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        elif os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+        elif os.sched_getscheduler(pid) in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError):  # not permitted or not Linux: the helper runs as it was started
         pass
 
 
-__all__ = ["GcPolicy", "due_generation", "helper_priority", "helper_thread_setup", "setup"]
+__all__ = ["GcPolicy", "due_generation", "helper_priority", "helper_process_setup", "helper_thread_setup", "setup"]

@@ -3,8 +3,8 @@
 Shape::
 
     recorder, telemetry + cmd queryable, devices (AsyncExitStack, devices opened in order pose, rgbd, imu,
-    actuator; everything closed in reverse; in real time with SCHED_FIFO the simulated ones on the simulator's own
-    thread, hal/sim/thread.py), then the real-time setup (driftd/realtime.py, real time only: the loop's policy,
+    actuator; everything closed in reverse; in real time, when every one is a mock, the simulated world in its own
+    process, hal/sim/process.py), then the real-time setup (driftd/realtime.py, real time only: the loop's policy,
     its helper threads', the garbage collector's)
     TaskGroup:
       ingest_pose / ingest_rgbd (frames -> anchor fixes) / ingest_imu / ingest_feedback  -> Pipeline.push
@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import math
 import resource
 import sys
@@ -99,6 +98,7 @@ class Daemon:
         # (the queue's fusion horizon is most of it: a sample is fused once older than now - horizon_s).
         self.sensor_to_command = Histogram(bin_ns=10_000, max_ns=NS_PER_S)
         self._newest_fused_recv_ns = 0
+        self._sim_process: Any = None  # real time, every device a mock: hal.sim.process.SimProcess
         self._detect_executor: Any = None  # real time only: frame detection off the loop (driftd/realtime.py)
         self._gc_policy: realtime.GcPolicy | None = None  # real time only: collections between ticks
         self._tick_ran = asyncio.Event()  # real time: set after each tick (the fusion steps wait for it near one)
@@ -182,6 +182,8 @@ class Daemon:
         wall_ns = perf_ns() - wall0
         summary["wall_s"] = round(wall_ns / 1e9, 3)
         summary["process"] = process_block(ru0, resource.getrusage(resource.RUSAGE_SELF), wall_ns)
+        if self._sim_process is not None and self._sim_process.cpu_s is not None:  # not in the daemon's share
+            summary["process"]["sim_cpu_share"] = round(self._sim_process.cpu_s / (wall_ns / NS_PER_S), 4)
         self.log.info("stopped", reason=self.stop_reason, mode=summary["mode_final"],
                       commands_sent=self.commands_sent)
         return summary
@@ -249,11 +251,12 @@ class Daemon:
         return TelemetryTap(bus, self.commands)
 
     async def _open_devices(self, stack: contextlib.AsyncExitStack) -> None:
-        ctx = driver_context(self.cfg, self.clock, self.seed, self.t_start_ns)
+        real_time_fifo = not self.clock.virtual and self.cfg.loop.realtime_priority > 0
+        if self.cfg.simulated and real_time_fifo and simulated_apart(self.cfg):
+            ctx = self._start_sim_process(stack)
+        else:
+            ctx = driver_context(self.cfg, self.clock, self.seed, self.t_start_ns)
         self.world = ctx.world
-        if self.world is not None and not self.clock.virtual and self.cfg.loop.realtime_priority > 0:
-            sim_thread, self.world = self._start_sim_thread(stack, self.world)
-            ctx = dataclasses.replace(ctx, world=self.world, sim_thread=sim_thread)
         for role in ROLES:
             dc = self.cfg.devices[role]
             device = make_device(dc, ctx)
@@ -265,22 +268,25 @@ class Daemon:
             self.devices[role] = device
         self.actuation = ActuatorPath(self.devices["actuator"], self.clock, self.log)
 
-    def _start_sim_thread(self, stack: contextlib.AsyncExitStack, world: Any) -> tuple[Any, Any]:
-        """Real time with ``loop.realtime_priority``: the simulator's own thread (a helper: on ``loop.cpu``,
-        SCHED_FIFO just below the loop; see driftd/realtime.py), stopped after the devices close, and the world
-        behind the lock both threads share (hal/sim/thread.py). Without a priority the mocks stay on the loop: a
-        helper at the default policy can be descheduled while it holds the GIL, and on a busy machine the loop then
-        waited for it long enough to lose the position fixes (measured: docs/realtime.md, section 0)."""
+    def _start_sim_process(self, stack: contextlib.AsyncExitStack) -> DriverContext:
+        """Real time with ``loop.realtime_priority``, every device a mock: the simulated world in its own process
+        (hal/sim/process.py; the mocks here are its ends), on ``loop.cpu`` at SCHED_FIFO just below the loop (it
+        runs while the loop waits, the woken loop preempts it, and no GIL is shared), stopped after the devices
+        close. Without a priority the mocks stay on the loop: at the default policy on a busy machine the daemon,
+        the simulator and the hops between them (child -> loop -> detection -> loop) share the CPU the scheduler
+        gives them, and the daemon lost its fixes (3 runs of 3, docs/realtime.md section 0)."""
         from functools import partial
 
-        from hal.sim.thread import LockedWorld, SimThread
+        from hal.sim.process import SimProcess
 
         loop = self.cfg.loop
         priority = realtime.helper_priority(int(loop.realtime_priority), realtime.SIM_BELOW)
-        sim_thread = SimThread(setup=partial(realtime.helper_thread_setup, int(loop.cpu), priority))
-        sim_thread.start()
-        stack.callback(sim_thread.stop)
-        return sim_thread, LockedWorld(world)
+        sim = SimProcess(world_spec(self.cfg, self.seed, self.t_start_ns))
+        sim.start(setup=partial(realtime.helper_process_setup, int(loop.cpu), priority))
+        stack.callback(sim.stop)
+        self._sim_process = sim
+        return DriverContext(clock=self.clock, world=sim, seed=self.seed,
+                             faults=FaultSchedule(self.cfg.faults, t0_ns=self.t_start_ns), sim_process=sim)
 
     async def _close_device(self, role: str, device: Any) -> None:
         try:
@@ -509,6 +515,25 @@ def driver_context(cfg: DaemonConfig, clock: Clock, seed: int, t0_ns: int) -> Dr
     return DriverContext(clock=clock, world=world, seed=seed, faults=FaultSchedule(cfg.faults, t0_ns=t0_ns))
 
 
+def simulated_apart(cfg: DaemonConfig) -> bool:
+    """Whether every device is a mock (hal/mock), so the simulated world can run in its own process: a simulated
+    device of another kind (the VESC emulator's serial driver) shares the world in this one."""
+    from hal.mock.device import MockDevice
+
+    return all(issubclass(registry.resolve(role, cfg.devices[role].driver), MockDevice) for role in ROLES)
+
+
+def world_spec(cfg: DaemonConfig, seed: int, t0_ns: int) -> Any:
+    """What the simulator's process builds (:class:`hal.sim.process.WorldSpec`): the config's world, devices and
+    faults, the seed and the run's start."""
+    from hal.sim.process import WorldSpec, frame_slot_bytes
+
+    rgbd = cfg.devices["rgbd"].params
+    return WorldSpec(world=cfg.component("sim"), seed=seed, t0_ns=t0_ns, faults=tuple(cfg.faults),
+                     devices=tuple((role, cfg.devices[role].driver, cfg.devices[role].params) for role in ROLES),
+                     frame_slot_bytes=frame_slot_bytes(rgbd) if hasattr(rgbd, "rig") else 0)
+
+
 def make_device(dc: DeviceConfig, ctx: DriverContext) -> Any:
     """The configured driver of one role, constructed (no I/O yet: ``await device.open()`` next). Raises
     :class:`hal.errors.RegistryError` when its module cannot be imported."""
@@ -518,12 +543,14 @@ def make_device(dc: DeviceConfig, ctx: DriverContext) -> Any:
 
 def process_block(ru0: resource.struct_rusage, ru1: resource.struct_rusage, wall_ns: int) -> dict[str, float | None]:
     """The summary's ``process`` block: CPU seconds of every thread between two getrusage readings, their share of
-    the wall time (1.0 = one core busy), and the peak resident set (ru_maxrss, KiB on Linux)."""
+    the wall time (1.0 = one core busy), and the peak resident set (ru_maxrss, KiB on Linux). ``sim_cpu_share``
+    (real time, the simulated world in its own process: the child's share, not counted in ``cpu_share``) is filled
+    in by the daemon."""
     user = ru1.ru_utime - ru0.ru_utime
     system = ru1.ru_stime - ru0.ru_stime
     return {"cpu_user_s": round(user, 3), "cpu_system_s": round(system, 3),
             "cpu_share": round((user + system) / (wall_ns / NS_PER_S), 4) if wall_ns > 0 else None,
-            "rss_peak_mb": round(ru1.ru_maxrss / 1024.0, 1)}
+            "rss_peak_mb": round(ru1.ru_maxrss / 1024.0, 1), "sim_cpu_share": None}
 
 
 class _StatusSink(Observer):
@@ -536,4 +563,5 @@ class _StatusSink(Observer):
         self.sink(line)
 
 
-__all__ = ["Daemon", "DeviceOpenError", "StartupError", "driver_context", "make_device", "process_block"]
+__all__ = ["Daemon", "DeviceOpenError", "StartupError", "driver_context", "make_device", "process_block",
+           "simulated_apart", "world_spec"]

@@ -16,7 +16,8 @@ Keys::
     estimator               update_rate_hz, fused, rejected, late (each a map source -> count)
     mode_final              the controller mode when the run ended
     faults                  the failsafe reasons that fired, in order
-    process                 cpu_user_s, cpu_system_s, cpu_share, rss_peak_mb (wall-clock figures, like wall_s)
+    process                 cpu_user_s, cpu_system_s, cpu_share, rss_peak_mb, sim_cpu_share (wall-clock figures,
+                            like wall_s)
     recording               null without --record, else path, messages, dropped, failed (null, or why the
                             recording stopped early: "ENOSPC: No space left on device"; driftd run then exits 4)
 
@@ -24,7 +25,8 @@ Control figures: ``period_error`` is each tick's wake-up minus its deadline; ``t
 command (the pipeline's control step, wall clock); ``sensor_to_command`` is, per command sent, the time from the
 ``t_recv_ns`` of the newest measurement (by ``t_ns``) fused into the estimate it used to when ``actuator.send``
 returned (daemon clock; most of it is the queue's fusion horizon). ``cpu_share`` is the process's CPU seconds
-(every thread) over the wall seconds of the run: 1.0 = one core busy.
+(every thread) over the wall seconds of the run: 1.0 = one core busy; ``sim_cpu_share`` the same for the simulated
+world's own process (real time, every device a mock: hal/sim/process.py; null otherwise), which is not in it.
 
 Evaluation window ("after the drift is established"): from ``settle_s`` (config ``run.settle_s``, default 10 s)
 after the controller first entered the ``drift`` mode until the end of the run. Radius error is
@@ -50,7 +52,7 @@ from hal.units import wrap_angle
 SCHEMA = 1
 CONTROL_KEYS = ("rate_hz", "period_error_p99_ms", "deadline_misses", "tick_compute_p50_ms", "tick_compute_p99_ms",
                 "sensor_to_command_p50_ms", "sensor_to_command_p99_ms")
-PROCESS_KEYS = ("cpu_user_s", "cpu_system_s", "cpu_share", "rss_peak_mb")
+PROCESS_KEYS = ("cpu_user_s", "cpu_system_s", "cpu_share", "rss_peak_mb", "sim_cpu_share")
 
 
 # Columns of the evaluation window's table (one row per control tick).

@@ -19,8 +19,9 @@ from hal.clock import Clock
 class DriverContext:
     """``world`` is the simulated world (``hal.sim.world.SimWorld``) for mock drivers, None on the car.
 
-    ``sim_thread`` (real time only) is the simulator's own thread: a mock runs its sample stream there
-    (:class:`hal.sim.thread.SimThread`); None runs it on the caller's loop (virtual time: deterministic).
+    ``sim_process`` (real time only) is the simulator's own process (:class:`hal.sim.process.SimProcess`): a mock
+    is then the daemon's end of the same mock there; None runs it on the caller's loop (virtual time:
+    deterministic).
 
     ``seed`` seeds every random stream of a mock; :meth:`rng` gives each named stream its own generator so adding a
     source does not change the others' noise.
@@ -30,7 +31,7 @@ class DriverContext:
     world: Any = None
     seed: int = 0
     faults: Any = None  # hal.sim.faults.FaultSchedule (or None: no injected faults)
-    sim_thread: Any = None  # hal.sim.thread.SimThread: real time only, the mocks' streams run on it
+    sim_process: Any = None  # hal.sim.process.SimProcess: real time only, the mocks run in it
 
     def rng(self, stream: str) -> np.random.Generator:
         key = [self.seed, *stream.encode()]

@@ -13,6 +13,7 @@ the ESC times out on its own), feedback stops, health is LOST; the scheduler's d
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 from collections import deque
@@ -63,10 +64,16 @@ class MockActuator(MockDevice):
 
     def _on_close(self, now_ns: int) -> None:
         if not self._link_lost(now_ns):
-            self._apply(now_ns, ActuatorCommand.neutral(now_ns))
+            self.apply(now_ns, ActuatorCommand.neutral(now_ns))
 
-    def _apply(self, now: int, command: ActuatorCommand) -> None:
-        self.ctx.world.apply_command(now, command.steering_rad, command.wheel_speed_rad_s, command.brake)
+    def apply(self, now: int, command: ActuatorCommand) -> None:
+        """The servo and the ESC receive ``command`` at ``now`` (:meth:`send` once its checks passed; the
+        simulator's process runs it for the daemon's sends, where it raises DeviceLostError once that is gone)."""
+        sim_process = self.ctx.sim_process
+        if sim_process is None:
+            self.ctx.world.apply_command(now, command.steering_rad, command.wheel_speed_rad_s, command.brake)
+        else:
+            sim_process.command(self.name, now, command)
         self.last_command = command
         self.history.append((now, command))
         self.counters["sent"] += 1
@@ -85,7 +92,16 @@ class MockActuator(MockDevice):
         if self._link_lost(now):
             self.counters["send_failed"] += 1
             raise DeviceLostError(f"{self.name}: link lost (injected link_loss)")
-        self._apply(now, command)
+        self.apply(now, command)
+
+    async def close(self) -> None:
+        """Neutral first (when the link works), then closed. The daemon's end of the simulator's process sends it
+        across like any command (the child's close sends it again there)."""
+        now = self.ctx.clock.now_ns()
+        if self.ctx.sim_process is not None and self._state is not HealthState.CLOSED and not self._link_lost(now):
+            with contextlib.suppress(DeviceLostError):  # the process is gone: nothing left to tell
+                self.apply(now, ActuatorCommand.neutral(now))
+        await super().close()
 
     def feedback(self) -> AsyncIterator[ActuatorFeedback]:
         return self._stream()

@@ -5,9 +5,10 @@
 starts the channels at the clock's now; ``close()`` runs :meth:`MockDevice._on_close` and ends the stream (it raises
 DeviceLostError); both are idempotent. ``health()`` is OK while open, LOST or DEGRADED while one of the faults in
 ``LOST_WHEN`` / ``DEGRADED_WHEN`` (``(source, kind)`` pairs of ``hal.sim.faults``) is active, CLOSED otherwise.
-In real time with ``ctx.sim_thread`` set, the scheduler's stream runs on the simulator's thread and its samples are
-handed to the caller's loop (:mod:`hal.sim.thread`). A mock adds its role's stream method (``return
-self._stream()``) and its channels' ``produce`` functions.
+In real time with ``ctx.sim_process`` set, this object is the daemon's end of the same mock in the simulator's
+process (:mod:`hal.sim.process`): ``open()`` and ``close()`` run there (the hooks, the scheduler), and the stream
+yields the samples that mock delivers. A mock adds its role's stream method (``return self._stream()``) and its
+channels' ``produce`` functions.
 """
 
 from __future__ import annotations
@@ -39,6 +40,10 @@ class MockDevice:
         """Start sampling the world now. DeviceOpenError without a world (or when the mock refuses)."""
         if self._state is not HealthState.CLOSED:
             return
+        if self.ctx.sim_process is not None:
+            await self.ctx.sim_process.open_device(self.name)
+            self._state = HealthState.OK
+            return
         world = self.ctx.world
         if world is None or not hasattr(world, "state_at"):
             raise DeviceOpenError(f"{self.name}: a mock needs the simulated world (DriverContext.world is None)")
@@ -51,6 +56,10 @@ class MockDevice:
     async def close(self) -> None:
         """End the stream; idempotent, never raises."""
         if self._state is HealthState.CLOSED:
+            return
+        if self.ctx.sim_process is not None:
+            self.ctx.sim_process.close_device(self.name)
+            self._state = HealthState.CLOSED
             return
         self._on_close(self.ctx.clock.now_ns())
         self._sched.closed = True
@@ -78,11 +87,11 @@ class MockDevice:
         return any(self._active(source, kind, t_ns) is not None for source, kind in keys)
 
     def _stream(self) -> AsyncIterator[Any]:
-        """The scheduler's stream (run on the simulator's thread when there is one); DeviceLostError when not open."""
+        """The scheduler's stream (the simulator's process's, when there is one); DeviceLostError when not open."""
         if self._state is HealthState.CLOSED:
             raise DeviceLostError(f"{self.name}: not open (call open() first)")
-        sim_thread = self.ctx.sim_thread
-        return self._sched.stream() if sim_thread is None else sim_thread.relay(self._sched.stream)
+        sim_process = self.ctx.sim_process
+        return self._sched.stream() if sim_process is None else sim_process.relay(self.name)
 
     def _on_open(self, t0_ns: int) -> None:
         """Reset what one open keeps (drift, counters of the run); raise DeviceOpenError to refuse. Default: none."""

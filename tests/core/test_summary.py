@@ -49,7 +49,7 @@ def test_empty_control_and_process_blocks_list_every_key():
     s = empty()
     assert set(s["control"]) == {"rate_hz", "period_error_p99_ms", "deadline_misses", "tick_compute_p50_ms",
                                  "tick_compute_p99_ms", "sensor_to_command_p50_ms", "sensor_to_command_p99_ms"}
-    assert set(s["process"]) == {"cpu_user_s", "cpu_system_s", "cpu_share", "rss_peak_mb"}
+    assert set(s["process"]) == {"cpu_user_s", "cpu_system_s", "cpu_share", "rss_peak_mb", "sim_cpu_share"}
     assert all(v is None for v in (*s["control"].values(), *s["process"].values()))
 
 
@@ -59,7 +59,7 @@ def test_process_block_is_cpu_seconds_over_wall_seconds():
     ru0 = SimpleNamespace(ru_utime=1.0, ru_stime=0.5, ru_maxrss=0)
     ru1 = SimpleNamespace(ru_utime=4.0, ru_stime=1.5, ru_maxrss=204_800)
     p = process_block(ru0, ru1, 10 * 1_000_000_000)  # type: ignore[arg-type]
-    assert p == {"cpu_user_s": 3.0, "cpu_system_s": 1.0, "cpu_share": 0.4, "rss_peak_mb": 200.0}
+    assert p == {"cpu_user_s": 3.0, "cpu_system_s": 1.0, "cpu_share": 0.4, "rss_peak_mb": 200.0, "sim_cpu_share": None}
 
 
 def test_a_long_window_is_thinned_uniformly_to_bounded_memory():

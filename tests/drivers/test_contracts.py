@@ -3,7 +3,8 @@
 - pose: the mock (virtual time) and ``zed`` on the fake pyzed (tests/drivers/fake_pyzed, real time);
 - rgbd: the mock and ``realsense`` through its simulator shim (both virtual time), when drivers.realsense imports;
 - imu: the mock and ``bno08x-rvc`` over a pty with the RVC emulator;
-- actuator: the mock, ``vesc-serial`` (pty emulator), ``vesc-can`` (python-can virtual bus) and ``vesc-serial-sim``.
+- actuator: the mock, ``vesc-serial`` (pty emulator), ``vesc-can`` (python-can virtual bus) and ``vesc-serial-sim``;
+- every mock again as the daemon's end of the same mock in the simulator's process (hal/sim/process.py, real time).
 
 The contract (hal/roles.py): construction does no I/O; an absent device makes ``open()`` raise DeviceOpenError and
 leaves the driver CLOSED; open and close are idempotent; health is CLOSED / OK-or-DEGRADED / CLOSED across the
@@ -281,8 +282,66 @@ class VescSerialSim(Impl):
         return await wait_for_condition(neutral)
 
 
+# ---------------------------------------------------------------------------------------------------- sim process
+
+class InSimProcess(Impl):
+    """A mock whose world and scheduler run in the simulator's process (real time): ``make`` starts the process
+    with that mock, ``absent`` with none (the child has no such device: open() must say so)."""
+
+    mock: Callable[[], type[Any]]
+
+    def context(self) -> DriverContext:
+        return DriverContext(clock=MonotonicClock(), seed=1)
+
+    def _start(self, ctx: DriverContext, devices: tuple[tuple[str, str, Any], ...]) -> DriverContext:
+        from hal.sim.process import SimProcess, WorldSpec, frame_slot_bytes
+        cls = self.mock()
+        slot = frame_slot_bytes(cls.Params()) if self.role == "rgbd" else 0
+        self.sim = SimProcess(WorldSpec(world=WorldParams(), devices=devices, seed=1, t0_ns=ctx.clock.now_ns(),
+                                        frame_slot_bytes=slot))
+        self.sim.start()
+        return dataclasses.replace(ctx, world=self.sim, sim_process=self.sim)
+
+    async def make(self, ctx: DriverContext) -> Any:
+        cls = self.mock()
+        return cls(cls.Params(), self._start(ctx, ((self.role, "mock", cls.Params()),)))
+
+    def absent(self, ctx: DriverContext) -> Any:
+        cls = self.mock()
+        return cls(cls.Params(), self._start(ctx, ()))
+
+    async def neutral_received(self, dev: Any) -> bool:
+        return await MockAct.neutral_received(self, dev)  # type: ignore[arg-type]
+
+    async def cleanup(self) -> None:
+        if hasattr(self, "sim"):
+            self.sim.stop()
+
+
+def _mock(role: str) -> Callable[[], type[Any]]:
+    from hal import registry
+    return lambda: registry.resolve(role, "mock")
+
+
+class MockPoseInSimProcess(InSimProcess):
+    role, mock = "pose", staticmethod(_mock("pose"))
+
+
+class MockRgbdInSimProcess(InSimProcess):
+    role, n_samples, mock = "rgbd", 5, staticmethod(_mock("rgbd"))
+
+
+class MockImuInSimProcess(InSimProcess):
+    role, mock = "imu", staticmethod(_mock("imu"))
+
+
+class MockActInSimProcess(InSimProcess):
+    role, n_samples, mock = "actuator", 5, staticmethod(_mock("actuator"))
+
+
 IMPLS = [MockPose, ZedOnFake, MockRgbd, RealsenseSimShim, MockImu, Bno08xOverPty, MockAct, VescSerialPty,
-         VescCanVirtual, VescSerialSim]
+         VescCanVirtual, VescSerialSim, MockPoseInSimProcess, MockRgbdInSimProcess, MockImuInSimProcess,
+         MockActInSimProcess]
 
 
 @pytest.fixture(params=IMPLS, ids=lambda c: f"{c.role}-{c.__name__}")
