@@ -55,6 +55,7 @@ FRAME_SLOTS = 16         # frames alive in the daemon at once (queued, in detect
 TRUTH_RATE_HZ = 200.0    # the physics step's rate: truth_at carries a sample at most ~5 ms forward
 STOP_TIMEOUT_S = 5.0     # the child's own end after "stop"; then it is killed
 PACKET_MAX = 1 << 16     # every message is far smaller (a frame's pixels are in the ring)
+READ_PER_TURN = 4        # messages the daemon's loop takes per turn: a backlog never holds it for long
 PR_SET_PDEATHSIG = 1
 STREAMS = {"pose": "poses", "rgbd": "frames", "imu": "samples", "actuator": "feedback"}
 
@@ -214,8 +215,12 @@ class SimProcess:
             raise DeviceLostError(f"the simulator's process is gone: {exc}") from exc
 
     def _on_readable(self) -> None:
+        """Up to READ_PER_TURN messages (the socket stays readable: the loop comes back for the rest after the
+        others' turns)."""
         sock = self._sock
-        while sock is not None:
+        if sock is None:
+            return
+        for _ in range(READ_PER_TURN):
             try:
                 data = sock.recv(PACKET_MAX, socket.MSG_DONTWAIT)
             except BlockingIOError:
