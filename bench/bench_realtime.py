@@ -37,7 +37,8 @@ SCHED_FIFO 50, telemetry off) for ``--minutes`` each, the baseline tree's daemon
 The baseline is ``git archive`` of ``--base`` (default: the merge-base with main) into a temporary directory,
 imported through ``PYTHONPATH``. Printed: one row per run, then the ratios the issue asks for: the daemon's p99
 period error against the bare Ticker's (median of the rounds), its misses against the bare Ticker's over the same
-time, and the daemon's CPU share (all threads: the simulator's thread is the daemon's) against the baseline's.
+time, and the daemon's CPU share (all its threads; with the simulated world in its own process, that process's
+share is its own column: on the car there is no simulator) against the baseline's.
 """
 
 from __future__ import annotations
@@ -471,7 +472,8 @@ def run_daemon(tree: str, label: str, seconds: float, meter: bool = True) -> dic
     c = r["control"] or {}
     return {"what": label, "seconds": seconds, "ticks": r["control_step"]["n"], "p50_ms": None,
             "p99_ms": c.get("period_error_p99_ms"), "max_ms": None, "misses": c.get("deadline_misses"),
-            "cpu_share": r["process"]["cpu_share"], "spin_us": r["spin_us"], "detail": r}
+            "cpu_share": r["process"]["cpu_share"], "sim_cpu_share": r["process"].get("sim_cpu_share"),
+            "spin_us": r["spin_us"], "detail": r}
 
 
 def compare_row(r: dict[str, Any]) -> str:
@@ -484,7 +486,7 @@ def compare_row(r: dict[str, Any]) -> str:
                  f"max {d['callbacks']['max_ms']} ms; late ticks by cause {d['late_ticks']['by_cause']}; "
                  f"circles {d['circles']}; mode {d['mode_final']}")
     return (f"| {r['what']} | {r['seconds']:.0f} | {r.get('p50_ms')} | {r['p99_ms']} | {r.get('max_ms')} | "
-            f"{r['misses']} | {r.get('cpu_share')} |{extra}")
+            f"{r['misses']} | {r.get('cpu_share')} | {r.get('sim_cpu_share', '-')} |{extra}")
 
 
 def compare(minutes: float, floor_s: float, base_rev: str, spin_us: float, base_spin_us: float,
@@ -505,7 +507,7 @@ def compare(minutes: float, floor_s: float, base_rev: str, spin_us: float, base_
     with tempfile.TemporaryDirectory(prefix="driftd-base-") as base:
         commit = export_tree(base_rev, base)
         print(f"baseline {base_rev} = {commit[:12]} in {base}; this tree {TREE}", flush=True)
-        print("| what | s | p50 ms | p99 ms | max ms | misses | cpu share |", flush=True)
+        print("| what | s | p50 ms | p99 ms | max ms | misses | cpu share | simulator's process |", flush=True)
         floors()
         add(run_daemon(base, "daemon (base)", minutes * 60, meter))
         floors()
@@ -524,7 +526,8 @@ def compare(minutes: float, floor_s: float, base_rev: str, spin_us: float, base_
             "cyclictest_p99_ms_median": float(np.median([r["p99_ms"] for r in cyc])) if cyc else None,
             "daemon_p99_over_ticker": round(mine["p99_ms"] / p99_tick, 2) if p99_tick else None,
             "daemon_misses": mine["misses"], "ticker_misses_same_time": round(miss_tick, 1),
-            "daemon_cpu_share": mine["cpu_share"], "base_daemon_cpu_share": old["cpu_share"] if old else None,
+            "daemon_cpu_share": mine["cpu_share"], "daemon_sim_cpu_share": mine.get("sim_cpu_share"),
+            "base_daemon_cpu_share": old["cpu_share"] if old else None,
             "base_daemon_p99_ms": old["p99_ms"] if old else None, "base_daemon_misses": old["misses"] if old else None}
         print("\n" + "\n".join(f"{k}: {v}" for k, v in out["ratios"].items()))
     print(f"{time.strftime('%Y-%m-%d %H:%M', time.gmtime(t0))} UTC, loop on core {LOOP_CPU}, SCHED_FIFO; "

@@ -4,12 +4,15 @@ Runs the shipped sim config (telemetry off) in this process on :class:`hal.clock
 ``loop.realtime_priority`` / ``loop.cpu`` from the command line, and prints one JSON line: the run summary's
 ``control`` and ``process`` blocks and accuracy, plus what held the loop's thread:
 
-- every asyncio callback on the loop's thread is timed (``asyncio.events.Handle._run`` wrapped: ~1 us each); the
-  figures are their count, p99 and max, and the ones longer than ``--slow-us`` by name (the task's name for a task
-  step). The control task's own step (the tick: estimate, controller, send) is reported apart;
+- every asyncio callback on the loop's thread while the daemon ticks (from its first tick to the stop request: the
+  start-up and the shutdown apart) is timed (``asyncio.events.Handle._run`` wrapped: ~1 us each); the figures are
+  their count, p99 and max, and the ones longer than ``--slow-us`` by name (the task's name for a task step). The
+  control task's own step (the tick: estimate, controller, send) is reported apart;
 - every tick's deadline and wake-up (``driftd.timing.Ticker.next`` wrapped), and for each tick later than
   ``--late-us`` what overlapped its wait: a slow callback of another task, a garbage collection (``gc.callbacks``),
-  or nothing the loop's thread did (the kernel, the host, the GIL held by another thread);
+  a frame's detection on its own thread (``Pipeline.detect_fixes`` wrapped: the one other thread of the daemon that
+  runs Python, so the one that can hold the GIL when the loop wakes), or nothing the daemon did (the kernel, the
+  host);
 - the garbage collector's passes: count and duration per generation, on the loop's thread or not.
 
 It imports ``driftd`` from the path it is given (``PYTHONPATH``), so the same worker measures another tree (the
@@ -49,13 +52,15 @@ class LoopMeter:
         self.ticks: list[tuple[int, int]] = []      # (deadline, woke) per tick
         self.gcs: list[tuple[int, int, int, bool]] = []  # (start, end, generation, on the loop's thread)
         self._gc_start: dict[int, int] = {}
+        self.ticking = False  # from the first tick to the stop request
+        self.detections: list[tuple[int, int]] = []  # (start, end) of each frame's detection off the loop's thread
 
     def install(self) -> None:
         meter = self
         run = asyncio.events.Handle._run
 
         def timed(handle: asyncio.events.Handle) -> None:
-            if threading.get_ident() != meter.thread_id:  # the simulator's own loop
+            if not meter.ticking or threading.get_ident() != meter.thread_id:
                 run(handle)
                 return
             c0 = time.thread_time_ns()
@@ -76,9 +81,32 @@ class LoopMeter:
         async def next_tick(ticker: Ticker) -> Any:
             tick = await nxt(ticker)
             meter.ticks.append((tick.deadline_ns - tick.missed_before * ticker.period_ns, tick.woke_ns))
+            meter.ticking = meter.ticking or len(meter.ticks) == 1
             return tick
 
         Ticker.next = next_tick  # type: ignore[method-assign,assignment]
+        from driftd.runtime import Daemon
+
+        request_stop = Daemon.request_stop
+
+        def stop(daemon: Daemon, reason: str) -> None:
+            meter.ticking = False
+            request_stop(daemon, reason)
+
+        Daemon.request_stop = stop  # type: ignore[method-assign]
+        from driftd.pipeline import Pipeline
+
+        detect = Pipeline.detect_fixes
+
+        def timed_detect(pipeline: Pipeline, frame: Any) -> Any:
+            t0 = time.monotonic_ns()
+            try:
+                return detect(pipeline, frame)
+            finally:
+                if threading.get_ident() != meter.thread_id:
+                    meter.detections.append((t0, time.monotonic_ns()))
+
+        Pipeline.detect_fixes = timed_detect  # type: ignore[method-assign]
         gc.callbacks.append(self._on_gc)
 
     def _on_gc(self, phase: str, info: dict[str, Any]) -> None:
@@ -108,7 +136,8 @@ class LoopMeter:
 
     def _attribute(self, period_ns: int, late_ns: int, spin_ns: int) -> dict[str, Any]:
         """Each late tick's cause: what the loop's thread ran while the tick waited (from its wake-up's
-        ``spin_ns`` lead up to when it ran), else 'outside' (nothing on the loop's thread: kernel, host, GIL)."""
+        ``spin_ns`` lead up to when it ran), else a detection on its thread then (the GIL's other holder), else
+        'outside' (nothing of the daemon's: kernel, host)."""
         ticks = np.asarray(self.ticks or [(0, 0)], dtype=np.int64)
         late = ticks[:, 1] - ticks[:, 0]
         err = np.where(late >= period_ns, late % period_ns, late)
@@ -123,6 +152,8 @@ class LoopMeter:
             hit = next((n for t0, t1, n in slow if t0 < woke and t1 > lo), None)
             if hit is None and any(g0 < woke and g1 > lo for g0, g1, _, _ in gcs):
                 hit = "gc"
+            if hit is None and any(d0 < woke and d1 > lo for d0, d1 in self.detections):
+                hit = "detection thread"
             causes[hit or "outside"] += 1
             if first_s is None:
                 first_s = round((due - ticks[0, 0]) / 1e9, 2)

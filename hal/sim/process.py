@@ -52,7 +52,7 @@ from hal.samples import RgbdFrame, TruthSample
 log = structlog.get_logger("hal.sim.process")
 
 FRAME_SLOTS = 16         # frames alive in the daemon at once (queued, in detection, in the taps) before a drop
-TRUTH_RATE_HZ = 200.0    # the physics step's rate: truth_at carries a sample at most ~5 ms forward
+TRUTH_RATE_HZ = 100.0    # the control rate: truth_at carries a sample ~10 ms forward at most (on its arc: < 0.2 mm)
 STOP_TIMEOUT_S = 5.0     # the child's own end after "stop"; then it is killed
 PACKET_MAX = 1 << 16     # every message is far smaller (a frame's pixels are in the ring)
 READ_PER_TURN = 4        # messages the daemon's loop takes per turn: a backlog never holds it for long
