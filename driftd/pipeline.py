@@ -106,10 +106,10 @@ class Pipeline:
         """A measurement into the queue at host time ``now_ns``: None when queued, else why it was refused."""
         return self.queue.push(sample, now_ns)
 
-    def fuse_due(self, now_ns: int, max_n: int | None = None) -> list[Any]:
-        """Pop the samples due at ``now_ns`` (older than the fusion horizon; the oldest ``max_n`` when given) and
-        fuse them in ``t_ns`` order; returns them (empty: nothing due)."""
-        due = self.queue.pop_due(now_ns, max_n)
+    def fuse_due(self, now_ns: int) -> list[Any]:
+        """Pop the samples due at ``now_ns`` (older than the fusion horizon) and fuse them in ``t_ns`` order;
+        returns them (empty: nothing due)."""
+        due = self.queue.pop_due(now_ns)
         for m in due:
             self.fuse(m)
         return due

@@ -121,13 +121,12 @@ class MeasurementQueue:
             return None
         return self._heap[0][0] + self._horizon_ns
 
-    def pop_due(self, now_ns: int, max_n: int | None = None) -> list[Measurement]:
-        """Every sample older than the horizon, in ``t_ns`` order (the oldest ``max_n`` of them when given)."""
+    def pop_due(self, now_ns: int) -> list[Measurement]:
+        """Every sample older than the horizon, in ``t_ns`` order."""
         limit = self.release_ns(now_ns)
         out: list[Measurement] = []
         heap = self._heap
-        n = len(heap) if max_n is None else max_n
-        while heap and heap[0][0] <= limit and len(out) < n:
+        while heap and heap[0][0] <= limit:
             t_ns, _, m = heapq.heappop(heap)
             self._released_ns = t_ns
             out.append(m)

@@ -350,25 +350,18 @@ class Daemon:
         on_fuse = self._taps.on_fuse
         loop = asyncio.get_running_loop()
         virtual = self.clock.virtual
-        # Real time: one measurement per loop turn (a fuse is ~85 us on an idle core, up to ~1 ms on a loaded VM: a
-        # batch in one callback held the loop for several), so a tick, an arrival or a frame's hand-off waits for
-        # one fuse at most. Virtual time fuses every one due at once: the interleaving of every past run.
-        max_n = None if virtual else 1
         while True:
             now = self.clock.now_ns()
             if not virtual and self._tick_due_within(self._tick_guard_ns):
-                await self._tick_ran.wait()  # even one fuse (up to ~1 ms here) could hold the loop past the deadline
+                await self._tick_ran.wait()  # a batch (up to ~1 ms here) would hold the loop past the tick's deadline
                 now = self.clock.now_ns()
-            fused = pipeline.fuse_due(now, max_n)
+            fused = pipeline.fuse_due(now)
             if fused:  # released in t_ns order: the last is the newest observation of the car in the estimate
                 self._newest_fused_recv_ns = fused[-1].t_recv_ns
                 for tap in on_fuse:
                     tap(now, fused)
             self._pushed.clear()
             due = pipeline.next_due_ns()
-            if max_n is not None and fused and due is not None and due <= self.clock.now_ns():
-                await asyncio.sleep(0)  # more are due: one loop turn for the others first
-                continue
             # Wake on a new sample or when the oldest one comes due. A timer that sets the event, not
             # asyncio.wait_for: on 3.11 wait_for can swallow a cancellation that races its time-out, which left
             # this task waiting forever at shutdown (and the daemon hung after SIGTERM).
@@ -380,10 +373,10 @@ class Daemon:
                     timer.cancel()
 
     def _tick_due_within(self, guard_ns: int) -> bool:
-        """Real time: the control tick comes due within ``guard_ns`` (``loop.tick_guard_s``): a fuse started now
-        could still run at its deadline, so the estimator waits for the tick, then fuses what is due then (each
-        ``fuse_due`` recorded with its time and count: a recording replays exactly). Virtual time never waits: the
-        interleaving, hence the summary, stays that of every past run."""
+        """Real time: the control tick comes due within ``guard_ns`` (``loop.tick_guard_s``): a fusion batch started
+        now could still run at its deadline, so the estimator waits for the tick, then fuses what is due then (one
+        ``fuse_due``, as recorded: a recording replays exactly). Virtual time never waits: the interleaving, hence
+        the summary, stays that of every past run."""
         ticker = self.ticker
         return ticker is not None and guard_ns > 0 and ticker.next_deadline_ns() - self.clock.now_ns() < guard_ns
 

@@ -184,8 +184,7 @@ class Recorder(Observer):
         self._put((_PUSH, self._seq, now_ns, sample))
 
     def on_fuse(self, now_ns: int, samples: Any) -> None:
-        """``Pipeline.fuse_due(now_ns, ...)`` popped and fused ``samples`` (replay pops as many: real time fuses
-        one per loop turn, virtual time every one due)."""
+        """``Pipeline.fuse_due(now_ns)`` popped and fused ``samples`` (replay checks their number)."""
         self._put((_FUSE, self._seq, now_ns, len(samples)))
 
     def on_step(self, step: Any, missed: int, link_ok: bool) -> None:

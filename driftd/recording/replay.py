@@ -98,7 +98,7 @@ class Replayer:
                 t_push, sample = rs.decode_sample(topic, m)
                 p.push(sample, t_push)
             elif topic == rs.FUSE:
-                due = p.fuse_due(_int(m, "t_ns", topic), m.get("n"))  # real time fuses one per loop turn
+                due = p.fuse_due(_int(m, "t_ns", topic))
                 if len(due) != m.get("n") and compare:
                     return Mismatch(seq, (m["t_ns"] - t0) / NS_PER_S, topic, f"n: recorded {m.get('n')!r}, "
                                     f"replayed {len(due)}")
