@@ -490,7 +490,7 @@ def compare_row(r: dict[str, Any]) -> str:
 
 
 def compare(minutes: float, floor_s: float, base_rev: str, spin_us: float, base_spin_us: float,
-            as_json: bool, meter: bool) -> None:
+            as_json: bool, meter: bool, with_base: bool = True) -> None:
     rows: list[dict[str, Any]] = []
 
     def add(r: dict[str, Any]) -> None:
@@ -509,8 +509,9 @@ def compare(minutes: float, floor_s: float, base_rev: str, spin_us: float, base_
         print(f"baseline {base_rev} = {commit[:12]} in {base}; this tree {TREE}", flush=True)
         print("| what | s | p50 ms | p99 ms | max ms | misses | cpu share | simulator's process |", flush=True)
         floors()
-        add(run_daemon(base, "daemon (base)", minutes * 60, meter))
-        floors()
+        if with_base:
+            add(run_daemon(base, "daemon (base)", minutes * 60, meter))
+            floors()
         add(run_daemon(TREE, "daemon", minutes * 60, meter))
         floors()
     tick = [r for r in rows if r["what"] == "ticker+fifo" and "error" not in r]
@@ -542,7 +543,9 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=10.0, help="--compare: each daemon run")
     ap.add_argument("--floor-s", type=float, default=60.0, help="--compare: each floor run (3 rounds)")
     ap.add_argument("--base", default="", help="--compare: the baseline revision (default: merge-base with main)")
-    ap.add_argument("--base-spin-us", type=float, default=1500.0, help="--compare: the baseline Ticker's spin")
+    ap.add_argument("--base-spin-us", type=float, default=300.0, help="--compare: the baseline Ticker's spin")
+    ap.add_argument("--no-base-daemon", action="store_true",
+                    help="--compare: this tree's daemon only (the floors around it; the baseline's Ticker stays)")
     ap.add_argument("--no-meter", action="store_true",
                     help="--compare: the daemons without rt_daemon's callback meter (its cost is in the CPU share)")
     ap.add_argument("--seconds", type=float, default=10.0, help="per variant unless name=SECONDS")
@@ -556,7 +559,8 @@ def main() -> None:
     if args.compare:
         base = args.base or subprocess.run(["git", "-C", TREE, "merge-base", "HEAD", "main"], check=True,
                                            capture_output=True, text=True).stdout.strip()
-        compare(args.minutes, args.floor_s, base, args.spin_us, args.base_spin_us, args.json, not args.no_meter)
+        compare(args.minutes, args.floor_s, base, args.spin_us, args.base_spin_us, args.json, not args.no_meter,
+                not args.no_base_daemon)
         return
     if args.worker:
         try:

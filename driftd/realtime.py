@@ -11,8 +11,10 @@ GIL*, and the woken loop then waits for it however high its own priority (a prio
 most of the daemon's late ticks, docs/realtime.md). So every helper runs on the loop's core at SCHED_FIFO just
 below the loop (:func:`helper_thread_setup`): it runs only while the loop waits, nothing else on the core preempts
 it, and when the loop wakes it preempts the helper and gets the GIL at the helper's next release (OpenCV and numpy
-release it for their work). A refusal (no CAP_SYS_NICE, CAP_IPC_LOCK, a CPU not in the cpuset) is logged and the
-daemon runs on without it. (bench/bench_realtime.py and docs/realtime.md measure each choice.)
+release it for their work). The simulated world's process (hal/sim/process.py) shares no GIL with the loop: it runs
+at SCHED_FIFO below the loop on the *other* cores (:func:`sim_process_setup`), like a car's sensors. A refusal (no
+CAP_SYS_NICE, CAP_IPC_LOCK, a CPU not in the cpuset) is logged and the daemon runs on without it.
+(bench/bench_realtime.py and docs/realtime.md measure each choice.)
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from collections.abc import Sequence
 from typing import Any
 
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h>
-SIM_BELOW = 1     # the simulator's process: its deliveries stamp the samples' arrival, it goes first
+SIM_BELOW = 1     # the simulator's process (on the other cores): its deliveries stamp the samples' arrival
 DETECT_BELOW = 2  # frame detection: a frame waits its turn (the fusion horizon covers its latency)
 
 
@@ -122,21 +124,30 @@ def due_generation(counts: Sequence[int], thresholds: Sequence[int]) -> int | No
 def helper_thread_setup(loop_cpu: int, priority: int) -> None:
     """A helper thread of a real-time daemon (run in the thread): pinned to ``loop_cpu`` (< 0: left), SCHED_FIFO at
     ``priority`` (0: the default policy, also undoing a SCHED_FIFO inherited from the loop's thread)."""
-    helper_process_setup(loop_cpu, priority, 0)
-
-
-def helper_process_setup(loop_cpu: int, priority: int, pid: int) -> None:
-    """:func:`helper_thread_setup` for the task ``pid`` (0: the calling thread; the simulator's process: its main
-    thread, which its later threads inherit it from)."""
     try:
         if loop_cpu >= 0:
-            os.sched_setaffinity(pid, {loop_cpu})
+            os.sched_setaffinity(0, {loop_cpu})
         if priority > 0:
-            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
-        elif os.sched_getscheduler(pid) in (os.SCHED_FIFO, os.SCHED_RR):
-            os.sched_setscheduler(pid, os.SCHED_OTHER, os.sched_param(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        elif os.sched_getscheduler(0) in (os.SCHED_FIFO, os.SCHED_RR):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     except (OSError, AttributeError):  # not permitted or not Linux: the helper runs as it was started
         pass
 
 
-__all__ = ["GcPolicy", "due_generation", "helper_priority", "helper_process_setup", "helper_thread_setup", "setup"]
+def sim_process_setup(loop_cpu: int, priority: int, pid: int) -> None:
+    """The simulated world's process ``pid`` (its main thread; later threads inherit): on every core but
+    ``loop_cpu`` (all of them when there is no other), SCHED_FIFO at ``priority``. Not on the loop's core: the loop,
+    woken while the detection thread (below it there) holds the GIL, waits for that thread, and a simulator above
+    the detection thread on that core would run first (measured: 97 late ticks in 10 minutes, docs/realtime.md)."""
+    try:
+        others = os.sched_getaffinity(pid) - {loop_cpu}
+        if loop_cpu >= 0 and others:
+            os.sched_setaffinity(pid, others)
+        if priority > 0:
+            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError):  # not permitted or not Linux: it runs as it was started
+        pass
+
+
+__all__ = ["GcPolicy", "due_generation", "helper_priority", "helper_thread_setup", "setup", "sim_process_setup"]

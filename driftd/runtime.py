@@ -270,11 +270,11 @@ class Daemon:
 
     def _start_sim_process(self, stack: contextlib.AsyncExitStack) -> DriverContext:
         """Real time with ``loop.realtime_priority``, every device a mock: the simulated world in its own process
-        (hal/sim/process.py; the mocks here are its ends), on ``loop.cpu`` at SCHED_FIFO just below the loop (it
-        runs while the loop waits, the woken loop preempts it, and no GIL is shared), stopped after the devices
-        close. Without a priority the mocks stay on the loop: at the default policy on a busy machine the daemon,
-        the simulator and the hops between them (child -> loop -> detection -> loop) share the CPU the scheduler
-        gives them, and the daemon lost its fixes (3 runs of 3, docs/realtime.md section 0)."""
+        (hal/sim/process.py; the mocks here are its ends), at SCHED_FIFO just below the loop on every core but
+        ``loop.cpu`` (no GIL shared, and nothing of it on the loop's core: ``realtime.sim_process_setup``), stopped
+        after the devices close. Without a priority the mocks stay on the loop: at the default policy on a busy
+        machine the daemon, the simulator and the hops between them (child -> loop -> detection -> loop) share the
+        CPU the scheduler gives them, and the daemon lost its fixes (3 runs of 3, docs/realtime.md section 0)."""
         from functools import partial
 
         from hal.sim.process import SimProcess
@@ -282,7 +282,7 @@ class Daemon:
         loop = self.cfg.loop
         priority = realtime.helper_priority(int(loop.realtime_priority), realtime.SIM_BELOW)
         sim = SimProcess(world_spec(self.cfg, self.seed, self.t_start_ns))
-        sim.start(setup=partial(realtime.helper_process_setup, int(loop.cpu), priority))
+        sim.start(setup=partial(realtime.sim_process_setup, int(loop.cpu), priority))
         stack.callback(sim.stop)
         self._sim_process = sim
         return DriverContext(clock=self.clock, world=sim, seed=self.seed,
