@@ -37,7 +37,8 @@ SCHED_FIFO 50, telemetry off) for ``--minutes`` each, the baseline tree's daemon
 The baseline is ``git archive`` of ``--base`` (default: the merge-base with main) into a temporary directory,
 imported through ``PYTHONPATH``. Printed: one row per run, then the ratios the issue asks for: the daemon's p99
 period error against the bare Ticker's (median of the rounds), its misses against the bare Ticker's over the same
-time, and the daemon's CPU share (all threads: the simulator's thread is the daemon's) against the baseline's.
+time, and the daemon's CPU share (all its threads; with the simulated world in its own process, that process's
+share is its own column: on the car there is no simulator) against the baseline's.
 """
 
 from __future__ import annotations
@@ -471,7 +472,8 @@ def run_daemon(tree: str, label: str, seconds: float, meter: bool = True) -> dic
     c = r["control"] or {}
     return {"what": label, "seconds": seconds, "ticks": r["control_step"]["n"], "p50_ms": None,
             "p99_ms": c.get("period_error_p99_ms"), "max_ms": None, "misses": c.get("deadline_misses"),
-            "cpu_share": r["process"]["cpu_share"], "spin_us": r["spin_us"], "detail": r}
+            "cpu_share": r["process"]["cpu_share"], "sim_cpu_share": r["process"].get("sim_cpu_share"),
+            "spin_us": r["spin_us"], "detail": r}
 
 
 def compare_row(r: dict[str, Any]) -> str:
@@ -484,11 +486,11 @@ def compare_row(r: dict[str, Any]) -> str:
                  f"max {d['callbacks']['max_ms']} ms; late ticks by cause {d['late_ticks']['by_cause']}; "
                  f"circles {d['circles']}; mode {d['mode_final']}")
     return (f"| {r['what']} | {r['seconds']:.0f} | {r.get('p50_ms')} | {r['p99_ms']} | {r.get('max_ms')} | "
-            f"{r['misses']} | {r.get('cpu_share')} |{extra}")
+            f"{r['misses']} | {r.get('cpu_share')} | {r.get('sim_cpu_share', '-')} |{extra}")
 
 
 def compare(minutes: float, floor_s: float, base_rev: str, spin_us: float, base_spin_us: float,
-            as_json: bool, meter: bool) -> None:
+            as_json: bool, meter: bool, with_base: bool = True) -> None:
     rows: list[dict[str, Any]] = []
 
     def add(r: dict[str, Any]) -> None:
@@ -505,10 +507,11 @@ def compare(minutes: float, floor_s: float, base_rev: str, spin_us: float, base_
     with tempfile.TemporaryDirectory(prefix="driftd-base-") as base:
         commit = export_tree(base_rev, base)
         print(f"baseline {base_rev} = {commit[:12]} in {base}; this tree {TREE}", flush=True)
-        print("| what | s | p50 ms | p99 ms | max ms | misses | cpu share |", flush=True)
+        print("| what | s | p50 ms | p99 ms | max ms | misses | cpu share | simulator's process |", flush=True)
         floors()
-        add(run_daemon(base, "daemon (base)", minutes * 60, meter))
-        floors()
+        if with_base:
+            add(run_daemon(base, "daemon (base)", minutes * 60, meter))
+            floors()
         add(run_daemon(TREE, "daemon", minutes * 60, meter))
         floors()
     tick = [r for r in rows if r["what"] == "ticker+fifo" and "error" not in r]
@@ -524,7 +527,8 @@ def compare(minutes: float, floor_s: float, base_rev: str, spin_us: float, base_
             "cyclictest_p99_ms_median": float(np.median([r["p99_ms"] for r in cyc])) if cyc else None,
             "daemon_p99_over_ticker": round(mine["p99_ms"] / p99_tick, 2) if p99_tick else None,
             "daemon_misses": mine["misses"], "ticker_misses_same_time": round(miss_tick, 1),
-            "daemon_cpu_share": mine["cpu_share"], "base_daemon_cpu_share": old["cpu_share"] if old else None,
+            "daemon_cpu_share": mine["cpu_share"], "daemon_sim_cpu_share": mine.get("sim_cpu_share"),
+            "base_daemon_cpu_share": old["cpu_share"] if old else None,
             "base_daemon_p99_ms": old["p99_ms"] if old else None, "base_daemon_misses": old["misses"] if old else None}
         print("\n" + "\n".join(f"{k}: {v}" for k, v in out["ratios"].items()))
     print(f"{time.strftime('%Y-%m-%d %H:%M', time.gmtime(t0))} UTC, loop on core {LOOP_CPU}, SCHED_FIFO; "
@@ -539,7 +543,9 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=10.0, help="--compare: each daemon run")
     ap.add_argument("--floor-s", type=float, default=60.0, help="--compare: each floor run (3 rounds)")
     ap.add_argument("--base", default="", help="--compare: the baseline revision (default: merge-base with main)")
-    ap.add_argument("--base-spin-us", type=float, default=1500.0, help="--compare: the baseline Ticker's spin")
+    ap.add_argument("--base-spin-us", type=float, default=300.0, help="--compare: the baseline Ticker's spin")
+    ap.add_argument("--no-base-daemon", action="store_true",
+                    help="--compare: this tree's daemon only (the floors around it; the baseline's Ticker stays)")
     ap.add_argument("--no-meter", action="store_true",
                     help="--compare: the daemons without rt_daemon's callback meter (its cost is in the CPU share)")
     ap.add_argument("--seconds", type=float, default=10.0, help="per variant unless name=SECONDS")
@@ -553,7 +559,8 @@ def main() -> None:
     if args.compare:
         base = args.base or subprocess.run(["git", "-C", TREE, "merge-base", "HEAD", "main"], check=True,
                                            capture_output=True, text=True).stdout.strip()
-        compare(args.minutes, args.floor_s, base, args.spin_us, args.base_spin_us, args.json, not args.no_meter)
+        compare(args.minutes, args.floor_s, base, args.spin_us, args.base_spin_us, args.json, not args.no_meter,
+                not args.no_base_daemon)
         return
     if args.worker:
         try:

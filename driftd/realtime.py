@@ -1,7 +1,8 @@
 """Real-time setup of the daemon's process (real time only, once the devices are open).
 
 ``loop.mlockall``, ``loop.cpu`` and ``loop.realtime_priority`` for the event loop's thread, the policy of the
-daemon's helper threads (the simulator's, frame detection's), and the garbage collector's (:class:`GcPolicy`).
+daemon's helpers (frame detection's thread, the simulator's process), and the garbage collector's
+(:class:`GcPolicy`).
 
 Affinity and SCHED_FIFO are per thread on Linux: they are set on the event loop's thread *after* the devices and
 Zenoh started theirs, so those keep the default policy and every core. The helper threads run Python, so they share
@@ -10,8 +11,10 @@ GIL*, and the woken loop then waits for it however high its own priority (a prio
 most of the daemon's late ticks, docs/realtime.md). So every helper runs on the loop's core at SCHED_FIFO just
 below the loop (:func:`helper_thread_setup`): it runs only while the loop waits, nothing else on the core preempts
 it, and when the loop wakes it preempts the helper and gets the GIL at the helper's next release (OpenCV and numpy
-release it for their work). A refusal (no CAP_SYS_NICE, CAP_IPC_LOCK, a CPU not in the cpuset) is logged and the
-daemon runs on without it. (bench/bench_realtime.py and docs/realtime.md measure each choice.)
+release it for their work). The simulated world's process (hal/sim/process.py) shares no GIL with the loop: it runs
+at SCHED_FIFO below the loop on the *other* cores (:func:`sim_process_setup`), like a car's sensors. A refusal (no
+CAP_SYS_NICE, CAP_IPC_LOCK, a CPU not in the cpuset) is logged and the daemon runs on without it.
+(bench/bench_realtime.py and docs/realtime.md measure each choice.)
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from collections.abc import Sequence
 from typing import Any
 
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h>
-SIM_BELOW = 1     # the simulator's thread: its deliveries stamp the samples' arrival, it goes first
+SIM_BELOW = 1     # the simulator's process (on the other cores): its deliveries stamp the samples' arrival
 DETECT_BELOW = 2  # frame detection: a frame waits its turn (the fusion horizon covers its latency)
 
 
@@ -132,4 +135,19 @@ def helper_thread_setup(loop_cpu: int, priority: int) -> None:
         pass
 
 
-__all__ = ["GcPolicy", "due_generation", "helper_priority", "helper_thread_setup", "setup"]
+def sim_process_setup(loop_cpu: int, priority: int, pid: int) -> None:
+    """The simulated world's process ``pid`` (its main thread; later threads inherit): on every core but
+    ``loop_cpu`` (all of them when there is no other), SCHED_FIFO at ``priority``. Not on the loop's core: the loop,
+    woken while the detection thread (below it there) holds the GIL, waits for that thread, and a simulator above
+    the detection thread on that core would run first (measured: 97 late ticks in 10 minutes, docs/realtime.md)."""
+    try:
+        others = os.sched_getaffinity(pid) - {loop_cpu}
+        if loop_cpu >= 0 and others:
+            os.sched_setaffinity(pid, others)
+        if priority > 0:
+            os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError):  # not permitted or not Linux: it runs as it was started
+        pass
+
+
+__all__ = ["GcPolicy", "due_generation", "helper_priority", "helper_thread_setup", "setup", "sim_process_setup"]
