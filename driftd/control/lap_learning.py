@@ -2,7 +2,8 @@
 
 A floor's grip patches are fixed to the floor and the car passes them at the same phase of every lap, so the
 sideslip error they cause repeats lap after lap (traced on bench/robust.py's patch cars: the error's lap-to-lap
-correlation is 0.92-0.98, 90 % of its variance at the lap's harmonics 2-4, i.e. 0.5-1 Hz). Feedback cannot
+correlation is 0.92-0.98 and the per-phase mean holds 90 % of its variance; 93-95 % of its power is at 0.2-1 Hz,
+the lap's harmonics 1-4). Feedback cannot
 cancel it: the drift's own mode is at the lap rate and the servo and the estimate lag. A correction that knows the
 phase acts ahead of the patch.
 
@@ -45,8 +46,9 @@ class LapLearningParams:
                                                             "error exceeds this (a car without patches has no "
                                                             "repeating error to learn: its settling and noise "
                                                             "stay out)")
-    settle_s: float = param(3.0, ge=0.0, le=600.0, doc="learning starts this long after the circle settled (the "
-                                                       "drift's first transient does not repeat)")
+    settle_s: float = param(3.0, ge=0.0, le=600.0, doc="learning starts this long after the drift begins or the "
+                                                       "target circle changes (the first transient does not "
+                                                       "repeat)")
 
     def problems(self) -> list[str]:
         """Checks the field bounds cannot express (reported under ``controller.lap_learning.``)."""
