@@ -134,6 +134,10 @@ class AnchorDetector:
         self._k1 = p.k1_prime_m_px or c.fx_px * p.anchor_diameter_m / math.cos(p.mount.pitch_rad)
         self._k1_off = p.k1_offset_m if p.k1_prime_m_px else -self._z0 * math.tan(p.mount.pitch_rad)
         self._k2 = p.k2_rad_px or 1.0 / c.fx_px
+        # edges_px's constants (its inner loop runs ~16 times a frame).
+        self._cos_pitch = math.cos(p.mount.pitch_rad)
+        self._radius_cos_pitch = self._radius * self._cos_pitch
+        self._rims_sin_pitch = (self._z0 * math.sin(p.mount.pitch_rad), self._z1 * math.sin(p.mount.pitch_rad))
         ox, oy, oz = p.rig.depth_offset_x_m, p.rig.depth_offset_y_m, p.rig.depth_offset_z_m
         self._depth_off = camera_to_heading(ox, oy, oz, p.mount.pitch_rad)
         # Depth pixel (u, v) at depth z is z * (col_r[u], row_f[v], row_u[v]) in the heading frame (camera_to_heading
@@ -305,24 +309,26 @@ class AnchorDetector:
         with b0 = a_f cos(pitch) + up sin(pitch); d(x/z)/dphi = 0 reduces to
         ``b0 sin(phi) + a_r cos(pitch) cos(phi) = -R cos(pitch)``. The extremes over both rims are the edges.
         """
-        p = self.params
-        c = p.rig.color
-        cp, sp = math.cos(p.mount.pitch_rad), math.sin(p.mount.pitch_rad)
-        rad = self._radius
+        c = self.params.rig.color
+        cp, rad, rad_cp = self._cos_pitch, self._radius, self._radius_cos_pitch
         ar, af = range_m * math.sin(bearing_rad), range_m * math.cos(bearing_rad)
+        ar_cp = ar * cp
         lo, hi = math.inf, -math.inf
-        for up in (self._z0, self._z1):
-            b0 = af * cp + up * sp
-            if b0 <= rad * cp + 1e-3:  # part of this rim is behind the camera
+        for up_sp in self._rims_sin_pitch:
+            b0 = af * cp + up_sp
+            if b0 <= rad_cp + 1e-3:  # part of this rim is behind the camera
                 continue
-            amp = math.hypot(b0, ar * cp)
-            k = -rad * cp / amp
+            k = -rad_cp / math.hypot(b0, ar_cp)
             if abs(k) > 1.0:
                 continue
-            phi0 = math.atan2(b0, ar * cp)
-            for phi in (phi0 + math.acos(k), phi0 - math.acos(k)):
-                u = (ar + rad * math.cos(phi)) / (b0 + rad * cp * math.sin(phi))
-                lo, hi = min(lo, u), max(hi, u)
+            phi0 = math.atan2(b0, ar_cp)
+            half = math.acos(k)
+            for phi in (phi0 + half, phi0 - half):
+                u = (ar + rad * math.cos(phi)) / (b0 + rad_cp * math.sin(phi))
+                if u < lo:
+                    lo = u
+                if u > hi:
+                    hi = u
         return c.cx_px + c.fx_px * lo, c.cx_px + c.fx_px * hi
 
     def _from_depth(self, depth: np.ndarray, scale_m: float, bx: int, by: int, bw: int, bh: int,
@@ -341,18 +347,22 @@ class AnchorDetector:
             return math.nan, math.inf
         # On the window as a whole (a few passes over ~5k pixels), selecting points only at the end: the heading-frame
         # point of pixel (u, v) at depth z is z * (col_r[u], row_f[v], row_u[v]) + the depth origin, separable.
+        # The depths are integers: their medians come from one histogram instead of two float partitions.
         win = depth[v0:v1, u0:u1]
-        valid = win != 0
-        if int(np.count_nonzero(valid)) < p.min_depth_pixels:
+        hist = np.bincount(win.ravel())
+        if win.size - int(hist[0]) < p.min_depth_pixels:
             return math.nan, math.inf
-        z = win.astype(np.float64)
-        z *= scale_m
-        zmed = _median(z[valid])
-        keep = np.abs(z - zmed) < 0.1 + 0.05 * zmed  # other things in the window (background, a distractor)
-        keep &= valid
-        n_keep = int(np.count_nonzero(keep))
+        zmed = _hist_median_m(hist, 1, hist.size, scale_m)
+        # Other things in the window (background, a distractor) are farther from the median: the kept pixels are a
+        # range of raw values, so the same histogram gives their count and median.
+        v_lo, v_hi = _near_median_range(zmed, scale_m, hist.size - 1)
+        n_keep = int(hist[v_lo:v_hi].sum())
         if n_keep < p.min_depth_pixels:
             return math.nan, math.inf
+        keep = win >= v_lo
+        keep &= win < v_hi
+        z = win.astype(np.float64)
+        z *= scale_m
         pu = z * self._row_u[v0:v1]
         side = pu > self._z0 - self._depth_off[2]
         side &= pu < self._z1 - self._depth_off[2]
@@ -374,7 +384,7 @@ class AnchorDetector:
         np.sqrt(lateral, out=lateral)
         along += lateral
         rng = _median(along)
-        zm = _median(z[keep])
+        zm = _hist_median_m(hist, v_lo, v_hi, scale_m)
         sigma_px = zm * zm * p.depth_subpixel_px / (d.fx_px * 0.050)
         var = p.depth_sigma_m ** 2 + sigma_px ** 2 * (math.pi / 2) / n_keep
         return rng, var
@@ -397,12 +407,45 @@ def search_window(det: Detection, margin_px: int) -> tuple[int, int, int, int]:
 
 def _median(a: np.ndarray) -> float:
     """np.median of a non-empty 1-D float array, by one partition (np.median's own overhead was a third of the
-    depth step's cost)."""
+    depth step's cost; a partition on two indices costs three times one)."""
     n = a.size
+    part = np.partition(a, n // 2)
     if n % 2:
-        return float(np.partition(a, n // 2)[n // 2])
-    part = np.partition(a, (n // 2 - 1, n // 2))
-    return 0.5 * (float(part[n // 2 - 1]) + float(part[n // 2]))
+        return float(part[n // 2])
+    return 0.5 * (float(np.maximum.reduce(part[:n // 2])) + float(part[n // 2]))
+
+
+def _near_median_range(zmed_m: float, scale_m: float, v_max: int) -> tuple[int, int]:
+    """[v_lo, v_hi): the raw depth values v in [1, v_max] with ``|v * scale_m - zmed_m| < 0.1 + 0.05 zmed_m``, the
+    pixels near the median (empty: v_lo == v_hi). The test is monotone on each side of the median, so the range is
+    found by stepping from just outside its estimated ends, with the test itself deciding every value."""
+    tol_m = 0.1 + 0.05 * zmed_m
+
+    def near(v: int) -> bool:
+        return abs(float(v) * scale_m - zmed_m) < tol_m
+
+    mid = min(max(round(zmed_m / scale_m), 1), v_max)
+    if not near(mid):
+        return 1, 1  # a median at no value (a scale of metres per count): nothing is kept
+    lo = min(max(math.floor((zmed_m - tol_m) / scale_m) - 1, 1), mid)
+    while not near(lo):
+        lo += 1
+    hi = max(min(math.ceil((zmed_m + tol_m) / scale_m) + 1, v_max), mid)
+    while not near(hi):
+        hi -= 1
+    return lo, hi + 1
+
+
+def _hist_median_m(hist: np.ndarray, v_lo: int, v_hi: int, scale_m: float) -> float:
+    """The median, in metres, of the raw depth values in [v_lo, v_hi) counted by ``hist`` (non-empty): exactly
+    :func:`_median` of those pixels' ``value * scale_m`` (scaling is monotone, so the middle values are the same)."""
+    cum = np.cumsum(hist[v_lo:v_hi])
+    n = int(cum[-1])
+    mid = v_lo + int(np.searchsorted(cum, n // 2, side="right"))  # the value of sorted element n // 2
+    if n % 2:
+        return float(mid) * scale_m
+    below = v_lo + int(np.searchsorted(cum, n // 2 - 1, side="right"))
+    return 0.5 * (float(below) * scale_m + float(mid) * scale_m)
 
 
 def to_anchor_fix(det: Detection, frame: RgbdFrame, anchor_id: int = -1) -> AnchorFix:
