@@ -45,6 +45,7 @@ _K = np.arange(_SIDES)
 # Edges of the prism (bottom ring vertices 0..N-1, top ring N..2N-1): bottom ring, top ring, verticals.
 _EDGE_A = np.concatenate([_K, _K + _SIDES, _K])
 _EDGE_B = np.concatenate([(_K + 1) % _SIDES, (_K + 1) % _SIDES + _SIDES, _K + _SIDES])
+_QUARTER_TURN = np.array([-1j, 1j])  # indexed by "counter-clockwise": the inward quarter turn of an edge
 
 
 @dataclass(frozen=True, slots=True)
@@ -285,7 +286,7 @@ class BarrelRenderer:
         up = np.array([[z0], [z1]])
         vy = ring_f * self._sin_p - up * self._cos_p
         vz = ring_f * self._cos_p + up * self._sin_p
-        zmin, zmax = float(vz.min()), float(vz.max())
+        zmin, zmax = float(np.minimum.reduce(vz, axis=None)), float(np.maximum.reduce(vz, axis=None))
         if zmax < _NEAR_M:
             return
         clip = zmin < _NEAR_M
@@ -294,7 +295,9 @@ class BarrelRenderer:
         face_f = f + radius * self._face_sin
         facing = self._face_cos * face_r + self._face_sin * face_f
         front = facing < 0
-        cosang = np.clip(-facing / np.maximum(np.hypot(face_r, face_f), 1e-9), 0.0, 1.0)
+        cosang = -facing / np.maximum(np.hypot(face_r, face_f), 1e-9)
+        np.maximum(cosang, 0.0, out=cosang)
+        np.minimum(cosang, 1.0, out=cosang)
         cap = 0 if z0 > 0 else (1 if z1 < 0 else None)  # the bottom cap shows from below, the top from above
         cap_color = None if cap is None else _shade(color_bgr, 0.4 if cap == 0 else 0.8)
         if clip:
@@ -308,16 +311,18 @@ class BarrelRenderer:
                 self._fill_clipped(img, verts[cap], cap_color)
             return
         c = self.rig.color
-        uv = np.stack([c.cx_px + c.fx_px * ring_r / vz, c.cy_px + c.fy_px * vy / vz], axis=-1)  # (2, N, 2)
+        uv = np.empty((2, _SIDES, 2))  # (bottom/top, k, u/v)
+        uv[..., 0] = c.cx_px + c.fx_px * ring_r / vz
+        uv[..., 1] = c.cy_px + c.fy_px * vy / vz
         polys, fills = [], []  # drawn in this order, inset together (one _fixed_many call)
-        if front.any():
+        if np.count_nonzero(front):
             # The silhouette in the edge shade, then nested brighter bands where the side faces the camera more
             # (head-light Lambert shading in three fills instead of one per face).
             polys.append(cv2.convexHull(uv.reshape(-1, 2).astype(np.float32))[:, 0, :].astype(np.float64))
             fills.append((True, _shade(color_bgr, 0.5)))
             for level in _BANDS:
                 run = cosang > level
-                n_run = int(run.sum())
+                n_run = int(np.count_nonzero(run))
                 if n_run == 0 or n_run == _SIDES:
                     continue
                 k0 = int(np.argmax(run & ~np.concatenate((run[-1:], run[:-1]))))  # first face (np.roll: 5x slower)
@@ -522,10 +527,9 @@ def _fixed_many(polys: Sequence[np.ndarray]) -> list[np.ndarray]:
     are what a frame's few polygons cost."""
     if not polys:
         return []
-    bounds = [0]
-    for p in polys:
-        bounds.append(bounds[-1] + len(p))
-    sizes = np.diff(bounds)
+    sizes_list = [len(p) for p in polys]
+    bounds = [0, *itertools.accumulate(sizes_list)]
+    sizes = np.array(sizes_list)
     starts = np.array(bounds[:-1])
     uv = np.concatenate(polys).astype(np.float64, copy=False)
     z = uv[:, 0] + 1j * uv[:, 1]
@@ -536,17 +540,21 @@ def _fixed_many(polys: Sequence[np.ndarray]) -> list[np.ndarray]:
     prv = first + (local - 1) % n_of
     e = z[nxt] - z  # edge k: vertex k -> k + 1
     area2 = np.add.reduceat((np.conj(z) * z[nxt]).imag, starts)
-    sign = np.where(np.repeat(area2, sizes) > 0, 1j, -1j)  # a quarter turn towards the inside
+    sign = _QUARTER_TURN[(np.repeat(area2, sizes) > 0).view(np.uint8)]  # a quarter turn towards the inside
     n_next = sign * e / np.maximum(np.abs(e), 1e-12)  # inward unit normal of the edge after each vertex
     n_prev = n_next[prv]
     nv = n_prev + n_next
     nv /= np.maximum(np.abs(nv), 1e-12)
     cos_half = np.maximum((nv * np.conj(n_next)).real, 0.5)
     shift = nv * (0.5 * (np.abs(nv.real) + np.abs(nv.imag)) / cos_half)
-    if min(len(p) for p in polys) < 3:
+    if min(sizes_list) < 3:
         shift[np.repeat(sizes < 3, sizes)] = 0.0  # a point or a segment: nothing to inset
     z = z + shift
     out = np.empty((len(z), 2))
     out[:, 0], out[:, 1] = z.real, z.imag
-    fixed = np.clip(np.rint(out * (1 << _SHIFT)), -2**28, 2**28).astype(np.int32)
+    out *= 1 << _SHIFT
+    np.rint(out, out=out)
+    np.maximum(out, -2**28, out=out)
+    np.minimum(out, 2**28, out=out)
+    fixed = out.astype(np.int32)
     return [fixed[a:b] for a, b in itertools.pairwise(bounds)]  # np.split: 5x slower for a few parts
