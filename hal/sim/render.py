@@ -129,6 +129,8 @@ class BarrelRenderer:
         self._pools_ready = False
         self._last_variant = 0
         self._h, self._w = c.height_px, c.width_px
+        # The depth cast's temporaries, reused frame to frame (cache-warm, no allocation): see _scratch.
+        self._scratch_bufs = [np.empty(d.height_px * d.width_px, np.float32) for _ in range(4)]
 
     # ------------------------------------------------------------------------------------------ precomputation
 
@@ -385,6 +387,10 @@ class BarrelRenderer:
             return None
         return u0, u1, v0, v1
 
+    def _scratch(self, i: int, shape: tuple[int, int]) -> np.ndarray:
+        """Temporary float32 buffer ``i`` (0-3) of the depth cast as a ``shape`` array (at most the depth image)."""
+        return self._scratch_bufs[i][:shape[0] * shape[1]].reshape(shape)
+
     def _cast_cylinder(self, depth: np.ndarray, r: float, f: float, z0: float, z1: float, radius: float,
                        noisy: bool, zbuffer: bool) -> None:
         """Ray-cast one closed cylinder into ``depth`` (z16), inside its bounding box only.
@@ -405,21 +411,24 @@ class BarrelRenderer:
         u0, u1, v0, v1 = box
         win = (slice(v0, v1), slice(u0, u1))
         cot = self._ray_cot[win]
-        b = cv2.addWeighted(self._ray_hr[win], r, self._ray_hf[win], f, 0.0)
-        q = cv2.multiply(b, b)
+        shape = (v1 - v0, u1 - u0)
+        b = cv2.addWeighted(self._ray_hr[win], r, self._ray_hf[win], f, 0.0, dst=self._scratch(0, shape))
+        q = cv2.multiply(b, b, dst=self._scratch(1, shape))
         q -= np.float32(r * r + f * f - radius * radius)
         rows = self._row_up[v0:v1]
         # nan marks a miss and fails every comparison below: a ray that passes the cylinder (q^2 < 0), or one along
         # the horizon row when a cap plane is at the camera's height (inf * 0).
         with np.errstate(invalid="ignore"):
             np.sqrt(q, out=q)
-            h_out = b + q
+            h_out = np.add(b, q, out=self._scratch(2, shape))
             h = b
             h -= q
             if rows.min() > 0:
-                lo, hi = cot * np.float32(z0), cot * np.float32(z1)
+                lo = np.multiply(cot, np.float32(z0), out=self._scratch(1, shape))
+                hi = np.multiply(cot, np.float32(z1), out=self._scratch(3, shape))
             elif rows.max() < 0:
-                lo, hi = cot * np.float32(z1), cot * np.float32(z0)
+                lo = np.multiply(cot, np.float32(z1), out=self._scratch(1, shape))
+                hi = np.multiply(cot, np.float32(z0), out=self._scratch(3, shape))
             else:
                 a0, a1 = cot * np.float32(z0), cot * np.float32(z1)
                 lo, hi = np.minimum(a0, a1), np.maximum(a0, a1)
@@ -441,7 +450,7 @@ class BarrelRenderer:
         p = self.params
         noise = noisy and p.depth_subpixel_px > 0
         if noise:
-            tmp = cv2.multiply(t, t)
+            tmp = cv2.multiply(t, t, dst=self._scratch(1, shape))
             tmp *= self._pool_block(self._pool_gk, t.shape)
             t += tmp
         # Every point of the cylinder has an axis depth in [(f - R) cos + min(z) sin, (f + R) cos + max(z) sin]; the
