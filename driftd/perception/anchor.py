@@ -30,6 +30,7 @@ window around the previous frame's box.
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import dataclass, field
 
 import cv2
@@ -167,6 +168,9 @@ class AnchorDetector:
                                                                                                d.width_px)):
             raise ValueError(f"detector: depth_z16 must be a {d.height_px}x{d.width_px} uint16 array, got "
                              f"{getattr(depth, 'shape', None)} {getattr(depth, 'dtype', type(depth).__name__)}")
+        if not (isinstance(frame.depth_scale_m, numbers.Real) and 0.0 < frame.depth_scale_m < math.inf):
+            raise ValueError(f"detector: depth_scale_m must be a positive number of metres per depth count (D435i "
+                             f"0.001), got {frame.depth_scale_m!r}")
         ds = self.params.search_downsample
         if near is not None and ds == 2:
             coarse = self._search_near(color, near)
@@ -426,7 +430,7 @@ def _near_median_range(zmed_m: float, scale_m: float, v_max: int) -> tuple[int, 
 
     mid = min(max(round(zmed_m / scale_m), 1), v_max)
     if not near(mid):
-        return 1, 1  # a median at no value (a scale of metres per count): nothing is kept
+        return 1, 1  # the nearest value is out of tolerance (a scale coarser than 0.1 m a count): none is kept
     lo = min(max(math.floor((zmed_m - tol_m) / scale_m) - 1, 1), mid)
     while not near(lo):
         lo += 1

@@ -112,6 +112,9 @@ def test_malformed_frames_are_clear_errors() -> None:
         det.detect(RgbdFrame(0, 0, 0, np.zeros((480, 640), np.uint8), ok_depth))
     with pytest.raises(ValueError, match="depth_z16 must be a 480x640 uint16"):
         det.detect(RgbdFrame(0, 0, 0, np.zeros((480, 640, 3), np.uint8), ok_depth.astype(np.float32)))
+    for scale in (0.0, -0.001, float("nan")):
+        with pytest.raises(ValueError, match="depth_scale_m must be a positive number"):
+            det.detect(RgbdFrame(0, 0, 0, np.zeros((480, 640, 3), np.uint8), ok_depth, depth_scale_m=scale))
     with pytest.raises(ValueError, match="aspect_min"):
         AnchorDetector(DetectorParams(aspect_min=3.0, aspect_max=2.0))
 
