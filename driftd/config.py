@@ -110,6 +110,11 @@ class LoopParams:
     tick_guard_s: float = param(0.001, ge=0.0, le=0.005,
                                 doc="real time: a fusion step (each up to ~1 ms here) does not start this close "
                                     "before a tick's deadline: it waits for the tick (0 = off)")
+    fuse_budget_s: float = param(0.0002, ge=0.0, le=0.01,
+                                 doc="real time: a fusion batch stops before its fuses (at their mean cost so far) "
+                                     "would take longer than this, and goes on at the loop's next turn, so no "
+                                     "callback holds the loop for long; a backlog older than a control period is "
+                                     "fused at once (0 = no budget)")
 
 
 @dataclass(frozen=True, slots=True)

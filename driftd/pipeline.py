@@ -7,6 +7,7 @@ with data alone, through the same calls (``push``, ``fuse_due``, ``control``, ``
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -106,13 +107,21 @@ class Pipeline:
         """A measurement into the queue at host time ``now_ns``: None when queued, else why it was refused."""
         return self.queue.push(sample, now_ns)
 
-    def fuse_due(self, now_ns: int) -> list[Any]:
+    def fuse_due(self, now_ns: int, more: Callable[[int], bool] | None = None) -> list[Any]:
         """Pop the samples due at ``now_ns`` (older than the fusion horizon) and fuse them in ``t_ns`` order;
-        returns them (empty: nothing due)."""
-        due = self.queue.pop_due(now_ns)
-        for m in due:
+        returns them (empty: nothing due). ``more(n)``, asked after each of the ``n`` fused so far, ends the batch
+        early when False (the rest stay queued, still due): the runtime's time budget in real time, a recorded
+        batch's size in replay. Fusing one at a time or all at once gives the same filter (fusing never touches
+        the queue)."""
+        fused: list[Any] = []
+        queue = self.queue
+        while not fused or more is None or more(len(fused)):
+            m = queue.pop_next_due(now_ns)
+            if m is None:
+                break
             self.fuse(m)
-        return due
+            fused.append(m)
+        return fused
 
     def next_due_ns(self) -> int | None:
         """When the oldest queued sample comes due (None: the queue is empty)."""

@@ -123,14 +123,19 @@ class MeasurementQueue:
 
     def pop_due(self, now_ns: int) -> list[Measurement]:
         """Every sample older than the horizon, in ``t_ns`` order."""
-        limit = self.release_ns(now_ns)
         out: list[Measurement] = []
-        heap = self._heap
-        while heap and heap[0][0] <= limit:
-            t_ns, _, m = heapq.heappop(heap)
-            self._released_ns = t_ns
+        while (m := self.pop_next_due(now_ns)) is not None:
             out.append(m)
         return out
+
+    def pop_next_due(self, now_ns: int) -> Measurement | None:
+        """The oldest sample if it is older than the horizon (None: nothing is due)."""
+        heap = self._heap
+        if not heap or heap[0][0] > self.release_ns(now_ns):
+            return None
+        t_ns, _, m = heapq.heappop(heap)
+        self._released_ns = t_ns
+        return m
 
     def pending(self, source: str) -> list[Measurement]:
         """The queued (not yet due) samples of ``source``, in ``t_ns`` order; the queue is unchanged."""

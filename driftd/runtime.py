@@ -8,7 +8,8 @@ Shape::
     its helper threads', the garbage collector's)
     TaskGroup:
       ingest_pose / ingest_rgbd (frames -> anchor fixes) / ingest_imu / ingest_feedback  -> Pipeline.push
-      estimator   (Pipeline.fuse_due at the fusion horizon: the pipeline's queue into the EKF core)
+      estimator   (Pipeline.fuse_due at the fusion horizon: the pipeline's queue into the EKF core; in real time in
+                   batches bounded in time, ``loop.fuse_budget_s``)
       control     (100 Hz absolute deadlines: estimate -> supervisor/controller -> actuator)
       status      (periodic status line, 1 Hz diag)
       stopper     (duration limit)
@@ -103,6 +104,8 @@ class Daemon:
         self._gc_policy: realtime.GcPolicy | None = None  # real time only: collections between ticks
         self._tick_ran = asyncio.Event()  # real time: set after each tick (the fusion steps wait for it near one)
         self._tick_guard_ns = int(cfg.loop.tick_guard_s * NS_PER_S)
+        self._fuse_budget_ns = int(cfg.loop.fuse_budget_s * NS_PER_S)
+        self._period_ns = int(cfg.loop.period_s * NS_PER_S)
         self.ticker: Ticker | None = None
         self.actuation: ActuatorPath | None = None  # once the actuator is open: the one way commands reach it
         self.t_start_ns = 0
@@ -355,15 +358,18 @@ class Daemon:
         while True:
             now = self.clock.now_ns()
             if not virtual and self._tick_due_within(self._tick_guard_ns):
-                await self._tick_ran.wait()  # a batch (up to ~1 ms here) would hold the loop past the tick's deadline
+                await self._tick_ran.wait()  # a batch (a fuse: up to ~1 ms here) would hold the loop past the deadline
                 now = self.clock.now_ns()
-            fused = pipeline.fuse_due(now)
+            fused = pipeline.fuse_due(now, self._fuse_budget(now))
             if fused:  # released in t_ns order: the last is the newest observation of the car in the estimate
                 self._newest_fused_recv_ns = fused[-1].t_recv_ns
                 for tap in on_fuse:
                     tap(now, fused)
             self._pushed.clear()
             due = pipeline.next_due_ns()
+            if due is not None and due <= now:  # the budget ended the batch: the rest after the loop's next turn
+                await asyncio.sleep(0)
+                continue
             # Wake on a new sample or when the oldest one comes due. A timer that sets the event, not
             # asyncio.wait_for: on 3.11 wait_for can swallow a cancellation that races its time-out, which left
             # this task waiting forever at shutdown (and the daemon hung after SIGTERM).
@@ -374,10 +380,29 @@ class Daemon:
                 if timer is not None:
                     timer.cancel()
 
+    def _fuse_budget(self, now_ns: int) -> Callable[[int], bool] | None:
+        """Real time: ``Pipeline.fuse_due``'s ``more``, so that no fusion batch holds the loop for long: the batch
+        goes on while one more fuse, at the batch's mean cost so far, would end within ``loop.fuse_budget_s`` of
+        its start, and the tick is not due within ``loop.tick_guard_s``. None (all that is due, at once) in virtual
+        time (its runs stay those of every past one), with no budget, or when the oldest due sample came due over a
+        control period ago: the estimator fell behind (a loaded machine, other threads taking the GIL at each loop
+        turn), and the estimate's freshness comes first."""
+        assert self.pipeline is not None
+        budget_ns, guard_ns = self._fuse_budget_ns, self._tick_guard_ns
+        due_ns = self.pipeline.next_due_ns()
+        if self.clock.virtual or budget_ns <= 0 or due_ns is None or now_ns - due_ns > self._period_ns:
+            return None
+        t0 = perf_ns()
+
+        def more(n_fused: int) -> bool:
+            return (perf_ns() - t0) * (n_fused + 1) <= budget_ns * n_fused and not self._tick_due_within(guard_ns)
+
+        return more
+
     def _tick_due_within(self, guard_ns: int) -> bool:
         """Real time: the control tick comes due within ``guard_ns`` (``loop.tick_guard_s``): a fusion batch started
-        now could still run at its deadline, so the estimator waits for the tick, then fuses what is due then (one
-        ``fuse_due``, as recorded: a recording replays exactly). Virtual time never waits: the interleaving, hence
+        now could still run at its deadline, so the estimator waits for the tick, then fuses what is due then (each
+        batch recorded with its size: a recording replays exactly). Virtual time never waits: the interleaving, hence
         the summary, stays that of every past run."""
         ticker = self.ticker
         return ticker is not None and guard_ns > 0 and ticker.next_deadline_ns() - self.clock.now_ns() < guard_ns

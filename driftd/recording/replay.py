@@ -98,7 +98,8 @@ class Replayer:
                 t_push, sample = rs.decode_sample(topic, m)
                 p.push(sample, t_push)
             elif topic == rs.FUSE:
-                due = p.fuse_due(_int(m, "t_ns", topic))
+                n = m.get("n")  # the daemon's batch (its time budget may have left due samples for the next)
+                due = p.fuse_due(_int(m, "t_ns", topic), (lambda k, n=n: k < n) if isinstance(n, int) else None)
                 if len(due) != m.get("n") and compare:
                     return Mismatch(seq, (m["t_ns"] - t0) / NS_PER_S, topic, f"n: recorded {m.get('n')!r}, "
                                     f"replayed {len(due)}")
