@@ -428,12 +428,14 @@ class Daemon:
             for tap in on_step:  # before the send's await: the recorder keeps the pipeline's input order
                 tap(step, missed, link_ok)
             await self._send(actuation, step.command, newest_recv_ns)
-            for tap in on_tick:
-                tap(step, missed)
-            if gc_policy is not None:  # real time only
-                gc_policy.after_tick()
+            if gc_policy is not None:  # real time only: the command is out; what follows is not on its path
                 self._tick_ran.set()
                 self._tick_ran.clear()
+                await asyncio.sleep(0)  # its own callback: the tick's holds the loop no longer than it must
+            for tap in on_tick:
+                tap(step, missed)
+            if gc_policy is not None:
+                gc_policy.after_tick()
 
     def _scripted(self, scripted: ScriptedCommand, now_ns: int) -> None:
         """A ``[[run.commands]]`` entry in through :meth:`command`, logged with its result (a refusal is not fatal)."""
