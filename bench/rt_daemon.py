@@ -7,13 +7,17 @@ Runs the shipped sim config (telemetry off) in this process on :class:`hal.clock
 - every asyncio callback on the loop's thread while the daemon ticks (from its first tick to the stop request: the
   start-up and the shutdown apart) is timed (``asyncio.events.Handle._run`` wrapped: ~1 us each); the figures are
   their count, p99 and max, and the ones longer than ``--slow-us`` by name (the task's name for a task step). The
-  control task's own step (the tick: estimate, controller, send) is reported apart;
+  tick (the control task's step that wakes on the deadline: estimate, controller, send) is reported apart, as its
+  whole step (the spin before the deadline in it) and as its work from the deadline on (``tick_work``: what a
+  callback due then waits for); the control task's other steps (the observers after the send) are callbacks
+  like any other. Fusion batches (``Pipeline.fuse_due`` wrapped): their sizes; the queue's depth at each tick;
 - every tick's deadline and wake-up (``driftd.timing.Ticker.next`` wrapped), and for each tick later than
   ``--late-us`` what overlapped its wait: a slow callback of another task, a garbage collection (``gc.callbacks``),
   a frame's detection on its own thread (``Pipeline.detect_fixes`` wrapped: the one other thread of the daemon that
   runs Python, so the one that can hold the GIL when the loop wakes), or nothing the daemon did (the kernel, the
   host);
-- the garbage collector's passes: count and duration per generation, on the loop's thread or not.
+- the garbage collector's passes while the daemon ticks: count and duration per generation, on the loop's thread or
+  not.
 
 It imports ``driftd`` from the path it is given (``PYTHONPATH``), so the same worker measures another tree (the
 ``--compare`` baseline of bench/bench_realtime.py); ``driftd_file`` in its output says which tree ran.
@@ -30,12 +34,14 @@ import gc
 import json
 import threading
 import time
+from array import array
 from collections import defaultdict
 from typing import Any
 
 import numpy as np
 
 CONTROL_TASK = "control"
+AFTER_SEND = "control (after the send)"  # the control task's step after a tick: the observers, the collector
 
 
 class LoopMeter:
@@ -44,8 +50,14 @@ class LoopMeter:
     def __init__(self, slow_ns: int) -> None:
         self.slow_ns = slow_ns
         self.thread_id = threading.get_ident()
-        self.durations: list[int] = []       # every callback but the control task's steps, ns
-        self.control: list[int] = []         # the control task's steps, ns
+        # Arrays, not lists: a list of millions of ints is walked by every full collection of the collector (its
+        # cost would be the meter's, charged to the daemon's late ticks).
+        self.durations = array("q")          # every callback but the ticks, ns
+        self.control = array("q")            # the ticks' steps (the control task's steps that woke on a deadline)
+        self.tick_work = array("q")          # the same from the wake-up (the spin's end) on, ns
+        self.batch_sizes = array("q")        # samples per fusion batch (Pipeline.fuse_due), empty ones too
+        self.queue_depth = array("q")        # the measurement queue's depth at each tick
+        self.daemon: Any = None              # set once it exists: the queue is read through it
         # (start, end, name, thread CPU ns) longer than slow_ns, control included: the CPU time says how much of it
         # the callback computed, the rest it waited (the GIL held by another thread, the kernel, the host)
         self.slow: list[tuple[int, int, str, int]] = []
@@ -64,12 +76,19 @@ class LoopMeter:
                 run(handle)
                 return
             c0 = time.thread_time_ns()
+            ticks = len(meter.ticks)
             t0 = time.monotonic_ns()
             run(handle)
             t1 = time.monotonic_ns()
             name = _name(handle)
             d = t1 - t0
-            (meter.control if name == CONTROL_TASK else meter.durations).append(d)
+            if name == CONTROL_TASK and len(meter.ticks) > ticks:  # this step woke on a deadline: the tick
+                meter.control.append(d)
+                meter.tick_work.append(t1 - max(t0, meter.ticks[-1][1]))
+            else:
+                if name == CONTROL_TASK:
+                    name = AFTER_SEND
+                meter.durations.append(d)
             if d > meter.slow_ns:
                 meter.slow.append((t0, t1, name, time.thread_time_ns() - c0))
 
@@ -82,6 +101,8 @@ class LoopMeter:
             tick = await nxt(ticker)
             meter.ticks.append((tick.deadline_ns - tick.missed_before * ticker.period_ns, tick.woke_ns))
             meter.ticking = meter.ticking or len(meter.ticks) == 1
+            if meter.daemon is not None and meter.daemon.pipeline is not None:
+                meter.queue_depth.append(len(meter.daemon.pipeline.queue))
             return tick
 
         Ticker.next = next_tick  # type: ignore[method-assign,assignment]
@@ -107,9 +128,20 @@ class LoopMeter:
                     meter.detections.append((t0, time.monotonic_ns()))
 
         Pipeline.detect_fixes = timed_detect  # type: ignore[method-assign]
+        fuse_due = Pipeline.fuse_due
+
+        def counted_fuse_due(pipeline: Pipeline, now_ns: int, more: Any = None) -> Any:
+            fused = fuse_due(pipeline, now_ns, more)
+            if meter.ticking:
+                meter.batch_sizes.append(len(fused))
+            return fused
+
+        Pipeline.fuse_due = counted_fuse_due  # type: ignore[method-assign]
         gc.callbacks.append(self._on_gc)
 
     def _on_gc(self, phase: str, info: dict[str, Any]) -> None:
+        if not self.ticking:  # the start-up's collection before the freeze, the shutdown's after it
+            return
         tid = threading.get_ident()
         if phase == "start":
             self._gc_start[tid] = time.monotonic_ns()
@@ -121,6 +153,10 @@ class LoopMeter:
     def report(self, period_ns: int, late_ns: int, spin_ns: int) -> dict[str, Any]:
         d = np.asarray(self.durations or [0], dtype=np.int64)
         c = np.asarray(self.control or [0], dtype=np.int64)
+        w = np.asarray(self.tick_work or [0], dtype=np.int64)
+        b = np.asarray(self.batch_sizes or [0], dtype=np.int64)
+        b = b[b > 0] if (b > 0).any() else b
+        q = np.asarray(self.queue_depth or [0], dtype=np.int64)
         by_name: dict[str, list[tuple[int, int]]] = defaultdict(list)
         for t0, t1, name, cpu in self.slow:
             by_name[name].append((t1 - t0, cpu))
@@ -131,6 +167,12 @@ class LoopMeter:
                               "p999_ms": _ms(np.percentile(d, 99.9)), "max_ms": _ms(d.max()),
                               "over_slow": int((d > self.slow_ns).sum())},
                 "control_step": {"n": len(self.control), "p99_ms": _ms(np.percentile(c, 99)), "max_ms": _ms(c.max())},
+                "tick_work": {"p50_ms": _ms(np.percentile(w, 50)), "p99_ms": _ms(np.percentile(w, 99)),
+                              "max_ms": _ms(w.max()), "over_slow": int((w > self.slow_ns).sum())},
+                "fusion_batches": {"n": int(len(b)), "size_p50": float(np.percentile(b, 50)),
+                                   "size_p99": float(np.percentile(b, 99)), "size_max": int(b.max())},
+                "queue_depth_at_tick": {"p50": float(np.percentile(q, 50)), "p99": float(np.percentile(q, 99)),
+                                        "max": int(q.max())},
                 "slow_by_name": slow, "late_ticks": self._attribute(period_ns, late_ns, spin_ns),
                 "gc": self._gc_report()}
 
@@ -213,11 +255,13 @@ def main() -> None:
     if not args.no_meter:
         meter.install()
     daemon = Daemon(cfg, MonotonicClock(spin_ns=spin_ns), seed=args.seed, duration_s=args.seconds)
+    meter.daemon = daemon
     summary = run(daemon.run(), MonotonicClock(spin_ns=spin_ns))
     out = {"driftd_file": driftd.__file__, "seconds": args.seconds, "fifo": args.fifo, "cpu": args.cpu,
            "spin_us": spin_ns / 1e3, "control": summary.get("control"), "process": summary.get("process"),
            "circles": summary.get("circles"), "truth": summary.get("truth"), "mode_final": summary.get("mode_final"),
-           "faults": summary.get("faults"),
+           "faults": summary.get("faults"), "late_fixes": (summary.get("estimator") or {}).get("late"),
+           "queue_max_depth": daemon.pipeline.queue.max_depth if daemon.pipeline is not None else None,
            **meter.report(int(cfg.loop.period_s * 1e9), int(args.late_us * 1e3), spin_ns)}
     print(json.dumps(out))
 
