@@ -29,6 +29,11 @@ from typing import Any
 MCL_CURRENT, MCL_FUTURE = 1, 2  # <sys/mman.h>
 SIM_BELOW = 1     # the simulator's process (on the other cores): its deliveries stamp the samples' arrival
 DETECT_BELOW = 2  # frame detection: a frame waits its turn (the fusion horizon covers its latency)
+# Generation 0's threshold while the daemon ticks (CPython's is 700). A collection's cost is its objects': at 700 a
+# young collection took 0.2-0.26 ms of the loop here (with the tick's observers, over the 0.3 ms bar: 15 a minute,
+# docs/realtime.md), at 250 none was over 0.3 ms in a minute: the same work, nearly three times as often, in shorter
+# pieces. (The daemon's steady state makes almost no cyclic garbage: 5 objects in 30 s, measured.)
+YOUNG_THRESHOLD = 250
 
 
 def setup(loop_cfg: Any, log: Any) -> concurrent.futures.ThreadPoolExecutor:
@@ -86,19 +91,23 @@ class GcPolicy:
 
     :meth:`start` (once start-up is done, before the first tick): a full collection, then ``gc.freeze()`` moves
     every object alive to the permanent generation (the config, the model, the imported code: never scanned again)
-    and the automatic collector is disabled, so no collection can start inside a tick's allocations.
+    and the automatic collector is disabled, so no collection can start inside a tick's allocations; generation 0's
+    threshold becomes :data:`YOUNG_THRESHOLD`, so that each collection is short.
     :meth:`after_tick` (the control task, once a tick's command is sent: ~10 ms to the next deadline) runs the
     collection the automatic collector would have run by then (:func:`due_generation`), so garbage cycles are still
-    reclaimed at the same pace. :meth:`stop` gives the collector back.
+    reclaimed at the same pace. :meth:`stop` gives the collector back, with its thresholds.
     """
 
     def __init__(self) -> None:
         self.collections = [0, 0, 0]
+        self._thresholds = gc.get_threshold()
 
     def start(self) -> None:
         gc.collect()
         gc.freeze()
         gc.disable()
+        self._thresholds = gc.get_threshold()
+        gc.set_threshold(YOUNG_THRESHOLD, *self._thresholds[1:])
 
     def after_tick(self) -> None:
         generation = due_generation(gc.get_count(), gc.get_threshold())
@@ -107,6 +116,7 @@ class GcPolicy:
             self.collections[generation] += 1
 
     def stop(self) -> None:
+        gc.set_threshold(*self._thresholds)
         gc.unfreeze()
         gc.enable()
 

@@ -82,16 +82,18 @@ def test_gc_policy_freezes_start_up_collects_between_ticks_and_gives_the_collect
     was_enabled = gc.isenabled()
     policy = realtime.GcPolicy()
     thresholds = gc.get_threshold()
+    young = realtime.YOUNG_THRESHOLD
     try:
         policy.start()
         assert not gc.isenabled() and gc.get_freeze_count() > 0
-        garbage = [[] for _ in range(thresholds[0] + 10)]  # generation 0 past its threshold, the collector off
-        assert gc.get_count()[0] > thresholds[0]
+        assert gc.get_threshold() == (young, *thresholds[1:])  # shorter young collections while it ticks
+        garbage = [[] for _ in range(young + 10)]  # generation 0 past its threshold, the collector off
+        assert gc.get_count()[0] > young
         policy.after_tick()
-        assert sum(policy.collections) == 1 and gc.get_count()[0] < thresholds[0]
+        assert sum(policy.collections) == 1 and gc.get_count()[0] < young
         del garbage
     finally:
         policy.stop()
-    assert gc.get_freeze_count() == 0 and gc.isenabled()
+    assert gc.get_freeze_count() == 0 and gc.isenabled() and gc.get_threshold() == thresholds
     if not was_enabled:
         gc.disable()
