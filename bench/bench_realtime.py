@@ -483,10 +483,19 @@ def compare_row(r: dict[str, Any]) -> str:
     if "detail" in r and "callbacks" in r["detail"]:
         d = r["detail"]
         extra = (f" callbacks > 0.3 ms (not the tick): {d['callbacks']['over_slow']} of {d['callbacks']['n']}, "
-                 f"max {d['callbacks']['max_ms']} ms; late ticks by cause {d['late_ticks']['by_cause']}; "
-                 f"circles {d['circles']}; mode {d['mode_final']}")
+                 f"max {d['callbacks']['max_ms']} ms, by name {_slow_counts(d)}; late ticks by cause "
+                 f"{d['late_ticks']['by_cause']}; circles {d['circles']}; mode {d['mode_final']}")
+        if "tick_work" in d:  # this tree's meter: the tick's work from its deadline on, the fusion batches
+            extra += (f"; tick work p50 {d['tick_work']['p50_ms']} / p99 {d['tick_work']['p99_ms']} ms; fusion "
+                      f"batch size p99 {d['fusion_batches']['size_p99']}, queue depth at a tick p99 "
+                      f"{d['queue_depth_at_tick']['p99']}")
     return (f"| {r['what']} | {r['seconds']:.0f} | {r.get('p50_ms')} | {r['p99_ms']} | {r.get('max_ms')} | "
             f"{r['misses']} | {r.get('cpu_share')} | {r.get('sim_cpu_share', '-')} |{extra}")
+
+
+def _slow_counts(detail: dict[str, Any]) -> dict[str, int]:
+    """The callbacks over the bar by name, the tick apart (it is reported as its own work)."""
+    return {name: v["n"] for name, v in detail["slow_by_name"].items() if name != "control"}
 
 
 def compare(minutes: float, floor_s: float, base_rev: str, spin_us: float, base_spin_us: float,
