@@ -169,7 +169,7 @@ class LoopMeter:
                 "control_step": {"n": len(self.control), "p99_ms": _ms(np.percentile(c, 99)), "max_ms": _ms(c.max())},
                 "tick_work": {"p50_ms": _ms(np.percentile(w, 50)), "p99_ms": _ms(np.percentile(w, 99)),
                               "max_ms": _ms(w.max()), "over_slow": int((w > self.slow_ns).sum())},
-                "fusion_batches": {"n": int(len(b)), "size_p50": float(np.percentile(b, 50)),
+                "fusion_batches": {"n": len(b), "size_p50": float(np.percentile(b, 50)),
                                    "size_p99": float(np.percentile(b, 99)), "size_max": int(b.max())},
                 "queue_depth_at_tick": {"p50": float(np.percentile(q, 50)), "p99": float(np.percentile(q, 99)),
                                         "max": int(q.max())},

@@ -98,8 +98,8 @@ class Replayer:
                 t_push, sample = rs.decode_sample(topic, m)
                 p.push(sample, t_push)
             elif topic == rs.FUSE:
-                n = m.get("n")  # the daemon's batch (its time budget may have left due samples for the next)
-                due = p.fuse_due(_int(m, "t_ns", topic), (lambda k, n=n: k < n) if isinstance(n, int) else None)
+                n = m.get("n")
+                due = p.fuse_due(_int(m, "t_ns", topic), _batch_of(n) if isinstance(n, int) else None)
                 if len(due) != m.get("n") and compare:
                     return Mismatch(seq, (m["t_ns"] - t0) / NS_PER_S, topic, f"n: recorded {m.get('n')!r}, "
                                     f"replayed {len(due)}")
@@ -138,6 +138,12 @@ class Replayer:
                     return Mismatch(seq, (t - t0) / NS_PER_S, topic, _diff(recorded_answer, answer) or "")
                 self.compared += 1
         return None
+
+
+def _batch_of(n: int) -> Callable[[int], bool]:
+    """``Pipeline.fuse_due``'s ``more`` for a recorded batch of ``n``: the daemon's batch, which its time budget
+    (real time, ``loop.fuse_budget_s``) may have ended with samples still due for the next."""
+    return lambda fused: fused < n
 
 
 def _int(m: dict[str, Any], key: str, topic: str) -> int:
