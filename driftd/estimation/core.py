@@ -30,8 +30,9 @@ import structlog
 from driftd.estimation.circle import RadiusEstimator
 from driftd.estimation.ekf import Ekf, kalman_update
 from driftd.estimation.estimate import Estimate
+from driftd.estimation.floor_map import FloorMap
 from driftd.estimation.fusers import finite, make_fusers
-from driftd.estimation.models import DriftModel, EkfModel, Meas, SensorMemory
+from driftd.estimation.models import VX, VY, X, Y, DriftModel, EkfModel, Meas, SensorMemory
 from driftd.estimation.paper_model import PaperModel
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.sideslip import ResilientSideslip
@@ -77,6 +78,12 @@ class EstimatorCore:
         # vehicle_model: the actuator input the drift model's prediction uses (None: the kinematic turn only)
         with_input = p.vehicle_model and self.model.takes_vehicle_input
         self.actuator = ActuatorInput(p.vehicle.servo_tau_s) if with_input else None
+        # floor_map: the learnt turn-rate error around the floor, the drift model's input (params.problems checks
+        # that model, vehicle_model and use_accel are on)
+        self.floor = FloorMap(p.floor_map_params()) if p.floor_map else None
+        if self.floor is not None:
+            assert isinstance(self.model, DriftModel)
+            self.model.floor = self.floor
         self._F = np.eye(self.model.n)  # output predictor's own work arrays: estimate() never touches the filter
         self._Q = np.zeros((self.model.n, self.model.n))
         self._reset_state()
@@ -92,6 +99,8 @@ class EstimatorCore:
         self.sideslip.reset()
         if self.actuator is not None:
             self.actuator.reset()
+        if self.floor is not None:
+            self.floor.reset()
         for fuser in self.fusers.values():
             fuser.reset()
 
@@ -154,6 +163,18 @@ class EstimatorCore:
             self.t_ns += step
             if u is not None:
                 u.advance(step * 1e-9)
+
+    def floor_sample(self, innovation: float) -> tuple[float, float, float] | None:
+        """With the floor map: the car's place (x, y m) and the turn-rate error (rad/s) an accelerometer innovation
+        at the current (predicted) state shows, or None (no map, no actuator input, below
+        ``floor_map_min_speed_m_s``). The fuser learns it once the sample passed its gate."""
+        if self.floor is None or self.actuator is None or not self.actuator.ready:
+            return None
+        x = self.ekf.x
+        if math.hypot(float(x[VX]), float(x[VY])) < self.p.floor_map_min_speed_m_s:
+            return None
+        assert isinstance(self.model, DriftModel)
+        return float(x[X]), float(x[Y]), self.model.turn_rate_error(x, innovation)
 
     def update(self, meas: Meas, gate: float) -> bool:
         """The EKF update with (y, H, R) if its NIS passes ``gate``; whether it was accepted."""
@@ -263,4 +284,7 @@ class EstimatorCore:
         }
         for fuser in self.fusers.values():
             out.update(fuser.stats())
+        if self.floor is not None:
+            out["floor_map_cells"] = len(self.floor.cells)
+            out["floor_map_full"] = self.floor.full
         return out

@@ -162,7 +162,10 @@ class AccelFuser:
         meas = core.model.accel(core.ekf.x, m.fwd_m_s2, m.left_m_s2)
         if meas is None:
             return core.ignore(S, "no_prediction")
+        learnt = core.floor_sample(float(meas[0][0]))  # at the predicted state, before the update
         ok = core.update(meas, self.gate)
+        if ok and learnt is not None and core.floor is not None:  # a gated sample is an outlier: not learnt either
+            core.floor.learn(m.t_ns, *learnt)
         core.after(m.t_ns)
         return core.count(S, ok)
 

@@ -36,6 +36,7 @@ from typing import Protocol
 import numpy as np
 
 from driftd.estimation.estimate import Estimate
+from driftd.estimation.floor_map import FloorMap
 from driftd.estimation.frames import body_to_ground, body_to_ground_dpsi
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.vehicle_input import (
@@ -176,6 +177,8 @@ class DriftModel:
         # vehicle_model: the actuator input of the step being predicted (set by the core; None = kinematic turn)
         self.u: ActuatorInput | None = None
         self._vk = model_constants(p.vehicle) if p.vehicle_model else None
+        # floor_map: the learnt turn-rate error at the car's place, an input of the vehicle branch (set by the core)
+        self.floor: FloorMap | None = None
         self._last_jac: tuple[tuple[float, ...], ...] | None = None  # the tyre model's last Jacobian rows
         n = self.n  # flat indices of F's entries the vehicle branch writes: rows x..w by columns vx..w, then br
         self._f_vehicle_idx = np.array([r * n + col for r in range(X, W + 1) for col in range(VX, W + 1)]
@@ -226,8 +229,11 @@ class DriftModel:
 
             v+ = R(br dt) v + a dt,  p+ = p + v dt + dt^2/2 (a + br (-vy, vx)),  w+ = w + w' dt,  psi+ = psi + w dt
 
-        ``xs``: ``x`` as a list of floats."""
+        ``xs``: ``x`` as a list of floats. With the floor map, br is the rest of the turn-rate error: the velocity
+        turns at br plus the map's value at the car's place (an input: F has no column for it)."""
         vx, vy, psi, w, br = xs[VX], xs[VY], xs[PSI], xs[W], xs[BR]
+        if self.floor is not None:
+            br += self.floor.at(xs[X], xs[Y])
         if reuse_jacobian and self._last_jac is not None:
             ax, ay, dw = ground_accel_at(vx, vy, psi, w, u.servo_rad, u.wheel_rad_s, self.p.vehicle, self._vk)
             J0, J1, J2 = self._last_jac
@@ -357,13 +363,22 @@ class DriftModel:
         u = self.u
         if u is not None and u.ready:
             ax, ay, _ = ground_accel_at(vx, vy, psi, xs[W], u.servo_rad, u.wheel_rad_s, self.p.vehicle, self._vk)
-            h = ax * nx + ay * ny + xs[BR] * v
+            br = xs[BR] if self.floor is None else xs[BR] + self.floor.at(xs[X], xs[Y])
+            h = ax * nx + ay * ny + br * v
             H[0, W] = 0.0
         else:
             h = (xs[W] + xs[BR]) * v
             H[0, W] = v
         h += xs[AF] * nf + xs[AL] * nl
         return np.array([fwd_m_s2 * nf + left_m_s2 * nl - h]), H, self._R_accel
+
+    def turn_rate_error(self, x: np.ndarray, innovation: float) -> float:
+        """The tyre model's whole turn-rate error (rad/s) that an :meth:`accel` innovation (vehicle branch) shows:
+        the cross-track force less the model's and the bias, over the speed, i.e. y / v + br + the floor map's."""
+        xs = x.tolist()
+        v = math.hypot(xs[VX], xs[VY])
+        m = 0.0 if self.floor is None else self.floor.at(xs[X], xs[Y])
+        return innovation / v + xs[BR] + m
 
     def zed(self, x: np.ndarray, pose: PoseSample, mem: SensorMemory) -> Meas | None:
         frame = mem.zed_frame

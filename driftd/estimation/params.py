@@ -12,6 +12,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 
+from driftd.estimation.floor_map import FloorMapParams
 from hal.params import param
 from hal.vehicle.model import VehicleParams
 
@@ -131,6 +132,25 @@ class EstimatorParams:
     q_paper_pos_m2_s: float = param(1e-3, gt=0.0, doc="paper model: position random walk")
     q_paper_theta_rad2_s: float = param(0.05, gt=0.0, doc="paper model: velocity-angle random walk")
     q_paper_speed_m2_s3: float = param(0.5, gt=0.0, doc="paper model: speed random walk")
+    floor_map: bool = param(False, doc="drift model with vehicle_model and use_accel: learn a floor-fixed map of the "
+                            "tyre model's turn-rate error from the accelerometer and predict with it (grip that varies "
+                            "around the floor; docs/estimation.md \"A floor map of the force error\")")
+    floor_map_cell_m: float = param(0.35, ge=0.02, le=2.0, doc="floor_map: grid spacing of its nodes (bilinear "
+                                    "between them)")
+    floor_map_max_cells: int = param(20000, ge=4, le=1000000, doc="floor_map: most nodes kept (memory bound; a new "
+                                     "node beyond it is not created)")
+    floor_map_memory_samples: float = param(1000.0, ge=1.0, le=1e6, doc="floor_map: a node is the running mean of at "
+                                            "most this many accelerometer samples (older ones fade)")
+    floor_map_stale_s: float = param(60.0, gt=0.0, le=1e5, doc="floor_map: a node's weight decays with this time "
+                                     "constant since it was last learnt (a stale value shrinks to 0)")
+    floor_map_mean_tau_s: float = param(20.0, gt=0.0, le=1e4, doc="floor_map: time constant of the samples' slow mean, "
+                                        "which is left to br (only the part that varies with the place is mapped)")
+    floor_map_shrink_k: float = param(0.5, ge=0.0, le=100.0, doc="floor_map: the error's variance from place to place "
+                                      "is taken this many of its standard errors low (the margin that reads a uniform "
+                                      "floor as 0)")
+    floor_map_clip_rad_s: float = param(0.5, gt=0.0, le=10.0, doc="floor_map: bound on the learnt turn-rate error")
+    floor_map_min_speed_m_s: float = param(0.8, gt=0.3, le=20.0, doc="floor_map: learn only above this speed (the "
+                                           "sample is a force over the speed)")
 
     def problems(self) -> list[str]:
         """Cross-field and tuple checks ``hal.params.validate`` cannot express."""
@@ -148,4 +168,13 @@ class EstimatorParams:
             out.append(f"init_max_gap_s: {self.init_max_gap_s} must exceed init_baseline_s {self.init_baseline_s}")
         if round(self.radius_window_s * self.radius_rate_hz) < 3:
             out.append("radius_window_s * radius_rate_hz must give at least 3 points")
+        if self.floor_map and not (self.model == "drift" and self.vehicle_model and self.use_accel):
+            out.append("floor_map: needs model = \"drift\", vehicle_model = true and use_accel = true (it maps the "
+                       "accelerometer's residual against the tyre model)")
         return out
+
+    def floor_map_params(self) -> FloorMapParams:
+        """The floor map's settings (the ``floor_map_*`` keys)."""
+        return FloorMapParams(self.floor_map_cell_m, self.floor_map_max_cells, self.floor_map_memory_samples,
+                              self.floor_map_stale_s, self.floor_map_mean_tau_s, self.floor_map_shrink_k,
+                              self.floor_map_clip_rad_s)
