@@ -141,8 +141,8 @@ class EstimatorParams:
                                      "node beyond it is not created)")
     floor_map_memory_samples: float = param(1000.0, ge=1.0, le=1e6, doc="floor_map: a node is the running mean of at "
                                             "most this many accelerometer samples (older ones fade)")
-    floor_map_stale_s: float = param(60.0, gt=0.0, le=1e5, doc="floor_map: a node's weight decays with this time "
-                                     "constant since it was last learnt (a stale value shrinks to 0)")
+    floor_map_stale_s: float = param(60.0, gt=0.0, le=1e5, doc="floor_map: every node's weight decays with this "
+                                     "time constant (the map's memory; a place not driven again shrinks to 0)")
     floor_map_mean_tau_s: float = param(20.0, gt=0.0, le=1e4, doc="floor_map: time constant of the samples' slow mean, "
                                         "which is left to br (only the part that varies with the place is mapped)")
     floor_map_shrink_k: float = param(0.5, ge=0.0, le=100.0, doc="floor_map: the error's variance from place to place "
