@@ -14,12 +14,11 @@ Contract:
   around the position, each node a running mean over at most ``memory_samples`` samples.
 - :meth:`FloorMap.at` is the bilinear read of the nodes, shrunk towards 0 by its standard error with the Wiener
   weight tau^2 / (tau^2 + se^2). Both variances are fitted from the map itself every ``refit_samples`` samples
-  (empirical Bayes): sigma^2 the samples' variance about their node's mean; tau^2, the error's variance from place
-  to place, the mean product of each node's even and odd passes' means (independent noises: what the product
-  keeps is what repeats at the place), less ``shrink_k`` of its standard error. A floor with nothing to learn has
-  tau^2 = 0 and reads 0 everywhere. Every node's weight decays with time (``stale_s``, swept at each refit on the
-  map's own clock, the last sample's time), so a place not driven for long shrinks to 0 and is then dropped.
-  Values are clipped to +/-``clip_rad_s``.
+  (empirical Bayes): sigma^2 the samples' variance about their node's mean, tau^2 the node means' variance beyond
+  their noise, less ``shrink_k`` of its standard error. A floor with nothing to learn has tau^2 = 0 and reads 0
+  everywhere. Every node's weight decays with time (``stale_s``, swept at each refit on the map's own clock, the last
+  sample's time), so a place not driven for long shrinks to 0 and is then dropped. Values are clipped to
+  +/-``clip_rad_s``.
 - At most ``max_cells`` nodes: beyond it a new node is not created (counted in ``full``).
 - Pure and deterministic: state changes only in ``learn`` and ``reset``, so a replay rebuilds it bit for bit; a read
   (4 dict look-ups, no exp) is cheap enough for every prediction step.
@@ -40,17 +39,15 @@ class FloorMapParams:
     memory_samples: float = 1000.0
     stale_s: float = 60.0
     mean_tau_s: float = 20.0
-    shrink_k: float = 1.5
+    shrink_k: float = 0.5
     clip_rad_s: float = 0.5
-    min_weight: float = 5.0  # nodes with fewer samples in either half do not count in the signal's variance
-    pass_gap_s: float = 1.0  # samples of a node this far apart are two passes over it
+    min_weight: float = 10.0  # nodes with fewer samples do not count in the signal's variance
     refit_samples: int = 100  # the shrinkage is refitted every this many samples
 
 
 class FloorMap:
-    """Grid nodes ``(i, j)`` at ``(i, j) * cell_m``, each ``[mean_rad_s, weight, var_rad2_s2, passes, t_ns,
-    mean_even, weight_even, mean_odd, weight_odd]``: t_ns its last sample's, the halves its even and odd passes'.
-    Mutable; one per core."""
+    """Grid nodes ``(i, j)`` at ``(i, j) * cell_m``, each ``[mean_rad_s, weight, var_rad2_s2]``. Mutable; one per
+    core."""
 
     __slots__ = ("_inv_cell", "_swept_ns", "cells", "full", "mean_rad_s", "noise_var", "p", "samples", "signal_var",
                  "t_ns")
@@ -91,7 +88,7 @@ class FloorMap:
         # the slow mean: a growing average until mean_tau_s is reached, then an exponential one
         self.mean_rad_s += max(1.0 / self.samples, min(dt_s / p.mean_tau_s, 1.0)) * (sample_rad_s - self.mean_rad_s)
         s = sample_rad_s - self.mean_rad_s
-        cells, clip, gap_ns = self.cells, p.clip_rad_s, round(p.pass_gap_s * 1e9)
+        cells, clip = self.cells, p.clip_rad_s
         for key, w in self._nodes(x_m, y_m):
             if w <= 0.0:
                 continue
@@ -100,20 +97,13 @@ class FloorMap:
                 if len(cells) >= p.max_cells:
                     self.full += 1
                     continue
-                cell = cells[key] = [0.0, 0.0, 0.0, -1, -gap_ns, 0.0, 0.0, 0.0, 0.0]
+                cell = cells[key] = [0.0, 0.0, 0.0]
             weight = min(cell[1] + w, p.memory_samples)
             g = w / weight
             d = s - cell[0]
             cell[0] = min(max(cell[0] + g * d, -clip), clip)
             cell[1] = weight
             cell[2] = (1.0 - g) * (cell[2] + g * d * d)  # the weighted running variance (West's update)
-            if t_ns - cell[4] >= gap_ns:
-                cell[3] += 1
-            cell[4] = t_ns
-            half = 5 if cell[3] % 2 == 0 else 7  # the even or odd passes' mean
-            half_weight = min(cell[half + 1] + w, p.memory_samples)
-            cell[half] = min(max(cell[half] + (w / half_weight) * (s - cell[half]), -clip), clip)
-            cell[half + 1] = half_weight
         if self.samples % p.refit_samples == 0:
             self._sweep(t_ns)
             self._refit()
@@ -126,30 +116,23 @@ class FloorMap:
         gone = []
         for key, cell in self.cells.items():
             cell[1] *= decay
-            cell[6] *= decay
-            cell[8] *= decay
             if cell[1] < 1e-3:
                 gone.append(key)
         for key in gone:
             del self.cells[key]
 
     def _refit(self) -> None:
-        """The shrinkage's two variances (empirical Bayes) from the nodes with ``min_weight`` samples or more in
-        both halves: sigma^2 their samples' mean variance about the node's mean; tau^2 the mean product of the even
-        and the odd passes' means, less ``shrink_k`` of its standard error (nodes share samples with their
-        neighbours: counted as a quarter each), at least 0. The halves' noises are independent, and a transient
-        (an entry, a wobble) is in one half only: what the product keeps is what repeats at the place."""
-        p = self.p
-        nodes = [c for c in self.cells.values() if c[6] >= p.min_weight and c[8] >= p.min_weight]
+        """The shrinkage's two variances from the nodes with ``min_weight`` samples or more (empirical Bayes):
+        sigma^2 their samples' mean variance, tau^2 = mean(m^2 - sigma^2 / W) less ``shrink_k`` of its standard
+        error (nodes share samples with their neighbours: counted as a quarter each), at least 0."""
+        nodes = [c for c in self.cells.values() if c[1] >= self.p.min_weight]
         if len(nodes) < 8:
             self.signal_var = 0.0
             return
-        n = len(nodes)
         self.noise_var = sum(c[1] * c[2] for c in nodes) / sum(c[1] for c in nodes)
-        products = [c[5] * c[7] for c in nodes]
-        mean = sum(products) / n
-        spread = math.sqrt(sum((q - mean) ** 2 for q in products) / (n - 1))
-        self.signal_var = max(mean - p.shrink_k * spread * math.sqrt(4.0 / n), 0.0)
+        se2 = self.noise_var * sum(1.0 / c[1] for c in nodes) / len(nodes)
+        excess = sum(c[0] * c[0] for c in nodes) / len(nodes) - se2
+        self.signal_var = max(excess - self.p.shrink_k * math.sqrt(8.0 / len(nodes)) * se2, 0.0)
 
     def at(self, x_m: float, y_m: float) -> float:
         """The learnt turn-rate error (rad/s) at ground (x_m, y_m); 0 where nothing was learnt.

@@ -145,9 +145,9 @@ class EstimatorParams:
                                      "time constant (the map's memory; a place not driven again shrinks to 0)")
     floor_map_mean_tau_s: float = param(20.0, gt=0.0, le=1e4, doc="floor_map: time constant of the samples' slow mean, "
                                         "which is left to br (only the part that varies with the place is mapped)")
-    floor_map_shrink_k: float = param(1.5, ge=0.0, le=100.0, doc="floor_map: the error's variance from place to place "
-                                      "(the covariance of the even and odd passes over a node) is taken this many of "
-                                      "its standard errors low: the margin that reads a uniform floor as 0")
+    floor_map_shrink_k: float = param(0.5, ge=0.0, le=100.0, doc="floor_map: the error's variance from place to place "
+                                      "is taken this many of its standard errors low (the margin that reads a uniform "
+                                      "floor as 0)")
     floor_map_clip_rad_s: float = param(0.5, gt=0.0, le=10.0, doc="floor_map: bound on the learnt turn-rate error")
     floor_map_min_speed_m_s: float = param(0.8, gt=0.3, le=20.0, doc="floor_map: learn only above this speed (the "
                                            "sample is a force over the speed)")
