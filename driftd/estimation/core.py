@@ -79,8 +79,8 @@ class EstimatorCore:
         with_input = p.vehicle_model and self.model.takes_vehicle_input
         self.actuator = ActuatorInput(p.vehicle.servo_tau_s) if with_input else None
         # floor_map: the learnt turn-rate error around the floor, the drift model's input (params.problems checks
-        # that model, vehicle_model and use_accel are on)
-        self.floor = FloorMap(p.floor_map_params()) if p.floor_map else None
+        # vehicle_model and use_accel; the paper model ignores it)
+        self.floor = FloorMap(p.floor_map_params()) if p.floor_map and isinstance(self.model, DriftModel) else None
         if self.floor is not None:
             assert isinstance(self.model, DriftModel)
             self.model.floor = self.floor

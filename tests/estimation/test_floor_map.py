@@ -117,6 +117,7 @@ def test_the_keys_need_the_vehicle_model_and_the_accelerometer():
     with pytest.raises(ValueError, match="floor_map"):
         EstimatorCore(EstimatorParams(floor_map=True, vehicle_model=True))
     assert EstimatorCore(_vehicle_params()).floor is None
+    assert EstimatorCore(EstimatorParams(model="paper", floor_map=True)).floor is None  # ignored, as vehicle_model
     core = EstimatorCore(_vehicle_params(floor_map=True))
     assert core.floor is not None and core.model.floor is core.floor
 
