@@ -78,9 +78,11 @@ class EstimatorCore:
         # vehicle_model: the actuator input the drift model's prediction uses (None: the kinematic turn only)
         with_input = p.vehicle_model and self.model.takes_vehicle_input
         self.actuator = ActuatorInput(p.vehicle.servo_tau_s) if with_input else None
-        # floor_map: the learnt turn-rate error around the floor, the drift model's input (params.problems checks
-        # vehicle_model and use_accel; the paper model ignores it)
-        self.floor = FloorMap(p.floor_map_params()) if p.floor_map and isinstance(self.model, DriftModel) else None
+        # floor_map: the learnt turn-rate error around the floor, an input of the drift model's vehicle branch; it
+        # maps the accelerometer against the tyre model, so it needs both (else it is not built, like vehicle_model
+        # under the paper model)
+        mapped = p.floor_map and p.vehicle_model and p.use_accel and isinstance(self.model, DriftModel)
+        self.floor = FloorMap(p.floor_map_params()) if mapped else None
         if self.floor is not None:
             assert isinstance(self.model, DriftModel)
             self.model.floor = self.floor

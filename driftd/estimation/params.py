@@ -134,8 +134,9 @@ class EstimatorParams:
     q_paper_speed_m2_s3: float = param(0.5, gt=0.0, doc="paper model: speed random walk")
     floor_map: bool = param(False, doc="drift model with vehicle_model and use_accel: learn a floor-fixed map of the "
                             "tyre model's turn-rate error from the accelerometer and predict with it (grip that varies "
-                            "around the floor; docs/estimation.md \"A floor map of the force error\"); the paper "
-                            "model ignores it, as it does vehicle_model")
+                            "around the floor; docs/estimation.md \"A floor map of the force error\"); without "
+                            "vehicle_model and use_accel (or with the paper model) it is not built, so a config that "
+                            "turns either off keeps working")
     floor_map_cell_m: float = param(0.35, ge=0.02, le=2.0, doc="floor_map: grid spacing of its nodes (bilinear "
                                     "between them)")
     floor_map_max_cells: int = param(20000, ge=4, le=1000000, doc="floor_map: most nodes kept (memory bound; a new "
@@ -169,9 +170,6 @@ class EstimatorParams:
             out.append(f"init_max_gap_s: {self.init_max_gap_s} must exceed init_baseline_s {self.init_baseline_s}")
         if round(self.radius_window_s * self.radius_rate_hz) < 3:
             out.append("radius_window_s * radius_rate_hz must give at least 3 points")
-        if self.floor_map and self.model == "drift" and not (self.vehicle_model and self.use_accel):
-            out.append("floor_map: needs vehicle_model = true and use_accel = true (it maps the accelerometer's "
-                       "residual against the tyre model); set them or floor_map = false")
         return out
 
     def floor_map_params(self) -> FloorMapParams:

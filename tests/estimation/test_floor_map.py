@@ -113,11 +113,13 @@ def _vehicle_params(**over) -> EstimatorParams:
     return EstimatorParams(vehicle_model=True, use_accel=True, **over)
 
 
-def test_the_keys_need_the_vehicle_model_and_the_accelerometer():
-    with pytest.raises(ValueError, match="floor_map"):
-        EstimatorCore(EstimatorParams(floor_map=True, vehicle_model=True))
+def test_the_map_is_built_only_with_the_vehicle_model_and_the_accelerometer():
+    """A config extending one with the map on may turn either off (tests, sim-paper.toml): the map is then not built."""
+    assert EstimatorCore(EstimatorParams(floor_map=True, vehicle_model=True)).floor is None
+    assert EstimatorCore(EstimatorParams(floor_map=True, use_accel=True)).floor is None
+    paper = EstimatorParams(model="paper", floor_map=True, vehicle_model=True, use_accel=True)
+    assert EstimatorCore(paper).floor is None
     assert EstimatorCore(_vehicle_params()).floor is None
-    assert EstimatorCore(EstimatorParams(model="paper", floor_map=True)).floor is None  # ignored, as vehicle_model
     core = EstimatorCore(_vehicle_params(floor_map=True))
     assert core.floor is not None and core.model.floor is core.floor
 
