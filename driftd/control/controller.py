@@ -366,7 +366,7 @@ class DriftController:
             self._lap_circle = self.planner.target
         circle = self.planner.active
         phase = sign * math.atan2(est.y_m - circle.centre_y_m, est.x_m - circle.centre_x_m)
-        return lap.step(phase, est.yaw_rate_rad_s, e_beta, dt)
+        return lap.step(phase, est.yaw_rate_rad_s, e_beta, dt, steady=circle == self.planner.target)
 
     def _entry(self, est: Estimate, plan: Plan, e_beta: float, dt: float, now_ns: int,
                diag: dict[str, Any]) -> tuple[float, float]:

@@ -46,6 +46,15 @@ class LapLearningParams:
                                                             "error exceeds this (a car without patches has no "
                                                             "repeating error to learn: its settling and noise "
                                                             "stay out)")
+    adapt_response: bool = param(False, doc="estimate each harmonic's response G_n on the car, lap by lap, from "
+                                            "how the lap's error moved with the lap's correction (least squares "
+                                            "with the table as its prior): a car whose response is more than "
+                                            "~60 deg from the table's learns slowly or not at all without it")
+    response_prior_rad: float = param(0.03, gt=0.0, le=1.0, doc="the table's weight in that estimate, as the "
+                                                                "change of c_n (rad) one lap's evidence must "
+                                                                "make to count as much as the table")
+    response_memory_laps: float = param(6.0, ge=1.0, le=100.0, doc="laps over which the response estimate's "
+                                                                   "evidence is kept (older laps fade)")
     settle_s: float = param(3.0, ge=0.0, le=600.0, doc="learning starts this long after the drift begins or the "
                                                        "target circle changes (the first transient does not "
                                                        "repeat)")
@@ -66,23 +75,32 @@ class LapLearner:
 
     def __init__(self, p: LapLearningParams) -> None:
         self.p = p
-        # -gain / G_n per harmonic: what each demodulated lap's error moves c_n by
-        self._k = [-p.gain_per_lap / cmath.rect(g, math.radians(ph))
-                   for g, ph in zip(p.response_gain, p.response_phase_deg, strict=True)]
+        self.table = [cmath.rect(g, math.radians(ph)) for g, ph in zip(p.response_gain, p.response_phase_deg,
+                                                                     strict=True)]
         self.reset()
 
     def reset(self) -> None:
-        self.c = [0j] * len(self._k)
-        self.e = [0j] * len(self._k)  # each harmonic's error, averaged over the last lap
+        n = len(self.table)
+        self.c = [0j] * n
+        self.e = [0j] * n  # each harmonic's error, averaged over the last lap
+        self.response = list(self.table)  # G_n as estimated on this car (the table until it has evidence)
+        self._k = [-self.p.gain_per_lap / g for g in self.response]  # what each lap's error moves c_n by
+        self._c_avg = [0j] * n  # c_n averaged as e_n is, so that e_avg = d + G c_avg holds for a static plant
+        self._last: list[tuple[complex, complex]] | None = None  # the previous lap's (e_n, c_avg_n)
+        self._s_ec = [0j] * n  # the evidence: sum of de conj(dc) and |dc|^2 over the laps, fading
+        self._s_cc = [0.0] * n
+        self._lap_s = 0.0  # share of the current lap done
+        self._lap_steady = True  # the circle held still for all of it
         self._wait_s = self.p.settle_s
 
     def correction(self, phase_rad: float) -> float:
         """The steering correction at ``phase_rad`` (rad, anticlockwise frame)."""
         return sum((c * cmath.exp(1j * n * phase_rad)).real for n, c in enumerate(self.c, start=1))
 
-    def step(self, phase_rad: float, rate_rad_s: float, e_beta_rad: float, dt_s: float) -> float:
+    def step(self, phase_rad: float, rate_rad_s: float, e_beta_rad: float, dt_s: float, steady: bool = True) -> float:
         """Learn from the sideslip error ``e_beta_rad`` at ``phase_rad`` (the lap advancing at ``rate_rad_s``)
-        over ``dt_s``; the correction for now."""
+        over ``dt_s``; the correction for now. ``steady`` False while the circle itself still moves: the error
+        then changes for reasons of its own, so that lap is no evidence of the response."""
         p = self.p
         if self._wait_s > 0.0:
             self._wait_s -= dt_s
@@ -96,5 +114,35 @@ class LapLearner:
             excess = (size - p.deadzone_rad) / size if size > p.deadzone_rad else 0.0
             c = (self.c[i] + k * e * excess * lap_share) * leak
             self.c[i] = c if abs(c) <= p.limit_rad else c * (p.limit_rad / abs(c))
+            self._c_avg[i] += (self.c[i] - self._c_avg[i]) * blend
+        if p.adapt_response:
+            self._lap_steady = self._lap_steady and steady
+            self._lap_s += lap_share
+            if self._lap_s >= 1.0:
+                self._lap_s -= 1.0
+                self._lap_done()
         u = self.correction(phase_rad)
         return min(max(u, -p.limit_rad), p.limit_rad)
+
+    def _lap_done(self) -> None:
+        """A lap ended: the change of each harmonic's error since the last lap against the change of its averaged
+        correction is evidence of G_n (de = G dc); the estimate is the table's prior plus that evidence, least
+        squares. The magnitude stays within [0.3, 3] of the table's, so one noisy lap cannot make a step huge."""
+        p = self.p
+        now = list(zip(self.e, self._c_avg, strict=True))
+        last, self._last = self._last, now
+        steady, self._lap_steady = self._lap_steady, True
+        if last is None or not steady:
+            self._last = now if steady else None
+            return
+        fade = 1.0 - 1.0 / p.response_memory_laps
+        prior = p.response_prior_rad ** 2
+        for i, ((e1, c1), (e0, c0)) in enumerate(zip(now, last, strict=True)):
+            de, dc = e1 - e0, c1 - c0
+            self._s_ec[i] = self._s_ec[i] * fade + de * dc.conjugate()
+            self._s_cc[i] = self._s_cc[i] * fade + abs(dc) ** 2
+            table = self.table[i]
+            g = (prior * table + self._s_ec[i]) / (prior + self._s_cc[i])
+            size = min(max(abs(g), 0.3 * abs(table)), 3.0 * abs(table))
+            self.response[i] = cmath.rect(size, cmath.phase(g))
+            self._k[i] = -p.gain_per_lap / self.response[i]

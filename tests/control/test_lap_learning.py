@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import cmath
 import math
+import random
 
 import pytest
 
@@ -48,6 +49,34 @@ def test_an_error_that_repeats_every_lap_is_learned_away(skew_deg: float) -> Non
     assert per_lap[-1] < 0.5 * per_lap[0]
     if skew_deg == 0.0:
         assert per_lap[-1] < 0.004  # each harmonic learned down to the dead zone
+
+
+@pytest.mark.parametrize("skew_deg", [-110.0, 110.0])
+def test_a_response_far_from_the_table_is_found_on_the_car(skew_deg: float) -> None:
+    """Beyond 90 deg from the table the fixed update pushes the wrong way; the estimate of G_n turns it round."""
+    rng = random.Random(1)
+
+    def noisy(phase: float) -> float:
+        return _patches(phase) + rng.gauss(0.0, 0.005)  # the estimate's noise, ~its median error
+
+    fixed = _laps(LapLearner(LapLearningParams(enabled=True, settle_s=0.0)), 12, noisy, skew_deg)
+    learner = LapLearner(LapLearningParams(enabled=True, settle_s=0.0, adapt_response=True))
+    adapted = _laps(learner, 12, noisy, skew_deg)
+    print(f"skew {skew_deg:+.0f}: fixed", [round(v, 4) for v in fixed], "adapted", [round(v, 4) for v in adapted])
+    assert fixed[-1] > 0.6 * fixed[0]  # the table alone does not get there in 12 laps
+    assert adapted[-1] < 0.4 * adapted[0]
+    for n in (2, 4):  # the harmonics the disturbance has: their G_n found within 30 deg
+        true = learner.table[n - 1] * cmath.rect(1.0, math.radians(skew_deg))
+        assert abs(math.degrees(cmath.phase(learner.response[n - 1] / true))) < 30.0
+
+
+def test_without_evidence_the_response_stays_the_table() -> None:
+    learner = LapLearner(LapLearningParams(enabled=True, settle_s=0.0, adapt_response=True))
+    _laps(learner, 6, lambda ph: 0.001 * math.sin(2 * ph))  # below the dead zone: c never moves
+    assert learner.response == learner.table
+    learner.response[0] = 1j
+    learner.reset()
+    assert learner.response == learner.table
 
 
 def test_an_error_below_the_dead_zone_is_left_to_the_feedback() -> None:
