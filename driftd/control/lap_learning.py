@@ -3,7 +3,7 @@
 A floor's grip patches are fixed to the floor and the car passes them at the same phase of every lap, so the
 sideslip error they cause repeats lap after lap (traced on bench/robust.py's patch cars: the error's lap-to-lap
 correlation is 0.92-0.98 and the per-phase mean holds 90 % of its variance; 93-95 % of its power is at 0.2-1 Hz,
-the lap's harmonics 1-4). Feedback cannot
+the lap's harmonics 1-5). Feedback cannot
 cancel it: the drift's own mode is at the lap rate and the servo and the estimate lag. A correction that knows the
 phase acts ahead of the patch.
 
@@ -14,7 +14,10 @@ by ``-gain_per_lap * e_n / G_n`` per lap, where ``G_n`` (``response_gain``, ``re
 loop's response of the sideslip error to a steering correction at that harmonic: the error's change per unit of
 ``c_n``. The table is measured on the nominal car (the model) on a patched floor by injecting a known correction
 (docs/control.md, "Repetitive control"); the update converges while the true car's response is within 90 deg of
-the table's, which the random cars are (measured: +/-25 deg). The mean (n = 0) is the steering integral's.
+the table's. Measured on bench/robust.py's cars the response is not the model's everywhere (car 03, grip x0.77:
+G_2 80 deg from the table's), so with ``adapt_response`` each ``G_n`` is also estimated on the car, lap by lap,
+from how the lap's error moved with the lap's correction, the table as its prior. The mean (n = 0) is the
+steering integral's.
 """
 
 from __future__ import annotations
@@ -34,15 +37,15 @@ class LapLearningParams:
                                       "docs/control.md 'Repetitive control')")
     gain_per_lap: float = param(0.5, ge=0.0, le=1.0, doc="share of each harmonic's error taken out per lap "
                                                           "(1: all of it at once if the response table were exact)")
-    response_gain: tuple[float, ...] = param((0.35, 0.15, 0.26, 0.15),
+    response_gain: tuple[float, ...] = param((0.35, 0.14, 0.26, 0.15, 0.22),
                                              doc="|G_n|: rad of sideslip error per rad of steering correction at "
                                                  "harmonic n = 1, 2, ... of the lap (its length is the number of "
                                                  "harmonics learned)")
-    response_phase_deg: tuple[float, ...] = param((135.0, 147.0, 107.0, 86.0),
+    response_phase_deg: tuple[float, ...] = param((135.0, 149.0, 108.0, 84.0, 54.0),
                                                   doc="arg G_n, degrees, one per harmonic in response_gain")
     limit_rad: float = param(0.2, gt=0.0, le=0.5, doc="bound of the correction (and of each harmonic's amplitude)")
     leak_per_s: float = param(0.002, ge=0.0, le=10.0, doc="forgetting, per second (a patch that moves or wears)")
-    deadzone_rad: float = param(0.004, ge=0.0, le=0.1, doc="a harmonic is learned only by what its lap-averaged "
+    deadzone_rad: float = param(0.002, ge=0.0, le=0.1, doc="a harmonic is learned only by what its lap-averaged "
                                                             "error exceeds this (a car without patches has no "
                                                             "repeating error to learn: its settling and noise "
                                                             "stay out)")

@@ -70,6 +70,17 @@ def test_a_response_far_from_the_table_is_found_on_the_car(skew_deg: float) -> N
         assert abs(math.degrees(cmath.phase(learner.response[n - 1] / true))) < 30.0
 
 
+def test_laps_while_the_circle_moves_are_no_evidence() -> None:
+    """After an entry the planner still moves the circle: the error then changes for reasons of its own."""
+    learner = LapLearner(LapLearningParams(enabled=True, settle_s=0.0, adapt_response=True))
+    steps = round(2 * math.pi / RATE / DT)
+    for i in range(8 * steps):
+        phase = RATE * i * DT
+        learner.step(phase, RATE, 0.02 * math.sin(2 * phase) + 0.0001 * i * DT, DT, steady=False)
+    assert learner.c[1] != 0j  # it learned (the correction follows the moving circle)
+    assert learner.response == learner.table  # but took no lap as evidence of G_n
+
+
 def test_without_evidence_the_response_stays_the_table() -> None:
     learner = LapLearner(LapLearningParams(enabled=True, settle_s=0.0, adapt_response=True))
     _laps(learner, 6, lambda ph: 0.001 * math.sin(2 * ph))  # below the dead zone: c never moves
