@@ -130,7 +130,9 @@ class LapLearner:
     def _lap_done(self) -> None:
         """A lap ended: the change of each harmonic's error since the last lap against the change of its averaged
         correction is evidence of G_n (de = G dc); the estimate is the table's prior plus that evidence, least
-        squares. The magnitude stays within [0.3, 3] of the table's, so one noisy lap cannot make a step huge."""
+        squares. Only its phase is taken: a wrong phase turns the update away from the error (beyond 90 deg, the
+        wrong way), a wrong magnitude only makes it slower or faster, and an underestimated one would multiply
+        the lap's noise into the correction."""
         p = self.p
         now = list(zip(self.e, self._c_avg, strict=True))
         last, self._last = self._last, now
@@ -146,6 +148,5 @@ class LapLearner:
             self._s_cc[i] = self._s_cc[i] * fade + abs(dc) ** 2
             table = self.table[i]
             g = (prior * table + self._s_ec[i]) / (prior + self._s_cc[i])
-            size = min(max(abs(g), 0.3 * abs(table)), 3.0 * abs(table))
-            self.response[i] = cmath.rect(size, cmath.phase(g))
+            self.response[i] = cmath.rect(abs(table), cmath.phase(g))
             self._k[i] = -p.gain_per_lap / self.response[i]
