@@ -39,7 +39,7 @@ class _Imposed:
     def reset(self) -> None:
         pass
 
-    def step(self, phase_rad: float, rate_rad_s: float, e_beta_rad: float, dt_s: float) -> float:
+    def step(self, phase_rad: float, rate_rad_s: float, e_beta_rad: float, dt_s: float, steady: bool = True) -> float:
         self._t_s += dt_s
         u = self.amp_rad * sum(math.sin(n * phase_rad + 0.7 * n) for n in range(1, self.harmonics + 1))
         self.rows.append((self._t_s, phase_rad, e_beta_rad, u))

@@ -49,7 +49,7 @@ class LapLearningParams:
                                                             "error exceeds this (a car without patches has no "
                                                             "repeating error to learn: its settling and noise "
                                                             "stay out)")
-    adapt_response: bool = param(False, doc="estimate each harmonic's response G_n on the car, lap by lap, from "
+    adapt_response: bool = param(True, doc="estimate each harmonic's response G_n on the car, lap by lap, from "
                                             "how the lap's error moved with the lap's correction (least squares "
                                             "with the table as its prior): a car whose response is more than "
                                             "~60 deg from the table's learns slowly or not at all without it")

@@ -59,7 +59,7 @@ def test_a_response_far_from_the_table_is_found_on_the_car(skew_deg: float) -> N
     def noisy(phase: float) -> float:
         return _patches(phase) + rng.gauss(0.0, 0.005)  # the estimate's noise, ~its median error
 
-    fixed = _laps(LapLearner(LapLearningParams(enabled=True, settle_s=0.0)), 12, noisy, skew_deg)
+    fixed = _laps(LapLearner(LapLearningParams(enabled=True, settle_s=0.0, adapt_response=False)), 12, noisy, skew_deg)
     learner = LapLearner(LapLearningParams(enabled=True, settle_s=0.0, adapt_response=True))
     adapted = _laps(learner, 12, noisy, skew_deg)
     print(f"skew {skew_deg:+.0f}: fixed", [round(v, 4) for v in fixed], "adapted", [round(v, 4) for v in adapted])
