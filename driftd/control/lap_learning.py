@@ -49,10 +49,11 @@ class LapLearningParams:
                                                             "error exceeds this (a car without patches has no "
                                                             "repeating error to learn: its settling and noise "
                                                             "stay out)")
-    adapt_response: bool = param(True, doc="estimate each harmonic's response G_n on the car, lap by lap, from "
-                                            "how the lap's error moved with the lap's correction (least squares "
-                                            "with the table as its prior): a car whose response is more than "
-                                            "~60 deg from the table's learns slowly or not at all without it")
+    adapt_response: bool = param(True, doc="estimate the phase of each harmonic's response G_n on the car, lap "
+                                            "by lap, from how the lap's error moved with the lap's correction "
+                                            "(least squares with the table as its prior; the magnitude stays the "
+                                            "table's): a car whose response is more than ~60 deg from the "
+                                            "table's learns slowly or not at all without it")
     response_prior_rad: float = param(0.03, gt=0.0, le=1.0, doc="the table's weight in that estimate, as the "
                                                                 "change of c_n (rad) one lap's evidence must "
                                                                 "make to count as much as the table")
