@@ -32,7 +32,7 @@ from driftd.estimation.ekf import Ekf, kalman_update
 from driftd.estimation.estimate import Estimate
 from driftd.estimation.floor_map import FloorMap
 from driftd.estimation.fusers import finite, make_fusers
-from driftd.estimation.models import VX, VY, X, Y, DriftModel, EkfModel, Meas, SensorMemory
+from driftd.estimation.models import VX, VY, DriftModel, EkfModel, Meas, SensorMemory, X, Y
 from driftd.estimation.paper_model import PaperModel
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.sideslip import ResilientSideslip

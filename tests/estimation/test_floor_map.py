@@ -11,7 +11,7 @@ import pytest
 
 from driftd.estimation.core import EstimatorCore
 from driftd.estimation.floor_map import FloorMap, FloorMapParams
-from driftd.estimation.models import AF, AL, BR, VX, VY, X, Y, DriftModel
+from driftd.estimation.models import AF, AL, BR, VX, VY, DriftModel, X, Y
 from driftd.estimation.params import EstimatorParams
 from driftd.estimation.vehicle_input import ActuatorInput
 from hal.samples import AccelSample
@@ -167,7 +167,7 @@ def test_the_prediction_turns_the_velocity_by_br_plus_the_map():
 
 def test_the_accelerometer_fuser_feeds_the_map():
     core = EstimatorCore(_vehicle_params(floor_map=True))
-    x, u = _state(core.model)  # type: ignore[arg-type]
+    x, _u = _state(core.model)  # type: ignore[arg-type]
     P = np.eye(core.model.n) * 1e-4
     core.start(0, x, P)
     core.actuator.set(0.3, 40.0)  # type: ignore[union-attr]
