@@ -77,7 +77,9 @@ async def test_commands_servo_and_status_feedback(emu: CanVescEmulator, channel:
             return 0.0
         steering = await asyncio.wait_for(first_moving(), 3.0)
         assert steering == pytest.approx(-0.1, abs=2e-3)
-        assert drv.status5 is not None and drv.status5.v_in_v == pytest.approx(12.0)
+        # STATUS_5 is its own broadcast: the first moving STATUS can come before it (a race seen under load)
+        await until(lambda: drv.status5 is not None, what="status5")
+        assert drv.status5.v_in_v == pytest.approx(12.0)
         await drv.send(ActuatorCommand.braking(ctx.clock.now_ns()))
         await until(lambda: m.mode == "brake", what="brake")
     finally:
