@@ -118,7 +118,8 @@ class LapLearner:
             excess = (size - p.deadzone_rad) / size if size > p.deadzone_rad else 0.0
             c = (self.c[i] + k * e * excess * lap_share) * leak
             self.c[i] = c if abs(c) <= p.limit_rad else c * (p.limit_rad / abs(c))
-            self._c_avg[i] += (self.c[i] - self._c_avg[i]) * blend
+            if p.adapt_response:  # only the response estimate reads it
+                self._c_avg[i] += (self.c[i] - self._c_avg[i]) * blend
         if p.adapt_response:
             self._lap_steady = self._lap_steady and steady
             self._lap_s += lap_share

@@ -174,6 +174,7 @@ class EstimatorParams:
 
     def floor_map_params(self) -> FloorMapParams:
         """The floor map's settings (the ``floor_map_*`` keys)."""
-        return FloorMapParams(self.floor_map_cell_m, self.floor_map_max_cells, self.floor_map_memory_samples,
-                              self.floor_map_stale_s, self.floor_map_mean_tau_s, self.floor_map_shrink_k,
-                              self.floor_map_clip_rad_s)
+        return FloorMapParams(cell_m=self.floor_map_cell_m, max_cells=self.floor_map_max_cells,
+                              memory_samples=self.floor_map_memory_samples, stale_s=self.floor_map_stale_s,
+                              mean_tau_s=self.floor_map_mean_tau_s, shrink_k=self.floor_map_shrink_k,
+                              clip_rad_s=self.floor_map_clip_rad_s)
