@@ -123,6 +123,15 @@ class Pipeline:
             fused.append(m)
         return fused
 
+    def taps_pending(self) -> int:
+        """How many of the estimator's radius/sideslip taps the fused samples left pending (``run_taps``)."""
+        return self.estimator.taps_pending
+
+    def run_taps(self) -> int:
+        """The estimator's pending radius/sideslip taps (the fit): the runtime's own callback after a fusion batch
+        in real time. The next ``control`` runs any still pending first, so when they run changes no result."""
+        return self.estimator.run_taps()
+
     def next_due_ns(self) -> int | None:
         """When the oldest queued sample comes due (None: the queue is empty)."""
         return self.queue.next_due_ns()

@@ -366,6 +366,9 @@ class Daemon:
                 for tap in on_fuse:
                     tap(now, fused)
             self._pushed.clear()
+            if not virtual and pipeline.taps_pending():
+                await asyncio.sleep(0)  # the radius fit the batch crossed: its own callback, after the batch's
+                pipeline.run_taps()
             due = pipeline.next_due_ns()
             if due is not None and due <= now:  # the budget ended the batch: the rest after the loop's next turn
                 await asyncio.sleep(0)

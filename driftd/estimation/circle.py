@@ -113,29 +113,50 @@ def irls(
     """Huber-IRLS on the linear model ``b ~ a p``: returns (p, iterations, inliers); p None when singular.
 
     Weights w_t = 1 inside the threshold delta = lam/2, delta / |e_t| outside: the stationarity condition of the
-    Huber loss. Stops when p moves less than ``tol`` (relative) or after ``max_iter``. Shared by
-    :func:`resilient_fit` and :class:`RadiusEstimator` (which keeps ``a`` and ``b`` in a ring buffer).
+    Huber loss. Stops when p moves less than ``tol`` (relative) or after ``max_iter``. :func:`irls_stacked` on
+    ``[a | b]``; shared by :func:`resilient_fit`.
     """
+    return irls_stacked(np.column_stack((a, b)), lam, warm, max_iter, tol)
+
+
+def _kasa_start(ab: np.ndarray) -> np.ndarray | None:
+    """Kasa's solution, IRLS's cold start, on contiguous copies of a and b: numpy computes a^T a by a symmetric
+    product whose rounding depends on the layout, and contiguous columns give the unstacked form's bits."""
+    a, b = ab[:, :3].copy(), ab[:, 3].copy()
+    return _solve(a.T @ a, a.T @ b)
+
+
+def irls_stacked(
+    ab: np.ndarray, lam: float, warm: np.ndarray | None, max_iter: int = 30, tol: float = 1e-7
+) -> tuple[np.ndarray | None, int, int]:
+    """:func:`irls` on the stacked rows ``ab = [a | b]`` (N, 4), C-contiguous: one weighted Gram product gives
+    A^T W A and A^T W b together. :class:`RadiusEstimator` keeps its ring buffer in this form.
+
+    An iteration whose weights are those of the one before (bit for bit: every point an inlier twice, the usual
+    case on a clean circle) would solve the same equations to the same p, so it ends the loop without them: the
+    result is the full loop's exactly, one Gram product and solve cheaper."""
+    a, b = ab[:, :3], ab[:, 3]
     delta = 0.5 * lam
     if warm is None:
-        p = _solve(a.T @ a, a.T @ b)
+        p = _kasa_start(ab)
         if p is None:
             return None, 0, 0
     else:
         p = np.asarray(warm, dtype=float)
-    inliers = 0
-    ab = np.column_stack((a, b))  # one weighted Gram product gives A^T W A and A^T W b together
+    w_prev = None
     for it in range(1, max_iter + 1):
         e = np.abs(b - a @ p)
         w = np.minimum(1.0, delta / np.maximum(e, 1e-300))
+        if w_prev is not None and np.array_equal(w, w_prev) and math.isfinite(float(p.sum())):
+            return p, it, int(np.count_nonzero(e <= delta))
         G = (ab.T * w) @ ab
         p_new = _solve(G[:3, :3], G[:3, 3])
         if p_new is None:
             return None, it, 0
         p, done = p_new, _converged(p_new, p, tol)
         if done:
-            inliers = int(np.count_nonzero(e <= delta))
-            return p, it, inliers
+            return p, it, int(np.count_nonzero(e <= delta))
+        w_prev = w
     inliers = int(np.count_nonzero(np.abs(b - a @ p) <= delta))
     return p, max_iter, inliers
 
@@ -149,14 +170,24 @@ def polish(
     (x0, y0, r) fit is ill-conditioned along the arc's bisector, so 10 % one-sided outliers still bias r by
     5-10 cm. A redescending loss removes gross outliers entirely; it is not convex, which is why it only starts
     from the convex Huber optimum. Returns (p, iterations, inliers); falls back to ``p`` when too few remain.
+    :func:`polish_stacked` on ``[a | b]``.
     """
-    inliers = a.shape[0]
-    ab = np.column_stack((a, b))
+    return polish_stacked(np.column_stack((a, b)), cut, p, max_iter, tol)
+
+
+def polish_stacked(
+    ab: np.ndarray, cut: float, p: np.ndarray, max_iter: int = 10, tol: float = 1e-7
+) -> tuple[np.ndarray, int, int]:
+    """:func:`polish` on the stacked rows ``ab = [a | b]`` (N, 4), C-contiguous."""
+    a, b = ab[:, :3], ab[:, 3]
+    n = ab.shape[0]
+    inliers = n
     for it in range(1, max_iter + 1):
         u = (b - a @ p) / cut
-        w = np.clip(1.0 - u * u, 0.0, None) ** 2
+        w = np.maximum(1.0 - u * u, 0.0)  # np.clip's result (nan too) without its Python-level wrapper
+        w *= w
         inliers = int(np.count_nonzero(w))
-        if inliers < max(3, a.shape[0] // 4):
+        if inliers < max(3, n // 4):
             return p, it, inliers
         G = (ab.T * w) @ ab
         p_new = _solve(G[:3, :3], G[:3, 3])
@@ -223,9 +254,8 @@ class RadiusEstimator:
         self.window = int(window)
         self.lam = float(lam)
         self.cut_factor = cut_factor if cut_factor else None
-        self._a = np.zeros((self.window, 3))
-        self._a[:, 2] = 1.0
-        self._b = np.zeros(self.window)
+        self._ab = np.zeros((self.window, 4))  # rows (2 x, 2 y, 1, x^2 + y^2): [a | b] of irls_stacked
+        self._ab[:, 2] = 1.0
         self._count = 0
         self._head = 0
         self._dirty = False
@@ -248,9 +278,10 @@ class RadiusEstimator:
         if not (math.isfinite(x_m) and math.isfinite(y_m)):
             return
         i = self._head
-        self._a[i, 0] = 2.0 * x_m
-        self._a[i, 1] = 2.0 * y_m
-        self._b[i] = x_m * x_m + y_m * y_m
+        row = self._ab[i]
+        row[0] = 2.0 * x_m
+        row[1] = 2.0 * y_m
+        row[3] = x_m * x_m + y_m * y_m
         self._head = (i + 1) % self.window
         self._count = min(self._count + 1, self.window)
         self._dirty = True
@@ -263,9 +294,8 @@ class RadiusEstimator:
         n = self._count
         if n < 3:
             return self.last
-        a = self._a if n == self.window else self._a[:n]
-        b = self._b if n == self.window else self._b[:n]
-        p, it, inl = irls(a, b, self.lam, self._p)
+        ab = self._ab if n == self.window else self._ab[:n]
+        p, it, inl = irls_stacked(ab, self.lam, self._p)
         if p is None:
             self._p = None
             self.last = _FAILED
@@ -273,7 +303,7 @@ class RadiusEstimator:
         # warm-start the next tick from the convex (Huber) optimum, never from the polished one
         self._p = p
         if self.cut_factor is not None:
-            p, it2, inl = polish(a, b, self.cut_factor * 0.5 * self.lam, p)
+            p, it2, inl = polish_stacked(ab, self.cut_factor * 0.5 * self.lam, p)
             it += it2
         fit = _circle(p, it, inl)
         if not fit.ok:

@@ -14,7 +14,11 @@ Contract:
 - Initialisation: a heading no older than ``init_heading_max_age_s`` and two anchor fixes ``init_baseline_s`` apart
   give position, heading and a velocity guess; the ZED frame is then fixed by the first tracked ZED pose.
 - Association: an AnchorFix with ``anchor_id == -1`` is matched to the configured anchor with the smallest NIS.
-- The radius estimator and the resilient sideslip run at ``radius_rate_hz`` on the fused timeline.
+- The radius estimator and the resilient sideslip run at ``radius_rate_hz`` on the fused timeline: a fuse that
+  crosses a tap's time takes the fused state's outputs there and leaves the tap pending; :meth:`EstimatorCore.run_taps`
+  runs the pending taps in order (the runtime calls it as its own loop callback after a fusion batch, in real time),
+  and :meth:`EstimatorCore.estimate` and :meth:`EstimatorCore.reset` run them first, so when they run changes no
+  result: only which callback pays for the fit.
 """
 
 from __future__ import annotations
@@ -88,6 +92,7 @@ class EstimatorCore:
             self.model.floor = self.floor
         self._F = np.eye(self.model.n)  # output predictor's own work arrays: estimate() never touches the filter
         self._Q = np.zeros((self.model.n, self.model.n))
+        self._taps: list[Estimate] = []  # the fused outputs at each tap time not yet fed to the radius and sideslip
         self._reset_state()
 
     # -- bookkeeping -----------------------------------------------------------------------------------------
@@ -121,6 +126,7 @@ class EstimatorCore:
 
     def reset(self, reason: str) -> None:
         """Forget the fused state (the next anchor fixes initialise again). Counters are kept."""
+        self.run_taps()  # the taps before the reset count as if they had run at their fuse (the sideslip's counters)
         self.resets += 1
         self.log.warning("estimator_reset", reason=reason, resets=self.resets)
         last_seen = self._last_seen_ns
@@ -185,7 +191,8 @@ class EstimatorCore:
         return accepted
 
     def after(self, t_ns: int) -> None:
-        """Health check, then the fixed-rate radius and sideslip taps on the fused timeline."""
+        """Health check, then the fixed-rate radius and sideslip tap on the fused timeline: its input (the model's
+        outputs at ``t_ns``) is taken now, the fit and the sideslip are left pending (:meth:`run_taps`)."""
         x = self.ekf.x
         # One sum each instead of isfinite + all: a nan or inf anywhere makes the sum non-finite (finite entries
         # could overflow it only beyond 1e307, a diverged filter either way).
@@ -195,14 +202,35 @@ class EstimatorCore:
         if t_ns < self._next_tick_ns:
             return
         self._next_tick_ns = t_ns + self._tick_ns - (t_ns - self._next_tick_ns) % self._tick_ns
-        o = self.model.outputs(x, self.ekf.P, self.mem, t_ns)
+        self._taps.append(self.model.outputs(x, self.ekf.P, self.mem, t_ns))
+
+    @property
+    def taps_pending(self) -> int:
+        """How many radius/sideslip taps the fuses left for :meth:`run_taps`."""
+        return len(self._taps)
+
+    def run_taps(self) -> int:
+        """Feed the pending taps' fused outputs, oldest first, to the radius fit and the resilient sideslip;
+        returns how many ran. Their results are read only by :meth:`estimate` (which runs them first), so a caller
+        may run them whenever it likes: the runtime does, as a loop callback of its own after a fusion batch (the
+        fit is most of a tap's cost: ~0.1 ms, more than the fuse that crossed the tap's time)."""
+        taps = self._taps
+        if not taps:
+            return 0
+        self._taps = []
+        for o in taps:
+            self._tap(o)
+        return len(taps)
+
+    def _tap(self, o: Estimate) -> None:
+        """One tap: the fused position into the radius fit, then the sideslip with the fit's turn rate."""
         self.radius.push(o.x_m, o.y_m)
         fit = self.radius.fit()
         if self.radius.ready and fit.ok and fit.r_m > 0.05:
             rate = math.copysign(o.speed_m_s / fit.r_m, o.yaw_rate_rad_s)
         else:
             rate = o.yaw_rate_rad_s
-        self.sideslip.update(t_ns, o.vx_m_s, o.vy_m_s, o.psi_rad, rate)
+        self.sideslip.update(o.t_ns, o.vx_m_s, o.vy_m_s, o.psi_rad, rate)
 
     # -- output ----------------------------------------------------------------------------------------------
     def estimate(self, now_ns: int, fresh: Sequence[AccelSample] = ()) -> Estimate:
@@ -214,6 +242,7 @@ class EstimatorCore:
         predictor runs on the IMU the same way): the tyre model does not know the floor under the car, the
         accelerometer does, and the velocity's direction is what the horizon's prediction gets wrong (measured
         on grip patches, docs/estimation.md)."""
+        self.run_taps()
         if not self.initialised or self.t_ns is None:
             return Estimate(now_ns, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, valid=False)
         x, P, t = self.ekf.x, self.ekf.P, self.t_ns
