@@ -17,7 +17,7 @@ from hal.units import NS_PER_S
 def same(a, b) -> bool:
     """Field by field, bit for bit, NaN equal to NaN."""
     return all(x == y or (isinstance(x, float) and math.isnan(x) and math.isnan(y))
-               for x, y in zip(dataclasses.astuple(a), dataclasses.astuple(b)))
+               for x, y in zip(dataclasses.astuple(a), dataclasses.astuple(b), strict=True))
 
 
 def test_taps_run_late_give_the_estimates_of_taps_run_at_once():
