@@ -98,37 +98,68 @@ def run_filterpy(core, seq, t0, x0, P0):
 def vehicle_model_costs(repeats: int = 3) -> dict[str, float]:
     """us per fuse() and per estimate() 80 ms ahead, with the daemon's [estimator] (vehicle model on).
 
-    CPU time of this process (``time.process_time``), not wall time: the machine is shared, and a wall clock
-    charges this process for the time others ran."""
+    CPU time of this process (``time.process_time_ns``), not wall time: the machine is shared, and a wall clock
+    charges this process for the time others ran. ``fuse_us`` counts the 100 Hz radius/sideslip tap in the fuse that
+    crossed it, as every tree did before the tap was left pending (``EstimatorCore.run_taps``); a tree that has it
+    also gives ``fuse_alone_us`` (the fuse's callback in the daemon) and ``tap_us`` (per tap: the callback after
+    the batch), and ``prepare_us`` / ``estimate_prepared_us``: the tick's estimate with 8 accelerometer samples
+    split into the work ahead of the tick (``EstimatorCore.prepare``) and what is left at the tick."""
     from driftd.config import load
     from hal.samples import ActuatorFeedback
     from hal.vehicle.equilibrium import solve_equilibrium
 
+    clock = time.process_time_ns
     params = load(None, {"telemetry": {"enabled": False}}).component("estimator")
     eq = solve_equilibrium(params.vehicle, 1.0, -1.4, 1)
     run = generate(SynthConfig(duration_s=10.0, seed=1, speed_m_s=eq.speed_m_s))
     fb = [ActuatorFeedback(t, t, eq.omega_ff_rad_s, eq.delta_ff_rad) for t in range(0, 10_000_000_000, 20_000_000)]
     meas = sorted([*run.measurements, *fb], key=lambda m: m.t_ns)
-    best_fuse = best_est = best_acc = np.inf
+    best: dict[str, float] = {}
+
+    def keep(key: str, ns: float, n: int) -> None:
+        best[key] = min(best.get(key, np.inf), ns / n / 1e3)
+
     for _ in range(repeats):
         c = EstimatorCore(params)
-        start = time.process_time()
+        run_taps = getattr(c, "run_taps", None)
+        fuse_ns = tap_ns = taps = 0
         for m in meas:
+            start = clock()
             c.fuse(m)
-        best_fuse = min(best_fuse, (time.process_time() - start) / len(meas))
-        start = time.process_time()
+            mid = clock()
+            n = run_taps() if run_taps is not None else 0
+            tap_ns += clock() - mid
+            fuse_ns += mid - start
+            taps += n
+        keep("fuse_us", fuse_ns + tap_ns, len(meas))
+        if run_taps is not None:
+            keep("fuse_alone_us", fuse_ns, len(meas))
+            keep("tap_us", tap_ns, max(taps, 1))
+        start = clock()
         for k in range(500):
             c.estimate(c.t_ns + 80_000_000 + k)
-        best_est = min(best_est, (time.process_time() - start) / 500)
+        keep("estimate_us", clock() - start, 500)
         # The daemon's tick: the accelerometer's samples still in the queue (100 Hz over the 80 ms horizon) update
         # the prediction at their times. Specific force at the drift's centripetal level, body left.
         fresh = [AccelSample(c.t_ns + 5_000_000 + 10_000_000 * i, 0, 0.0, eq.speed_m_s**2) for i in range(8)]
-        start = time.process_time()
+        start = clock()
         for k in range(500):
             c.estimate(c.t_ns + 80_000_000 + k, fresh)
-        best_acc = min(best_acc, (time.process_time() - start) / 500)
+        keep("estimate_accel_us", clock() - start, 500)
+        if hasattr(c, "prepare"):
+            prep_ns = tick_ns = 0
+            for k in range(500):  # new samples each time (1 ns apart): nothing prepared before holds
+                f = [AccelSample(m.t_ns + k, m.t_recv_ns, m.fwd_m_s2, m.left_m_s2) for m in fresh]
+                start = clock()
+                c.prepare(c.t_ns + 79_000_000 + k, f)
+                mid = clock()
+                c.estimate(c.t_ns + 80_000_000 + k, f)
+                tick_ns += clock() - mid
+                prep_ns += mid - start
+            keep("prepare_us", prep_ns, 500)
+            keep("estimate_prepared_us", tick_ns, 500)
     assert c.actuator is not None and c.actuator.ready and c.initialised
-    return {"fuse_us": best_fuse * 1e6, "estimate_us": best_est * 1e6, "estimate_accel_us": best_acc * 1e6}
+    return best
 
 
 def compare_vehicle(baseline: str | None, rounds: int = 3) -> None:
@@ -148,14 +179,21 @@ def compare_vehicle(baseline: str | None, rounds: int = 3) -> None:
             for k, v in r.items():
                 b[k] = min(b[k], v)
     for name, r in best.items():
-        print(f"vehicle model ({name}): EstimatorCore.fuse {r['fuse_us']:.1f} us per measurement, "
-              f"estimate() 80 ms ahead {r['estimate_us']:.1f} us, with 8 fresh accelerometer samples (the "
-              f"daemon's tick) {r['estimate_accel_us']:.1f} us")
+        print(f"vehicle model ({name}): EstimatorCore.fuse {r['fuse_us']:.1f} us per measurement (the 100 Hz tap "
+              f"included), estimate() 80 ms ahead {r['estimate_us']:.1f} us, with 8 fresh accelerometer samples "
+              f"(the daemon's tick) {r['estimate_accel_us']:.1f} us")
+        if "tap_us" in r:
+            print(f"  the fuse alone {r['fuse_alone_us']:.1f} us, a tap (run_taps) {r['tap_us']:.1f} us; the tick's "
+                  f"estimate prepared ahead {r['prepare_us']:.1f} us, then at the tick "
+                  f"{r['estimate_prepared_us']:.1f} us")
     if baseline:
         a, b = best["baseline"], best["this tree"]
         print(f"  ratio baseline/this tree: fuse {a['fuse_us'] / b['fuse_us']:.2f}x, "
               f"estimate {a['estimate_us'] / b['estimate_us']:.2f}x, "
               f"with the accelerometer {a['estimate_accel_us'] / b['estimate_accel_us']:.2f}x")
+        if "tap_us" in b:
+            print(f"  the daemon's callbacks, baseline/this tree: the fuse {a['fuse_us'] / b['fuse_alone_us']:.2f}x, "
+                  f"the tick's estimate {a['estimate_accel_us'] / b['estimate_prepared_us']:.2f}x")
 
 
 def main() -> None:

@@ -142,9 +142,18 @@ class Pipeline:
 
     # -------------------------------------------------------------------------------------------- control
 
+    def prepare_estimate(self, now_ns: int, max_samples: int | None = None) -> bool:
+        """The output predictor's work across the queued accelerometer samples up to ``now_ns``, ahead of the next
+        ``control`` (``EstimatorCore.prepare``: at most ``max_samples`` more per call); True when none is left.
+        The estimate ``control`` makes is the same either way: only the tick's share of the work changes."""
+        return self.estimator.prepare(now_ns, self._fresh(), max_samples)
+
+    def _fresh(self) -> list[AccelSample]:
+        """The accelerometer samples still inside the fusion horizon, for the output predictor."""
+        return self.queue.pending(AccelSample.SOURCE) if self.estimator.p.use_accel else []
+
     def control(self, now_ns: int, *, missed: int, link_ok: bool) -> ControlStep:
-        fresh = self.queue.pending(AccelSample.SOURCE) if self.estimator.p.use_accel else ()
-        est = self.estimator.estimate(now_ns, fresh)
+        est = self.estimator.estimate(now_ns, self._fresh())
         self.last_estimate = est
         out = self.controller.tick(est, now_ns, consecutive_misses=missed, actuator_ok=link_ok)
         if self.excitation is not None:

@@ -61,6 +61,9 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     from taskgroup import TaskGroup
 
+_PREPARE_SAMPLES = 2
+"""Horizon samples the output predictor takes per loop callback ahead of a tick (``Daemon._prepare_tick``): two
+steps and two updates, ~0.1 ms; more would make that callback the loop's longest."""
 
 
 class StartupError(RuntimeError):
@@ -358,7 +361,9 @@ class Daemon:
         while True:
             now = self.clock.now_ns()
             if not virtual and self._tick_due_within(self._tick_guard_ns):
-                await self._tick_ran.wait()  # a batch (a fuse: up to ~1 ms here) would hold the loop past the deadline
+                await self._prepare_tick()
+                if self._tick_due_within(self._tick_guard_ns):  # (the tick may have run meanwhile)
+                    await self._tick_ran.wait()  # a batch (a fuse: up to ~1 ms here) would hold the loop past the tick
                 now = self.clock.now_ns()
             fused = pipeline.fuse_due(now, self._fuse_budget(now))
             if fused:  # released in t_ns order: the last is the newest observation of the car in the estimate
@@ -382,6 +387,17 @@ class Daemon:
             finally:
                 if timer is not None:
                     timer.cancel()
+
+    async def _prepare_tick(self) -> None:
+        """Real time, the fusion for the coming tick done: the output predictor's way across the horizon's queued
+        accelerometer samples (~40 us each), ``_PREPARE_SAMPLES`` a loop callback, so that the tick's estimate has
+        only the last step to now left (the same estimate: ``Pipeline.prepare_estimate``). Ends when the tick ran."""
+        assert self.pipeline is not None and self.ticker is not None
+        deadline_ns = self.ticker.next_deadline_ns()
+        while not self.pipeline.prepare_estimate(self.clock.now_ns(), _PREPARE_SAMPLES):
+            await asyncio.sleep(0)
+            if self.ticker.next_deadline_ns() != deadline_ns:
+                return
 
     def _fuse_budget(self, now_ns: int) -> Callable[[int], bool] | None:
         """Real time: ``Pipeline.fuse_due``'s ``more``, so that no fusion batch holds the loop for long: the batch

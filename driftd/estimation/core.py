@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -49,6 +50,21 @@ __all__ = ["EstimatorCore", "EstimatorParams"]
 MODELS: dict[str, Callable[[EstimatorParams], EkfModel]] = {"drift": DriftModel, "paper": PaperModel}
 """``estimator.model`` -> the model."""
 _NAN = math.nan
+
+
+@dataclass(frozen=True, slots=True)
+class _Horizon:
+    """The output predictor part-way across the fusion horizon: state ``x``, ``P`` at ``t_ns`` after the update
+    with the last of the fresh samples ``taken``, the actuator input ``u`` advanced to ``t_ns`` (never changed:
+    the next step copies it), ``first`` while no step was made; ``version`` the fused state's it began from."""
+
+    version: int
+    t_ns: int
+    x: np.ndarray
+    P: np.ndarray
+    u: ActuatorInput | None
+    first: bool
+    taken: list[AccelSample]
 
 
 class EstimatorCore:
@@ -93,6 +109,8 @@ class EstimatorCore:
         self._F = np.eye(self.model.n)  # output predictor's own work arrays: estimate() never touches the filter
         self._Q = np.zeros((self.model.n, self.model.n))
         self._taps: list[Estimate] = []  # the fused outputs at each tap time not yet fed to the radius and sideslip
+        self._version = 0  # fuses and resets so far: prepare()'s point holds only for the fused state it began from
+        self._horizon: _Horizon | None = None
         self._reset_state()
 
     # -- bookkeeping -----------------------------------------------------------------------------------------
@@ -127,6 +145,7 @@ class EstimatorCore:
     def reset(self, reason: str) -> None:
         """Forget the fused state (the next anchor fixes initialise again). Counters are kept."""
         self.run_taps()  # the taps before the reset count as if they had run at their fuse (the sideslip's counters)
+        self._version += 1
         self.resets += 1
         self.log.warning("estimator_reset", reason=reason, resets=self.resets)
         last_seen = self._last_seen_ns
@@ -140,6 +159,7 @@ class EstimatorCore:
         fuser = self.fusers.get(getattr(m, "SOURCE", None))  # type: ignore[arg-type]
         if fuser is None:
             raise TypeError(f"EstimatorCore.fuse: not a measurement: {type(m).__name__}")
+        self._version += 1  # whatever the outcome: prepare()'s point no longer holds
         t = m.t_ns
         if not isinstance(t, int | np.integer):
             return self.ignore(fuser.source, "bad_time")
@@ -241,38 +261,15 @@ class EstimatorCore:
         order. With ``use_accel`` the prediction is updated with each one at its time (PX4 ekf2's output
         predictor runs on the IMU the same way): the tyre model does not know the floor under the car, the
         accelerometer does, and the velocity's direction is what the horizon's prediction gets wrong (measured
-        on grip patches, docs/estimation.md)."""
+        on grip patches, docs/estimation.md). What :meth:`prepare` already carried across is not done again."""
         self.run_taps()
         if not self.initialised or self.t_ns is None:
             return Estimate(now_ns, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, _NAN, valid=False)
-        x, P, t = self.ekf.x, self.ekf.P, self.t_ns
         resilient = self.p.beta_source == "resilient" and math.isfinite(self.sideslip.beta_rad)
-        beta_fused = self.model.outputs(x, P, self.mem, t).beta_rad if resilient else _NAN
-        u = self.actuator.copy() if self.actuator is not None else None
-        if u is not None:
-            self.model.u = u  # the last input held to now (the newer feedback is still in the queue)
-        first = True
-        pending = self._horizon_samples(fresh, t, now_ns)
-        while t < now_ns:
-            step = min(self._step_ns, now_ns - t)
-            if pending:
-                step = min(step, pending[0].t_ns - t)
-            dt = step * 1e-9
-            # After the first step the tyre model's Jacobian is reused (1 model call per step instead of 5): over
-            # the ~80 ms horizon it changes little, and it only enters the reported variances, not the state.
-            x_new = self.model.transition(x, dt, self._F, reuse_jacobian=not first)
-            first = False
-            self.model.noise(x, dt, self._Q)
-            P = self._F @ P @ self._F.T + self._Q
-            x = x_new
-            t += step
-            if u is not None:
-                u.advance(dt)
-            while pending and pending[0].t_ns <= t:
-                x, P = self._horizon_update(x, P, pending.pop(0))
-        if u is not None:
-            self.model.u = self.actuator
-        o = self.model.outputs(x, P, self.mem, t)
+        beta_fused = self.model.outputs(self.ekf.x, self.ekf.P, self.mem, self.t_ns).beta_rad if resilient else _NAN
+        h, rest = self._checkpoint(self._horizon_samples(fresh, self.t_ns, now_ns))
+        h = self._predict_across(h, rest, now_ns)
+        o = self.model.outputs(h.x, h.P, self.mem, h.t_ns)
         beta = o.beta_rad
         if resilient:
             # the resilient value is at the fused time: carry it across the horizon by the model's predicted change
@@ -290,6 +287,62 @@ class EstimatorCore:
             last_fix_ns=self.last_fix_ns,
             valid=finite(*values),
         )
+
+    def prepare(self, now_ns: int, fresh: Sequence[AccelSample] = (), max_samples: int | None = None) -> bool:
+        """The output predictor's work ahead of the next :meth:`estimate`: carry it across the ``fresh`` samples up
+        to ``now_ns`` (at most ``max_samples`` more of them per call) and keep that point. An estimate resumes from
+        it while nothing was fused since and its own fresh samples begin with those taken (later ones after them),
+        so it is the estimate it would have been, bit for bit: the steps to each sample's time depend on nothing
+        after it. Returns whether every fresh sample is taken (nothing left to prepare). The runtime calls it, a
+        few samples a loop callback, once the fusion for the next tick is done (real time only)."""
+        if not self.initialised or self.t_ns is None:
+            return True
+        h, rest = self._checkpoint(self._horizon_samples(fresh, self.t_ns, now_ns))
+        take = rest if max_samples is None else rest[:max_samples]
+        if take:
+            self._horizon = self._predict_across(h, take, take[-1].t_ns)
+        return len(take) == len(rest)
+
+    def _checkpoint(self, pending: list[AccelSample]) -> tuple[_Horizon, list[AccelSample]]:
+        """Where the output predictor starts for these horizon samples, and the samples still to take from there:
+        :meth:`prepare`'s point when it holds, else the fused state with all of them."""
+        h = self._horizon
+        if h is not None and h.version == self._version:
+            k = len(h.taken)
+            if pending[:k] == h.taken and (len(pending) == k or pending[k].t_ns > h.t_ns):
+                return h, pending[k:]
+        assert self.t_ns is not None
+        return _Horizon(self._version, self.t_ns, self.ekf.x, self.ekf.P, self.actuator, True, []), pending
+
+    def _predict_across(self, h: _Horizon, pending: list[AccelSample], end_ns: int) -> _Horizon:
+        """``h`` predicted to ``end_ns`` (nothing when it is not later), updated with each of ``pending`` (after
+        ``h``, up to ``end_ns``, in ``t_ns`` order) at its time. ``h`` itself is left as it was."""
+        x, P, t, first = h.x, h.P, h.t_ns, h.first
+        u = h.u.copy() if h.u is not None else None
+        if u is not None:
+            self.model.u = u  # the last input held to now (the newer feedback is still in the queue)
+        i, n = 0, len(pending)
+        while t < end_ns:
+            step = min(self._step_ns, end_ns - t)
+            if i < n:
+                step = min(step, pending[i].t_ns - t)
+            dt = step * 1e-9
+            # After the first step the tyre model's Jacobian is reused (1 model call per step instead of 5): over
+            # the ~80 ms horizon it changes little, and it only enters the reported variances, not the state.
+            x_new = self.model.transition(x, dt, self._F, reuse_jacobian=not first)
+            first = False
+            self.model.noise(x, dt, self._Q)
+            P = self._F @ P @ self._F.T + self._Q
+            x = x_new
+            t += step
+            if u is not None:
+                u.advance(dt)
+            while i < n and pending[i].t_ns <= t:
+                x, P = self._horizon_update(x, P, pending[i])
+                i += 1
+        if u is not None:
+            self.model.u = self.actuator
+        return _Horizon(h.version, t, x, P, u, first, h.taken + pending)
 
     def _horizon_samples(self, fresh: Sequence[AccelSample], t_ns: int, now_ns: int) -> list[AccelSample]:
         """The fresh samples the output predictor uses: after the fused time, up to now, finite, when fused."""
