@@ -10,7 +10,9 @@ Runs the shipped sim config (telemetry off) in this process on :class:`hal.clock
   tick (the control task's step that wakes on the deadline: estimate, controller, send) is reported apart, as its
   whole step (the spin before the deadline in it) and as its work from the deadline on (``tick_work``: what a
   callback due then waits for); the control task's other steps (the observers after the send) are callbacks
-  like any other. Fusion batches (``Pipeline.fuse_due`` wrapped): their sizes; the queue's depth at each tick;
+  like any other. Fusion batches (``Pipeline.fuse_due`` wrapped): their sizes; the queue's depth at each tick; a slow
+  callback of the estimator's task is named with what it ran: "fusion", "radius tap" (``Pipeline.run_taps``),
+  "prepare" (``Pipeline.prepare_estimate``: the tick's output predictor ahead of it);
 - every tick's deadline and wake-up (``driftd.timing.Ticker.next`` wrapped), and for each tick later than
   ``--late-us`` what overlapped its wait: a slow callback of another task, a garbage collection (``gc.callbacks``),
   a frame's detection on its own thread (``Pipeline.detect_fixes`` wrapped: the one other thread of the daemon that
@@ -66,6 +68,7 @@ class LoopMeter:
         self._gc_start: dict[int, int] = {}
         self.ticking = False  # from the first tick to the stop request
         self.detections: list[tuple[int, int]] = []  # (start, end) of each frame's detection off the loop's thread
+        self.parts: list[str] = []  # what the callback running now did of the estimator's work (the wrappers below)
 
     def install(self) -> None:
         meter = self
@@ -77,10 +80,13 @@ class LoopMeter:
                 return
             c0 = time.thread_time_ns()
             ticks = len(meter.ticks)
+            meter.parts.clear()
             t0 = time.monotonic_ns()
             run(handle)
             t1 = time.monotonic_ns()
             name = _name(handle)
+            if meter.parts and name != CONTROL_TASK:
+                name += " (" + " + ".join(dict.fromkeys(meter.parts)) + ")"
             d = t1 - t0
             if name == CONTROL_TASK and len(meter.ticks) > ticks:  # this step woke on a deadline: the tick
                 meter.control.append(d)
@@ -134,10 +140,25 @@ class LoopMeter:
             fused = fuse_due(pipeline, now_ns, more)
             if meter.ticking:
                 meter.batch_sizes.append(len(fused))
+            if fused:
+                meter.parts.append("fusion")
             return fused
 
         Pipeline.fuse_due = counted_fuse_due  # type: ignore[method-assign]
+        for method, part in (("run_taps", "radius tap"), ("prepare_estimate", "prepare")):
+            if hasattr(Pipeline, method):  # a tree without them (the --compare baseline) does that work elsewhere
+                setattr(Pipeline, method, self._labelled(getattr(Pipeline, method), part))
         gc.callbacks.append(self._on_gc)
+
+    def _labelled(self, method: Any, part: str) -> Any:
+        """``method`` noting ``part`` in the callback it runs in (slow callbacks are listed by task and parts)."""
+        parts = self.parts
+
+        def labelled(*args: Any) -> Any:
+            parts.append(part)
+            return method(*args)
+
+        return labelled
 
     def _on_gc(self, phase: str, info: dict[str, Any]) -> None:
         if not self.ticking:  # the start-up's collection before the freeze, the shutdown's after it

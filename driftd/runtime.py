@@ -61,6 +61,8 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     from taskgroup import TaskGroup
 
+_PREPARE_LEAD_NS = 20_000
+"""How far inside the tick's guard the estimator's timer wakes it to prepare (a timer may fire a little early)."""
 _PREPARE_SAMPLES = 2
 """Horizon samples the output predictor takes per loop callback ahead of a tick (``Daemon._prepare_tick``): two
 steps and two updates, ~0.1 ms; more would make that callback the loop's longest."""
@@ -381,12 +383,25 @@ class Daemon:
             # Wake on a new sample or when the oldest one comes due. A timer that sets the event, not
             # asyncio.wait_for: on 3.11 wait_for can swallow a cancellation that races its time-out, which left
             # this task waiting forever at shutdown (and the daemon hung after SIGTERM).
-            timer = None if due is None else loop.call_at(due / NS_PER_S, self._pushed.set)
+            wake = self._wake_ns(due)
+            timer = None if wake is None else loop.call_at(wake / NS_PER_S, self._pushed.set)
             try:
                 await self._pushed.wait()
             finally:
                 if timer is not None:
                     timer.cancel()
+
+    def _wake_ns(self, due_ns: int | None) -> int | None:
+        """When the estimator wakes without a new sample: when the oldest queued one comes due, and in real time
+        also just inside the next tick's guard (``_PREPARE_LEAD_NS`` into it), where it prepares that tick's estimate
+        (``_prepare_tick``) whether a sample woke it there or not."""
+        ticker = self.ticker
+        if self.clock.virtual or ticker is None or self._tick_guard_ns <= 0:
+            return due_ns
+        prepare_ns = ticker.next_deadline_ns() - self._tick_guard_ns + _PREPARE_LEAD_NS
+        if prepare_ns <= self.clock.now_ns():
+            return due_ns
+        return prepare_ns if due_ns is None else min(due_ns, prepare_ns)
 
     async def _prepare_tick(self) -> None:
         """Real time, the fusion for the coming tick done: the output predictor's way across the horizon's queued

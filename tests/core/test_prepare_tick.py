@@ -53,3 +53,18 @@ def test_the_preparation_goes_on_a_loop_turn_at_a_time_until_done_or_the_tick_ra
     calls.clear()
     asyncio.run(go([False, False, False, False]))
     assert calls == [2, 2, 2]  # the tick ran after the third: stopped, nothing left to prepare for
+
+
+def test_the_estimator_wakes_inside_the_tick_guard_to_prepare():
+    cfg = load(None, {"telemetry": {"enabled": False}})  # loop.tick_guard_s = 1 ms
+    now = [0]
+    d = Daemon(cfg, SimpleNamespace(virtual=False, now_ns=lambda: now[0]))  # type: ignore[arg-type]
+    d.ticker = SimpleNamespace(next_deadline_ns=lambda: 10_000_000)  # type: ignore[assignment]
+    inside = 10_000_000 - 1_000_000 + 20_000
+    assert d._wake_ns(None) == inside  # nothing queued: the guard's wake all the same
+    assert d._wake_ns(5_000_000) == 5_000_000 and d._wake_ns(9_500_000) == inside  # whichever comes first
+    now[0] = inside
+    assert d._wake_ns(12_000_000) == 12_000_000 and d._wake_ns(None) is None  # inside the guard already
+    d.clock.virtual = True  # type: ignore[misc]
+    now[0] = 0
+    assert d._wake_ns(None) is None and d._wake_ns(9_500_000) == 9_500_000  # virtual time: as before
