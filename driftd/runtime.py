@@ -63,6 +63,9 @@ else:  # pragma: no cover
 
 _PREPARE_LEAD_NS = 20_000
 """How far inside the tick's guard the estimator's timer wakes it to prepare (a timer may fire a little early)."""
+_PREPARE_MARGIN_NS = 50_000
+"""How long before the ticker's wake-up (``loop.spin_s`` before the deadline) the last preparing callback must end:
+the loop's turn back to the ticker (a callback still running then makes the tick late)."""
 _PREPARE_SAMPLES = 2
 """Horizon samples the output predictor takes per loop callback ahead of a tick (``Daemon._prepare_tick``): two
 steps and two updates, ~0.1 ms; more would make that callback the loop's longest."""
@@ -109,6 +112,7 @@ class Daemon:
         self._gc_policy: realtime.GcPolicy | None = None  # real time only: collections between ticks
         self._tick_ran = asyncio.Event()  # real time: set after each tick (the fusion steps wait for it near one)
         self._tick_guard_ns = int(cfg.loop.tick_guard_s * NS_PER_S)
+        self._spin_ns = int(cfg.loop.spin_s * NS_PER_S)
         self._fuse_budget_ns = int(cfg.loop.fuse_budget_s * NS_PER_S)
         self._period_ns = int(cfg.loop.period_s * NS_PER_S)
         self.ticker: Ticker | None = None
@@ -406,12 +410,22 @@ class Daemon:
     async def _prepare_tick(self) -> None:
         """Real time, the fusion for the coming tick done: the output predictor's way across the horizon's queued
         accelerometer samples (~40 us each), ``_PREPARE_SAMPLES`` a loop callback, so that the tick's estimate has
-        only the last step to now left (the same estimate: ``Pipeline.prepare_estimate``). Ends when the tick ran."""
+        only the last step to now left (the same estimate: ``Pipeline.prepare_estimate``). A callback starts only
+        when, at the longest one's cost so far (the first: ``loop.fuse_budget_s``), it would end
+        ``_PREPARE_MARGIN_NS`` before the ticker wakes to spin (``loop.spin_s`` before the deadline): the tick takes
+        what is left. Ends when nothing is, or the tick ran."""
         assert self.pipeline is not None and self.ticker is not None
-        deadline_ns = self.ticker.next_deadline_ns()
-        while not self.pipeline.prepare_estimate(self.clock.now_ns(), _PREPARE_SAMPLES):
+        clock, ticker = self.clock, self.ticker
+        deadline_ns = ticker.next_deadline_ns()
+        stop_ns = deadline_ns - self._spin_ns - _PREPARE_MARGIN_NS
+        longest_ns = 0
+        while (now_ns := clock.now_ns()) + (longest_ns or self._fuse_budget_ns) <= stop_ns:
+            done = self.pipeline.prepare_estimate(now_ns, _PREPARE_SAMPLES)
+            longest_ns = max(longest_ns, clock.now_ns() - now_ns)
+            if done:
+                return
             await asyncio.sleep(0)
-            if self.ticker.next_deadline_ns() != deadline_ns:
+            if ticker.next_deadline_ns() != deadline_ns:
                 return
 
     def _fuse_budget(self, now_ns: int) -> Callable[[int], bool] | None:

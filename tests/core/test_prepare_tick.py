@@ -37,22 +37,42 @@ def test_a_run_that_prepares_every_tick_replays_exactly(tmp_path, monkeypatch):
     assert mismatch is None and summary["equal"]
 
 
-def test_the_preparation_goes_on_a_loop_turn_at_a_time_until_done_or_the_tick_ran():
+def fake_daemon(results, deadlines, now, step_ns=0):
+    """A daemon with only what ``_prepare_tick`` reads: spin 0.3 ms, budget 0.2 ms; each preparation ``step_ns``."""
     calls = []
+    clock = SimpleNamespace(t=now)
+    clock.now_ns = lambda: clock.t
 
-    async def go(results):
-        deadlines = iter([5, 5, 5, 15])  # the tick runs after the third call's turn: its next deadline moves on
-        d = Daemon.__new__(Daemon)
-        d.pipeline = SimpleNamespace(prepare_estimate=lambda now, n: calls.append(n) or results.pop(0))
-        d.ticker = SimpleNamespace(next_deadline_ns=lambda: next(deadlines))
-        d.clock = SimpleNamespace(now_ns=lambda: 0)
-        await d._prepare_tick()
+    def prepare(now_ns, n):
+        calls.append(n)
+        clock.t += step_ns
+        return results.pop(0)
 
-    asyncio.run(go([False, True]))
+    d = Daemon.__new__(Daemon)
+    d.pipeline = SimpleNamespace(prepare_estimate=prepare)
+    d.ticker = SimpleNamespace(next_deadline_ns=lambda: next(deadlines))
+    d.clock, d._spin_ns, d._fuse_budget_ns = clock, 300_000, 200_000
+    return d, calls
+
+
+def test_the_preparation_goes_on_a_loop_turn_at_a_time_until_done_or_the_tick_ran():
+    d, calls = fake_daemon([False, True], iter([10_000_000] * 4), 9_000_000)
+    asyncio.run(d._prepare_tick())
     assert calls == [2, 2]  # done at the second call
-    calls.clear()
-    asyncio.run(go([False, False, False, False]))
+    d, calls = fake_daemon([False] * 4, iter([10_000_000] * 3 + [20_000_000]), 9_000_000)
+    asyncio.run(d._prepare_tick())
     assert calls == [2, 2, 2]  # the tick ran after the third: stopped, nothing left to prepare for
+
+
+def test_no_preparation_runs_into_the_ticker_s_wake_up():
+    # From 0.98 ms before the deadline at 0.25 ms a call: the third would end past 0.35 ms before it (the ticker
+    # wakes 0.3 ms before, and the loop needs its turn): the tick takes the rest.
+    d, calls = fake_daemon([False] * 4, iter([10_000_000] * 5), 9_020_000, step_ns=250_000)
+    asyncio.run(d._prepare_tick())
+    assert calls == [2, 2]
+    d, calls = fake_daemon([False], iter([10_000_000] * 2), 9_500_000)
+    asyncio.run(d._prepare_tick())
+    assert calls == []  # 0.5 ms before: a first call at the budget's guess would end too close
 
 
 def test_the_estimator_wakes_inside_the_tick_guard_to_prepare():
