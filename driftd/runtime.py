@@ -379,6 +379,8 @@ class Daemon:
             self._pushed.clear()
             if not virtual and pipeline.taps_pending():
                 await asyncio.sleep(0)  # the radius fit the batch crossed: its own callback, after the batch's
+                if self._tick_due_within(self._tick_guard_ns):
+                    continue  # inside the tick's guard: the preparation for the tick runs it, within its budget
                 pipeline.run_taps()
             due = pipeline.next_due_ns()
             if due is not None and due <= now:  # the budget ended the batch: the rest after the loop's next turn
@@ -410,7 +412,8 @@ class Daemon:
     async def _prepare_tick(self) -> None:
         """Real time, the fusion for the coming tick done: the output predictor's way across the horizon's queued
         accelerometer samples (~40 us each), ``_PREPARE_SAMPLES`` a loop callback, so that the tick's estimate has
-        only the last step to now left (the same estimate: ``Pipeline.prepare_estimate``). A callback starts only
+        only the last step to now left (the same estimate: ``Pipeline.prepare_estimate``); the radius taps still
+        pending first, as a callback of their own (the estimate would run them). A callback starts only
         when, at the longest one's cost so far (the first: ``loop.fuse_budget_s``), it would end
         ``_PREPARE_MARGIN_NS`` before the ticker wakes to spin (``loop.spin_s`` before the deadline): the tick takes
         what is left. Ends when nothing is, or the tick ran."""
@@ -419,8 +422,13 @@ class Daemon:
         deadline_ns = ticker.next_deadline_ns()
         stop_ns = deadline_ns - self._spin_ns - _PREPARE_MARGIN_NS
         longest_ns = 0
+        pipeline = self.pipeline
         while (now_ns := clock.now_ns()) + (longest_ns or self._fuse_budget_ns) <= stop_ns:
-            done = self.pipeline.prepare_estimate(now_ns, _PREPARE_SAMPLES)
+            if pipeline.taps_pending():  # the estimate runs them first: a piece of its preparation like the others
+                pipeline.run_taps()
+                done = False
+            else:
+                done = pipeline.prepare_estimate(now_ns, _PREPARE_SAMPLES)
             longest_ns = max(longest_ns, clock.now_ns() - now_ns)
             if done:
                 return

@@ -37,9 +37,11 @@ def test_a_run_that_prepares_every_tick_replays_exactly(tmp_path, monkeypatch):
     assert mismatch is None and summary["equal"]
 
 
-def fake_daemon(results, deadlines, now, step_ns=0):
-    """A daemon with only what ``_prepare_tick`` reads: spin 0.3 ms, budget 0.2 ms; each preparation ``step_ns``."""
+def fake_daemon(results, deadlines, now, step_ns=0, taps=0):
+    """A daemon with only what ``_prepare_tick`` reads: spin 0.3 ms, budget 0.2 ms; each preparation ``step_ns``;
+    ``taps`` radius taps pending."""
     calls = []
+    taps = [taps]
     clock = SimpleNamespace(t=now)
     clock.now_ns = lambda: clock.t
 
@@ -49,7 +51,8 @@ def fake_daemon(results, deadlines, now, step_ns=0):
         return results.pop(0)
 
     d = Daemon.__new__(Daemon)
-    d.pipeline = SimpleNamespace(prepare_estimate=prepare)
+    d.pipeline = SimpleNamespace(prepare_estimate=prepare, taps_pending=lambda: taps[0],
+                                 run_taps=lambda: calls.append("taps") or taps.__setitem__(0, 0))
     d.ticker = SimpleNamespace(next_deadline_ns=lambda: next(deadlines))
     d.clock, d._spin_ns, d._fuse_budget_ns = clock, 300_000, 200_000
     return d, calls
@@ -59,6 +62,9 @@ def test_the_preparation_goes_on_a_loop_turn_at_a_time_until_done_or_the_tick_ra
     d, calls = fake_daemon([False, True], iter([10_000_000] * 4), 9_000_000)
     asyncio.run(d._prepare_tick())
     assert calls == [2, 2]  # done at the second call
+    d, calls = fake_daemon([True], iter([10_000_000] * 4), 9_000_000, taps=2)
+    asyncio.run(d._prepare_tick())
+    assert calls == ["taps", 2]  # the pending taps first, in a callback of their own
     d, calls = fake_daemon([False] * 4, iter([10_000_000] * 3 + [20_000_000]), 9_000_000)
     asyncio.run(d._prepare_tick())
     assert calls == [2, 2, 2]  # the tick ran after the third: stopped, nothing left to prepare for
