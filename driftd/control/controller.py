@@ -64,6 +64,14 @@ class ControllerParams:
     omega_ff_rad_s: float = param(178.4, ge=0.0, le=2000.0, doc="feed-forward wheel speed of a controller built "
                                   "without a model; the daemon solves it like delta_ff_rad")
     nominal_period_s: float = param(0.01, gt=0.0, le=0.1, doc="control period, used for the first tick's dt")
+    drift_start_beta_std_rad: float = param(0.03, ge=0.0, le=1.0, doc="a start on a car already in the drift (not "
+                                            "from an entry) holds the feed-forward until the estimate's sideslip "
+                                            "standard deviation is below this, then closes the loops from it (the "
+                                            "filter's first velocities are guesses: acting on them kicked the "
+                                            "nominal car to the wheel-speed limit); 0: close them at once")
+    radius_integral_moving: bool = param(True, doc="the radius loop integrates while the planner's circle moves")
+    drift_start_hold_max_s: float = param(1.0, ge=0.0, le=10.0, doc="longest such hold: the loops close then "
+                                          "whatever the estimate's variance")
     law: str = param("pid", choices=LAWS, doc="the drift mode's law: pid (the paper's two loops, [controller.steering] "
                      "and [controller.radius]) or state_feedback (an LQR with integrals on the nominal model, "
                      "[controller.state_feedback]; the loops' output limits still apply)")
@@ -153,6 +161,7 @@ class DriftController:
         self._steer_cmd = 0.0  # last commanded, actual frame
         self._wheel_cmd = 0.0
         self._stop_ns = 0
+        self._start_hold_ns: int | None = None  # a start in the drift: when the feed-forward hold began
 
     # -- commands -------------------------------------------------------------------------------------------------
     @property
@@ -283,7 +292,8 @@ class DriftController:
         steer = wheel = 0.0
         if mode == Mode.DRIFT and usable:
             assert estimate is not None and plan is not None
-            steer, wheel = self._drift(estimate, plan, e_beta, dt, diag)
+            steer, wheel = (self._held_start(estimate, plan) if self._holding_start(estimate, plan, now_ns)
+                            else self._drift(estimate, plan, e_beta, dt, diag))
         elif mode == Mode.ENTRY and usable:
             assert estimate is not None and plan is not None
             steer, wheel = self._entry(estimate, plan, e_beta, dt, now_ns, diag)
@@ -343,7 +353,9 @@ class DriftController:
         ready = est.radius_ready and math.isfinite(est.radius_m)
         if ready:
             e_r = est.radius_m - plan.r_ref_m
-            omega = self.radius.update(e_r, dt, feedforward=omega_ff + d_wheel)
+            moving = self.planner.active != self.planner.target
+            omega = self.radius.update(e_r, dt, feedforward=omega_ff + d_wheel,
+                                       integrate=p.radius_integral_moving or not moving)
             diag.update(e_r_m=e_r, radius_m=est.radius_m, radius_p=self.radius.terms.p)
         else:
             omega = min(max(omega_ff + d_wheel + self.radius.integral, p.radius.out_min), p.radius.out_max)
@@ -401,6 +413,7 @@ class DriftController:
         mode = self.supervisor.mode
         if mode == self._mode_seen:
             return False
+        self._start_hold_ns = None
         if mode == Mode.ENTRY:
             self.entry.start(now_ns)
             self.steering.reset()
@@ -408,15 +421,39 @@ class DriftController:
         elif mode == Mode.STOPPING:
             self._stop_ns = now_ns
         elif mode == Mode.DRIFT and est is not None and plan is not None:
-            # start on a car that already drifts: loops from the feed-forward, planner from the fitted circle.
-            self.steering.reset()
-            self.radius.reset()
-            if self.state_feedback is not None:
-                delta_ff, omega_ff = self.ff.at(self.planner.active)
-                self.state_feedback.reset(delta_ff, omega_ff, _velocity(est, plan.sign))
-            self._start_planner_from_fit(est)
+            self._start_loops(est, plan)
+            self._start_hold_ns = now_ns if self.params.drift_start_beta_std_rad > 0.0 else None
         self._mode_seen = mode
         return True
+
+    def _start_loops(self, est: Estimate, plan: Plan) -> None:
+        """A start on a car that already drifts: loops from the feed-forward, planner from the fitted circle."""
+        self.steering.reset()
+        self.radius.reset()
+        if self.state_feedback is not None:
+            delta_ff, omega_ff = self.ff.at(self.planner.active)
+            self.state_feedback.reset(delta_ff, omega_ff, _velocity(est, plan.sign))
+        self._start_planner_from_fit(est)
+
+    def _holding_start(self, est: Estimate, plan: Plan, now_ns: int) -> bool:
+        """Whether a start in the drift still holds the feed-forward: until the estimate's sideslip standard
+        deviation is within ``drift_start_beta_std_rad`` (NaN holds) or ``drift_start_hold_max_s`` passed. When
+        the hold ends the loops start again from the feed-forward and the now-settled estimate (bumpless)."""
+        if self._start_hold_ns is None:
+            return False
+        p = self.params
+        std = math.sqrt(est.beta_var_rad2) if est.beta_var_rad2 >= 0.0 else math.nan
+        held_s = (now_ns - self._start_hold_ns) / NS_PER_S
+        if not std <= p.drift_start_beta_std_rad and held_s < p.drift_start_hold_max_s:
+            return True
+        self._start_hold_ns = None
+        self._start_loops(est, plan)
+        return False
+
+    def _held_start(self, est: Estimate, plan: Plan) -> tuple[float, float]:
+        """The feed-forward at the active circle, actual frame."""
+        delta_ff, omega_ff = self.ff.at(self.planner.active)
+        return plan.sign * delta_ff, omega_ff
 
     def _begin_drift(self, est: Estimate, plan: Plan, steer: float, wheel: float) -> None:
         """Bumpless hand-over from the entry: the sideslip loop continues from the entry loop's terms (its
@@ -438,6 +475,7 @@ class DriftController:
             self.state_feedback.reset(plan.sign * steer, wheel, _velocity(est, plan.sign))
         self._start_planner_from_fit(est)
         self._lap_circle = None
+        self._start_hold_ns = None
         self._mode_seen = Mode.DRIFT
 
     def _start_planner_from_fit(self, est: Estimate) -> None:
