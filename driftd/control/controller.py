@@ -69,7 +69,6 @@ class ControllerParams:
                                             "standard deviation is below this, then closes the loops from it (the "
                                             "filter's first velocities are guesses: acting on them kicked the "
                                             "nominal car to the wheel-speed limit); 0: close them at once")
-    radius_integral_moving: bool = param(True, doc="the radius loop integrates while the planner's circle moves")
     drift_start_hold_max_s: float = param(1.0, ge=0.0, le=10.0, doc="longest such hold: the loops close then "
                                           "whatever the estimate's variance")
     law: str = param("pid", choices=LAWS, doc="the drift mode's law: pid (the paper's two loops, [controller.steering] "
@@ -353,9 +352,7 @@ class DriftController:
         ready = est.radius_ready and math.isfinite(est.radius_m)
         if ready:
             e_r = est.radius_m - plan.r_ref_m
-            moving = self.planner.active != self.planner.target
-            omega = self.radius.update(e_r, dt, feedforward=omega_ff + d_wheel,
-                                       integrate=p.radius_integral_moving or not moving)
+            omega = self.radius.update(e_r, dt, feedforward=omega_ff + d_wheel)
             diag.update(e_r_m=e_r, radius_m=est.radius_m, radius_p=self.radius.terms.p)
         else:
             omega = min(max(omega_ff + d_wheel + self.radius.integral, p.radius.out_min), p.radius.out_max)
@@ -421,24 +418,27 @@ class DriftController:
         elif mode == Mode.STOPPING:
             self._stop_ns = now_ns
         elif mode == Mode.DRIFT and est is not None and plan is not None:
+            # start on a car that already drifts: the planner from the fitted circle
             self._start_loops(est, plan)
+            self._start_planner_from_fit(est)
             self._start_hold_ns = now_ns if self.params.drift_start_beta_std_rad > 0.0 else None
         self._mode_seen = mode
         return True
 
     def _start_loops(self, est: Estimate, plan: Plan) -> None:
-        """A start on a car that already drifts: loops from the feed-forward, planner from the fitted circle."""
+        """A start on a car that already drifts: loops from the feed-forward (the state feedback's mean from the
+        estimate's velocities)."""
         self.steering.reset()
         self.radius.reset()
         if self.state_feedback is not None:
             delta_ff, omega_ff = self.ff.at(self.planner.active)
             self.state_feedback.reset(delta_ff, omega_ff, _velocity(est, plan.sign))
-        self._start_planner_from_fit(est)
 
     def _holding_start(self, est: Estimate, plan: Plan, now_ns: int) -> bool:
         """Whether a start in the drift still holds the feed-forward: until the estimate's sideslip standard
         deviation is within ``drift_start_beta_std_rad`` (NaN holds) or ``drift_start_hold_max_s`` passed. When
-        the hold ends the loops start again from the feed-forward and the now-settled estimate (bumpless)."""
+        the hold ends the loops start again from the feed-forward and the now-settled estimate (bumpless); the
+        planner keeps the circle it started from."""
         if self._start_hold_ns is None:
             return False
         p = self.params

@@ -114,10 +114,9 @@ class Pid:
         """The last output, None before the first update."""
         return self._u
 
-    def update(self, error: float, dt_s: float, feedforward: float = 0.0, integrate: bool = True) -> float:
+    def update(self, error: float, dt_s: float, feedforward: float = 0.0) -> float:
         """The output after ``dt_s`` seconds with ``error`` (setpoint convention is the caller's: the sign of the
-        gains decides the direction); ``integrate`` False holds the integral for this step. Raises ValueError for a
-        non-finite error or feed-forward or a negative dt."""
+        gains decides the direction). Raises ValueError for a non-finite error or feed-forward or a negative dt."""
         if not (math.isfinite(error) and math.isfinite(feedforward)):
             raise ValueError(f"pid update: error {error!r} and feedforward {feedforward!r} must be finite")
         if not (dt_s >= 0.0 and math.isfinite(dt_s)):
@@ -136,7 +135,7 @@ class Pid:
             self._d = (tau * self._d + p.kd * (error - e_prev)) / (tau + dt)
         self._e_prev = error
         prop = p.kp * error
-        inside = integrate and (p.integral_band == 0.0 or abs(error) < p.integral_band)
+        inside = p.integral_band == 0.0 or abs(error) < p.integral_band
         i_new = self._i + p.ki * error * dt if inside else self._i
         i_new = min(max(i_new, p.integral_min), p.integral_max)
         u_raw = feedforward + prop + i_new + self._d
