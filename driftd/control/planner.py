@@ -63,10 +63,6 @@ class PlannerParams:
     centre_rate_m_s: float = param(0.03, gt=0.0, le=10.0, doc="how fast the active centre moves to a new one")
     radius_rate_m_s: float = param(0.05, gt=0.0, le=10.0, doc="how fast the active radius moves to a new one")
     beta_rate_rad_s: float = param(0.05, gt=0.0, le=10.0, doc="how fast the active beta_ref moves to a new one")
-    radius_approach_s: float = param(0.0, ge=0.0, le=60.0, doc="when > 0 the active radius also slows as it nears "
-                                     "the target's, to at most |difference| / this per second (an exponential "
-                                     "approach, its last millimetres at 2 mm/s): the radius loop is not left "
-                                     "with the ramp's lag at a sudden stop")
 
     def initial_reference(self) -> Reference:
         return Reference(self.centre_x_m, self.centre_y_m, self.radius_m, self.beta_ref_rad, self.direction)
@@ -148,18 +144,12 @@ class CirclePlanner:
             cx, cy = a.centre_x_m + dx * step / dist, a.centre_y_m + dy * step / dist
         self._active = replace(
             a, centre_x_m=cx, centre_y_m=cy,
-            radius_m=_towards(a.radius_m, t.radius_m, self._radius_rate_m_s(a.radius_m, t.radius_m) * dt_s),
+            radius_m=_towards(a.radius_m, t.radius_m, p.radius_rate_m_s * dt_s),
             beta_ref_rad=_towards(a.beta_ref_rad, t.beta_ref_rad, p.beta_rate_rad_s * dt_s),
         )
         if self._active == t:
             self._active = t
         return self._active
-
-    def _radius_rate_m_s(self, active_m: float, target_m: float) -> float:
-        p = self.params
-        if p.radius_approach_s <= 0.0:
-            return p.radius_rate_m_s
-        return min(p.radius_rate_m_s, max(abs(target_m - active_m) / p.radius_approach_s, _APPROACH_END_M_S))
 
     def snap(self) -> Reference:
         """Make the target active at once (while the car is not drifting)."""
@@ -177,9 +167,6 @@ class CirclePlanner:
         r_ref = min(max(r_ref, r0 - p.r_ref_span_m, p.r_ref_min_m), r0 + p.r_ref_span_m)
         return Plan(phi_rad=phi, r_ref_m=r_ref, distance_m=math.hypot(x_m - a.centre_x_m, y_m - a.centre_y_m),
                     beta_ref_rad=a.beta_ref_rad, sign=sign)
-
-
-_APPROACH_END_M_S = 0.002  # the exponential approach's last millimetres: it arrives, so the circle is steady again
 
 
 def _towards(value: float, target: float, step: float) -> float:

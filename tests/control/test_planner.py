@@ -66,23 +66,6 @@ def test_reference_moves_at_bounded_rates() -> None:
     assert pl.active == pl.target
 
 
-def test_the_radius_approach_slows_near_the_target_and_arrives() -> None:
-    """``radius_approach_s``: at most |difference| / approach per second, so the ramp has no sudden stop for the
-    radius loop's integral; its last millimetres at 2 mm/s, so it ends (the circle is steady again)."""
-    pl = CirclePlanner(PlannerParams(radius_rate_m_s=0.1, radius_approach_s=8.0))
-    pl.set_reference(Reference(radius_m=1.5), immediate=True)
-    pl.set_reference(Reference(radius_m=1.0))
-    radii = [pl.advance(0.01).radius_m for _ in range(6000)]
-    rates = [(a - b) / 0.01 for a, b in zip(radii, radii[1:], strict=False)]
-    assert rates[0] == pytest.approx(0.0625, rel=1e-2)  # 0.5 m / 8 s: under the 0.1 m/s bound
-    assert rates[1000] < 0.5 * rates[0]  # slower as it nears
-    assert radii[-1] == 1.0 and pl.active == pl.target  # and it arrives
-    linear = CirclePlanner(PlannerParams(radius_rate_m_s=0.1))
-    linear.set_reference(Reference(radius_m=1.5), immediate=True)
-    linear.set_reference(Reference(radius_m=1.0))
-    assert [linear.advance(1.0).radius_m for _ in range(5)] == pytest.approx([1.4, 1.3, 1.2, 1.1, 1.0])
-
-
 def test_skipped_ticks_move_proportionally() -> None:
     a, b = CirclePlanner(), CirclePlanner()
     for pl in (a, b):
