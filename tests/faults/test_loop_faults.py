@@ -74,7 +74,9 @@ CAR_MISSES = {"controller": {"supervisor": {"max_consecutive_misses": 3}}}
 
 @pytest.fixture(scope="module")
 def stalled() -> DaemonRun:
-    return run_with(7.5, _stalls, overrides=CAR_MISSES)
+    # 4 s after the long stall: the controlled stop from the drift takes 1.4-2.0 s (how fast the car is then), and
+    # the run must see it end in the fault mode
+    return run_with(9.5, _stalls, overrides=CAR_MISSES)
 
 
 def _first_after(r: DaemonRun, t_ns: int) -> Any:
