@@ -59,6 +59,10 @@ class LapLearningParams:
                                                                 "make to count as much as the table")
     response_memory_laps: float = param(6.0, ge=1.0, le=100.0, doc="laps over which the response estimate's "
                                                                    "evidence is kept (older laps fade)")
+    response_turn_deg_per_lap: float = param(30.0, gt=0.0, le=180.0, doc="how far that estimate's phase may "
+                                             "move per lap (one lap's evidence can be a change of the error "
+                                             "that the correction did not cause: the drift still settling, "
+                                             "the lap's noise; consistent laps still turn it round in a few)")
     settle_s: float = param(3.0, ge=0.0, le=600.0, doc="learning starts this long after the drift begins or the "
                                                        "target circle changes (the first transient does not "
                                                        "repeat)")
@@ -134,7 +138,10 @@ class LapLearner:
         correction is evidence of G_n (de = G dc); the estimate is the table's prior plus that evidence, least
         squares. Only its phase is taken: a wrong phase turns the update away from the error (beyond 90 deg, the
         wrong way), a wrong magnitude only makes it slower or faster, and an underestimated one would multiply
-        the lap's noise into the correction."""
+        the lap's noise into the correction. The phase moves at most ``response_turn_deg_per_lap`` a lap: after a
+        drift start the error still changes for reasons of its own (seed 2's car 14: one lap turned G_2 by 138 deg,
+        where the car's own is 5 deg from the table's) and the lap's noise is as large as the correction's effect;
+        evidence that holds lap after lap still turns it round in a few laps."""
         p = self.p
         now = list(zip(self.e, self._c_avg, strict=True))
         last, self._last = self._last, now
@@ -144,11 +151,13 @@ class LapLearner:
             return
         fade = 1.0 - 1.0 / p.response_memory_laps
         prior = p.response_prior_rad ** 2
+        max_turn = math.radians(p.response_turn_deg_per_lap)
         for i, ((e1, c1), (e0, c0)) in enumerate(zip(now, last, strict=True)):
             de, dc = e1 - e0, c1 - c0
             self._s_ec[i] = self._s_ec[i] * fade + de * dc.conjugate()
             self._s_cc[i] = self._s_cc[i] * fade + abs(dc) ** 2
             table = self.table[i]
             g = (prior * table + self._s_ec[i]) / (prior + self._s_cc[i])
-            self.response[i] = cmath.rect(abs(table), cmath.phase(g))
+            turn = min(max(cmath.phase(g / self.response[i]), -max_turn), max_turn)
+            self.response[i] *= cmath.rect(1.0, turn)
             self._k[i] = -p.gain_per_lap / self.response[i]

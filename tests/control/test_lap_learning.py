@@ -70,6 +70,25 @@ def test_a_response_far_from_the_table_is_found_on_the_car(skew_deg: float) -> N
         assert abs(math.degrees(cmath.phase(learner.response[n - 1] / true))) < 45.0
 
 
+@pytest.mark.parametrize("settling_laps", [1, 2, 3])
+def test_an_error_that_changes_by_itself_does_not_turn_the_response_round(settling_laps: int) -> None:
+    """After a drift start the error still grows while the steering integral learns the car (seed 2's car 14: its
+    harmonic 2 went 8 -> 16 -> 24 mrad over three laps whatever the correction did). Those laps read as a response
+    far from the table's; taken at once, they turned the update the wrong way and the error grew for laps after
+    the settling ended. Bounded per lap, the estimate stays near the plant's (the table here) and the error
+    falls from the lap the settling ends."""
+
+    def settling(phase: float) -> float:
+        laps = phase / (2 * math.pi)
+        return (0.01 + 0.02 * min(laps / settling_laps, 1.0)) * math.sin(2 * phase + 0.3)
+
+    learner = LapLearner(LapLearningParams(enabled=True, settle_s=0.0, adapt_response=True))
+    per_lap = _laps(learner, 10, settling)
+    print(f"settling {settling_laps} laps, median |error| per lap:", [round(v, 4) for v in per_lap])
+    assert max(per_lap[settling_laps + 1:]) < per_lap[settling_laps]
+    assert per_lap[-1] < 0.004
+
+
 def test_laps_while_the_circle_moves_are_no_evidence() -> None:
     """After an entry the planner still moves the circle: the error then changes for reasons of its own."""
     learner = LapLearner(LapLearningParams(enabled=True, settle_s=0.0, adapt_response=True))
