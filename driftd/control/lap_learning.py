@@ -59,7 +59,7 @@ class LapLearningParams:
                                                                 "make to count as much as the table")
     response_memory_laps: float = param(6.0, ge=1.0, le=100.0, doc="laps over which the response estimate's "
                                                                    "evidence is kept (older laps fade)")
-    response_turn_deg_per_lap: float = param(30.0, gt=0.0, le=180.0, doc="how far that estimate's phase may "
+    response_turn_deg_per_lap: float = param(45.0, gt=0.0, le=180.0, doc="how far that estimate's phase may "
                                              "move per lap (one lap's evidence can be a change of the error "
                                              "that the correction did not cause: the drift still settling, "
                                              "the lap's noise; consistent laps still turn it round in a few)")
