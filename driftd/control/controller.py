@@ -291,7 +291,7 @@ class DriftController:
         steer = wheel = 0.0
         if mode == Mode.DRIFT and usable:
             assert estimate is not None and plan is not None
-            steer, wheel = (self._held_start(estimate, plan) if self._holding_start(estimate, plan, now_ns)
+            steer, wheel = (self._held_start(plan) if self._holding_start(estimate, plan, now_ns)
                             else self._drift(estimate, plan, e_beta, dt, diag))
         elif mode == Mode.ENTRY and usable:
             assert estimate is not None and plan is not None
@@ -450,7 +450,7 @@ class DriftController:
         self._start_loops(est, plan)
         return False
 
-    def _held_start(self, est: Estimate, plan: Plan) -> tuple[float, float]:
+    def _held_start(self, plan: Plan) -> tuple[float, float]:
         """The feed-forward at the active circle, actual frame."""
         delta_ff, omega_ff = self.ff.at(self.planner.active)
         return plan.sign * delta_ff, omega_ff
