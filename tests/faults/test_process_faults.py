@@ -33,6 +33,9 @@ from hal.units import NS_PER_S
 pytestmark = pytest.mark.hardware_emulator
 
 ESC_TIMEOUT_MS = 300.0  # the emulated firmware's command time-out (the VESC's default is 1000 ms)
+# A command the daemon wrote just before SIGKILL sits in the pty until the emulator (this process's event loop)
+# reads it, which stamps it then: up to one loop turn after the kill (seen: 0.14 ms in CI).
+PTY_READ_SLACK_MS = 20.0
 
 
 async def until(cond: Callable[[], bool], timeout_s: float, what: str) -> None:
@@ -201,7 +204,8 @@ def test_sigkill_while_recording(tmp_path, fault_row):
     assert m.timeouts == out["timeouts_before"] + 1 and m.timed_out and m.mode == "released" and m.target == 0.0
     release_ns = out["last_reset_ns"] + int(ESC_TIMEOUT_MS * 1e6)
     release_ms = (release_ns - out["t_kill"]) / 1e6
-    assert out["last_reset_ns"] <= out["t_kill"] and release_ms <= ESC_TIMEOUT_MS
+    assert out["last_reset_ns"] <= out["t_kill"] + PTY_READ_SLACK_MS * 1e6
+    assert release_ms <= ESC_TIMEOUT_MS + PTY_READ_SLACK_MS
     rec = read_recording(child.rec)
     assert rec.damage is not None and not rec.complete  # cut: no footer
     ticks = rec.topic(rs.TICK)
